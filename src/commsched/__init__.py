@@ -1,0 +1,38 @@
+"""commsched: when to communicate in networked estimation under bandwidth constraints.
+
+Implements and extends Baumann and Schön, "On the trade-off between event-based and
+periodic state estimation under bandwidth constraints" (IFAC World Congress 2023).
+"""
+
+__version__ = "0.1.0"
+
+from . import bounds
+from .engine import simulate
+from .errors import CommschedError, ConfigError, DivergenceWarning
+from .policies import (Adaptive, Policy, PolicyContext, Predictive, RoundRobin, check_policy,
+                       make_policy, register_policy)
+from .results import SimulationResult, load
+from .systems import Change, LinearFleet, Plant, SystemParameters
+
+__all__ = [
+    "Adaptive",
+    "Change",
+    "CommschedError",
+    "ConfigError",
+    "DivergenceWarning",
+    "LinearFleet",
+    "Plant",
+    "Policy",
+    "PolicyContext",
+    "Predictive",
+    "RoundRobin",
+    "SimulationResult",
+    "SystemParameters",
+    "__version__",
+    "bounds",
+    "check_policy",
+    "load",
+    "make_policy",
+    "register_policy",
+    "simulate",
+]

@@ -1,0 +1,199 @@
+"""Error bounds of the paper, corrected where DESIGN Sec. 3 says so. Pure functions on arrays.
+
+All norms are spectral norms. Shapes: ``A`` is (n, n) (shared) or (N, n, n); ``covariance``
+is (N, n, n); results per system have shape (N,).
+
+Known limits (DESIGN Sec. 3), stated here so nobody relies on more than holds:
+
+* Prop. 1 as printed drops a square; :func:`periodic_bound` implements the squared form
+  that its proof derives, and it holds (tested in Monte-Carlo).
+* Lemma 1 is not a valid bound in general. With ``A_i = I`` (n = 4), variance 0.01 for
+  19 systems and 1 for one, ``delta = 0.1``, ``N = 20``, ``K_pred = 2``, the ``"precise"``
+  bound is 0.5 while the noisy system's expected squared error is at least
+  ``Tr Sigma = 4`` at every step ``k >= 1``. The ``"group-max"`` variant held in every case
+  tried but is unproved.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from .errors import check_choice
+
+__all__ = [
+    "assumption1_holds",
+    "bound_criterion",
+    "gain",
+    "periodic_bound",
+    "periodic_expectation",
+    "periodic_period",
+    "predictive_bound",
+    "predictive_period",
+]
+
+LemmaVariant = Literal["precise", "printed", "group-max"]
+LEMMA_VARIANTS: tuple[str, ...] = ("precise", "printed", "group-max")
+
+
+def _per_system(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    covariance = np.asarray(covariance, dtype=float)
+    return np.broadcast_to(np.asarray(A, dtype=float), covariance.shape)
+
+
+def _spectral_norm(matrices: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(matrices, ord=2, axis=(-2, -1))
+
+
+def _matrix_powers(A: np.ndarray, count: int) -> np.ndarray:
+    """``A^0 .. A^(count-1)`` stacked on a new leading axis: shape (count, N, n, n)."""
+    powers = np.empty((count, *A.shape))
+    powers[0] = np.eye(A.shape[-1])
+    for m in range(1, count):
+        powers[m] = powers[m - 1] @ A
+    return powers
+
+
+def periodic_period(systems: int, slots_periodic: int) -> int:
+    """``T_per = ceil(N / K_per)``: steps between two slots of a system under round-robin."""
+    return -(-systems // slots_periodic)
+
+
+def predictive_period(systems: int, slots_predictive: int) -> int:
+    """``T_pred = ceil(N / K_pred)`` of Lemma 1."""
+    return -(-systems // slots_predictive)
+
+
+def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
+    """Gain of Def. 1: ``zeta_i = ||A_i||^2 delta + Tr Sigma_i``, shape (N,)."""
+    A = _per_system(A, covariance)
+    return _spectral_norm(A) ** 2 * delta + np.trace(covariance, axis1=-2, axis2=-1)
+
+
+def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """Assumption 1 for every error: ``||A_i||^2 ||e|| + Tr Sigma_i > ||e||`` for all ``e``.
+
+    As printed it mixes ``||e||`` with ``||A||^2``; it holds for every ``e`` exactly when
+    ``Tr Sigma_i > 0`` and ``||A_i|| >= 1``. Systems that violate it are reported, not
+    refused. Returns booleans of shape (N,).
+    """
+    A = _per_system(A, covariance)
+    trace = np.trace(covariance, axis1=-2, axis2=-1)
+    return (trace > 0) & (_spectral_norm(A) >= 1.0 - 1e-12)
+
+
+def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
+                   slots_periodic: int) -> np.ndarray:
+    """Prop. 1 (eq. 5), squared form: bound on ``E||e_i(k + T_per)||^2`` after a slot at ``k``.
+
+    .. math::
+
+        B_{\\mathrm{per},i} = \\|A_i^{T}\\|^2 \\delta
+            + \\sum_{m=0}^{T-1} \\|A_i^m\\|^2 \\operatorname{Tr}\\Sigma_i,
+        \\qquad T = T_\\mathrm{per} = \\lceil N / K_\\mathrm{per} \\rceil
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+    covariance : ndarray, shape (N, n, n)
+    delta : float
+    slots_periodic : int
+        ``K_per``.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    A = _per_system(A, covariance)
+    period = periodic_period(covariance.shape[0], slots_periodic)
+    powers = _matrix_powers(A, period + 1)
+    norms = _spectral_norm(powers) ** 2            # (T + 1, N)
+    trace = np.trace(covariance, axis1=-2, axis2=-1)
+    return norms[period] * delta + norms[:period].sum(axis=0) * trace
+
+
+def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: int,
+                         mean: np.ndarray | None = None) -> np.ndarray:
+    """Exact ``E||e_i||^2`` just before a round-robin slot at ``delta = 0``, shape (N,).
+
+    At ``delta = 0`` every awarded slot is used, so after a slot the error restarts from
+    the noise and, ``T = T_per`` steps later,
+    ``e = sum_{m=0}^{T-1} A^m v(k+T-1-m)``, whence
+
+    .. math::
+
+        E_{\\mathrm{per},i} = \\sum_{m=0}^{T-1} \\operatorname{Tr}(A_i^m \\Sigma_i A_i^{m\\top})
+            + \\Big\\|\\sum_{m=0}^{T-1} A_i^m \\mu_i\\Big\\|^2 .
+
+    With ``delta > 0`` this is a lower bound of that error and :func:`periodic_bound` an
+    upper bound. It holds from the second slot of each system on (the first comes after
+    fewer steps).
+    """
+    A = _per_system(A, covariance)
+    period = periodic_period(covariance.shape[0], slots_periodic)
+    powers = _matrix_powers(A, period)             # (T, N, n, n)
+    spread = np.einsum("mnij,njk,mnik->n", powers, covariance, powers)
+    if mean is None:
+        return spread
+    drift = np.einsum("mnij,nj->ni", powers, np.asarray(mean, dtype=float))
+    return spread + np.sum(drift ** 2, axis=-1)
+
+
+def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
+                     slots_predictive: int, variant: LemmaVariant = "precise") -> float:
+    """Lemma 1 (eq. 7): the paper's bound on the squared error under predictive triggering.
+
+    Systems are sorted by gain ``zeta`` ascending; ``T = ceil(N / K_pred)`` groups of
+    ``K_pred`` systems communicate in turn, each group represented by one system ``g_j``:
+
+    * ``"precise"`` (default, the proof idea made exact): ``g_j = (j - 1) K_pred`` (0-based
+      sorted index, the lowest gain of group ``j``), ``b_0 = delta``,
+      ``b_j = ||A_{g_j}||^2 b_{j-1} + Tr Sigma_{g_j}``, bound ``b_T``.
+    * ``"printed"``: eq. (7) as printed, with its index slips: the product starts at
+      ``s = j``, and the trace term is read as ``Tr Sigma_j`` of the ``j``-th sorted system
+      (the printed ``Sigma_s`` stands outside the product that binds ``s``).
+    * ``"group-max"``: ``g_j = min(j K_pred, N) - 1``, the largest gain of each group. Held
+      in every case tried, unproved.
+
+    This is not a valid bound in general (see the module docstring for a counterexample).
+
+    Returns
+    -------
+    float
+    """
+    check_choice("variant", variant, LEMMA_VARIANTS)
+    A = _per_system(A, covariance)
+    systems = covariance.shape[0]
+    period = predictive_period(systems, slots_predictive)
+    order = np.argsort(gain(A, covariance, delta), kind="stable")
+    norms = _spectral_norm(A)[order] ** 2
+    traces = np.trace(covariance, axis1=-2, axis2=-1)[order]
+    groups = np.arange(1, period + 1)
+    if variant == "group-max":
+        representatives = np.minimum(groups * slots_predictive, systems) - 1
+    else:
+        representatives = (groups - 1) * slots_predictive
+    a = norms[representatives]
+    if variant == "printed":
+        # prod_{j=1}^{T} a_j delta + sum_{j=1}^{T} (prod_{s=j}^{T} a_s) Tr Sigma_j
+        tail_products = np.cumprod(a[::-1])[::-1]
+        return float(tail_products[0] * delta + np.sum(tail_products * traces[:period]))
+    bound = float(delta)
+    for a_j, c_j in zip(a, traces[representatives]):
+        bound = a_j * bound + c_j
+    return float(bound)
+
+
+def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_periodic: int,
+                    slots_predictive: int, variant: LemmaVariant = "precise"
+                    ) -> tuple[str, dict[str, float]]:
+    """The paper's criterion (Sec. 3.3): predictive iff ``B_pred < max_i B_per_i``.
+
+    Ties go to round-robin. Returns the choice (``"round-robin"`` or ``"predictive"``) and
+    the two numbers compared, ``{"periodic_worst": ..., "predictive": ...}``.
+    """
+    periodic_worst = float(np.max(periodic_bound(A, covariance, delta, slots_periodic)))
+    predictive = predictive_bound(A, covariance, delta, slots_predictive, variant)
+    choice = "predictive" if predictive < periodic_worst else "round-robin"
+    return choice, {"periodic_worst": periodic_worst, "predictive": predictive}

@@ -1,0 +1,156 @@
+"""Exceptions and the one validation helper family used at every public boundary.
+
+Validation happens once, where data enters the library (constructors, the scenario loader,
+the CLI); inner loops trust their inputs. Every message names the field, the value received
+and what was expected, e.g. ``dynamics.A: expected a square matrix, got shape (3, 4)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "CommschedError",
+    "ConfigError",
+    "DivergenceWarning",
+    "as_matrix_stack",
+    "check_choice",
+    "check_covariance",
+    "check_int",
+    "check_mean",
+    "check_real",
+]
+
+
+class CommschedError(Exception):
+    """Base class of every error raised by commsched."""
+
+
+class ConfigError(CommschedError, ValueError):
+    """Invalid user input: a scenario field, a constructor argument or a CLI option.
+
+    The message always names the offending field (dotted path for scenario files).
+    """
+
+
+class DivergenceWarning(RuntimeWarning):
+    """A policy's estimation errors overflowed or became NaN during a simulation."""
+
+
+def check_int(field: str, value: Any, *, minimum: int | None = None,
+              maximum: int | None = None) -> int:
+    """Return ``value`` as an ``int`` or raise :class:`ConfigError` naming ``field``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ConfigError(f"{field}: expected an integer, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ConfigError(f"{field}: expected an integer >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(f"{field}: expected an integer <= {maximum}, got {value}")
+    return value
+
+
+def check_real(field: str, value: Any, *, minimum: float | None = None,
+               strict: bool = False) -> float:
+    """Return ``value`` as a finite ``float`` or raise :class:`ConfigError` naming ``field``.
+
+    ``strict`` makes ``minimum`` exclusive.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{field}: expected a number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ConfigError(f"{field}: expected a finite number, got {value}")
+    if minimum is not None:
+        if strict and value <= minimum:
+            raise ConfigError(f"{field}: expected a number > {minimum}, got {value}")
+        if not strict and value < minimum:
+            raise ConfigError(f"{field}: expected a number >= {minimum}, got {value}")
+    return value
+
+
+def check_choice(field: str, value: Any, choices: tuple[str, ...] | list[str]) -> str:
+    """Return ``value`` if it is one of ``choices``, else raise :class:`ConfigError`."""
+    if value not in choices:
+        listed = ", ".join(repr(c) for c in choices)
+        raise ConfigError(f"{field}: expected one of {listed}, got {value!r}")
+    return value
+
+
+def _as_float_array(field: str, value: Any) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{field}: expected numbers, got {value!r} ({exc})") from None
+    if not np.all(np.isfinite(array)):
+        raise ConfigError(f"{field}: expected finite numbers, got non-finite entries")
+    return array
+
+
+def as_matrix_stack(field: str, value: Any, *, systems: int | None = None,
+                    state_dim: int | None = None) -> np.ndarray:
+    """Validate one square matrix ``(n, n)`` or a stack ``(N, n, n)`` of them.
+
+    Returns the array unchanged in shape (a shared matrix stays 2-D).
+    """
+    array = _as_float_array(field, value)
+    if array.ndim not in (2, 3) or array.shape[-1] != array.shape[-2]:
+        raise ConfigError(
+            f"{field}: expected a square matrix (n, n) or a stack (N, n, n), "
+            f"got shape {array.shape}")
+    if state_dim is not None and array.shape[-1] != state_dim:
+        raise ConfigError(
+            f"{field}: expected state dimension {state_dim}, got matrices of shape "
+            f"{array.shape[-2:]}")
+    if array.ndim == 3 and systems is not None and array.shape[0] != systems:
+        raise ConfigError(f"{field}: expected {systems} matrices (one per system), "
+                          f"got {array.shape[0]}")
+    return array
+
+
+def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) -> np.ndarray:
+    """Return a ``(N, n, n)`` stack of symmetric positive semi-definite covariances.
+
+    Accepts a variance (scalar, ``Sigma = v I``), a list of ``N`` variances, one ``(n, n)``
+    matrix (shared) or a stack of ``N`` matrices.
+    """
+    array = _as_float_array(field, value)
+    eye = np.eye(state_dim)
+    if array.ndim == 0:
+        array = np.broadcast_to(array * eye, (systems, state_dim, state_dim))
+    elif array.ndim == 1:
+        if array.shape[0] != systems:
+            raise ConfigError(f"{field}: expected a variance or a list of {systems} variances, "
+                              f"got a list of {array.shape[0]}")
+        array = array[:, None, None] * eye
+    else:
+        array = as_matrix_stack(field, array, systems=systems, state_dim=state_dim)
+        array = np.broadcast_to(array, (systems, state_dim, state_dim))
+    array = np.array(array, dtype=float)
+    if not np.allclose(array, np.swapaxes(array, -1, -2), rtol=1e-10, atol=1e-12):
+        raise ConfigError(f"{field}: expected a symmetric covariance matrix, got a "
+                          "non-symmetric one")
+    eigenvalues = np.linalg.eigvalsh(array)
+    scale = np.maximum(1.0, np.abs(eigenvalues).max(axis=-1))
+    bad = eigenvalues.min(axis=-1) < -1e-10 * scale
+    if np.any(bad):
+        system = int(np.flatnonzero(bad)[0])
+        raise ConfigError(
+            f"{field}: expected a positive semi-definite covariance (a variance >= 0), "
+            f"got smallest eigenvalue {eigenvalues[system].min():.3g} for system {system}")
+    return array
+
+
+def check_mean(field: str, value: Any, *, systems: int, state_dim: int) -> np.ndarray:
+    """Return a ``(N, n)`` noise mean from a scalar, an ``n``-vector or an ``(N, n)`` array."""
+    array = _as_float_array(field, value)
+    if array.ndim == 0:
+        return np.full((systems, state_dim), float(array))
+    if array.ndim == 1 and array.shape[0] == state_dim:
+        return np.broadcast_to(array, (systems, state_dim)).copy()
+    if array.shape == (systems, state_dim):
+        return array.copy()
+    raise ConfigError(f"{field}: expected a vector of length {state_dim} or an array of shape "
+                      f"({systems}, {state_dim}), got shape {array.shape}")

@@ -1,0 +1,186 @@
+"""The adaptive scheme: pick round-robin or predictive triggering whenever the dynamics change.
+
+As in the paper (Sec. 5.1), change times are known (detected, the systems re-identified), so
+the choice is made at step 0 and at every change step, from the model in force then. Two
+criteria:
+
+``"bound"``
+    the paper's: predictive iff Lemma 1's bound is below the worst Prop. 1 bound
+    (:func:`commsched.bounds.bound_criterion`);
+``"simulation"``
+    beyond the paper (DESIGN Sec. 3): simulate both schemes on the current model for a
+    short horizon and take the one with the lower mean (or worst-system) squared error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..bounds import LEMMA_VARIANTS, bound_criterion, predictive_period
+from ..errors import ConfigError, check_choice, check_int
+from ..systems.base import SystemParameters
+from .base import Policy, PolicyContext, register_policy
+from .schedulers import Predictive, RoundRobin
+
+__all__ = ["Adaptive", "AdaptiveState", "simulation_criterion"]
+
+CRITERIA = ("bound", "simulation")
+OBJECTIVES = ("mean", "worst")
+#: System-replicates simulated per step by the simulation criterion when runs are automatic.
+_CRITERION_BUDGET = 200_000
+
+
+def simulation_criterion(parameters: SystemParameters, delta: float, slots_periodic: int,
+                         slots_predictive: int, *, horizon: int = 200,
+                         runs: int | None = None, objective: str = "mean",
+                         seed: int | np.random.SeedSequence = 0
+                         ) -> tuple[str, dict[str, Any]]:
+    """Choose the scheme with the lower simulated error on a fixed model.
+
+    Both schemes are simulated (common random numbers) on ``parameters`` from zero error
+    for ``horizon`` steps; the first ``min(horizon // 2, 2 T_pred)`` steps are a burn-in.
+    ``objective="mean"`` compares the mean over steps, systems and runs; ``"worst"`` the
+    largest per-system mean. Ties go to round-robin.
+
+    Parameters
+    ----------
+    parameters : SystemParameters
+        The model (A, noise covariance and mean) in force.
+    delta : float
+    slots_periodic, slots_predictive : int
+    horizon : int
+    runs : int, optional
+        Replicates; by default ``min(100, max(4, 200000 // N))`` so large fleets stay cheap.
+    objective : {"mean", "worst"}
+    seed : int or SeedSequence
+
+    Returns
+    -------
+    choice : str
+        ``"round-robin"`` or ``"predictive"``.
+    details : dict
+        The compared values with 95% confidence intervals, the horizon and the runs.
+    """
+    from ..engine import simulate
+    from ..systems.linear import Change, LinearFleet
+
+    check_choice("objective", objective, OBJECTIVES)
+    systems = parameters.systems
+    if runs is None:
+        runs = int(min(100, max(4, _CRITERION_BUDGET // systems)))
+    burn_in = max(1, min(horizon // 2, 2 * predictive_period(systems, slots_predictive)))
+    # A change that changes nothing marks the start of the measuring window.
+    fleet = LinearFleet(parameters.A, covariance=parameters.covariance, mean=parameters.mean,
+                        systems=systems, changes=[Change(step=burn_in)])
+    schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
+    result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed)
+    window = result.phase_statistics()[1]
+    values: dict[str, Any] = {}
+    for p, name in enumerate(result.policies):
+        entry = window["mean_squared_error"][name]
+        values[name] = {"mean": float(entry["mean"]),
+                        "ci95": [float(v) for v in entry["ci95"]],
+                        "worst_system_mean": float(result.phase_system_mean[p, 1].max())}
+    key = "mean" if objective == "mean" else "worst_system_mean"
+    choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
+              else "round-robin")
+    return choice, {**values, "objective": objective, "horizon": horizon, "runs": runs,
+                    "burn_in": burn_in}
+
+
+@dataclass(frozen=True)
+class AdaptiveState:
+    """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``."""
+
+    steps: np.ndarray
+    choices: tuple[str, ...]
+    details: tuple[dict, ...]
+
+
+class Adaptive(Policy):
+    """Switch between round-robin and predictive triggering by a criterion.
+
+    Parameters
+    ----------
+    slots_periodic, slots_predictive : int
+        ``K_per`` and ``K_pred``.
+    delta : float
+        Trigger threshold of both schemes.
+    criterion : {"bound", "simulation"}
+    name : str, optional
+        Defaults to ``"adaptive-<criterion>"``.
+    variant : {"precise", "printed", "group-max"}
+        Lemma 1 variant used by the bound criterion.
+    horizon, runs, objective
+        Settings of the simulation criterion (:func:`simulation_criterion`).
+    """
+
+    def __init__(self, slots_periodic: int, slots_predictive: int, delta: float,
+                 criterion: str = "simulation", name: str | None = None,
+                 variant: str = "precise", horizon: int = 200, runs: int | None = None,
+                 objective: str = "mean") -> None:
+        self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
+        self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
+        self.objective = check_choice("policy.objective", objective, OBJECTIVES)
+        self.horizon = check_int("policy.horizon", horizon, minimum=2)
+        self.criterion_runs = None if runs is None else check_int("policy.runs", runs,
+                                                                  minimum=2)
+        self.round_robin = RoundRobin(slots_periodic, delta)
+        self.predictive = Predictive(slots_predictive, delta)
+        self.delta = self.round_robin.delta
+        self.slots = max(self.round_robin.slots, self.predictive.slots)
+        self.name = name or f"adaptive-{criterion}"
+
+    def decide(self, parameters: SystemParameters,
+               seed: np.random.SeedSequence) -> tuple[str, dict[str, Any]]:
+        """The criterion's choice for a model, with the numbers it compared."""
+        if self.criterion == "bound":
+            return bound_criterion(parameters.A, parameters.covariance, self.delta,
+                                   self.round_robin.slots, self.predictive.slots,
+                                   self.variant)
+        return simulation_criterion(parameters, self.delta, self.round_robin.slots,
+                                    self.predictive.slots, horizon=self.horizon,
+                                    runs=self.criterion_runs, objective=self.objective,
+                                    seed=seed)
+
+    def init(self, context: PolicyContext) -> AdaptiveState:
+        decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
+        choices, details = [], []
+        for j, step in enumerate(decision_steps):
+            # Derived, not spawned: init must give the same decisions every time.
+            seed = np.random.SeedSequence(context.seed.entropy,
+                                          spawn_key=(*context.seed.spawn_key, j))
+            choice, info = self.decide(context.plant.parameters(step), seed)
+            choices.append(choice)
+            details.append(info)
+        return AdaptiveState(np.asarray(decision_steps), tuple(choices), tuple(details))
+
+    def scheme_at(self, step: int, state: AdaptiveState) -> Policy:
+        """The scheme in force at ``step``."""
+        j = int(np.searchsorted(state.steps, step, side="right")) - 1
+        return self.round_robin if state.choices[j] == "round-robin" else self.predictive
+
+    def transmit(self, step: int, squared_error: np.ndarray,
+                 state: AdaptiveState) -> tuple[np.ndarray, AdaptiveState]:
+        mask, _ = self.scheme_at(step, state).transmit(step, squared_error, None)
+        return mask, state
+
+    def describe(self, state: AdaptiveState) -> dict[str, Any]:
+        """The decisions taken, for the summary."""
+        return {"criterion": self.criterion, "decisions": [
+            {"step": int(s), "choice": c, "details": d}
+            for s, c, d in zip(state.steps, state.choices, state.details)]}
+
+
+@register_policy("adaptive")
+def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
+                   **options: Any) -> Adaptive:
+    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective"}
+    unknown = set(options) - allowed
+    if unknown:
+        raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
+                          f"policy; expected one of {sorted(allowed)}")
+    return Adaptive(slots_periodic, slots_predictive, delta, **options)

@@ -1,0 +1,282 @@
+"""Result containers: statistics of a simulation, their summary, files and figure.
+
+Axis order everywhere: ``[policy, run, step, system]`` (axes a statistic has averaged over
+are dropped, e.g. ``mean`` is ``[policy, step]``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["SimulationResult", "confidence_interval", "load"]
+
+SUMMARY_FILE = "summary.json"
+TIMESERIES_FILE = "timeseries.parquet"
+ARRAYS_FILE = "statistics.npz"
+
+
+def _t_quantile(runs: int) -> float:
+    from scipy.stats import t
+    return float(t.ppf(0.975, runs - 1)) if runs > 1 else math.nan
+
+
+def confidence_interval(mean: np.ndarray, std: np.ndarray,
+                        runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """95% Student-t interval of a mean over ``runs`` independent replicates."""
+    half = _t_quantile(runs) * np.asarray(std) / math.sqrt(runs)
+    return mean - half, mean + half
+
+
+def _clean(value: Any) -> Any:
+    """Make ``value`` JSON-serialisable: numpy scalars and arrays, NaN/inf as null."""
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _clean(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """Statistics of one simulation of several policies on one plant.
+
+    Attributes
+    ----------
+    policies : tuple of str
+        Policy names, in the order of the leading axis.
+    runs, steps : int
+        Replicates ``R`` and horizon ``T``.
+    phase_starts : tuple of int
+        First step of each phase (0 and the change steps).
+    mean, std : ndarray, shape (P, T)
+        Mean over runs (and its standard deviation across runs) of the mean over systems
+        of ``||e_i(k)||^2``.
+    transmissions : ndarray, shape (P, T)
+        Mean number of transmissions per step.
+    phase_run_mean : ndarray, shape (P, R, phases)
+        Per run, the mean over a phase's steps and all systems.
+    phase_system_mean : ndarray, shape (P, phases, N)
+        Per system, the mean over a phase's steps and all runs.
+    system_mean : ndarray, shape (P, T, N), optional
+        Mean over runs per step and system (``per_system=True``).
+    squared_error, transmit : ndarray, shape (P, R, T, N), optional
+        Full traces (``traces=True``).
+    diverged_step : ndarray of int, shape (P,)
+        First step with a non-finite error, -1 where the policy did not diverge.
+    policy_details : tuple of dict
+        What each policy reports about itself (e.g. the adaptive policy's decisions).
+    metadata : dict
+        Experiment information added by :func:`commsched.run` (name, seed, resolved
+        scenario, per-phase bounds and criteria, the paper check).
+    """
+
+    policies: tuple[str, ...]
+    runs: int
+    steps: int
+    phase_starts: tuple[int, ...]
+    mean: np.ndarray
+    std: np.ndarray
+    transmissions: np.ndarray
+    phase_run_mean: np.ndarray
+    phase_system_mean: np.ndarray
+    system_mean: np.ndarray | None = None
+    squared_error: np.ndarray | None = None
+    transmit: np.ndarray | None = None
+    diverged_step: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    policy_details: tuple[dict, ...] = ()
+    metadata: dict = field(default_factory=dict)
+
+    # -- derived statistics -------------------------------------------------------------
+    @property
+    def ci_low(self) -> np.ndarray:
+        """Lower end of the 95% confidence interval of ``mean``, shape (P, T)."""
+        return confidence_interval(self.mean, self.std, self.runs)[0]
+
+    @property
+    def ci_high(self) -> np.ndarray:
+        """Upper end of the 95% confidence interval of ``mean``, shape (P, T)."""
+        return confidence_interval(self.mean, self.std, self.runs)[1]
+
+    @property
+    def phases(self) -> list[tuple[int, int]]:
+        """``(start, stop)`` of each phase."""
+        bounds = [*self.phase_starts, self.steps]
+        return list(zip(bounds[:-1], bounds[1:]))
+
+    @property
+    def diverged(self) -> dict[str, bool]:
+        """Whether each policy's errors overflowed or became NaN."""
+        return {name: bool(s >= 0) for name, s in zip(self.policies, self.diverged_step)}
+
+    def index(self, policy: str) -> int:
+        """Position of ``policy`` on the leading axis."""
+        try:
+            return self.policies.index(policy)
+        except ValueError:
+            raise KeyError(f"no policy {policy!r}; have {list(self.policies)}") from None
+
+    def phase_statistics(self) -> list[dict[str, Any]]:
+        """Per phase and policy: the mean squared error with its 95% CI over runs, the worst
+        system and the mean transmissions per step."""
+        out = []
+        for j, (start, stop) in enumerate(self.phases):
+            per_run = self.phase_run_mean[:, :, j]
+            mean = per_run.mean(axis=1)
+            std = per_run.std(axis=1, ddof=1) if self.runs > 1 else np.full(len(mean), np.nan)
+            low, high = confidence_interval(mean, std, self.runs)
+            worst = np.nanargmax(np.where(np.isfinite(self.phase_system_mean[:, j]),
+                                          self.phase_system_mean[:, j], np.inf), axis=1)
+            out.append({
+                "start": start,
+                "stop": stop,
+                "mean_squared_error": {
+                    name: {"mean": mean[p], "ci95": [low[p], high[p]]}
+                    for p, name in enumerate(self.policies)},
+                "worst_system": {
+                    name: {"system": int(worst[p]),
+                           "mean_squared_error": self.phase_system_mean[p, j, worst[p]]}
+                    for p, name in enumerate(self.policies)},
+                "transmissions_per_step": {
+                    name: self.transmissions[p, start:stop].mean()
+                    for p, name in enumerate(self.policies)},
+            })
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``summary.json`` (DESIGN Sec. 6), JSON-ready."""
+        from . import __version__
+        meta = dict(self.metadata)
+        phase_extras = meta.pop("phases", None) or [{} for _ in self.phases]
+        phases = [{**stats, **extra}
+                  for stats, extra in zip(self.phase_statistics(), phase_extras)]
+        summary = {
+            "experiment": meta.pop("experiment", None),
+            "version": __version__,
+            "seed": meta.pop("seed", None),
+            "runs": self.runs,
+            "steps": self.steps,
+            "reproduces_paper": meta.pop("reproduces_paper", None),
+            **meta,
+            "policies": list(self.policies),
+            "phases": phases,
+            "transmissions_per_step": {name: self.transmissions[p].mean()
+                                       for p, name in enumerate(self.policies)},
+            "diverged": self.diverged,
+            "diverged_step": {name: (int(s) if s >= 0 else None)
+                              for name, s in zip(self.policies, self.diverged_step)},
+            "policy_details": {name: d for name, d in zip(self.policies, self.policy_details)
+                               if d},
+        }
+        return _clean(summary)
+
+    # -- tables ---------------------------------------------------------------------------
+    def to_frame(self, per_system: bool = False):
+        """Tidy :class:`pandas.DataFrame`, one row per policy and step (and system).
+
+        Columns: ``policy``, ``step``, ``mean_squared_error`` (mean over systems and
+        runs), ``ci_low``, ``ci_high``, ``transmissions`` (mean per step). With
+        ``per_system=True`` one row per policy, step and system, with ``system`` and the
+        system's ``mean_squared_error`` (mean over runs).
+        """
+        import pandas as pd
+        P, T = self.mean.shape
+        if per_system:
+            if self.system_mean is None:
+                raise ValueError("per-system statistics were not recorded; simulate with "
+                                 "per_system=True (CLI: --per-system)")
+            N = self.system_mean.shape[2]
+            return pd.DataFrame({
+                "policy": np.repeat(np.array(self.policies, dtype=object), T * N),
+                "step": np.tile(np.repeat(np.arange(T), N), P),
+                "system": np.tile(np.arange(N), P * T),
+                "mean_squared_error": self.system_mean.reshape(-1),
+            })
+        low, high = confidence_interval(self.mean, self.std, self.runs)
+        return pd.DataFrame({
+            "policy": np.repeat(np.array(self.policies, dtype=object), T),
+            "step": np.tile(np.arange(T), P),
+            "mean_squared_error": self.mean.reshape(-1),
+            "ci_low": low.reshape(-1),
+            "ci_high": high.reshape(-1),
+            "transmissions": self.transmissions.reshape(-1),
+        })
+
+    # -- files ----------------------------------------------------------------------------
+    def save(self, directory: str | Path, *, figure: bool = True) -> Path:
+        """Write ``summary.json``, ``timeseries.parquet``, ``statistics.npz`` and, with
+        ``figure``, ``figure.png`` and ``figure.pdf`` into ``directory``.
+
+        The time series has one row per policy and step; when per-system statistics were
+        recorded it has one row per policy, step and system instead, with ``system``, the
+        system's ``mean_squared_error`` and the fleet's as ``mean_squared_error_fleet``.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        frame = self.to_frame()
+        if self.system_mean is not None:
+            # One row per system; the fleet-level columns keep a ``_fleet`` suffix.
+            frame = frame.merge(self.to_frame(per_system=True), on=["policy", "step"],
+                                suffixes=("_fleet", ""))
+        frame.to_parquet(directory / TIMESERIES_FILE, index=False)
+        arrays = {name: getattr(self, name) for name in (
+            "mean", "std", "transmissions", "phase_run_mean", "phase_system_mean",
+            "system_mean", "diverged_step") if getattr(self, name) is not None}
+        np.savez_compressed(directory / ARRAYS_FILE, **arrays)
+        (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
+        if figure:
+            from .plotting import save_figure
+            save_figure(self, directory)
+        return directory
+
+    def plot(self, ax=None, **kwargs):
+        """Plot the mean squared error per step with 95% bands (see
+        :func:`commsched.plotting.plot_mean_squared_error`)."""
+        from .plotting import plot_mean_squared_error
+        return plot_mean_squared_error(self, ax=ax, **kwargs)
+
+
+def load(directory: str | Path) -> SimulationResult:
+    """Load a result written by :meth:`SimulationResult.save`.
+
+    Statistics come back exactly; traces are not saved. ``metadata`` holds the summary's
+    experiment fields (``experiment``, ``seed``, ``config``, ...).
+    """
+    directory = Path(directory)
+    summary = json.loads((directory / SUMMARY_FILE).read_text())
+    with np.load(directory / ARRAYS_FILE) as data:
+        arrays = {k: data[k] for k in data.files}
+    details = summary.get("policy_details", {})
+    metadata = {k: v for k, v in summary.items() if k not in {
+        "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
+        "diverged", "diverged_step", "policy_details"}}
+    metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
+        "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step"}}
+        for phase in summary["phases"]]
+    return SimulationResult(
+        policies=tuple(summary["policies"]), runs=summary["runs"], steps=summary["steps"],
+        phase_starts=tuple(p["start"] for p in summary["phases"]),
+        mean=arrays["mean"], std=arrays["std"], transmissions=arrays["transmissions"],
+        phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
+        system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
+        policy_details=tuple(details.get(name, {}) for name in summary["policies"]),
+        metadata=metadata)
+
+
+def with_metadata(result: SimulationResult, **metadata: Any) -> SimulationResult:
+    """A copy of ``result`` with ``metadata`` merged in."""
+    return replace(result, metadata={**result.metadata, **metadata})

@@ -1,0 +1,258 @@
+"""Fleets of linear time-invariant systems with scheduled changes (paper eq. 1, DESIGN Sec. 2).
+
+.. math::
+
+    x_i(k+1) = A_i x_i(k) + v_i(k), \\qquad v_i(k) \\sim \\mathcal N(\\mu_i, \\Sigma_i)
+
+The remote estimators know the current ``A_i`` (the paper assumes changes are detected and
+the systems re-identified), so the one-step residual is the process noise itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import (ConfigError, as_matrix_stack, check_covariance, check_int, check_mean)
+from .base import SystemParameters, noise_factor
+
+__all__ = ["Change", "LinearFleet"]
+
+#: Steps of noise drawn in one call; the stream is the same as one call per step.
+_NOISE_BLOCK = 32
+
+
+@dataclass(frozen=True)
+class Change:
+    """A change of the dynamics from ``step`` on, for some or all systems.
+
+    Parameters
+    ----------
+    step : int
+        First step whose transition uses the new values (``x(step+1)`` is the first state
+        they affect). Must satisfy ``0 < step < steps`` of the simulation.
+    systems : sequence of int, optional
+        0-based indices of the systems that change; all systems when omitted.
+    A : array_like, optional
+        New transition matrix, shape (n, n) (for every listed system) or (len(systems), n, n).
+    variance : float or sequence of float, optional
+        New isotropic noise covariance ``variance * I``; exclusive with ``covariance``.
+    covariance : array_like, optional
+        New noise covariance, shape (n, n) or (len(systems), n, n).
+    mean : array_like, optional
+        New noise mean, a scalar, shape (n,) or (len(systems), n).
+    """
+
+    step: int
+    systems: tuple[int, ...] | None = None
+    A: Any = None
+    variance: Any = None
+    covariance: Any = None
+    mean: Any = None
+
+    def __post_init__(self) -> None:
+        if self.systems is not None:
+            object.__setattr__(self, "systems", tuple(int(i) for i in self.systems))
+
+
+def _draw_noise(rng: np.random.Generator, runs: int, steps: int, factor: np.ndarray,
+                scale: np.ndarray | None, mean: np.ndarray) -> Iterator[np.ndarray]:
+    n = factor.shape[-1]
+    systems = factor.shape[0]
+    zero_mean = not np.any(mean)
+    for start in range(0, steps, _NOISE_BLOCK):
+        count = min(_NOISE_BLOCK, steps - start)
+        z = rng.standard_normal((count, runs, systems, n))
+        if scale is not None:
+            z *= scale[:, None]
+        else:
+            z = np.einsum("nij,trnj->trni", factor, z)
+        if not zero_mean:
+            z += mean
+        yield from z
+
+
+@dataclass(frozen=True, eq=False)
+class LinearFleet:
+    """``N`` linear systems with Gaussian process noise and scheduled changes.
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n) or (N, n, n)
+        Transition matrices; a single matrix is shared by all systems (and simulated faster).
+    covariance : float, sequence of float or array_like
+        Noise covariance: a variance ``v`` (``Sigma = v I`` for all), ``N`` variances, one
+        (n, n) matrix or ``N`` matrices. The paper's ``Sigma_i = sigma_i I`` reads
+        ``sigma_i`` as a variance.
+    mean : array_like, optional
+        Noise mean (scalar, (n,) or (N, n)); zero by default.
+    systems : int, optional
+        ``N``; required when ``A`` is shared and ``covariance`` does not say it.
+    changes : sequence of Change
+        Scheduled changes, applied in step order.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> fleet = LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=3,
+    ...                     changes=[Change(step=50, systems=[2], variance=0.5)])
+    >>> fleet.parameters(60).covariance[2]
+    array([[0.5, 0. ],
+           [0. , 0.5]])
+    """
+
+    A: np.ndarray
+    covariance: Any = 1.0
+    mean: Any = None
+    systems: int | None = None
+    changes: Sequence[Change] = ()
+    _phases: tuple[SystemParameters, ...] = field(init=False, repr=False)
+    _phase_starts: tuple[int, ...] = field(init=False, repr=False)
+    _factors: tuple[tuple[np.ndarray, np.ndarray | None], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        A = as_matrix_stack("A", self.A)
+        n = A.shape[-1]
+        systems = self.systems
+        if A.ndim == 3:
+            if systems is not None and check_int("systems", systems, minimum=1) != A.shape[0]:
+                raise ConfigError(f"systems: expected {A.shape[0]} to match the {A.shape[0]} "
+                                  f"matrices of A, got {systems}")
+            systems = A.shape[0]
+        elif systems is None:
+            cov = np.asarray(self.covariance, dtype=float)
+            if cov.ndim == 1 or cov.ndim == 3:
+                systems = cov.shape[0]
+            else:
+                raise ConfigError("systems: expected the number of systems when A and the "
+                                  "covariance are shared, got None")
+        systems = check_int("systems", systems, minimum=1)
+        covariance = check_covariance("covariance", self.covariance, systems=systems,
+                                      state_dim=n)
+        mean = (np.zeros((systems, n)) if self.mean is None
+                else check_mean("mean", self.mean, systems=systems, state_dim=n))
+        changes = tuple(sorted(self.changes, key=lambda c: c.step))
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "systems", systems)
+        object.__setattr__(self, "covariance", covariance)
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "changes", changes)
+        phases = [SystemParameters(A, covariance, mean)]
+        for index, change in enumerate(changes):
+            phases.append(self._apply(phases[-1], change, f"changes[{index}]"))
+        # Several changes at one step collapse into one phase.
+        steps = [0] + [c.step for c in changes]
+        merged: dict[int, SystemParameters] = {}
+        for step, phase in zip(steps, phases):
+            merged[step] = phase
+        object.__setattr__(self, "_phases", tuple(merged.values()))
+        object.__setattr__(self, "_phase_starts", tuple(merged))
+        object.__setattr__(self, "_factors", tuple(noise_factor(p.covariance)
+                                                   for p in self._phases))
+
+    def _apply(self, previous: SystemParameters, change: Change,
+               field_name: str) -> SystemParameters:
+        n, systems = previous.state_dim, previous.systems
+        check_int(f"{field_name}.step", change.step, minimum=1)
+        indices = np.arange(systems) if change.systems is None else np.asarray(
+            change.systems, dtype=int)
+        if indices.size == 0 or indices.min() < 0 or indices.max() >= systems:
+            raise ConfigError(f"{field_name}.systems: expected indices in 0..{systems - 1}, "
+                              f"got {list(change.systems or [])}")
+        count = indices.size
+        A = previous.A
+        if change.A is not None:
+            new = as_matrix_stack(f"{field_name}.A", change.A, state_dim=n)
+            if new.ndim == 3 and new.shape[0] != count:
+                raise ConfigError(f"{field_name}.A: expected {count} matrices, one per "
+                                  f"changed system, got {new.shape[0]}")
+            if change.systems is None and new.ndim == 2 and A.ndim == 2:
+                A = new
+            else:
+                A = np.array(previous.A_per_system)
+                A[indices] = new
+                if np.all(A == A[0]):
+                    A = A[0].copy()
+        covariance = previous.covariance
+        if change.variance is not None and change.covariance is not None:
+            raise ConfigError(f"{field_name}: expected one of variance or covariance, "
+                              "got both")
+        new_cov = change.variance if change.variance is not None else change.covariance
+        if new_cov is not None:
+            name = "variance" if change.variance is not None else "covariance"
+            value = check_covariance(f"{field_name}.{name}", new_cov, systems=count,
+                                     state_dim=n)
+            covariance = previous.covariance.copy()
+            covariance[indices] = value
+        mean = previous.mean
+        if change.mean is not None:
+            mean = previous.mean.copy()
+            mean[indices] = check_mean(f"{field_name}.mean", change.mean, systems=count,
+                                       state_dim=n)
+        return SystemParameters(A, covariance, mean)
+
+    @classmethod
+    def from_statespace(cls, systems: Any, covariance: Any = 1.0, mean: Any = None,
+                        changes: Sequence[Change] = (), count: int | None = None) -> LinearFleet:
+        """Build a fleet from discrete-time python-control ``StateSpace`` systems.
+
+        Parameters
+        ----------
+        systems : control.StateSpace or sequence of control.StateSpace
+            One system (shared by ``count`` copies) or one per system. Only ``A`` is used:
+            the estimators forward the whole state (paper Fig. 1).
+        covariance, mean, changes
+            As for :class:`LinearFleet`.
+        count : int, optional
+            Number of copies of a single shared system.
+        """
+        items = list(systems) if isinstance(systems, (list, tuple)) else [systems]
+        matrices = []
+        for index, item in enumerate(items):
+            if not hasattr(item, "A") or not hasattr(item, "dt"):
+                raise ConfigError(f"systems[{index}]: expected a control.StateSpace, got "
+                                  f"{type(item).__name__}")
+            if item.dt is None or item.dt is False or item.dt == 0:
+                raise ConfigError(f"systems[{index}]: expected a discrete-time StateSpace "
+                                  f"(dt > 0 or True), got dt={item.dt!r}; discretise it "
+                                  "first, e.g. with control.c2d")
+            matrices.append(np.asarray(item.A, dtype=float))
+        if len(matrices) == 1:
+            return cls(matrices[0], covariance=covariance, mean=mean, systems=count,
+                       changes=changes)
+        return cls(np.stack(matrices), covariance=covariance, mean=mean, changes=changes)
+
+    @property
+    def state_dim(self) -> int:
+        """State dimension ``n``."""
+        return self.A.shape[-1]
+
+    @property
+    def change_steps(self) -> tuple[int, ...]:
+        """Steps at which the dynamics change, ascending."""
+        return self._phase_starts[1:]
+
+    def _phase_index(self, step: int) -> int:
+        return int(np.searchsorted(self._phase_starts, step, side="right")) - 1
+
+    def parameters(self, step: int) -> SystemParameters:
+        """The dynamics in force at ``step`` (after every change with ``change.step <= step``)."""
+        return self._phases[self._phase_index(step)]
+
+    def residuals(self, runs: int, steps: int,
+                  rng: np.random.Generator) -> Iterator[np.ndarray]:
+        """Yield the process noise ``v(k)``, shape (runs, N, n), for ``k = 0 .. steps - 1``.
+
+        Noise is drawn phase by phase in blocks of steps; the stream of standard normals is
+        consumed in (step, run, system, component) order.
+        """
+        bounds = [*self._phase_starts, steps]
+        for index, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+            if start >= steps:
+                break
+            factor, scale = self._factors[index]
+            yield from _draw_noise(rng, runs, min(stop, steps) - start, factor, scale,
+                                   self._phases[index].mean)
