@@ -11,6 +11,7 @@ from .engine import simulate
 from .errors import CommschedError, ConfigError, DivergenceWarning
 from .policies import (Adaptive, Policy, PolicyContext, Predictive, RoundRobin, check_policy,
                        make_policy, register_policy)
+from .experiments import Scenario, get_experiment, load_scenario, run
 from .results import SimulationResult, load
 from .systems import Change, LinearFleet, Plant, SystemParameters
 
@@ -26,13 +27,17 @@ __all__ = [
     "PolicyContext",
     "Predictive",
     "RoundRobin",
+    "Scenario",
     "SimulationResult",
     "SystemParameters",
     "__version__",
     "bounds",
     "check_policy",
+    "get_experiment",
     "load",
+    "load_scenario",
     "make_policy",
     "register_policy",
+    "run",
     "simulate",
 ]

@@ -46,13 +46,17 @@ def _spectral_norm(matrices: np.ndarray) -> np.ndarray:
     return np.linalg.norm(matrices, ord=2, axis=(-2, -1))
 
 
-def _matrix_powers(A: np.ndarray, count: int) -> np.ndarray:
-    """``A^0 .. A^(count-1)`` stacked on a new leading axis: shape (count, N, n, n)."""
-    powers = np.empty((count, *A.shape))
-    powers[0] = np.eye(A.shape[-1])
-    for m in range(1, count):
-        powers[m] = powers[m - 1] @ A
-    return powers
+def _power_norms(A: np.ndarray, count: int) -> np.ndarray:
+    """``||A^m||^2`` for ``m = 0 .. count - 1``: shape (count, N), or (count,) for one A.
+
+    Powers are formed one at a time, so memory stays O(N n^2) whatever ``count``.
+    """
+    norms = np.empty((count, *A.shape[:-2]))
+    power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
+    for m in range(count):
+        norms[m] = _spectral_norm(power) ** 2
+        power = power @ A
+    return norms
 
 
 def periodic_period(systems: int, slots_periodic: int) -> int:
@@ -105,12 +109,14 @@ def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
     -------
     ndarray, shape (N,)
     """
-    A = _per_system(A, covariance)
+    covariance = np.asarray(covariance, dtype=float)
+    # A shared (n, n) matrix stays one matrix: its powers are computed once.
+    A = np.asarray(A, dtype=float)
     period = periodic_period(covariance.shape[0], slots_periodic)
-    powers = _matrix_powers(A, period + 1)
-    norms = _spectral_norm(powers) ** 2            # (T + 1, N)
-    trace = np.trace(covariance, axis1=-2, axis2=-1)
-    return norms[period] * delta + norms[:period].sum(axis=0) * trace
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = _power_norms(A, period + 1)        # (T + 1,) or (T + 1, N)
+        trace = np.trace(covariance, axis1=-2, axis2=-1)
+        return norms[period] * delta + norms[:period].sum(axis=0) * trace
 
 
 def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: int,
@@ -130,14 +136,20 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
     upper bound. It holds from the second slot of each system on (the first comes after
     fewer steps).
     """
+    covariance = np.asarray(covariance, dtype=float)
     A = _per_system(A, covariance)
     period = periodic_period(covariance.shape[0], slots_periodic)
-    powers = _matrix_powers(A, period)             # (T, N, n, n)
-    spread = np.einsum("mnij,njk,mnik->n", powers, covariance, powers)
-    if mean is None:
-        return spread
-    drift = np.einsum("mnij,nj->ni", powers, np.asarray(mean, dtype=float))
-    return spread + np.sum(drift ** 2, axis=-1)
+    power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
+    spread = np.zeros(covariance.shape[0])
+    drift = np.zeros(covariance.shape[:2])
+    mean = None if mean is None else np.asarray(mean, dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(period):
+            spread += np.einsum("nij,njk,nik->n", power, covariance, power)
+            if mean is not None:
+                drift += np.einsum("nij,nj->ni", power, mean)
+            power = power @ A
+    return spread if mean is None else spread + np.sum(drift ** 2, axis=-1)
 
 
 def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,

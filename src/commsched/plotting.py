@@ -55,7 +55,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
     """
     if ax is None:
         plt = _pyplot()
-        _, ax = plt.subplots(figsize=(7.0, 3.6), layout="constrained")
+        _, ax = plt.subplots(figsize=(8.5, 3.6), layout="constrained")
     names = list(result.policies if policies is None else policies)
     steps = np.arange(result.steps)
     low, high = result.ci_low, result.ci_high
@@ -88,7 +88,8 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
     else:
         ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize="small", framealpha=0.9)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small",
+              frameon=False)
     if title is None:
         experiment = result.metadata.get("experiment")
         title = (f"{experiment}: " if experiment else "") + \
@@ -100,7 +101,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
 def save_figure(result, directory: str | Path, stem: str = "figure") -> list[Path]:
     """Write ``figure.png`` and ``figure.pdf`` of :func:`plot_mean_squared_error`."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.0, 3.6), layout="constrained")
+    fig, ax = plt.subplots(figsize=(8.5, 3.6), layout="constrained")
     plot_mean_squared_error(result, ax=ax)
     paths = [Path(directory) / f"{stem}.png", Path(directory) / f"{stem}.pdf"]
     fig.savefig(paths[0], dpi=150)

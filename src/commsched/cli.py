@@ -1,0 +1,284 @@
+"""The ``commsched`` command line: ``list``, ``run``, ``reproduce``, ``advise``, ``sweep``.
+
+``main(argv) -> int`` runs in-process (tests call it directly). Exit codes: 0 success,
+1 unexpected failure, 2 bad input (the message names the field). Heavy modules are
+imported inside the commands so that ``commsched --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+
+__all__ = ["cli", "format_summary", "main"]
+
+
+def _format_value(entry: dict[str, Any]) -> str:
+    mean = entry.get("mean")
+    low, high = entry.get("ci95") or (None, None)
+    if mean is None:
+        return "diverged"
+    if low is None:
+        return f"{mean:.4g}"
+    return f"{mean:.4g} [{low:.4g}, {high:.4g}]"
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A readable console table of a run's ``summary.json``."""
+    lines = []
+    title = summary.get("experiment") or "scenario"
+    lines.append(f"{title}: {summary['runs']} runs x {summary['steps']} steps, seed "
+                 f"{summary.get('seed')}")
+    policies = summary["policies"]
+    width = max(len(p) for p in policies) + 2
+    for phase in summary["phases"]:
+        criterion = phase.get("criterion", {})
+        verdicts = ", ".join(f"{k} criterion -> {v}" for k, v in criterion.items())
+        lines.append(f"  steps {phase['start']}-{phase['stop'] - 1}"
+                     + (f"  ({verdicts})" if verdicts else ""))
+        for name in policies:
+            value = _format_value(phase["mean_squared_error"][name])
+            tx = phase["transmissions_per_step"][name]
+            lines.append(f"    {name:<{width}} mean squared error {value}   "
+                         f"transmissions/step {tx:.2f}")
+    check = summary.get("paper_check")
+    if check:
+        observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
+                             for p in check["phases"])
+        verdict = ("reproduces the paper's described pattern" if check["holds"]
+                   else "does NOT reproduce the paper's described pattern")
+        lines.append(f"  paper check ({observed}): {verdict}")
+    for name, step in summary.get("diverged_step", {}).items():
+        if step is not None:
+            lines.append(f"  WARNING: policy {name!r} diverged (overflow or NaN) at step "
+                         f"{step}; its statistics are not finite")
+    plant = summary.get("plant") or {}
+    for warning in plant.get("warnings", []):
+        lines.append(f"  WARNING: {warning}")
+    return "\n".join(lines)
+
+
+def _load(name: str | None, config: str | None):
+    from .experiments import get_experiment, load_scenario
+    if (name is None) == (config is None):
+        raise click.UsageError("give an experiment NAME (see 'commsched list') or "
+                               "--config FILE, not both")
+    return load_scenario(config) if config else get_experiment(name)
+
+
+def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet):
+    from .experiments import run
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # divergence is reported in the summary instead
+        result = run(scenario, runs=runs, seed=seed, per_system=per_system or None)
+    result.save(out, figure=figure)
+    summary = result.summary()
+    if not quiet:
+        click.echo(format_summary(summary))
+        click.echo(f"  wrote {out}/summary.json, timeseries.parquet"
+                   + (", figure.png, figure.pdf" if figure else ""))
+    return summary
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="commsched")
+def cli() -> None:
+    """When to communicate: round-robin versus predictive triggering under bandwidth
+    constraints (Baumann and Schön, IFAC 2023), and beyond."""
+
+
+@cli.command("list")
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def list_command(as_json: bool) -> None:
+    """List the named experiments."""
+    from .experiments import list_experiments
+    specs = list_experiments()
+    if as_json:
+        click.echo(json.dumps([{"name": s.name, "description": s.description,
+                                "paper": s.paper} for s in specs], indent=2))
+        return
+    width = max(len(s.name) for s in specs)
+    for spec in specs:
+        mark = "*" if spec.paper else " "
+        click.echo(f"{mark} {spec.name:<{width}}  {spec.description}")
+    click.echo("(* part of 'commsched reproduce')")
+
+
+_run_options = [
+    click.option("--runs", type=int, default=None, help="Monte-Carlo runs (override)."),
+    click.option("--seed", type=int, default=None, help="Seed (override)."),
+]
+
+
+def _apply(options):
+    def decorate(function):
+        for option in reversed(options):
+            function = option(function)
+        return function
+    return decorate
+
+
+@cli.command("run")
+@click.argument("name", required=False)
+@click.option("--config", type=click.Path(dir_okay=False), default=None,
+              help="TOML scenario file instead of a named experiment.")
+@_apply(_run_options)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/NAME].")
+@click.option("--per-system", is_flag=True, help="Add per-system rows to the time series.")
+@click.option("--no-figure", is_flag=True, help="Skip figure.png and figure.pdf.")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+def run_command(name, config, runs, seed, out, per_system, no_figure, quiet) -> None:
+    """Run experiment NAME (or --config FILE) and write summary.json,
+    timeseries.parquet, figure.png and figure.pdf."""
+    scenario = _load(name, config)
+    if runs is not None or seed is not None:
+        from .experiments.runner import _resolve
+        scenario = _resolve(scenario, runs, seed)  # validate before anything is written
+    out_dir = Path(out) if out else Path("results") / scenario.name
+    _run_and_save(scenario, out_dir, runs=None, seed=None, per_system=per_system,
+                  figure=not no_figure, quiet=quiet)
+
+
+@cli.command("reproduce")
+@click.option("--out", type=click.Path(file_okay=False), default="results",
+              show_default=True, help="Output folder; one subfolder per experiment.")
+@_apply(_run_options)
+@click.option("--only", multiple=True, help="Run only these experiments (repeatable).")
+def reproduce_command(out, runs, seed, only) -> None:
+    """Run every paper experiment and write their outputs and a summary table
+    (reproduction.md, reproduction.csv)."""
+    from .experiments import experiment_names, get_experiment
+    names = list(only) or list(experiment_names(paper_only=True))
+    scenarios = [get_experiment(name) for name in names]  # unknown names fail first
+    out_dir = Path(out)
+    rows = []
+    for scenario in scenarios:
+        summary = _run_and_save(scenario, out_dir / scenario.name, runs=runs, seed=seed,
+                                per_system=False, figure=True, quiet=False)
+        for phase in summary["phases"]:
+            for policy in summary["policies"]:
+                entry = phase["mean_squared_error"][policy]
+                low, high = entry["ci95"] if entry["ci95"] else (None, None)
+                rows.append({"experiment": summary["experiment"],
+                             "phase": f"{phase['start']}-{phase['stop'] - 1}",
+                             "policy": policy, "mean_squared_error": entry["mean"],
+                             "ci_low": low, "ci_high": high,
+                             "transmissions_per_step": phase["transmissions_per_step"][policy],
+                             "reproduces_paper": summary["reproduces_paper"]})
+    _write_reproduction_table(out_dir, rows)
+    click.echo(f"wrote {out_dir}/reproduction.md and reproduction.csv")
+
+
+def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    import pandas as pd
+    frame = pd.DataFrame(rows)
+    frame.to_csv(out_dir / "reproduction.csv", index=False)
+    lines = ["# commsched reproduce", "",
+             "Mean squared error per phase (mean over steps, systems and runs) with 95% CI.",
+             "", "| experiment | phase | policy | mean squared error | 95% CI | tx/step | "
+             "reproduces paper |", "|---|---|---|---|---|---|---|"]
+
+    def fmt(value):
+        return "n/a" if value is None or value != value else f"{value:.4g}"
+
+    for row in rows:
+        lines.append(f"| {row['experiment']} | {row['phase']} | {row['policy']} | "
+                     f"{fmt(row['mean_squared_error'])} | [{fmt(row['ci_low'])}, "
+                     f"{fmt(row['ci_high'])}] | {fmt(row['transmissions_per_step'])} | "
+                     f"{row['reproduces_paper']} |")
+    (out_dir / "reproduction.md").write_text("\n".join(lines) + "\n")
+
+
+@cli.command("advise")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--no-simulation", is_flag=True, help="Bounds only; skip simulated means.")
+def advise_command(file, as_json, no_simulation) -> None:
+    """Which scheme to deploy for the fleet in scenario FILE: bounds, exact periodic
+    expectations, simulated means and the verdict of each criterion, per phase."""
+    from .experiments import analyse_model, build_plant, load_scenario
+    from .experiments.scenario import scenario_seed
+    scenario = load_scenario(file)
+    plant = build_plant(scenario)
+    s, network = scenario["scenario"], scenario["network"]
+    starts = (0, *plant.change_steps)
+    phases = []
+    for j, start in enumerate(starts):
+        seed = scenario_seed(scenario, 2).spawn(len(starts))[j]
+        analysis = analyse_model(plant.parameters(start), s["delta"],
+                                 network["slots_periodic"], network["slots_predictive"],
+                                 seed=seed, simulate_schemes=not no_simulation)
+        phases.append({"start": start, **analysis})
+    report = {"scenario": scenario.name, "delta": s["delta"], **network,
+              **{k: v for k, v in phases[0].items() if k != "start"}}
+    if len(phases) > 1:
+        report["phases"] = phases
+    if as_json:
+        from .results import _clean
+        click.echo(json.dumps(_clean(report), indent=2))
+        return
+    click.echo(_format_advice(report, phases))
+
+
+def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
+    lines = [f"{report['scenario']}: delta = {report['delta']}, K_per = "
+             f"{report['slots_periodic']}, K_pred = {report['slots_predictive']}"]
+    for phase in phases:
+        lines.append("")
+        lines.append(f"from step {phase['start']}:")
+        lines.append(f"  {'system':>6} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
+                     f"{'E_per(delta=0)':>15}")
+        for row in phase["systems"]:
+            lines.append(f"  {row['system']:>6} {row['gain']:>10.4g} "
+                         f"{'yes' if row['assumption1'] else 'no':>5} "
+                         f"{row['periodic_bound']:>13.4g} "
+                         f"{row['periodic_expectation_delta0']:>15.4g}")
+        bounds = phase["predictive_bound"]
+        lines.append(f"  worst Prop. 1 bound: {phase['periodic_worst']:.4g}" if
+                     phase["periodic_worst"] is not None else "  worst Prop. 1 bound: n/a")
+        lines.append("  Lemma 1 bound: " + ", ".join(
+            f"{k.replace('predictive_', '').replace('predictive', 'precise')} {v:.4g}"
+            for k, v in bounds.items()) + "  (not a valid bound in general; see docs)")
+        if phase["simulated"]:
+            sim = phase["simulated"]
+            for name in ("round-robin", "predictive"):
+                entry = sim[name]
+                lines.append(f"  simulated {name:<12} mean {_format_value(entry)}, worst "
+                             f"system {entry['worst_system_mean']:.4g}")
+        lines.append("  verdict: " + ", ".join(f"{k} criterion -> {v}"
+                                               for k, v in phase["verdict"].items()))
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
+    from .errors import CommschedError, ConfigError
+    try:
+        cli.main(args=list(sys.argv[1:] if argv is None else argv),
+                 prog_name="commsched", standalone_mode=False)
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        return 2
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        return exc.exit_code
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        return 130
+    except CommschedError as exc:
+        click.echo(f"error: {exc}", err=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

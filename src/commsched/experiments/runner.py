@@ -1,0 +1,238 @@
+"""Running a scenario end to end, and the per-phase analysis that goes into the summary."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .. import bounds
+from ..engine import simulate
+from ..errors import check_int
+from ..policies.adaptive import Adaptive, simulation_criterion
+from ..results import SimulationResult, confidence_interval, with_metadata
+from ..systems.base import Plant, SystemParameters
+from .registry import get_experiment
+from .scenario import Scenario, build_plant, build_policies, scenario_seed
+
+__all__ = ["analyse_model", "compare_schemes", "paper_check", "run"]
+
+#: Largest N * T_per for which Prop. 1 is evaluated per system (powers cost N T_per n^3).
+_BOUND_BUDGET = 5_000_000
+
+
+def _resolve(scenario: Scenario | str, runs: int | None, seed: int | None) -> Scenario:
+    if isinstance(scenario, str):
+        scenario = get_experiment(scenario)
+    updates: dict[str, Any] = {}
+    if runs is not None:
+        updates["scenario.runs"] = check_int("runs", runs, minimum=1)
+    if seed is not None:
+        updates["scenario.seed"] = check_int("seed", seed, minimum=0)
+    return scenario.replace(updates) if updates else scenario
+
+
+def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int,
+                 slots_predictive: int) -> dict[str, Any]:
+    """Prop. 1 (worst system) and Lemma 1 (each variant) for one model, JSON-ready.
+
+    Prop. 1 is skipped, with a note, when ``N T_per`` is too large to form the powers of
+    per-system matrices.
+    """
+    N = parameters.systems
+    out: dict[str, Any] = {}
+    if parameters.shared or N * bounds.periodic_period(N, slots_periodic) <= _BOUND_BUDGET:
+        periodic = bounds.periodic_bound(parameters.A, parameters.covariance, delta,
+                                         slots_periodic)
+        out["periodic_worst"] = float(np.max(periodic))
+        out["periodic_worst_system"] = int(np.argmax(periodic))
+    else:
+        out["periodic_worst"] = None
+        out["note"] = "Prop. 1 not evaluated: N * T_per too large for per-system powers"
+    for variant in bounds.LEMMA_VARIANTS:
+        key = "predictive" if variant == "precise" else f"predictive_{variant.replace('-', '_')}"
+        out[key] = bounds.predictive_bound(parameters.A, parameters.covariance, delta,
+                                           slots_predictive, variant)
+    out["assumption1_violations"] = int(np.sum(~bounds.assumption1_holds(
+        parameters.A, parameters.covariance)))
+    return out
+
+
+def compare_schemes(result: SimulationResult, phase: int, tie_tolerance: float = 0.1,
+                    first: str = "round-robin", second: str = "predictive") -> dict[str, Any]:
+    """Compare two policies over one phase with the paired (common random numbers) test.
+
+    The difference ``first - second`` of the per-run phase means gets a 95% CI. The
+    ``observed`` winner is the policy with the lower mean when the CI excludes 0, else
+    ``"tie"``; ``close`` says whether the relative difference (to the larger mean) is
+    below ``tie_tolerance``.
+    """
+    a, b = result.index(first), result.index(second)
+    runs_a = result.phase_run_mean[a, :, phase]
+    runs_b = result.phase_run_mean[b, :, phase]
+    difference = runs_a - runs_b
+    mean = float(difference.mean())
+    std = float(difference.std(ddof=1)) if result.runs > 1 else math.nan
+    low, high = confidence_interval(mean, std, result.runs)
+    larger = max(float(runs_a.mean()), float(runs_b.mean()))
+    relative = abs(mean) / larger if larger > 0 else 0.0
+    if not np.isfinite(mean):
+        observed = "undecided (diverged)"
+    elif low > 0:
+        observed = second
+    elif high < 0:
+        observed = first
+    else:
+        observed = "tie"
+    return {"difference": mean, "difference_ci95": [float(low), float(high)],
+            "relative_difference": relative, "observed": observed,
+            "close": bool(relative < tie_tolerance)}
+
+
+def paper_check(result: SimulationResult, expect: dict[str, Any]) -> dict[str, Any] | None:
+    """Check a result against the expected winners of a scenario's ``[expect]`` table.
+
+    Returns ``None`` when there is nothing to check. Per phase: an expected ``"tie"``
+    holds when the two schemes are close (relative difference below the tolerance); an
+    expected winner holds when it is significantly lower (paired 95% CI, see
+    :func:`compare_schemes`) and every adaptive policy with the simulation criterion is
+    within the tolerance of the better scheme. ``holds`` is the conjunction.
+    """
+    if not expect or "round-robin" not in result.policies or \
+            "predictive" not in result.policies:
+        return None
+    tolerance = expect["tie_tolerance"]
+    adaptive = [name for name, details in zip(result.policies, result.policy_details)
+                if details.get("criterion") == "simulation"]
+    phases = []
+    for j, expected in enumerate(expect["winners"]):
+        comparison = compare_schemes(result, j, tolerance)
+        holds = comparison["close"] if expected == "tie" else \
+            comparison["observed"] == expected
+        entry = {"expected": expected, **comparison}
+        means = result.phase_run_mean[:, :, j].mean(axis=1)
+        best = min(means[result.index("round-robin")], means[result.index("predictive")])
+        if expected != "tie":
+            for name in adaptive:
+                tracks = bool(means[result.index(name)] <= best * (1 + tolerance))
+                entry[f"{name}_tracks_better"] = tracks
+                holds = holds and tracks
+        entry["holds"] = bool(holds)
+        phases.append(entry)
+    return {"claim": expect.get("claim", ""), "tie_tolerance": tolerance, "phases": phases,
+            "holds": all(p["holds"] for p in phases)}
+
+
+def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: int,
+                  slots_predictive: int, *, seed: np.random.SeedSequence | int = 0,
+                  simulate_schemes: bool = True) -> dict[str, Any]:
+    """Everything ``commsched advise`` reports about one model, JSON-ready.
+
+    Per system the gain, the Assumption 1 check, the Prop. 1 bound and the exact periodic
+    expectation at ``delta = 0``; Lemma 1 in each variant; the simulated mean error of
+    each scheme with its CI; the verdict of each criterion.
+    """
+    A, covariance = parameters.A, parameters.covariance
+    bound_values = phase_bounds(parameters, delta, slots_periodic, slots_predictive)
+    systems: list[dict[str, Any]] = []
+    gains = bounds.gain(A, covariance, delta)
+    holds = bounds.assumption1_holds(A, covariance)
+    if bound_values.get("periodic_worst") is not None:
+        periodic = bounds.periodic_bound(A, covariance, delta, slots_periodic)
+        exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean)
+    else:
+        periodic = exact = np.full(parameters.systems, np.nan)
+    for i in range(parameters.systems):
+        systems.append({"system": i, "gain": float(gains[i]),
+                        "assumption1": bool(holds[i]),
+                        "periodic_bound": float(periodic[i]),
+                        "periodic_expectation_delta0": float(exact[i])})
+    bound_choice, _ = bounds.bound_criterion(A, covariance, delta, slots_periodic,
+                                             slots_predictive)
+    verdict = {"bound": bound_choice}
+    simulated = None
+    if simulate_schemes:
+        choice, simulated = simulation_criterion(parameters, delta, slots_periodic,
+                                                 slots_predictive, seed=seed)
+        verdict["simulation"] = choice
+    return {"systems": systems,
+            "predictive_bound": {k: v for k, v in bound_values.items()
+                                 if k.startswith("predictive")},
+            "periodic_worst": bound_values.get("periodic_worst"),
+            "simulated": simulated, "verdict": verdict}
+
+
+def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
+                    policies: list) -> list[dict[str, Any]]:
+    s, network = scenario["scenario"], scenario["network"]
+    decisions: dict[str, dict[int, str]] = {}
+    for policy, details in zip(policies, result.policy_details):
+        if isinstance(policy, Adaptive):
+            decisions.setdefault(policy.criterion, {
+                d["step"]: d["choice"] for d in details["decisions"]})
+    out = []
+    for start, _ in result.phases:
+        entry: dict[str, Any] = {"bounds": phase_bounds(
+            plant.parameters(start), s["delta"], network["slots_periodic"],
+            network["slots_predictive"])}
+        bound_choice = ("predictive" if entry["bounds"]["periodic_worst"] is not None
+                        and entry["bounds"]["predictive"] < entry["bounds"]["periodic_worst"]
+                        else "round-robin")
+        entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
+        if "simulation" in decisions:
+            entry["criterion"]["simulation"] = decisions["simulation"][start]
+        out.append(entry)
+    return out
+
+
+def run(scenario: Scenario | str, *, runs: int | None = None, seed: int | None = None,
+        per_system: bool | None = None, traces: bool = False) -> SimulationResult:
+    """Run a scenario (or a registered experiment by name) and analyse it.
+
+    Parameters
+    ----------
+    scenario : Scenario or str
+        A scenario, or the name of a registered experiment (``commsched list``).
+    runs, seed : int, optional
+        Override ``scenario.runs`` and ``scenario.seed``.
+    per_system : bool, optional
+        Keep per-system statistics (default: ``scenario.per_system``).
+    traces : bool
+        Keep full traces (memory grows with runs, steps and systems).
+
+    Returns
+    -------
+    SimulationResult
+        With ``metadata``: the experiment name, seed, resolved config, per-phase bounds
+        and criterion verdicts, the paper check and ``reproduces_paper``.
+
+    Examples
+    --------
+    >>> import commsched
+    >>> result = commsched.run("paper-synthetic", runs=50)        # doctest: +SKIP
+    >>> result.summary()["phases"][1]["mean_squared_error"]       # doctest: +SKIP
+    """
+    scenario = _resolve(scenario, runs, seed)
+    s = scenario["scenario"]
+    plant = build_plant(scenario)
+    policies = build_policies(scenario)
+    result = simulate(plant, policies, runs=s["runs"], steps=s["steps"],
+                      seed=scenario_seed(scenario, 1),
+                      per_system=s["per_system"] if per_system is None else per_system,
+                      traces=traces)
+    check = paper_check(result, scenario["expect"])
+    metadata: dict[str, Any] = {
+        "experiment": scenario.name,
+        "seed": s["seed"],
+        "description": s["description"],
+        "reproduces_paper": None if check is None else check["holds"],
+        "paper_check": check,
+        "config": scenario.to_dict(),
+        "phases": _phase_metadata(plant, scenario, result, policies),
+    }
+    # Plants may report on themselves (identification fit, balance checks): see Plant docs.
+    report = getattr(plant, "report", None)
+    if callable(report):
+        metadata["plant"] = report()
+    return with_metadata(result, **metadata)
