@@ -136,9 +136,11 @@ class SimulationResult:
         out = []
         for j, (start, stop) in enumerate(self.phases):
             per_run = self.phase_run_mean[:, :, j]
-            mean = per_run.mean(axis=1)
-            std = per_run.std(axis=1, ddof=1) if self.runs > 1 else np.full(len(mean), np.nan)
-            low, high = confidence_interval(mean, std, self.runs)
+            with np.errstate(invalid="ignore", over="ignore"):  # diverged policies
+                mean = per_run.mean(axis=1)
+                std = (per_run.std(axis=1, ddof=1) if self.runs > 1
+                       else np.full(len(mean), np.nan))
+                low, high = confidence_interval(mean, std, self.runs)
             worst = np.nanargmax(np.where(np.isfinite(self.phase_system_mean[:, j]),
                                           self.phase_system_mean[:, j], np.inf), axis=1)
             out.append({
