@@ -60,17 +60,43 @@ def _power_norms(A: np.ndarray, count: int) -> np.ndarray:
 
 
 def periodic_period(systems: int, slots_periodic: int) -> int:
-    """``T_per = ceil(N / K_per)``: steps between two slots of a system under round-robin."""
+    """``T_per = ceil(N / K_per)``: steps between two slots of a system under round-robin.
+
+    Parameters
+    ----------
+    systems : int
+        ``N``.
+    slots_periodic : int
+        ``K_per``.
+    """
     return -(-systems // slots_periodic)
 
 
 def predictive_period(systems: int, slots_predictive: int) -> int:
-    """``T_pred = ceil(N / K_pred)`` of Lemma 1."""
+    """``T_pred = ceil(N / K_pred)`` of Lemma 1.
+
+    Parameters
+    ----------
+    systems : int
+        ``N``.
+    slots_predictive : int
+        ``K_pred``.
+    """
     return -(-systems // slots_predictive)
 
 
 def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
-    """Gain of Def. 1: ``zeta_i = ||A_i||^2 delta + Tr Sigma_i``, shape (N,)."""
+    """Gain of Def. 1: ``zeta_i = ||A_i||^2 delta + Tr Sigma_i``, shape (N,).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+        Transition matrices (one shared matrix or one per system).
+    covariance : ndarray, shape (N, n, n)
+        Noise covariances ``Sigma_i``.
+    delta : float
+        Trigger threshold.
+    """
     A = _per_system(A, covariance)
     return _spectral_norm(A) ** 2 * delta + np.trace(covariance, axis1=-2, axis2=-1)
 
@@ -80,7 +106,18 @@ def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 
     As printed it mixes ``||e||`` with ``||A||^2``; it holds for every ``e`` exactly when
     ``Tr Sigma_i > 0`` and ``||A_i|| >= 1``. Systems that violate it are reported, not
-    refused. Returns booleans of shape (N,).
+    refused.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+        Transition matrices (one shared matrix or one per system).
+    covariance : ndarray, shape (N, n, n)
+        Noise covariances ``Sigma_i``.
+
+    Returns
+    -------
+    ndarray of bool, shape (N,)
     """
     A = _per_system(A, covariance)
     trace = np.trace(covariance, axis1=-2, axis2=-1)
@@ -135,6 +172,21 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
     With ``delta > 0`` this is a lower bound of that error and :func:`periodic_bound` an
     upper bound. It holds from the second slot of each system on (the first comes after
     fewer steps).
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+        Transition matrices (one shared matrix or one per system).
+    covariance : ndarray, shape (N, n, n)
+        Noise covariances ``Sigma_i``.
+    slots_periodic : int
+        ``K_per``.
+    mean : ndarray, shape (N, n), optional
+        Noise means ``mu_i``; zero when omitted.
+
+    Returns
+    -------
+    ndarray, shape (N,)
     """
     covariance = np.asarray(covariance, dtype=float)
     A = _per_system(A, covariance)
@@ -170,6 +222,18 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
 
     This is not a valid bound in general (see the module docstring for a counterexample).
 
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+        Transition matrices (one shared matrix or one per system).
+    covariance : ndarray, shape (N, n, n)
+        Noise covariances ``Sigma_i``.
+    delta : float
+        Trigger threshold.
+    slots_predictive : int
+        ``K_pred``.
+    variant : {"precise", "printed", "group-max"}
+
     Returns
     -------
     float
@@ -202,8 +266,27 @@ def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_p
                     ) -> tuple[str, dict[str, float]]:
     """The paper's criterion (Sec. 3.3): predictive iff ``B_pred < max_i B_per_i``.
 
-    Ties go to round-robin. Returns the choice (``"round-robin"`` or ``"predictive"``) and
-    the two numbers compared, ``{"periodic_worst": ..., "predictive": ...}``.
+    Ties go to round-robin.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+        Transition matrices (one shared matrix or one per system).
+    covariance : ndarray, shape (N, n, n)
+        Noise covariances ``Sigma_i``.
+    delta : float
+        Trigger threshold.
+    slots_periodic, slots_predictive : int
+        ``K_per`` and ``K_pred``.
+    variant : {"precise", "printed", "group-max"}
+        Lemma 1 variant (:func:`predictive_bound`).
+
+    Returns
+    -------
+    choice : str
+        ``"round-robin"`` or ``"predictive"``.
+    values : dict
+        The two numbers compared, ``{"periodic_worst": ..., "predictive": ...}``.
     """
     periodic_worst = float(np.max(periodic_bound(A, covariance, delta, slots_periodic)))
     predictive = predictive_bound(A, covariance, delta, slots_predictive, variant)

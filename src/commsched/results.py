@@ -257,6 +257,11 @@ def load(directory: str | Path) -> SimulationResult:
 
     Statistics come back exactly; traces are not saved. ``metadata`` holds the summary's
     experiment fields (``experiment``, ``seed``, ``config``, ...).
+
+    Parameters
+    ----------
+    directory : str or Path
+        A folder written by :meth:`SimulationResult.save`.
     """
     directory = Path(directory)
     summary = json.loads((directory / SUMMARY_FILE).read_text())

@@ -39,6 +39,15 @@ def experiment(name: str, description: str, *, paper: bool = True
                ) -> Callable[[Callable[[], Scenario]], Callable[[], Scenario]]:
     """Register a scenario factory as the named experiment ``name``.
 
+    Parameters
+    ----------
+    name : str
+        Name for ``commsched run NAME``.
+    description : str
+        One line for ``commsched list``.
+    paper : bool
+        Whether ``commsched reproduce`` runs it.
+
     Examples
     --------
     >>> @experiment("my-fleet", "twenty noisy integrators", paper=False)  # doctest: +SKIP
@@ -52,7 +61,13 @@ def experiment(name: str, description: str, *, paper: bool = True
 
 
 def experiment_names(*, paper_only: bool = False) -> tuple[str, ...]:
-    """Names of the registered experiments, in registration order."""
+    """Names of the registered experiments, in registration order.
+
+    Parameters
+    ----------
+    paper_only : bool
+        Only the experiments that ``commsched reproduce`` runs.
+    """
     return tuple(n for n, spec in _EXPERIMENTS.items() if spec.paper or not paper_only)
 
 
@@ -62,7 +77,18 @@ def list_experiments() -> tuple[ExperimentSpec, ...]:
 
 
 def get_experiment(name: str) -> Scenario:
-    """The scenario of the experiment ``name``."""
+    """The scenario of the experiment ``name``.
+
+    Parameters
+    ----------
+    name : str
+        A registered name (:func:`experiment_names`).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name, listing the known ones.
+    """
     if name not in _EXPERIMENTS:
         known = ", ".join(_EXPERIMENTS) or "none"
         raise ConfigError(f"experiment: unknown experiment {name!r}; expected one of {known}")

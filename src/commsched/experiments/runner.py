@@ -67,6 +67,16 @@ def compare_schemes(result: SimulationResult, phase: int, tie_tolerance: float =
     ``observed`` winner is the policy with the lower mean when the CI excludes 0, else
     ``"tie"``; ``close`` says whether the relative difference (to the larger mean) is
     below ``tie_tolerance``.
+
+    Parameters
+    ----------
+    result : SimulationResult
+    phase : int
+        Index of the phase.
+    tie_tolerance : float
+        Relative difference below which the schemes count as close.
+    first, second : str
+        The policies compared.
     """
     a, b = result.index(first), result.index(second)
     runs_a = result.phase_run_mean[a, :, phase]
@@ -98,6 +108,13 @@ def paper_check(result: SimulationResult, expect: dict[str, Any]) -> dict[str, A
     expected winner holds when it is significantly lower (paired 95% CI, see
     :func:`compare_schemes`) and every adaptive policy with the simulation criterion is
     within the tolerance of the better scheme. ``holds`` is the conjunction.
+
+    Parameters
+    ----------
+    result : SimulationResult
+    expect : dict
+        The scenario's resolved ``[expect]`` table (``winners``, ``tie_tolerance``,
+        ``claim``).
     """
     if not expect or "round-robin" not in result.policies or \
             "predictive" not in result.policies:
@@ -132,6 +149,19 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     Per system the gain, the Assumption 1 check, the Prop. 1 bound and the exact periodic
     expectation at ``delta = 0``; Lemma 1 in each variant; the simulated mean error of
     each scheme with its CI; the verdict of each criterion.
+
+    Parameters
+    ----------
+    parameters : SystemParameters
+        The model (A, noise covariance and mean).
+    delta : float
+        Trigger threshold.
+    slots_periodic, slots_predictive : int
+        ``K_per`` and ``K_pred``.
+    seed : int or SeedSequence
+        Seed of the simulated comparison.
+    simulate_schemes : bool
+        Also simulate both schemes (the simulation criterion); bounds only otherwise.
     """
     A, covariance = parameters.A, parameters.covariance
     bound_values = phase_bounds(parameters, delta, slots_periodic, slots_predictive)

@@ -104,7 +104,17 @@ _PLANTS: dict[str, PlantKind] = {}
 def register_plant(kind: str, validate: Callable[[dict], dict],
                    build: Callable[[Scenario, np.random.SeedSequence], Plant],
                    linear_noise: bool = True) -> None:
-    """Register a plant kind for ``dynamics.kind`` in scenario files."""
+    """Register a plant kind for ``dynamics.kind`` in scenario files.
+
+    Parameters
+    ----------
+    kind : str
+        The value of ``dynamics.kind``.
+    validate, build : callable
+        See :class:`PlantKind`.
+    linear_noise : bool
+        Whether the kind uses the generic ``noise`` and ``change`` sections.
+    """
     _PLANTS[kind] = PlantKind(validate, build, linear_noise)
 
 
@@ -484,7 +494,18 @@ class Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read a TOML scenario file; syntax errors name the file and the line."""
+    """Read a TOML scenario file; syntax errors name the file and the line.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file; a ``[sweep]`` table in it is ignored.
+
+    Raises
+    ------
+    ConfigError
+        For an unreadable file, invalid TOML (with its line) or an invalid field.
+    """
     path = Path(path)
     try:
         text = path.read_text()
@@ -504,13 +525,31 @@ def scenario_seed(scenario: Scenario, purpose: int) -> np.random.SeedSequence:
 
 
 def build_plant(scenario: Scenario, seed: np.random.SeedSequence | None = None) -> Plant:
-    """Build the scenario's plant (random draws from ``seed`` or the scenario's own)."""
+    """Build the scenario's plant.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    seed : SeedSequence, optional
+        Source of the plant's random draws (e.g. a random A); by default stream 0 of
+        ``scenario.seed``, so the plant does not depend on the number of runs.
+    """
     kind = scenario["dynamics"]["kind"]
     return _PLANTS[kind].build(scenario, scenario_seed(scenario, 0) if seed is None else seed)
 
 
 def build_policies(scenario: Scenario) -> list[Policy]:
-    """Build the scenario's policies, in file order."""
+    """Build the scenario's policies, in file order.
+
+    Parameters
+    ----------
+    scenario : Scenario
+
+    Raises
+    ------
+    ConfigError
+        For invalid policy options or duplicate names.
+    """
     network, delta = scenario["network"], scenario["scenario"]["delta"]
     policies = []
     for index, spec in enumerate(scenario["policy"]):

@@ -89,6 +89,13 @@ _REGISTRY: dict[str, Callable[..., Policy]] = {}
 def register_policy(kind: str) -> Callable[[Callable[..., Policy]], Callable[..., Policy]]:
     """Register a policy factory under ``kind`` for scenario files and :func:`make_policy`.
 
+    Parameters
+    ----------
+    kind : str
+        Value of ``kind`` in ``[[policy]]`` tables.
+
+    Notes
+    -----
     The factory is called with the keyword arguments ``slots_periodic``,
     ``slots_predictive`` and ``delta`` from the scenario, plus the options given in the
     ``[[policy]]`` table. Unknown options must raise :class:`ConfigError`.
@@ -112,7 +119,21 @@ def policy_kinds() -> tuple[str, ...]:
 
 def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta: float,
                 field_name: str = "policy.kind", **options: Any) -> Policy:
-    """Build a registered policy from scenario values and its own options."""
+    """Build a registered policy from scenario values and its own options.
+
+    Parameters
+    ----------
+    kind : str
+        A registered kind (:func:`policy_kinds`).
+    slots_periodic, slots_predictive : int
+        The network's ``K_per`` and ``K_pred``.
+    delta : float
+        Trigger threshold.
+    field_name : str
+        Dotted path named in error messages.
+    **options
+        The policy's own options from its ``[[policy]]`` table.
+    """
     check_choice(field_name, kind, policy_kinds())
     try:
         return _REGISTRY[kind](slots_periodic=slots_periodic,
@@ -129,6 +150,16 @@ def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
     Checks shapes and dtype, the slot budget, the threshold, and determinism (two
     passes over the same squared errors give the same masks), on heavy-tailed random
     squared errors with ties and zeros.
+
+    Parameters
+    ----------
+    policy : Policy
+    context : PolicyContext
+        Gives the number of runs and systems.
+    steps : int
+        Steps of random squared errors to feed.
+    seed : int
+        Seed of those squared errors.
     """
     rng = np.random.default_rng(seed)
     runs, systems = context.runs, context.plant.systems

@@ -18,6 +18,14 @@ def round_robin_block(step: int, systems: int, slots: int) -> tuple[int, int]:
     Block ``b = step mod T_per`` with ``T_per = ceil(N / K_per)`` holds systems
     ``b K_per .. b K_per + K_per - 1``; the last block is partly empty when ``K_per``
     does not divide ``N``. The clock is global (DESIGN Sec. 2).
+
+    Parameters
+    ----------
+    step : int
+    systems : int
+        ``N``.
+    slots : int
+        ``K_per``.
     """
     period = -(-systems // slots)
     start = (step % period) * slots
