@@ -173,6 +173,8 @@ class SimulationResult:
             "runs": self.runs,
             "steps": self.steps,
             "reproduces_paper": meta.pop("reproduces_paper", None),
+            # Always present (DESIGN Sec. 6), null for a result not built from a scenario.
+            "config": meta.pop("config", None),
             **meta,
             "policies": list(self.policies),
             "phases": phases,

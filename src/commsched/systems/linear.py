@@ -21,10 +21,6 @@ from .base import SystemParameters, noise_factor
 
 __all__ = ["Change", "LinearFleet"]
 
-#: Steps of noise drawn in one call; the stream is the same as one call per step.
-_NOISE_BLOCK = 32
-
-
 @dataclass(frozen=True)
 class Change:
     """A change of the dynamics from ``step`` on, for some or all systems.
@@ -56,23 +52,6 @@ class Change:
     def __post_init__(self) -> None:
         if self.systems is not None:
             object.__setattr__(self, "systems", tuple(int(i) for i in self.systems))
-
-
-def _draw_noise(rng: np.random.Generator, runs: int, steps: int, factor: np.ndarray,
-                scale: np.ndarray | None, mean: np.ndarray) -> Iterator[np.ndarray]:
-    n = factor.shape[-1]
-    systems = factor.shape[0]
-    zero_mean = not np.any(mean)
-    for start in range(0, steps, _NOISE_BLOCK):
-        count = min(_NOISE_BLOCK, steps - start)
-        z = rng.standard_normal((count, runs, systems, n))
-        if scale is not None:
-            z *= scale[:, None]
-        else:
-            z = np.einsum("nij,trnj->trni", factor, z)
-        if not zero_mean:
-            z += mean
-        yield from z
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,15 +113,21 @@ class LinearFleet:
                                       state_dim=n)
         mean = (np.zeros((systems, n)) if self.mean is None
                 else check_mean("mean", self.mean, systems=systems, state_dim=n))
-        changes = tuple(sorted(self.changes, key=lambda c: c.step))
+        given = tuple(self.changes)
+        for index, change in enumerate(given):
+            check_int(f"changes[{index}].step", change.step, minimum=1)
+        # Applied in step order (stable for equal steps); messages name the change by its
+        # position in the user's list, not in the sorted one.
+        order = sorted(range(len(given)), key=lambda i: given[i].step)
+        changes = tuple(given[i] for i in order)
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "systems", systems)
         object.__setattr__(self, "covariance", covariance)
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "changes", changes)
         phases = [SystemParameters(A, covariance, mean)]
-        for index, change in enumerate(changes):
-            phases.append(self._apply(phases[-1], change, f"changes[{index}]"))
+        for index in order:
+            phases.append(self._apply(phases[-1], given[index], f"changes[{index}]"))
         # Several changes at one step collapse into one phase.
         steps = [0] + [c.step for c in changes]
         merged: dict[int, SystemParameters] = {}
@@ -242,17 +227,31 @@ class LinearFleet:
         """The dynamics in force at ``step`` (after every change with ``change.step <= step``)."""
         return self._phases[self._phase_index(step)]
 
+    def _noise_phases(self) -> tuple[tuple[int, SystemParameters, np.ndarray,
+                                           np.ndarray | None], ...]:
+        """Per phase: its first step, its model, the noise factor ``L`` (N, n, n) and the
+        isotropic standard deviations (N,) or None. For the engines; not public API."""
+        return tuple((start, phase, *factors) for start, phase, factors
+                     in zip(self._phase_starts, self._phases, self._factors, strict=True))
+
     def residuals(self, runs: int, steps: int,
                   rng: np.random.Generator) -> Iterator[np.ndarray]:
         """Yield the process noise ``v(k)``, shape (runs, N, n), for ``k = 0 .. steps - 1``.
 
-        Noise is drawn phase by phase in blocks of steps; the stream of standard normals is
-        consumed in (step, run, system, component) order.
+        The standard normals come from independent SFC64 streams, one per chunk of the
+        (run, system) grid, seeded from ``rng``; each chunk consumes its stream in (step,
+        run, system, component) order. The chunks depend only on ``runs`` and ``N``, so the
+        numpy engine and the compiled one draw identical noise (see
+        ``commsched._fast.layout``); ``v = L z + mu`` is computed in a fixed order for the
+        same reason.
         """
+        from .._fast.layout import chunk_generators, draw_phase_noise, noise_layout
+        layout = noise_layout(runs, self.systems)
+        generators = chunk_generators(rng, layout)
         bounds = [*self._phase_starts, steps]
         for index, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
             if start >= steps:
                 break
             factor, scale = self._factors[index]
-            yield from _draw_noise(rng, runs, min(stop, steps) - start, factor, scale,
-                                   self._phases[index].mean)
+            yield from draw_phase_noise(generators, layout, runs, min(stop, steps) - start,
+                                        factor, scale, self._phases[index].mean)

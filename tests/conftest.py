@@ -1,0 +1,147 @@
+"""Shared helpers of the test suite: random systems and Monte-Carlo tolerances.
+
+Monte-Carlo checks use ``K_SIGMA`` standard errors. Every simulation has a fixed seed, so a
+check that passes passes every time; the tolerance says how far the numbers may drift when
+an implementation changes its random stream (e.g. a faster engine) while staying correct.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from commsched.systems import SystemParameters
+
+#: Width of the Monte-Carlo tolerances, in standard errors.
+K_SIGMA = 4.0
+
+
+def random_matrices(rng: np.random.Generator, count: int, n: int,
+                    radius: float | list[float]) -> np.ndarray:
+    """``count`` random (n, n) matrices with the given spectral radii, shape (count, n, n)."""
+    radii = np.broadcast_to(np.asarray(radius, dtype=float), (count,))
+    A = rng.normal(size=(count, n, n))
+    current = np.abs(np.linalg.eigvals(A)).max(axis=-1)
+    return A * (radii / current)[:, None, None]
+
+
+def random_covariances(rng: np.random.Generator, count: int, n: int,
+                       scale: float = 1.0) -> np.ndarray:
+    """``count`` random symmetric positive definite (n, n) matrices, shape (count, n, n)."""
+    W = rng.normal(size=(count, n, n))
+    covariance = scale * (W @ np.swapaxes(W, -1, -2) / n + 0.1 * np.eye(n))
+    return (covariance + np.swapaxes(covariance, -1, -2)) / 2
+
+
+def stable_uniform_matrix(seed: int, n: int = 4) -> np.ndarray:
+    """DESIGN Sec. 4: entries U[-1, 1], redrawn until the spectral radius is below 1."""
+    rng = np.random.default_rng(seed)
+    while True:
+        A = rng.uniform(-1.0, 1.0, size=(n, n))
+        if np.abs(np.linalg.eigvals(A)).max() < 1.0:
+            return A
+
+
+def squared_error_moments(A: np.ndarray, covariance: np.ndarray, mean: np.ndarray,
+                          period: int) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force mean and variance of ``||e||^2`` for ``e = sum_{m<T} A^m v_m``.
+
+    ``e`` is Gaussian with mean ``m = sum A^m mu`` and covariance ``C = sum A^m Sigma A^m'``,
+    so ``E||e||^2 = Tr C + ||m||^2`` and ``Var||e||^2 = 2 Tr C^2 + 4 m' C m``. Written with
+    ``numpy.linalg.matrix_power`` one system at a time, independently of ``commsched.bounds``.
+
+    Returns arrays of shape (N,).
+    """
+    systems = covariance.shape[0]
+    A = np.broadcast_to(A, covariance.shape)
+    expectation = np.empty(systems)
+    variance = np.empty(systems)
+    for i in range(systems):
+        C = sum(np.linalg.matrix_power(A[i], m) @ covariance[i]
+                @ np.linalg.matrix_power(A[i], m).T for m in range(period))
+        drift = sum(np.linalg.matrix_power(A[i], m) @ mean[i] for m in range(period))
+        expectation[i] = np.trace(C) + drift @ drift
+        variance[i] = 2 * np.trace(C @ C) + 4 * drift @ C @ drift
+    return expectation, variance
+
+
+class ScriptedPlant:
+    """A deterministic plant: fixed model, residuals given in full, no randomness.
+
+    Implements the :class:`commsched.Plant` protocol with ``residuals`` of shape
+    (steps, N, n), the same for every run.
+    """
+
+    def __init__(self, A: np.ndarray, residuals: np.ndarray) -> None:
+        self._residuals = np.asarray(residuals, dtype=float)
+        _, systems, n = self._residuals.shape
+        self._parameters = SystemParameters(np.asarray(A, dtype=float),
+                                            np.zeros((systems, n, n)), np.zeros((systems, n)))
+
+    @property
+    def systems(self) -> int:
+        return self._residuals.shape[1]
+
+    @property
+    def state_dim(self) -> int:
+        return self._residuals.shape[2]
+
+    @property
+    def change_steps(self) -> tuple[int, ...]:
+        return ()
+
+    def parameters(self, step: int) -> SystemParameters:
+        return self._parameters
+
+    def residuals(self, runs, steps, rng):
+        for k in range(steps):
+            yield np.broadcast_to(self._residuals[k], (runs, *self._residuals.shape[1:]))
+
+
+def assert_within(estimate, expected, standard_error, what: str = "estimate") -> None:
+    """Two-sided k-sigma check, elementwise: ``|estimate - expected| <= K_SIGMA * se``."""
+    estimate, expected, standard_error = np.broadcast_arrays(
+        np.asarray(estimate, float), np.asarray(expected, float),
+        np.asarray(standard_error, float))
+    z = (estimate - expected) / standard_error
+    worst = np.unravel_index(np.argmax(np.abs(z)), z.shape)
+    assert np.all(np.abs(z) <= K_SIGMA), (
+        f"{what}: {estimate[worst]:.6g} vs expected {expected[worst]:.6g} at {worst}, "
+        f"z = {z[worst]:.2f} (tolerance {K_SIGMA} standard errors)")
+
+
+def assert_at_most(estimate, limit, standard_error, what: str = "estimate") -> None:
+    """One-sided k-sigma check, elementwise: ``estimate <= limit + K_SIGMA * se``."""
+    estimate, limit, standard_error = np.broadcast_arrays(
+        np.asarray(estimate, float), np.asarray(limit, float),
+        np.asarray(standard_error, float))
+    z = (estimate - limit) / standard_error
+    worst = np.unravel_index(np.argmax(z), z.shape)
+    assert np.all(z <= K_SIGMA), (
+        f"{what}: {estimate[worst]:.6g} exceeds {limit[worst]:.6g} at {worst} by "
+        f"{z[worst]:.2f} standard errors (tolerance {K_SIGMA})")
+
+
+def assert_at_least(estimate, limit, standard_error, what: str = "estimate") -> None:
+    """One-sided k-sigma check, elementwise: ``estimate >= limit - K_SIGMA * se``."""
+    estimate, limit, standard_error = np.broadcast_arrays(
+        np.asarray(estimate, float), np.asarray(limit, float),
+        np.asarray(standard_error, float))
+    z = (limit - estimate) / standard_error
+    worst = np.unravel_index(np.argmax(z), z.shape)
+    assert np.all(z <= K_SIGMA), (
+        f"{what}: {estimate[worst]:.6g} falls below {limit[worst]:.6g} at {worst} by "
+        f"{z[worst]:.2f} standard errors (tolerance {K_SIGMA})")
+
+
+@pytest.fixture
+def helpers() -> SimpleNamespace:
+    """The helpers of this module, for tests (fixtures keep them import-mode independent)."""
+    return SimpleNamespace(
+        random_matrices=random_matrices, random_covariances=random_covariances,
+        stable_uniform_matrix=stable_uniform_matrix,
+        squared_error_moments=squared_error_moments, ScriptedPlant=ScriptedPlant,
+        assert_within=assert_within, assert_at_most=assert_at_most,
+        assert_at_least=assert_at_least, K_SIGMA=K_SIGMA)
