@@ -4,3 +4,10 @@ from .base import Plant, SystemParameters, noise_factor
 from .linear import Change, LinearFleet
 
 __all__ = ["Change", "LinearFleet", "Plant", "SystemParameters", "noise_factor"]
+
+# MuJoCo cart-pole fleets (mujoco itself is imported only when a model is built).
+from .cartpole import (BalanceReport, CartHold, CartPoleConstants, CartPoleFleet,
+                       CartPolePhysics, MassChange, PoleFellWarning)
+
+__all__ += ["BalanceReport", "CartHold", "CartPoleConstants", "CartPoleFleet",
+            "CartPolePhysics", "MassChange", "PoleFellWarning"]
