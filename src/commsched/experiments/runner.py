@@ -265,4 +265,10 @@ def run(scenario: Scenario | str, *, runs: int | None = None, seed: int | None =
     report = getattr(plant, "report", None)
     if callable(report):
         metadata["plant"] = report()
+        # A run whose plant left its operating range (a fallen pole) checks no claim.
+        balance = metadata["plant"].get("balance", {})
+        if metadata["plant"].get("valid") is False or balance.get("all_balanced") is False:
+            metadata["reproduces_paper"] = False if check is not None else None
+            metadata["invalid_run"] = ("the plant left its operating range (see "
+                                       "plant.warnings); statistics are not comparable")
     return with_metadata(result, **metadata)
