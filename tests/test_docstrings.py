@@ -10,10 +10,11 @@ import commsched
 import commsched.bounds
 import commsched.experiments
 import commsched.policies
+import commsched.sweeps
 import commsched.systems
 
 MODULES = [commsched, commsched.bounds, commsched.experiments, commsched.policies,
-           commsched.systems]
+           commsched.sweeps, commsched.systems]
 
 
 def _public():

@@ -257,6 +257,47 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+@cli.command("sweep")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/FILE-STEM]. Re-running into it resumes.")
+@click.option("--workers", type=int, default=None,
+              help="Worker processes of an embedded Dask LocalCluster; 1 runs in-process "
+                   "[default: in-process for small sweeps, else one per core].")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786.")
+@click.option("--force", is_flag=True,
+              help="Discard the results of a different sweep found in --out.")
+@click.option("--quiet", is_flag=True, help="No progress bar; print only errors.")
+def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
+    """Run the parameter sweep in FILE (a scenario plus a [sweep] table) and write
+    runs/ and criteria/ (Parquet), sweep.json, summary.csv/.parquet and
+    phase_diagram.png/.pdf. Interrupted sweeps resume where they stopped."""
+    from .sweeps import load_sweep, run_sweep
+    sweep = load_sweep(file)  # every grid point is validated before anything runs
+    out_dir = Path(out) if out else Path("results") / Path(file).stem
+    say = (lambda message: None) if quiet else (lambda message: click.echo(message, err=True))
+    outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, force=force,
+                        progress=not quiet, log=say)
+    if quiet:
+        return
+    summary = outcome.summary
+    selected = summary[summary["phase"] == sweep.plot.phase]
+    winners = selected["winner"].value_counts()
+    ran = (f"{outcome.computed} run now {outcome.executor}, {outcome.skipped} finished before"
+           if outcome.computed else "all finished before")
+    click.echo(f"{outcome.directory}: {len(sweep.points)} grid points, {outcome.tasks} tasks "
+               f"({ran}) in {outcome.wall_time:.1f} s")
+    click.echo(f"  phase {sweep.plot.phase}: predictive better in "
+               f"{winners.get('predictive', 0)} of {len(selected)} cells, round-robin in "
+               f"{winners.get('round-robin', 0)}, not significant in "
+               f"{winners.get('tie', 0)}; bound criterion picks predictive in "
+               f"{int((selected['bound_choice'] == 'predictive').sum())}, simulation "
+               f"criterion in {int((selected['simulation_choice'] == 'predictive').sum())}")
+    click.echo("  wrote " + ", ".join(p.name for p in outcome.files)
+               + ", sweep.json, runs/, criteria/")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
     from .errors import CommschedError, ConfigError

@@ -31,7 +31,7 @@ from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet
 
 __all__ = ["PlantKind", "Scenario", "build_plant", "build_policies", "load_scenario",
-           "plant_kinds", "register_plant", "scenario_seed"]
+           "plant_kinds", "read_toml", "register_plant", "scenario_seed"]
 
 _SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "policy", "expect")
 _SCENARIO_FIELDS = {"name": None, "description": "", "systems": None, "state_dim": None,
@@ -493,6 +493,31 @@ class Scenario:
         return tuple(sorted({c["step"] for c in self.data["change"]}))
 
 
+def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
+    """Parse a TOML file; errors name the file (and the line of a syntax error).
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the message (``"cannot read the scenario file"``).
+
+    Raises
+    ------
+    ConfigError
+        For an unreadable file or invalid TOML.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what} file ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read a TOML scenario file; syntax errors name the file and the line.
 
@@ -506,15 +531,7 @@ def load_scenario(path: str | Path) -> Scenario:
     ConfigError
         For an unreadable file, invalid TOML (with its line) or an invalid field.
     """
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    raw = read_toml(path, "scenario")
     raw.pop("sweep", None)  # a sweep file is a scenario plus a [sweep] table
     return Scenario.from_dict(raw)
 

@@ -14,6 +14,7 @@ criteria:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -116,12 +117,16 @@ class Adaptive(Policy):
         Lemma 1 variant used by the bound criterion.
     horizon, runs, objective
         Settings of the simulation criterion (:func:`simulation_criterion`).
+    decisions : sequence of {"round-robin", "predictive"}, optional
+        Choices already made, one per decision step (step 0 and each change step): the
+        criterion is not evaluated. A sweep decides once per grid point and hands the
+        decisions to every chunk of runs, so all chunks follow the same schedule.
     """
 
     def __init__(self, slots_periodic: int, slots_predictive: int, delta: float,
                  criterion: str = "simulation", name: str | None = None,
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
-                 objective: str = "mean") -> None:
+                 objective: str = "mean", decisions: Sequence[str] | None = None) -> None:
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
@@ -133,6 +138,13 @@ class Adaptive(Policy):
         self.delta = self.round_robin.delta
         self.slots = max(self.round_robin.slots, self.predictive.slots)
         self.name = name or f"adaptive-{criterion}"
+        if decisions is not None and (isinstance(decisions, str)
+                                      or not isinstance(decisions, Sequence)):
+            raise ConfigError(f"policy.decisions: expected a list of 'round-robin' or "
+                              f"'predictive', one per decision step, got {decisions!r}")
+        self.decisions = None if decisions is None else tuple(
+            check_choice(f"policy.decisions[{i}]", choice, ("round-robin", "predictive"))
+            for i, choice in enumerate(decisions))
 
     def decide(self, parameters: SystemParameters,
                seed: np.random.SeedSequence) -> tuple[str, dict[str, Any]]:
@@ -148,6 +160,12 @@ class Adaptive(Policy):
 
     def init(self, context: PolicyContext) -> AdaptiveState:
         decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
+        if self.decisions is not None:
+            if len(self.decisions) != len(decision_steps):
+                raise ConfigError(f"policy.decisions: expected {len(decision_steps)} choices "
+                                  f"(step 0 and each change step), got {len(self.decisions)}")
+            return AdaptiveState(np.asarray(decision_steps), self.decisions,
+                                 tuple({"given": True} for _ in decision_steps))
         choices, details = [], []
         for j, step in enumerate(decision_steps):
             # Derived, not spawned: init must give the same decisions every time.
@@ -178,7 +196,7 @@ class Adaptive(Policy):
 @register_policy("adaptive")
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
                    **options: Any) -> Adaptive:
-    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective"}
+    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "

@@ -1,0 +1,108 @@
+"""From the per-run parts to one row per grid point and phase: who wins where.
+
+The comparison is paired, as in :func:`commsched.experiments.compare_schemes`: every run
+simulates all policies on the same noise (common random numbers), so the per-run
+differences round-robin minus predictive get a Student-t 95% interval over the runs.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..experiments.scenario import build_policies
+from ..results import confidence_interval
+from .spec import COMPARED, Sweep
+
+__all__ = ["summarise"]
+
+
+def _axis_column(value: Any) -> Any:
+    """Scalars stay as they are; lists (e.g. per-system variances) become JSON text."""
+    return value if isinstance(value, (bool, int, float, str)) else json.dumps(value)
+
+
+def _interval(mean: pd.Series, std: pd.Series, runs: pd.Series) -> tuple[np.ndarray, ...]:
+    low, high = np.empty(len(mean)), np.empty(len(mean))
+    for count in np.unique(runs):  # one t quantile per distinct number of runs
+        rows = np.asarray(runs == count)
+        low[rows], high[rows] = confidence_interval(np.asarray(mean)[rows],
+                                                    np.asarray(std)[rows], int(count))
+    return low, high
+
+
+def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.DataFrame:
+    """One row per grid point and phase.
+
+    Parameters
+    ----------
+    sweep : Sweep
+    runs : DataFrame
+        The ``runs`` dataset (columns :data:`commsched.sweeps.tasks.RUN_COLUMNS`).
+    criteria : DataFrame
+        The ``criteria`` dataset.
+
+    Returns
+    -------
+    DataFrame
+        Columns: ``point``, one column per axis (named by its path), ``phase``, ``start``,
+        ``stop``, ``runs``; per policy ``mean_squared_error[<policy>]`` with ``ci_low[...]``,
+        ``ci_high[...]`` and ``transmissions_per_step[...]``; the paired comparison
+        ``difference`` (round-robin minus predictive), ``difference_ci_low``,
+        ``difference_ci_high``, ``relative_difference`` (difference over the larger mean),
+        ``significant`` (the 95% interval excludes 0) and ``winner`` (``"predictive"``,
+        ``"round-robin"``, ``"tie"`` or ``"undecided (diverged)"``); then the criteria
+        columns (``bound_choice``, ``simulation_choice``, the bounds and simulated means).
+    """
+    per_run = runs.set_index(["point", "phase", "run", "policy"])
+    groups = ["point", "phase"]
+    errors = per_run["mean_squared_error"].unstack("policy")
+    # The scenario's order (round-robin, predictive, ...), not the parts' sorted order.
+    order = [policy.name for policy in build_policies(sweep.base)]
+    present = set(runs["policy"])
+    policies = [name for name in order if name in present] + sorted(present - set(order))
+    table = pd.DataFrame(index=errors.groupby(level=groups).size().index)
+    table["runs"] = errors.groupby(level=groups).size()
+    transmissions = per_run["chunk_transmissions_per_step"].unstack("policy")
+    for policy in policies:
+        grouped = errors[policy].groupby(level=groups)
+        mean, std = grouped.mean(), grouped.std(ddof=1)
+        low, high = _interval(mean, std, table["runs"])
+        table[f"mean_squared_error[{policy}]"] = mean
+        table[f"ci_low[{policy}]"], table[f"ci_high[{policy}]"] = low, high
+        table[f"transmissions_per_step[{policy}]"] = \
+            transmissions[policy].groupby(level=groups).mean()
+    first, second = COMPARED
+    difference = (errors[first] - errors[second]).groupby(level=groups)
+    mean, std = difference.mean(), difference.std(ddof=1)
+    low, high = _interval(mean, std, table["runs"])
+    table["difference"] = mean
+    table["difference_ci_low"], table["difference_ci_high"] = low, high
+    larger = np.maximum(table[f"mean_squared_error[{first}]"],
+                        table[f"mean_squared_error[{second}]"])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        table["relative_difference"] = np.where(larger > 0, mean / larger, 0.0)
+    finite = np.isfinite(mean) & np.isfinite(low) & np.isfinite(high)
+    table["significant"] = finite & ((low > 0) | (high < 0))
+    table["winner"] = np.select(
+        [~np.isfinite(mean), table["significant"] & (low > 0),
+         table["significant"] & (high < 0)],
+        ["undecided (diverged)", second, first], default="tie")
+    table = table.reset_index()
+
+    axes = pd.DataFrame([{"point": i, **{path: _axis_column(v)
+                                         for path, v in sweep.values(i).items()}}
+                         for i in range(len(sweep.points))])
+    phases = pd.DataFrame([
+        {"point": i, "phase": j, "start": start, "stop": stop}
+        for i, scenario in enumerate(sweep.points)
+        for j, (start, stop) in enumerate(zip((0, *scenario.change_steps),
+                                              (*scenario.change_steps,
+                                               scenario["scenario"]["steps"]), strict=True))])
+    extra = criteria.drop(columns=["start"])
+    out = axes.merge(phases, on="point").merge(table, on=["point", "phase"]) \
+        .merge(extra, on=["point", "phase"])
+    return out.sort_values(["point", "phase"], ignore_index=True)
