@@ -393,3 +393,17 @@ def test_no_divergence_warning_for_finite_runs():
         warnings.simplefilter("error", DivergenceWarning)
         result = simulate(fleet, [RoundRobin(2, 0.1)], runs=2, steps=50)
     assert result.diverged_step.tolist() == [-1]
+
+
+def test_one_seed_sequence_object_gives_the_same_result_twice():
+    """A SeedSequence passed to two simulations is not consumed by the first."""
+    import numpy as np
+
+    import commsched as cs
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6)
+    seed = np.random.SeedSequence(11)
+    first = cs.simulate(fleet, [cs.Predictive(2, 0.1)], runs=5, steps=30, seed=seed)
+    second = cs.simulate(fleet, [cs.Predictive(2, 0.1)], runs=5, steps=30, seed=seed)
+    np.testing.assert_array_equal(first.mean, second.mean)
+    by_int = cs.simulate(fleet, [cs.Predictive(2, 0.1)], runs=5, steps=30, seed=11)
+    np.testing.assert_array_equal(first.mean, by_int.mean)

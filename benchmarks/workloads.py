@@ -1,0 +1,102 @@
+"""The fixed workloads of the benchmark suite (issue 4).
+
+(a) the paper's synthetic experiment, exactly as ``commsched run paper-synthetic`` builds
+    it (N = 20, n = 4, T = 300, all its policies together), with R = 1000 replicates;
+(b) N = 1e5, R = 1, T = 300, with one shared A and with one A per system;
+(c) N = 1e6, R = 1, T = 100, shared A.
+
+(b) and (c) scale the paper's network: ``K_per = N / 4`` and ``K_pred = N / 10`` slots,
+``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import commsched
+from commsched import LinearFleet, Policy, Predictive, RoundRobin
+
+STATE_DIM = 4
+DELTA = 0.1
+VARIANCE = 0.01
+
+
+@dataclass
+class Workload:
+    """One row of the table: a plant, policies and a size."""
+
+    label: str
+    plant: LinearFleet
+    policies: list[Policy]
+    runs: int
+    steps: int
+    seed: int = 1
+    notes: dict = field(default_factory=dict)
+
+    @property
+    def system_steps(self) -> int:
+        """System-steps of one simulation: one system advanced one step under one policy."""
+        return len(self.policies) * self.runs * self.plant.systems * self.steps
+
+    def simulate(self, backend: str = "auto") -> commsched.SimulationResult:
+        """Run the workload once."""
+        return commsched.simulate(self.plant, self.policies, runs=self.runs,
+                                  steps=self.steps, seed=self.seed, backend=backend)
+
+
+def stable_matrix(rng: np.random.Generator, n: int = STATE_DIM) -> np.ndarray:
+    """U[-1, 1] entries, redrawn until the spectral radius is below 1 (DESIGN Sec. 4)."""
+    while True:
+        A = rng.uniform(-1.0, 1.0, (n, n))
+        if np.abs(np.linalg.eigvals(A)).max() < 1.0:
+            return A
+
+
+def stable_matrices(rng: np.random.Generator, count: int, n: int = STATE_DIM) -> np.ndarray:
+    """``count`` U[-1, 1] matrices, each scaled to spectral radius at most 0.95."""
+    A = rng.uniform(-1.0, 1.0, (count, n, n))
+    radius = np.abs(np.linalg.eigvals(A)).max(axis=-1)
+    return A * np.minimum(1.0, 0.95 / radius)[:, None, None]
+
+
+def paper_synthetic(runs: int = 1000) -> Workload:
+    """Workload (a): the registered ``paper-synthetic`` experiment with ``runs`` replicates."""
+    from commsched.experiments.registry import get_experiment
+    from commsched.experiments.scenario import build_plant, build_policies, scenario_seed
+
+    scenario = get_experiment("paper-synthetic").replace({"scenario.runs": runs})
+    plant = build_plant(scenario)
+    policies = build_policies(scenario)
+    seed = scenario_seed(scenario, 1)
+    s = scenario["scenario"]
+    return Workload(f"(a) paper-synthetic, N={plant.systems}, {len(policies)} policies",
+                    plant, policies, runs=s["runs"], steps=s["steps"], seed=seed,
+                    notes={"policies": [p.name for p in policies]})
+
+
+def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
+                label: str) -> Workload:
+    """Workloads (b) and (c): one policy on a large fleet, one replicate."""
+    rng = np.random.default_rng(2023)
+    A = stable_matrix(rng) if shared else stable_matrices(rng, systems)
+    plant = LinearFleet(A, covariance=VARIANCE, systems=systems)
+    scheme = (RoundRobin(max(1, systems // 4), DELTA) if policy == "round-robin"
+              else Predictive(max(1, systems // 10), DELTA))
+    return Workload(f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, "
+                    f"{policy}", plant, [scheme], runs=1, steps=steps)
+
+
+def suite(quick: bool = False) -> list[Workload]:
+    """The workloads of the table, full size or (``quick``) small enough for CI."""
+    runs_a = 20 if quick else 1000
+    size_b, steps_b = (10_000, 30) if quick else (100_000, 300)
+    size_c, steps_c = (50_000, 10) if quick else (1_000_000, 100)
+    rows = [paper_synthetic(runs_a)]
+    for shared in (True, False):
+        for policy in ("round-robin", "predictive"):
+            rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)"))
+    for policy in ("round-robin", "predictive"):
+        rows.append(large_fleet(size_c, steps_c, policy, shared=True, label="(c)"))
+    return rows

@@ -1,0 +1,755 @@
+"""Compiled kernels of the fast path (numba). Imported only when the fast path runs.
+
+Everything a step of a linear fleet needs is fused into one pass over the systems: draw the
+residual from the chunk's SFC64 stream (an inlined copy of numpy's ziggurat, so the numbers
+equal ``Generator(SFC64).standard_normal`` bit for bit), then, for every policy, accumulate
+the statistics of ``||e_i(k)||^2``, apply the policy's decision and advance the error
+
+.. math:: e_i(k+1) = A_i\\,(1 - \\gamma_i(k))\\,e_i(k) + v_i(k).
+
+All policies see the same residual (common random numbers). The arithmetic repeats the
+numpy engine's operation for operation (sums left to right, no fused multiply-add, numba's
+default without ``fastmath``), so both engines produce identical errors and decisions.
+
+Two kernels, after the two cuts of :mod:`commsched._fast.layout`:
+
+:func:`advance_replicates`
+    small fleets: threads take groups of chunks of whole runs and run each chunk through
+    all steps of a phase, without any synchronisation;
+:func:`advance_blocks`
+    large fleets: one run is split into blocks of systems; every step is a few parallel
+    passes over the blocks, because predictive triggering ranks all systems of a run.
+
+A policy is given to the kernels as a table over steps: ``kind`` (0 round-robin,
+1 predictive), ``slots`` and ``delta``; the adaptive policy, whose decisions are made before
+the first step, is one such table.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+from numba.np.random._constants import (
+    fi_double,
+    ki_double,
+    wi_double,
+    ziggurat_nor_inv_r,
+    ziggurat_nor_r,
+)
+
+# numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
+# suite checks the resulting stream against numpy's own generator, bit for bit.
+_KI = np.ascontiguousarray(ki_double, dtype=np.uint64)
+_WI = np.ascontiguousarray(wi_double, dtype=np.float64)
+_FI = np.ascontiguousarray(fi_double, dtype=np.float64)
+_R = float(ziggurat_nor_r)
+_INV_R = float(ziggurat_nor_inv_r)
+
+# uint64 constants: mixing uint64 with Python ints would make numba compute in float64.
+_U1 = np.uint64(1)
+_U3 = np.uint64(3)
+_U8 = np.uint64(8)
+_U11 = np.uint64(11)
+_U24 = np.uint64(24)
+_U40 = np.uint64(40)
+_U52 = np.uint64(52)
+_LOW8 = np.uint64(0xFF)
+_MANTISSA = np.uint64(0x000FFFFFFFFFFFFF)
+_TO_DOUBLE = 1.0 / 9007199254740992.0
+
+#: Buckets of the first radix level: the biased exponent (0..2047, 2047 = inf), then NaN.
+NAN_BUCKET = 2048
+BUCKETS = 2049
+#: Second radix level, used when the threshold's exponent bucket holds more than
+#: ``_REFINE_AT`` values: the 11 mantissa bits below the exponent.
+_FINE_SHIFT = np.uint64(41)
+_FINE_MASK = np.uint64(2047)
+_FINE_BUCKETS = 2048
+_REFINE_AT = 256
+#: Largest slot count selected by insertion into a sorted buffer (else quickselect).
+_INSERTION_SLOTS = 16
+
+# Decision modes of one policy in one run at one step.
+_WINDOW = 0      # round-robin: systems low .. high - 1 hold the slots
+_THRESHOLD = 1   # predictive: above the threshold, ties at it up to a quota
+_EVERYONE = 2    # predictive with K >= N
+_NOBODY = 3      # predictive when the K-th largest squared error is NaN
+
+
+# -- random numbers ------------------------------------------------------------------------
+
+@njit(inline="always")
+def _sfc64(a, b, c, counter):
+    """One step of SFC64; returns the new state and the output word."""
+    out = a + b + counter
+    counter += _U1
+    a = b ^ (b >> _U11)
+    b = c + (c << _U3)
+    c = ((c << _U24) | (c >> _U40)) + out
+    return a, b, c, counter, out
+
+
+@njit
+def _normal_rare(a, b, c, counter, idx, rabs, x):
+    """The rare branches of the ziggurat (about 1.2% of draws), kept out of line so that
+    the common branch inlines into the kernels' loops."""
+    while True:
+        if idx == 0:
+            # The base strip: sample the tail beyond r (Marsaglia's method).
+            while True:
+                a, b, c, counter, u = _sfc64(a, b, c, counter)
+                xx = -_INV_R * math.log1p(-float(u >> _U11) * _TO_DOUBLE)
+                a, b, c, counter, u = _sfc64(a, b, c, counter)
+                yy = -math.log1p(-float(u >> _U11) * _TO_DOUBLE)
+                if yy + yy > xx * xx:
+                    if (rabs >> _U8) & _U1:
+                        return a, b, c, counter, -(_R + xx)
+                    return a, b, c, counter, _R + xx
+        a, b, c, counter, u = _sfc64(a, b, c, counter)
+        if ((_FI[idx - 1] - _FI[idx]) * (float(u >> _U11) * _TO_DOUBLE)
+                + _FI[idx]) < math.exp(-0.5 * x * x):
+            return a, b, c, counter, x
+        # Rejected in the wedge: start over with a fresh word.
+        a, b, c, counter, r = _sfc64(a, b, c, counter)
+        idx = r & _LOW8
+        r >>= _U8
+        rabs = (r >> _U1) & _MANTISSA
+        x = float(rabs) * _WI[idx]
+        if r & _U1:
+            x = -x
+        if rabs < _KI[idx]:
+            return a, b, c, counter, x
+
+
+@njit(inline="always")
+def _normal(a, b, c, counter):
+    """A standard normal by numpy's ziggurat (``random_standard_normal``), same draws.
+
+    One 64-bit word gives the layer (8 bits), the sign (1 bit) and the abscissa (52 bits);
+    it is accepted at once unless it falls outside the layer's rectangle core.
+    """
+    a, b, c, counter, r = _sfc64(a, b, c, counter)
+    idx = r & _LOW8
+    r >>= _U8
+    rabs = (r >> _U1) & _MANTISSA
+    x = float(rabs) * _WI[idx]
+    if r & _U1:
+        x = -x
+    if rabs < _KI[idx]:
+        return a, b, c, counter, x
+    return _normal_rare(a, b, c, counter, idx, rabs, x)
+
+
+@njit(cache=True)
+def standard_normals(state, out):
+    """Fill ``out`` with standard normals from the SFC64 ``state`` (updated in place).
+
+    Equal to ``numpy.random.Generator(SFC64)`` started from the same state; used by the
+    tests to check the inlined generator.
+    """
+    a, b, c, counter = state[0], state[1], state[2], state[3]
+    for i in range(out.size):
+        a, b, c, counter, out[i] = _normal(a, b, c, counter)
+    state[0], state[1], state[2], state[3] = a, b, c, counter
+
+
+@njit(parallel=True, cache=True)
+def normals_only(states, count):
+    """Draw ``count`` normals from each SFC64 state, in parallel, and return their sum.
+
+    Nothing but random numbers: the hardware floor of a simulation (the benchmarks report
+    every engine's rate against it). The sum keeps the compiler from dropping the draws.
+    """
+    total = 0.0
+    for c in prange(states.shape[0]):
+        a, b, s, counter = states[c, 0], states[c, 1], states[c, 2], states[c, 3]
+        partial = 0.0
+        for _ in range(count):
+            a, b, s, counter, x = _normal(a, b, s, counter)
+            partial += x
+        states[c, 0], states[c, 1], states[c, 2], states[c, 3] = a, b, s, counter
+        total += partial
+    return total
+
+
+# -- selection of the K largest ------------------------------------------------------------
+
+@njit
+def _select(values, count, position):
+    """The value at ascending ``position`` of ``values[:count]`` (no NaN); reorders them.
+
+    Quickselect with a median-of-three pivot and a three-way partition, so that runs of
+    equal values (all errors zero at step 0) cost one pass, not a quadratic number.
+    """
+    lo, hi = 0, count - 1
+    while lo < hi:
+        first, middle, last = values[lo], values[(lo + hi) // 2], values[hi]
+        if first > middle:
+            first, middle = middle, first
+        if middle > last:
+            middle = last
+        pivot = max(first, middle)
+        lt, i, gt = lo, lo, hi
+        while i <= gt:
+            v = values[i]
+            if v < pivot:
+                values[i], values[lt] = values[lt], v
+                lt += 1
+                i += 1
+            elif v > pivot:
+                values[i], values[gt] = values[gt], v
+                gt -= 1
+            else:
+                i += 1
+        if position < lt:
+            hi = lt - 1
+        elif position > gt:
+            lo = gt + 1
+        else:
+            return pivot
+    return values[lo]
+
+
+@njit
+def _kth_largest(row, slots, top, scratch):
+    """Threshold of predictive triggering for one run: ``(mode, threshold, missing)``.
+
+    Matches :func:`commsched.policies.top_k_mask` followed by the trigger: the ``slots``-th
+    largest value (NaN counted as largest, like ``numpy.partition``) is the threshold;
+    systems above it hold a slot, and ties at it are filled in index order up to ``missing``.
+    """
+    systems = row.shape[0]
+    if slots >= systems:
+        return _EVERYONE, 0.0, 0
+    nan = 0
+    for i in range(systems):
+        if row[i] != row[i]:
+            nan += 1
+    if nan >= slots:
+        return _NOBODY, 0.0, 0
+    rank = slots - nan                      # the threshold's rank among the finite values
+    if rank <= _INSERTION_SLOTS:
+        # Keep the `rank` largest in a sorted buffer; almost every value fails the first test.
+        filled = 0
+        for i in range(systems):
+            s = row[i]
+            if s != s or (filled == rank and s <= top[rank - 1]):
+                continue
+            j = filled if filled < rank else rank - 1
+            while j > 0 and top[j - 1] < s:
+                top[j] = top[j - 1]
+                j -= 1
+            top[j] = s
+            if filled < rank:
+                filled += 1
+        threshold = top[rank - 1]
+        above = 0
+        for j in range(rank - 1):
+            if top[j] > threshold:
+                above += 1
+        return _THRESHOLD, threshold, slots - above
+    count = 0
+    for i in range(systems):
+        s = row[i]
+        if s == s:
+            scratch[count] = s
+            count += 1
+    threshold = _select(scratch, count, count - rank)
+    above = 0
+    for i in range(systems):
+        if row[i] > threshold:
+            above += 1
+    return _THRESHOLD, threshold, slots - above
+
+
+# -- the fused update ----------------------------------------------------------------------
+#
+# Hot loops index whole arrays (``error[p, r, i, j]``) and never take views of one element
+# (``error[p, r, i]``): each view costs an atomic reference count that numba does not always
+# remove, and that alone made the loops several times slower.
+
+@njit
+def _residual(i, z, buffer, row, factor, scale, mean, isotropic, has_mean):
+    """``buffer[row] = L_i z + mu_i`` in the order of
+    :func:`commsched._fast.layout.scale_noise`."""
+    n = z.shape[0]
+    if isotropic:
+        s = scale[i if scale.shape[0] > 1 else 0]
+        for j in range(n):
+            buffer[row, j] = z[j] * s
+    else:
+        for j in range(n):
+            acc = factor[i, j, 0] * z[0]
+            for m in range(1, n):
+                acc += factor[i, j, m] * z[m]
+            buffer[row, j] = acc
+    if has_mean:
+        for j in range(n):
+            buffer[row, j] += mean[i, j]
+
+
+@njit
+def _advance(error, p, r, i, A, a, buffer, row, transmit, x):
+    """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[row]``; return the new
+    squared norm."""
+    n = error.shape[3]
+    if transmit:
+        # A (0) + w is w exactly: the reset error is the residual (DESIGN Sec. 2).
+        for j in range(n):
+            error[p, r, i, j] = buffer[row, j]
+    else:
+        for j in range(n):
+            acc = A[a, j, 0] * error[p, r, i, 0]
+            for m in range(1, n):
+                acc += A[a, j, m] * error[p, r, i, m]
+            x[j] = acc + buffer[row, j]
+        for j in range(n):
+            error[p, r, i, j] = x[j]
+    squared = error[p, r, i, 0] * error[p, r, i, 0]
+    for j in range(1, n):
+        squared += error[p, r, i, j] * error[p, r, i, j]
+    return squared
+
+
+# The state dimension of the paper's systems (and of a cart-pole) is 4: a path with the
+# matrix and the vectors in registers, about twice as fast as the loops above, and the very
+# same operations in the same order.
+
+@njit(inline="always")
+def _matrix4(A, a):
+    """The entries of ``A[a]`` (4 x 4), row by row, as a tuple that lives in registers."""
+    return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
+            A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
+            A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
+            A[a, 3, 0], A[a, 3, 1], A[a, 3, 2], A[a, 3, 3])
+
+
+@njit(inline="always")
+def _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic, has_mean):
+    if isotropic:
+        s = scale[i if scale.shape[0] > 1 else 0]       # one entry: all systems alike
+        w0, w1, w2, w3 = z0 * s, z1 * s, z2 * s, z3 * s
+    else:
+        w0 = factor[i, 0, 0] * z0 + factor[i, 0, 1] * z1 + factor[i, 0, 2] * z2 \
+            + factor[i, 0, 3] * z3
+        w1 = factor[i, 1, 0] * z0 + factor[i, 1, 1] * z1 + factor[i, 1, 2] * z2 \
+            + factor[i, 1, 3] * z3
+        w2 = factor[i, 2, 0] * z0 + factor[i, 2, 1] * z1 + factor[i, 2, 2] * z2 \
+            + factor[i, 2, 3] * z3
+        w3 = factor[i, 3, 0] * z0 + factor[i, 3, 1] * z1 + factor[i, 3, 2] * z2 \
+            + factor[i, 3, 3] * z3
+    if has_mean:
+        w0 += mean[i, 0]
+        w1 += mean[i, 1]
+        w2 += mean[i, 2]
+        w3 += mean[i, 3]
+    return w0, w1, w2, w3
+
+
+@njit(inline="always")
+def _advance4(error, p, r, i, M, buffer, row, transmit):
+    if transmit:
+        x0, x1, x2, x3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+    else:
+        e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
+            error[p, r, i, 3]
+        x0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + buffer[row, 0]
+        x1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + buffer[row, 1]
+        x2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + buffer[row, 2]
+        x3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + buffer[row, 3]
+    error[p, r, i, 0] = x0
+    error[p, r, i, 1] = x1
+    error[p, r, i, 2] = x2
+    error[p, r, i, 3] = x3
+    return x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
+
+
+@njit(inline="always")
+def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean, a, b, c,
+                    counter):
+    """Residuals of systems ``lo .. hi - 1`` of one run into ``buffer[: hi - lo]``.
+
+    They are drawn once and then applied to every policy (common random numbers);
+    returns the stream's new state.
+    """
+    n = buffer.shape[1]
+    if n == 4:
+        for i in range(lo, hi):
+            a, b, c, counter, z0 = _normal(a, b, c, counter)
+            a, b, c, counter, z1 = _normal(a, b, c, counter)
+            a, b, c, counter, z2 = _normal(a, b, c, counter)
+            a, b, c, counter, z3 = _normal(a, b, c, counter)
+            w0, w1, w2, w3 = _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic,
+                                        has_mean)
+            buffer[i - lo, 0] = w0
+            buffer[i - lo, 1] = w1
+            buffer[i - lo, 2] = w2
+            buffer[i - lo, 3] = w3
+    else:
+        for i in range(lo, hi):
+            for j in range(n):
+                a, b, c, counter, z[j] = _normal(a, b, c, counter)
+            _residual(i, z, buffer, i - lo, factor, scale, mean, isotropic, has_mean)
+    return a, b, c, counter
+
+
+@njit(inline="always")
+def _holds_slot(mode, i, low, high, s, threshold, quota, taken):
+    """Whether system ``i`` holds a slot; returns ``(slot, taken)`` (ties taken so far)."""
+    if mode == _WINDOW:
+        return low <= i < high, taken
+    if mode == _THRESHOLD:
+        if s > threshold:
+            return True, taken
+        if s == threshold and taken < quota:
+            return True, taken + 1
+        return False, taken
+    return mode == _EVERYONE, taken
+
+
+@njit(inline="always")
+def _sweep(p, r, lo, hi, A, buffer, error, squared, mode, low, high, threshold, quota,
+           delta, phase_system, g, phase, system_sum, k, per_system, x):
+    """One policy's step on systems ``lo .. hi - 1`` of run ``r``, under one decision.
+
+    Records the cost ``||e_i(k)||^2`` (before the step's message), decides, advances.
+    Returns the sum of the recorded costs (left to right) and the transmissions.
+    """
+    n = error.shape[3]
+    shared = A.shape[0] == 1
+    total = 0.0
+    taken = 0
+    sent = 0
+    if n == 4:
+        M = _matrix4(A, 0)
+        for i in range(lo, hi):
+            s = squared[p, r, i]
+            total += s
+            phase_system[g, p, phase, i] += s
+            if per_system:
+                system_sum[g, p, k, i] += s
+            slot, taken = _holds_slot(mode, i, low, high, s, threshold, quota, taken)
+            transmit = slot and s >= delta
+            sent += transmit
+            if not shared:
+                M = _matrix4(A, i)
+            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, transmit)
+    else:
+        for i in range(lo, hi):
+            s = squared[p, r, i]
+            total += s
+            phase_system[g, p, phase, i] += s
+            if per_system:
+                system_sum[g, p, k, i] += s
+            slot, taken = _holds_slot(mode, i, low, high, s, threshold, quota, taken)
+            transmit = slot and s >= delta
+            sent += transmit
+            squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
+                                        i - lo, transmit, x)
+    return total, sent
+
+
+@njit(inline="always")
+def _window(k, systems, K):
+    """Round-robin's block at step ``k`` (global clock): systems ``low .. high - 1``."""
+    period = (systems + K - 1) // K
+    low = (k % period) * K
+    return low, min(low + K, systems)
+
+
+# -- small fleets: replicate-parallel ------------------------------------------------------
+
+@njit(parallel=True, cache=True)
+def advance_replicates(first, stop, phase, A, factor, scale, mean, options, kind, slots, delta,
+                       run_edges, group_edges, rng_state, error, squared, step_sum,
+                       step_sum_sq, transmit_count, first_nonfinite, phase_run, phase_system,
+                       system_sum):
+    """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
+
+    Parameters
+    ----------
+    first, stop, phase : int
+        Steps of the phase and its index.
+    A : ndarray, shape (1, n, n) or (N, n, n)
+        Transition matrices of the phase (one shared, or one per system).
+    factor : ndarray, shape (N, n, n)
+        Noise factors; ``scale`` replaces them when ``options[0]`` (isotropic): one
+        standard deviation per system, shape (N,), or one for all, shape (1,).
+    mean : ndarray, shape (N, n)
+        Noise mean, added when ``options[1]``; ``options[2]`` keeps ``system_sum``.
+    kind, slots, delta : ndarray, shape (P, T)
+        The policy table.
+    run_edges : ndarray, shape (chunks + 1,)
+        Runs of each chunk; ``rng_state`` (chunks, 4) holds their SFC64 states.
+    group_edges : ndarray, shape (groups + 1,)
+        Chunks of each group; a thread takes a group and owns its accumulators.
+    error, squared : ndarray, shape (P, R, N, n) and (P, R, N)
+        State, updated in place.
+    step_sum, step_sum_sq, transmit_count : ndarray, shape (groups, P, T)
+    first_nonfinite : ndarray, shape (groups, P)
+    phase_run : ndarray, shape (P, R, phases)
+    phase_system : ndarray, shape (groups, P, phases, N)
+    system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
+    """
+    policies, _, systems, n = error.shape
+    isotropic = options[0] != 0
+    has_mean = options[1] != 0
+    per_system = options[2] != 0
+    for g in prange(group_edges.shape[0] - 1):
+        buffer = np.empty((systems, n))
+        z = np.empty(n)
+        x = np.empty(n)
+        top = np.empty(_INSERTION_SLOTS)
+        scratch = np.empty(systems)
+        for c in range(group_edges[g], group_edges[g + 1]):
+            sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
+            for k in range(first, stop):
+                for r in range(run_edges[c], run_edges[c + 1]):
+                    sa, sb, sc, sw = _draw_residuals(0, systems, buffer, z, factor, scale, mean,
+                                                     isotropic, has_mean, sa, sb, sc, sw)
+                    for p in range(policies):
+                        K = slots[p, k]
+                        low = high = quota = 0
+                        threshold = 0.0
+                        if kind[p, k] == 0:
+                            mode = _WINDOW
+                            low, high = _window(k, systems, K)
+                        else:
+                            mode, threshold, quota = _kth_largest(squared[p, r], K, top,
+                                                                  scratch)
+                        total, sent = _sweep(p, r, 0, systems, A, buffer, error, squared, mode,
+                                             low, high, threshold, quota, delta[p, k],
+                                             phase_system, g, phase, system_sum, k, per_system,
+                                             x)
+                        run_mean = total / systems
+                        step_sum[g, p, k] += run_mean
+                        step_sum_sq[g, p, k] += run_mean * run_mean
+                        transmit_count[g, p, k] += sent
+                        phase_run[p, r, phase] += run_mean
+                        if not np.isfinite(run_mean) and k < first_nonfinite[g, p]:
+                            first_nonfinite[g, p] = k
+            rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
+
+
+# -- large fleets: system-parallel ---------------------------------------------------------
+
+@njit(inline="always")
+def _bucket(bits, s):
+    """First radix level of a squared error ``s >= 0``: its biased exponent, NaN last."""
+    if s != s:
+        return NAN_BUCKET
+    return np.int64(bits >> _U52)
+
+
+@njit(parallel=True, cache=True)
+def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode, threshold,
+                quota, hist, candidates, candidate_bits, candidate_count, bucket, rank, above):
+    """Predictive thresholds of step ``k`` for runs ``runs[0] .. runs[1] - 1``.
+
+    Radix selection, branch-free where it touches the whole fleet: a histogram of the
+    exponents per block (parallel), the bucket that holds the K-th largest (per run), the
+    values in that bucket collected per block (parallel), then per run a second histogram
+    on the next 11 mantissa bits and an exact quickselect among the few values left. Ties
+    at the threshold go to the lowest indices: when they outnumber the free slots, each
+    block gets its quota in block order.
+    """
+    policies, _, systems = squared.shape
+    blocks = system_edges.shape[0] - 1
+    r0, r1 = runs[0], runs[1]
+    span = r1 - r0
+    pairs = policies * span
+    for b in prange(blocks):
+        s0, s1 = system_edges[b], system_edges[b + 1]
+        for pr in range(pairs):
+            p, r = pr // span, r0 + pr % span
+            if kind[p, k] != 1 or slots[p, k] >= systems:
+                continue
+            h = hist[b, pr]
+            h[:] = 0
+            for i in range(s0, s1):
+                h[_bucket(squared_bits[p, r, i], squared[p, r, i])] += 1
+    for pr in prange(pairs):
+        p, r = pr // span, r0 + pr % span
+        K = slots[p, k]
+        if kind[p, k] != 1:
+            continue
+        if K >= systems:
+            mode[p, r] = _EVERYONE
+            continue
+        total = np.zeros(BUCKETS, np.int64)
+        for b in range(blocks):
+            total += hist[b, pr]
+        if total[NAN_BUCKET] >= K:
+            mode[p, r] = _NOBODY
+            continue
+        wanted = K - total[NAN_BUCKET]        # rank of the threshold among finite values
+        higher = 0
+        j = NAN_BUCKET - 1
+        while higher + total[j] < wanted:
+            higher += total[j]
+            j -= 1
+        mode[p, r] = _THRESHOLD
+        bucket[p, r] = j
+        rank[p, r] = wanted - higher          # its rank inside the bucket, from the top
+        above[p, r] = higher
+    for b in prange(blocks):
+        s0, s1 = system_edges[b], system_edges[b + 1]
+        for pr in range(pairs):
+            p, r = pr // span, r0 + pr % span
+            if kind[p, k] != 1 or mode[p, r] != _THRESHOLD:
+                continue
+            target = bucket[p, r]
+            out = candidates[p, r]
+            count = 0
+            for i in range(s0, s1):
+                s = squared[p, r, i]
+                out[s0 + count] = s
+                # Branch-free append: the write is always done, the count moves on a hit.
+                count += _bucket(squared_bits[p, r, i], s) == target
+            candidate_count[b, pr] = count
+    for pr in prange(pairs):
+        p, r = pr // span, r0 + pr % span
+        if kind[p, k] != 1 or mode[p, r] != _THRESHOLD:
+            continue
+        K = slots[p, k]
+        values = candidates[p, r]
+        count = 0
+        for b in range(blocks):
+            s0 = system_edges[b]
+            for j in range(candidate_count[b, pr]):
+                values[count] = values[s0 + j]
+                count += 1
+        wanted = rank[p, r]
+        higher = above[p, r]
+        if count > _REFINE_AT:
+            # Second radix level on the next mantissa bits (the exponent is the bucket's),
+            # so that quickselect sees a few dozen values instead of a share of the fleet.
+            bits = candidate_bits[p, r]
+            level = np.zeros(_FINE_BUCKETS, np.int64)
+            for j in range(count):
+                level[(bits[j] >> _FINE_SHIFT) & _FINE_MASK] += 1
+            fine = _FINE_BUCKETS - 1
+            while level[fine] < wanted:
+                wanted -= level[fine]
+                higher += level[fine]
+                fine -= 1
+            kept = 0
+            for j in range(count):      # in place: reads at j, writes at kept <= j
+                v = values[j]
+                hit = ((bits[j] >> _FINE_SHIFT) & _FINE_MASK) == fine
+                values[kept] = v
+                kept += hit
+            count = kept
+        t = _select(values, count, count - wanted)
+        ties = 0
+        for j in range(count):
+            if values[j] > t:
+                higher += 1
+            elif values[j] == t:
+                ties += 1
+        threshold[p, r] = t
+        free = K - higher
+        if ties <= free:
+            for b in range(blocks):
+                quota[b, p, r] = systems
+        else:
+            for b in range(blocks):
+                inside = 0
+                for i in range(system_edges[b], system_edges[b + 1]):
+                    if squared[p, r, i] == t:
+                        inside += 1
+                quota[b, p, r] = min(inside, free)
+                free -= quota[b, p, r]
+
+
+@njit(parallel=True, cache=True)
+def _update_blocks(k, phase, A, factor, scale, mean, options, kind, slots, delta,
+                   system_edges, rng_state, error, squared, mode, threshold, quota,
+                   block_sum, block_sent, phase_system, system_sum):
+    """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
+    policies, runs, systems, n = error.shape
+    blocks = system_edges.shape[0] - 1
+    isotropic = options[0] != 0
+    has_mean = options[1] != 0
+    per_system = options[2] != 0
+    for b in prange(blocks):
+        s0, s1 = system_edges[b], system_edges[b + 1]
+        buffer = np.empty((s1 - s0, n))
+        z = np.empty(n)
+        x = np.empty(n)
+        for r in range(runs):
+            c = r * blocks + b
+            state = _draw_residuals(s0, s1, buffer, z, factor, scale, mean, isotropic,
+                                    has_mean, rng_state[c, 0], rng_state[c, 1],
+                                    rng_state[c, 2], rng_state[c, 3])
+            rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = state
+            for p in range(policies):
+                K = slots[p, k]
+                low = high = 0
+                if kind[p, k] == 0:
+                    decision = _WINDOW
+                    low, high = _window(k, systems, K)
+                else:
+                    decision = mode[p, r]
+                total, sent = _sweep(p, r, s0, s1, A, buffer, error, squared, decision, low,
+                                     high, threshold[p, r], quota[b, p, r], delta[p, k],
+                                     phase_system, 0, phase, system_sum, k, per_system, x)
+                block_sum[b, p, r] = total
+                block_sent[b, p, r] = sent
+
+
+@njit(cache=True)
+def _reduce_blocks(k, phase, block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
+                   first_nonfinite, phase_run, systems):
+    """Per-run statistics of step ``k`` from the blocks' partial sums, in block order."""
+    blocks, policies, runs = block_sum.shape
+    for p in range(policies):
+        sent = 0
+        for r in range(runs):
+            total = 0.0
+            for b in range(blocks):
+                total += block_sum[b, p, r]
+                sent += block_sent[b, p, r]
+            run_mean = total / systems
+            step_sum[0, p, k] += run_mean
+            step_sum_sq[0, p, k] += run_mean * run_mean
+            phase_run[p, r, phase] += run_mean
+            if not np.isfinite(run_mean) and k < first_nonfinite[0, p]:
+                first_nonfinite[0, p] = k
+        transmit_count[0, p, k] += sent
+
+
+@njit(cache=True)
+def advance_blocks(first, stop, phase, A, factor, scale, mean, options, kind, slots, delta,
+                   system_edges, run_groups, rng_state, error, squared, squared_bits, mode,
+                   threshold, quota, hist, candidates, candidate_count, bucket, rank, above,
+                   block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
+                   first_nonfinite, phase_run, phase_system, system_sum):
+    """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
+
+    Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
+    accumulator with a leading axis of length 1, and the selection work arrays: ``hist``
+    (blocks, P * runs per group, BUCKETS), ``candidates`` like ``squared``, and per run
+    ``mode``, ``threshold``, ``bucket``, ``rank``, ``above`` (P, R), ``quota`` (blocks, P, R).
+    ``run_groups`` (groups + 1,) cuts the runs so that ``hist`` stays small.
+    """
+    policies, runs, systems, n = error.shape
+    window = np.empty(2, np.int64)
+    for k in range(first, stop):
+        need = False
+        for p in range(policies):
+            if kind[p, k] == 1:
+                need = True
+        if need:
+            for g in range(run_groups.shape[0] - 1):
+                window[0], window[1] = run_groups[g], run_groups[g + 1]
+                _thresholds(k, window, system_edges, kind, slots, squared, squared_bits, mode,
+                            threshold, quota, hist, candidates, candidates.view(np.uint64),
+                            candidate_count, bucket, rank, above)
+        _update_blocks(k, phase, A, factor, scale, mean, options, kind, slots, delta,
+                       system_edges, rng_state, error, squared, mode, threshold, quota,
+                       block_sum, block_sent, phase_system, system_sum)
+        _reduce_blocks(k, phase, block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
+                       first_nonfinite, phase_run, systems)
