@@ -47,7 +47,7 @@ from ..errors import ConfigError, check_int, check_real
 from ..systems.cartpole import (CartHold, CartPoleConstants, CartPoleFleet, MassChange,
                                 STATE_DIM)
 from .registry import experiment
-from .scenario import Scenario, register_plant
+from .scenario import Scenario, check_change_step, register_plant
 
 __all__: list[str] = []
 
@@ -144,12 +144,7 @@ def _validate(data: dict) -> dict:
             raise ConfigError(f"{field}.{sorted(unknown)[0]}: unknown field for a cart-pole "
                               "change; expected one of hold_position, mass_factor, step, "
                               "systems")
-        if "step" not in change:
-            raise ConfigError(f"{field}.step: required field is missing")
-        step = check_int(f"{field}.step", change["step"])
-        if not 0 < step < steps:
-            raise ConfigError(f"{field}.step: expected a step in 1..{steps - 1} (inside the "
-                              f"horizon scenario.steps = {steps}), got {step}")
+        step = check_change_step(field, change, steps)
         if "systems" not in change:
             raise ConfigError(f"{field}.systems: required field is missing (the carts that "
                               "change)")

@@ -276,18 +276,33 @@ def _validate_noise(raw: dict, systems: int, state_dim: int) -> dict:
     return out
 
 
+def check_change_step(field: str, change: Mapping[str, Any], steps: int) -> int:
+    """The ``step`` of a ``[[change]]`` table, which must lie inside the horizon.
+
+    Parameters
+    ----------
+    field : str
+        Dotted path of the change table, e.g. ``"change[0]"``.
+    change : mapping
+        The table.
+    steps : int
+        ``scenario.steps``.
+    """
+    if "step" not in change:
+        raise ConfigError(f"{field}.step: required field is missing")
+    step = check_int(f"{field}.step", change["step"])
+    if not 0 < step < steps:
+        raise ConfigError(f"{field}.step: expected a step in 1..{steps - 1} (inside the "
+                          f"horizon scenario.steps = {steps}), got {step}")
+    return step
+
+
 def _validate_changes(raw: list[dict], systems: int, state_dim: int, steps: int) -> list[dict]:
     out = []
     for index, change in enumerate(raw):
         field = f"change[{index}]"
         _unknown(field, change, {"step", "systems", "variance", "covariance", "mean", "A"})
-        if "step" not in change:
-            raise ConfigError(f"{field}.step: required field is missing")
-        step = check_int(f"{field}.step", change["step"])
-        if not 0 < step < steps:
-            raise ConfigError(f"{field}.step: expected a step in 1..{steps - 1} (inside the "
-                              f"horizon scenario.steps = {steps}), got {step}")
-        resolved: dict[str, Any] = {"step": step}
+        resolved: dict[str, Any] = {"step": check_change_step(field, change, steps)}
         if "systems" in change:
             indices = change["systems"]
             if (not isinstance(indices, list) or not indices
