@@ -22,8 +22,9 @@ ARRAYS_FILE = "statistics.npz"
 
 
 def _t_quantile(runs: int) -> float:
-    from scipy.stats import t
-    return float(t.ppf(0.975, runs - 1)) if runs > 1 else math.nan
+    # scipy.special is a third of scipy.stats's import time, and this is all we need of it.
+    from scipy.special import stdtrit
+    return float(stdtrit(runs - 1, 0.975)) if runs > 1 else math.nan
 
 
 def confidence_interval(mean: np.ndarray, std: np.ndarray,
