@@ -11,8 +11,14 @@ import pytest
 import scipy.linalg
 
 from commsched import ConfigError, Plant
-from commsched.systems.cartpole import (CartHold, CartPoleConstants, CartPoleFleet,
-                                        CartPolePhysics, MassChange, PoleFellWarning)
+from commsched.systems.cartpole import (
+    CartHold,
+    CartPoleConstants,
+    CartPoleFleet,
+    CartPolePhysics,
+    MassChange,
+    PoleFellWarning,
+)
 
 #: Small identification logs: these tests check behaviour, not identification accuracy.
 SMALL = {"identification_runs": 2, "identification_steps": 200, "settle_steps": 50}

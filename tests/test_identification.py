@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 
 from commsched.errors import ConfigError
-from commsched.identification import (fit_transition, one_step_residuals, residual_statistics,
-                                      spectral_radius)
+from commsched.identification import (
+    fit_transition,
+    one_step_residuals,
+    residual_statistics,
+    spectral_radius,
+)
 
 
 def _simulate(A: np.ndarray, runs: int, steps: int, rng: np.random.Generator, *,

@@ -9,9 +9,17 @@ __version__ = "0.1.0"
 from . import bounds
 from .engine import simulate
 from .errors import CommschedError, ConfigError, DivergenceWarning
-from .policies import (Adaptive, Policy, PolicyContext, Predictive, RoundRobin, check_policy,
-                       make_policy, register_policy)
 from .experiments import Scenario, get_experiment, load_scenario, run
+from .policies import (
+                       Adaptive,
+                       Policy,
+                       PolicyContext,
+                       Predictive,
+                       RoundRobin,
+                       check_policy,
+                       make_policy,
+                       register_policy,
+)
 from .results import SimulationResult, load
 from .systems import Change, LinearFleet, Plant, SystemParameters
 

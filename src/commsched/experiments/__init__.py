@@ -5,11 +5,16 @@ Experiment modules register themselves on import: add new ones to ``_EXPERIMENT_
 
 from importlib import import_module
 
-from .registry import (ExperimentSpec, experiment, experiment_names, get_experiment,
-                       list_experiments)
+from .registry import ExperimentSpec, experiment, experiment_names, get_experiment, list_experiments
 from .runner import analyse_model, compare_schemes, paper_check, run
-from .scenario import (Scenario, build_plant, build_policies, load_scenario, plant_kinds,
-                       register_plant)
+from .scenario import (
+    Scenario,
+    build_plant,
+    build_policies,
+    load_scenario,
+    plant_kinds,
+    register_plant,
+)
 
 _EXPERIMENT_MODULES = ("synthetic", "cartpole")
 

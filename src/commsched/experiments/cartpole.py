@@ -44,8 +44,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, check_int, check_real
-from ..systems.cartpole import (CartHold, CartPoleConstants, CartPoleFleet, MassChange,
-                                STATE_DIM)
+from ..systems.cartpole import STATE_DIM, CartHold, CartPoleConstants, CartPoleFleet, MassChange
 from .registry import experiment
 from .scenario import Scenario, check_change_step, register_plant
 

@@ -24,8 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import (ConfigError, as_matrix_stack, check_choice, check_covariance, check_int,
-                      check_mean, check_real)
+from ..errors import (
+    ConfigError,
+    as_matrix_stack,
+    check_choice,
+    check_covariance,
+    check_int,
+    check_mean,
+    check_real,
+)
 from ..policies.base import Policy, make_policy, policy_kinds
 from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet

@@ -1,8 +1,7 @@
 """Schedulers and triggers: who transmits at each step (DESIGN Sec. 2)."""
 
 from .adaptive import Adaptive, AdaptiveState, simulation_criterion
-from .base import (Policy, PolicyContext, check_policy, make_policy, policy_kinds,
-                   register_policy)
+from .base import Policy, PolicyContext, check_policy, make_policy, policy_kinds, register_policy
 from .schedulers import Predictive, RoundRobin, round_robin_block, top_k_mask
 
 __all__ = [

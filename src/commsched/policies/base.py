@@ -170,7 +170,7 @@ def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
         squared[:, : systems // 2] = np.round(squared[:, : systems // 2], 1)  # ties
         inputs.append(squared)
     masks = []
-    for attempt in range(2):
+    for _ in range(2):
         state = policy.init(context)
         run_masks = []
         for step, squared in enumerate(inputs):

@@ -6,8 +6,15 @@ from .linear import Change, LinearFleet
 __all__ = ["Change", "LinearFleet", "Plant", "SystemParameters", "noise_factor"]
 
 # MuJoCo cart-pole fleets (mujoco itself is imported only when a model is built).
-from .cartpole import (BalanceReport, CartHold, CartPoleConstants, CartPoleFleet,
-                       CartPolePhysics, MassChange, PoleFellWarning)
+from .cartpole import (
+                       BalanceReport,
+                       CartHold,
+                       CartPoleConstants,
+                       CartPoleFleet,
+                       CartPolePhysics,
+                       MassChange,
+                       PoleFellWarning,
+)
 
 __all__ += ["BalanceReport", "CartHold", "CartPoleConstants", "CartPoleFleet",
             "CartPolePhysics", "MassChange", "PoleFellWarning"]

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import (ConfigError, as_matrix_stack, check_covariance, check_int, check_mean)
+from ..errors import ConfigError, as_matrix_stack, check_covariance, check_int, check_mean
 from .base import SystemParameters, noise_factor
 
 __all__ = ["Change", "LinearFleet"]
