@@ -112,16 +112,19 @@ def assert_within(estimate, expected, standard_error, what: str = "estimate") ->
         f"z = {z[worst]:.2f} (tolerance {K_SIGMA} standard errors)")
 
 
+def _one_sided(excess, estimate, limit, what: str, relation: str) -> None:
+    worst = np.unravel_index(np.argmax(excess), excess.shape)
+    assert np.all(excess <= K_SIGMA), (
+        f"{what}: {estimate[worst]:.6g} {relation} {limit[worst]:.6g} at {worst} by "
+        f"{excess[worst]:.2f} standard errors (tolerance {K_SIGMA})")
+
+
 def assert_at_most(estimate, limit, standard_error, what: str = "estimate") -> None:
     """One-sided k-sigma check, elementwise: ``estimate <= limit + K_SIGMA * se``."""
     estimate, limit, standard_error = np.broadcast_arrays(
         np.asarray(estimate, float), np.asarray(limit, float),
         np.asarray(standard_error, float))
-    z = (estimate - limit) / standard_error
-    worst = np.unravel_index(np.argmax(z), z.shape)
-    assert np.all(z <= K_SIGMA), (
-        f"{what}: {estimate[worst]:.6g} exceeds {limit[worst]:.6g} at {worst} by "
-        f"{z[worst]:.2f} standard errors (tolerance {K_SIGMA})")
+    _one_sided((estimate - limit) / standard_error, estimate, limit, what, "exceeds")
 
 
 def assert_at_least(estimate, limit, standard_error, what: str = "estimate") -> None:
@@ -129,11 +132,7 @@ def assert_at_least(estimate, limit, standard_error, what: str = "estimate") -> 
     estimate, limit, standard_error = np.broadcast_arrays(
         np.asarray(estimate, float), np.asarray(limit, float),
         np.asarray(standard_error, float))
-    z = (limit - estimate) / standard_error
-    worst = np.unravel_index(np.argmax(z), z.shape)
-    assert np.all(z <= K_SIGMA), (
-        f"{what}: {estimate[worst]:.6g} falls below {limit[worst]:.6g} at {worst} by "
-        f"{z[worst]:.2f} standard errors (tolerance {K_SIGMA})")
+    _one_sided((limit - estimate) / standard_error, estimate, limit, what, "falls below")
 
 
 @pytest.fixture

@@ -139,8 +139,8 @@ def run_command(name, config, runs, seed, out, per_system, no_figure, quiet) -> 
     timeseries.parquet, figure.png and figure.pdf."""
     scenario = _load(name, config)
     if runs is not None or seed is not None:
-        from .experiments.runner import _resolve
-        scenario = _resolve(scenario, runs, seed)  # validate before anything is written
+        from .experiments.runner import resolve
+        scenario = resolve(scenario, runs, seed)  # validate before anything is written
     out_dir = Path(out) if out else Path("results") / scenario.name
     _run_and_save(scenario, out_dir, runs=None, seed=None, per_system=per_system,
                   figure=not no_figure, quiet=quiet)

@@ -16,13 +16,22 @@ from ..systems.base import Plant, SystemParameters
 from .registry import get_experiment
 from .scenario import Scenario, build_plant, build_policies, scenario_seed
 
-__all__ = ["analyse_model", "compare_schemes", "paper_check", "run"]
+__all__ = ["analyse_model", "compare_schemes", "paper_check", "resolve", "run"]
 
 #: Largest N * T_per for which Prop. 1 is evaluated per system (powers cost N T_per n^3).
 _BOUND_BUDGET = 5_000_000
 
 
-def _resolve(scenario: Scenario | str, runs: int | None, seed: int | None) -> Scenario:
+def resolve(scenario: Scenario | str, runs: int | None = None,
+            seed: int | None = None) -> Scenario:
+    """A scenario (or a registered experiment by name) with ``runs`` and ``seed`` overridden.
+
+    Parameters
+    ----------
+    scenario : Scenario or str
+    runs, seed : int, optional
+        New ``scenario.runs`` and ``scenario.seed``; validated like the file's fields.
+    """
     if isinstance(scenario, str):
         scenario = get_experiment(scenario)
     updates: dict[str, Any] = {}
@@ -243,7 +252,7 @@ def run(scenario: Scenario | str, *, runs: int | None = None, seed: int | None =
     >>> result = commsched.run("paper-synthetic", runs=50)        # doctest: +SKIP
     >>> result.summary()["phases"][1]["mean_squared_error"]       # doctest: +SKIP
     """
-    scenario = _resolve(scenario, runs, seed)
+    scenario = resolve(scenario, runs, seed)
     s = scenario["scenario"]
     plant = build_plant(scenario)
     policies = build_policies(scenario)

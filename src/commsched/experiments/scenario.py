@@ -15,7 +15,6 @@ cart-poles) plug into the same loader: :func:`register_plant`.
 from __future__ import annotations
 
 import copy
-import math
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -602,10 +601,3 @@ def build_policies(scenario: Scenario) -> list[Policy]:
             raise ConfigError(f"policy[{index}].name: expected unique policy names, "
                               f"{name!r} is used twice")
     return policies
-
-
-def periods(scenario: Scenario) -> dict[str, int]:
-    """``T_per`` and ``T_pred`` of the scenario's network."""
-    N = scenario["scenario"]["systems"]
-    return {"T_per": math.ceil(N / scenario["network"]["slots_periodic"]),
-            "T_pred": math.ceil(N / scenario["network"]["slots_predictive"])}
