@@ -8,19 +8,16 @@ from typing import Any
 import numpy as np
 
 from .. import bounds
+from ..criteria import bound_verdict, phase_bounds, simulation_criterion
 from ..engine import simulate
 from ..errors import check_int
-from ..policies.adaptive import Adaptive, simulation_criterion
+from ..policies.adaptive import Adaptive
 from ..results import SimulationResult, confidence_interval, with_metadata
 from ..systems.base import Plant, SystemParameters
 from .registry import get_experiment
 from .scenario import Scenario, build_plant, build_policies, scenario_seed
 
-__all__ = ["analyse_model", "compare_schemes", "paper_check", "resolve", "run"]
-
-#: Largest N * T_per for which Prop. 1 is evaluated per system (powers cost N T_per n^3).
-_BOUND_BUDGET = 5_000_000
-
+__all__ = ["analyse_model", "compare_schemes", "paper_check", "phase_bounds", "resolve", "run"]
 
 def resolve(scenario: Scenario | str, runs: int | None = None,
             seed: int | None = None) -> Scenario:
@@ -40,32 +37,6 @@ def resolve(scenario: Scenario | str, runs: int | None = None,
     if seed is not None:
         updates["scenario.seed"] = check_int("seed", seed, minimum=0)
     return scenario.replace(updates) if updates else scenario
-
-
-def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int,
-                 slots_predictive: int) -> dict[str, Any]:
-    """Prop. 1 (worst system) and Lemma 1 (each variant) for one model, JSON-ready.
-
-    Prop. 1 is skipped, with a note, when ``N T_per`` is too large to form the powers of
-    per-system matrices.
-    """
-    N = parameters.systems
-    out: dict[str, Any] = {}
-    if parameters.shared or N * bounds.periodic_period(N, slots_periodic) <= _BOUND_BUDGET:
-        periodic = bounds.periodic_bound(parameters.A, parameters.covariance, delta,
-                                         slots_periodic)
-        out["periodic_worst"] = float(np.max(periodic))
-        out["periodic_worst_system"] = int(np.argmax(periodic))
-    else:
-        out["periodic_worst"] = None
-        out["note"] = "Prop. 1 not evaluated: N * T_per too large for per-system powers"
-    for variant in bounds.LEMMA_VARIANTS:
-        key = "predictive" if variant == "precise" else f"predictive_{variant.replace('-', '_')}"
-        out[key] = bounds.predictive_bound(parameters.A, parameters.covariance, delta,
-                                           slots_predictive, variant)
-    out["assumption1_violations"] = int(np.sum(~bounds.assumption1_holds(
-        parameters.A, parameters.covariance)))
-    return out
 
 
 def compare_schemes(result: SimulationResult, phase: int, tie_tolerance: float = 0.1,
@@ -215,9 +186,7 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
         entry: dict[str, Any] = {"bounds": phase_bounds(
             plant.parameters(start), s["delta"], network["slots_periodic"],
             network["slots_predictive"])}
-        bound_choice = ("predictive" if entry["bounds"]["periodic_worst"] is not None
-                        and entry["bounds"]["predictive"] < entry["bounds"]["periodic_worst"]
-                        else "round-robin")
+        bound_choice = bound_verdict(entry["bounds"])
         entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
         if "simulation" in decisions:
             entry["criterion"]["simulation"] = decisions["simulation"][start]

@@ -8,7 +8,7 @@ criteria:
     the paper's: predictive iff Lemma 1's bound is below the worst Prop. 1 bound
     (:func:`commsched.bounds.bound_criterion`);
 ``"simulation"``
-    beyond the paper (DESIGN Sec. 3): simulate both schemes on the current model for a
+    beyond the paper (:mod:`commsched.criteria`): simulate both schemes on the current model for a
     short horizon and take the one with the lower mean (or worst-system) squared error.
 """
 
@@ -20,77 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from ..bounds import LEMMA_VARIANTS, bound_criterion, predictive_period
+from ..bounds import LEMMA_VARIANTS, bound_criterion
+from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
 from ..errors import ConfigError, check_choice, check_int
 from ..systems.base import SystemParameters
 from .base import Policy, PolicyContext, register_policy
 from .schedulers import Predictive, RoundRobin
 
 __all__ = ["Adaptive", "AdaptiveState", "simulation_criterion"]
-
-CRITERIA = ("bound", "simulation")
-OBJECTIVES = ("mean", "worst")
-#: System-replicates simulated per step by the simulation criterion when runs are automatic.
-_CRITERION_BUDGET = 200_000
-
-
-def simulation_criterion(parameters: SystemParameters, delta: float, slots_periodic: int,
-                         slots_predictive: int, *, horizon: int = 200,
-                         runs: int | None = None, objective: str = "mean",
-                         seed: int | np.random.SeedSequence = 0
-                         ) -> tuple[str, dict[str, Any]]:
-    """Choose the scheme with the lower simulated error on a fixed model.
-
-    Both schemes are simulated (common random numbers) on ``parameters`` from zero error
-    for ``horizon`` steps; the first ``min(horizon // 2, 2 T_pred)`` steps are a burn-in.
-    ``objective="mean"`` compares the mean over steps, systems and runs; ``"worst"`` the
-    largest per-system mean. Ties go to round-robin.
-
-    Parameters
-    ----------
-    parameters : SystemParameters
-        The model (A, noise covariance and mean) in force.
-    delta : float
-    slots_periodic, slots_predictive : int
-    horizon : int
-    runs : int, optional
-        Replicates; by default ``min(100, max(4, 200000 // N))`` so large fleets stay cheap.
-    objective : {"mean", "worst"}
-    seed : int or SeedSequence
-
-    Returns
-    -------
-    choice : str
-        ``"round-robin"`` or ``"predictive"``.
-    details : dict
-        The compared values with 95% confidence intervals, the horizon and the runs.
-    """
-    from ..engine import simulate
-    from ..systems.linear import Change, LinearFleet
-
-    check_choice("objective", objective, OBJECTIVES)
-    systems = parameters.systems
-    if runs is None:
-        runs = int(min(100, max(4, _CRITERION_BUDGET // systems)))
-    burn_in = max(1, min(horizon // 2, 2 * predictive_period(systems, slots_predictive)))
-    # A change that changes nothing marks the start of the measuring window.
-    fleet = LinearFleet(parameters.A, covariance=parameters.covariance, mean=parameters.mean,
-                        systems=systems, changes=[Change(step=burn_in)])
-    schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed)
-    window = result.phase_statistics()[1]
-    values: dict[str, Any] = {}
-    for p, name in enumerate(result.policies):
-        entry = window["mean_squared_error"][name]
-        values[name] = {"mean": float(entry["mean"]),
-                        "ci95": [float(v) for v in entry["ci95"]],
-                        "worst_system_mean": float(result.phase_system_mean[p, 1].max())}
-    key = "mean" if objective == "mean" else "worst_system_mean"
-    choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
-              else "round-robin")
-    return choice, {**values, "objective": objective, "horizon": horizon, "runs": runs,
-                    "burn_in": burn_in}
-
 
 @dataclass(frozen=True)
 class AdaptiveState:

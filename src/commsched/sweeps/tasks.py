@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from ..criteria import phase_bounds
 from ..engine import simulate
 from ..errors import CommschedError, DivergenceWarning
-from ..experiments.runner import phase_bounds
 from ..experiments.scenario import Scenario, build_plant, build_policies
 from ..policies.adaptive import Adaptive
 from ..policies.base import Policy
