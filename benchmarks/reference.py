@@ -27,11 +27,13 @@ from .workloads import Workload
 
 
 def _schedule(workload: Workload, steps: int, runs: int):
-    """Per policy and step: (kind, slots, delta), from the policies' own decisions."""
+    """Per policy and step: (shape, slots, delta), from the policies' own decisions (shape 0
+    is round-robin's cyclic table in blocks, 1 top-K of the squared error)."""
     context = PolicyContext(plant=workload.plant, runs=runs, steps=steps,
                             seed=as_seed_sequence(workload.seed))
     states = [policy.init(context) for policy in workload.policies]
-    return driver.policy_table(workload.policies, states, steps)
+    plan = driver.lower_policies(workload.policies, states, context, steps)
+    return plan.plan[:, :, 0], plan.plan[:, :, 1], plan.delta
 
 
 def plain_loop(workload: Workload, schedule, *, runs: int, steps: int,

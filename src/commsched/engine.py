@@ -1,18 +1,28 @@
 """The simulation engine: one plant, several policies, many replicates, streaming statistics.
 
-Semantics of one step ``k`` (DESIGN Sec. 2), for every policy ``p`` side by side:
+The step pipeline, the same in both engines, for every policy ``p`` side by side at step
+``k`` (the project's statement of it: ``docs/semantics.md``):
 
-1. the squared error ``||e_i(k)||^2`` is recorded (the cost of step ``k``);
-2. the policy returns the transmit mask ``gamma(k)`` from it;
-3. ``e(k+1) = A_model(k) (1 - gamma(k)) e(k) + w(k)`` with the plant's residual ``w(k)``,
-   the same for every policy (common random numbers).
+1. **record the cost** ``||e_i(k)||^2`` (before the step's message has any effect);
+2. **scheduler**: who holds a slot (a cyclic table, the top ``K`` of a score, ...);
+3. **trigger**: a slot holder transmits iff ``||e_i(k)||^2 >= delta`` (paper eq. 4);
+4. **channel**: which transmitted messages are delivered (acknowledged, so sensor and
+   estimator agree on the outcome; :mod:`commsched.channels`);
+5. **reset and propagate**: ``e(k+1) = A_model(k) (1 - d(k)) e(k) + w(k)`` with ``d`` the
+   deliveries and ``w(k)`` the plant's residual, the same for every policy (common random
+   numbers); with ``reset="zero"``, ``e(k+1) = (1 - d(k)) (A_model(k) e(k) + w(k))``.
+
+Stages 2 and 3 are the policy's :meth:`~commsched.Policy.transmit`, stage 4 the channel's
+shape; a policy learns the deliveries through :meth:`~commsched.Policy.feedback`.
 
 Two engines compute this. The numpy engine holds the errors as one array of shape
 (n, P, R, N) (state component first, so that every operation runs over contiguous
 (policies, runs, systems) slabs) and works for every plant and every policy. The compiled
 engine (:mod:`commsched._fast`, numba) fuses a whole step into one pass per system with the
-random numbers drawn inline; it covers a :class:`~commsched.LinearFleet` under the built-in
-policies, which is where the large workloads are. Both draw the same noise and do the same
+random numbers drawn inline; it covers a :class:`~commsched.LinearFleet` under policies and
+channels that lower themselves to the shapes its kernels know
+(:mod:`commsched.policies.shapes`, :mod:`commsched.channels`), which is where the large
+workloads are. Both draw the same noise and the same channel outcomes and do the same
 floating-point operations in the same order, so they agree bit for bit in the errors and
 the transmissions, and in the statistics up to the order of the final sums.
 
@@ -22,6 +32,7 @@ means (P x T) unless ``per_system`` or ``traces`` is asked for.
 
 from __future__ import annotations
 
+import logging
 import os
 import warnings
 from collections.abc import Sequence
@@ -29,17 +40,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .policies.base import Policy, PolicyContext
 from .results import SimulationResult
 from .systems.base import Plant
 
-__all__ = ["BACKENDS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
+__all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
 
 #: Values of ``simulate(..., backend=...)``.
 BACKENDS = ("auto", "numpy", "numba")
 #: Environment variable that turns the compiled engine off for ``backend="auto"``.
 BACKEND_VARIABLE = "COMMSCHED_BACKEND"
+#: Values of ``simulate(..., reset=...)``: what a delivered message does to the error.
+RESETS = ("noise", "zero")
 
 
 def as_seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
@@ -79,6 +93,7 @@ class Statistics:
     step_sum: np.ndarray          # (P, T) sum over runs of the run's mean over systems
     step_sum_sq: np.ndarray       # (P, T) sum over runs of its square
     transmit_count: np.ndarray    # (P, T) transmissions summed over runs and systems
+    delivered_count: np.ndarray   # (P, T) deliveries summed over runs and systems
     phase_run: np.ndarray         # (P, R, phases) sum over the phase's steps of run means
     phase_system: np.ndarray      # (P, phases, N) sum over runs and the phase's steps
     system_sum: np.ndarray | None  # (P, T, N) sum over runs
@@ -89,7 +104,7 @@ def _propagate(A: np.ndarray, error: np.ndarray, out: np.ndarray, term: np.ndarr
     """``out = A e`` for errors of shape (n, P, R, N) and A of shape (n, n) or (N, n, n).
 
     Written as multiply-adds over contiguous slabs, summed left to right: faster than
-    matmul on stacks of tiny matrices (DESIGN Sec. 8), and the very operations of the
+    matmul on stacks of tiny matrices (about 4.5x on 4 x 4), and the very operations of the
     compiled engine, so that both give the same bits.
     """
     n = error.shape[0]
@@ -100,13 +115,31 @@ def _propagate(A: np.ndarray, error: np.ndarray, out: np.ndarray, term: np.ndarr
             out[i] += term
 
 
+@dataclass(frozen=True)
+class ChannelPhase:
+    """The channel in force from ``start`` on, lowered for the fleet (None: ideal)."""
+
+    start: int
+    channel: Channel
+    shape: object
+
+
+def lower_channels(timeline: tuple[tuple[int, Channel], ...],
+                   systems: int) -> tuple[ChannelPhase, ...]:
+    """The channel timeline with each channel lowered to its shape."""
+    return tuple(ChannelPhase(start, channel, channel.lower(systems))
+                 for start, channel in timeline)
+
+
 def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, runs: int,
                     steps: int, rng: np.random.Generator, per_system: bool, traces: bool,
-                    phase_starts: tuple[int, ...]):
-    """The step loop in numpy: any plant, any policy. Returns the statistics' sums and the
-    traces (or None)."""
+                    phase_starts: tuple[int, ...], channels: tuple[ChannelPhase, ...],
+                    channel_context: ChannelContext, reset: str):
+    """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums and
+    the traces (or None)."""
     P, N, n = len(policies), plant.systems, plant.state_dim
     phase_of_step = np.searchsorted(phase_starts, np.arange(steps), side="right") - 1
+    channel_starts = {phase.start: phase for phase in channels}
 
     error = np.zeros((n, P, runs, N))
     advanced = np.empty_like(error)
@@ -115,27 +148,34 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     step_sum = np.zeros((P, steps))
     step_sum_sq = np.zeros((P, steps))
     transmit_count = np.zeros((P, steps))
+    delivered_count = np.zeros((P, steps))
     phase_run = np.zeros((P, runs, len(phase_starts)))
     phase_system = np.zeros((P, len(phase_starts), N))
     system_sum = np.zeros((P, steps, N)) if per_system else None
     trace_error = np.zeros((P, runs, steps, N)) if traces else None
     trace_transmit = np.zeros((P, runs, steps, N), dtype=bool) if traces else None
+    trace_delivered = np.zeros((P, runs, steps, N), dtype=bool) if traces else None
     diverged_step = np.full(P, -1)
 
     residuals = plant.residuals(runs, steps, rng)
     A = plant.parameters(0).A
+    channel, medium = None, None
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(steps):
             phase = phase_of_step[k]
             if k == phase_starts[phase]:
                 A = plant.parameters(k).A
-            # A fresh array each step: policies may keep what they are given.
+            if k in channel_starts:
+                previous, channel = channel, channel_starts[k].shape
+                # A Markov medium keeps its state across a change of its parameters.
+                if channel is not None and not (isinstance(channel, MarkovLoss)
+                                                and isinstance(previous, MarkovLoss)):
+                    medium = channel.init(channel_context)
+            # 1. The cost of step k. A fresh array each step: policies may keep it.
             squared = error[0] * error[0]
             for j in range(1, n):
                 np.multiply(error[j], error[j], out=term)
                 squared += term
-            for p, policy in enumerate(policies):
-                mask[p], states[p] = policy.transmit(k, squared[p], states[p])
             run_mean = squared.mean(axis=2)                     # (P, R)
             finite = np.isfinite(run_mean).all(axis=1)
             newly = (~finite) & (diverged_step < 0)
@@ -143,36 +183,54 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                 diverged_step[newly] = k
             step_sum[:, k] = run_mean.sum(axis=1)
             step_sum_sq[:, k] = np.einsum("pr,pr->p", run_mean, run_mean)
-            transmit_count[:, k] = mask.sum(axis=(1, 2))
             phase_run[:, :, phase] += run_mean
             per_system_sum = squared.sum(axis=1)
             phase_system[:, phase] += per_system_sum
             if per_system:
                 system_sum[:, k] = per_system_sum
+            # 2-3. Scheduler and trigger.
+            for p, policy in enumerate(policies):
+                mask[p], states[p] = policy.transmit(k, squared[p], states[p])
+            # 4. Channel.
+            if channel is None:
+                delivered = mask
+            else:
+                delivered, medium = channel.deliver(k, mask, medium, channel_context)
+            for p, policy in enumerate(policies):
+                states[p] = policy.feedback(k, delivered[p], states[p])
+            transmit_count[:, k] = mask.sum(axis=(1, 2))
+            delivered_count[:, k] = delivered.sum(axis=(1, 2))
             if traces:
                 trace_error[:, :, k] = squared
                 trace_transmit[:, :, k] = mask
-            # A transmission resets the error before the prediction: A 0 + w = w.
-            np.copyto(error, 0.0, where=mask)
+                trace_delivered[:, :, k] = delivered
+            # 5. Reset and propagate. A delivery resets the error before the prediction
+            # (A 0 + w = w), or, with the zero reset, after it.
+            if reset == "noise":
+                np.copyto(error, 0.0, where=delivered)
             _propagate(A, error, advanced, term)
             advanced += np.moveaxis(next(residuals), -1, 0)[:, None]
+            if reset == "zero":
+                np.copyto(advanced, 0.0, where=delivered)
             error, advanced = advanced, error
 
     statistics = Statistics(step_sum=step_sum, step_sum_sq=step_sum_sq,
-                            transmit_count=transmit_count, phase_run=phase_run,
-                            phase_system=phase_system, system_sum=system_sum,
-                            diverged_step=diverged_step)
-    return statistics, trace_error, trace_transmit
+                            transmit_count=transmit_count, delivered_count=delivered_count,
+                            phase_run=phase_run, phase_system=phase_system,
+                            system_sum=system_sum, diverged_step=diverged_step)
+    return statistics, trace_error, trace_transmit, trace_delivered
 
 
-def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy],
-                    traces: bool) -> str:
-    """``"numpy"`` or ``"numba"`` for this simulation (see :func:`simulate`)."""
+def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], states: list,
+                    context: PolicyContext, channels: tuple[ChannelPhase, ...],
+                    traces: bool) -> tuple[str, str | None]:
+    """``("numpy" | "numba", reason)`` for this simulation (see :func:`simulate`); the
+    reason says why the compiled engine does not run it (None when it does)."""
     check_choice("backend", backend, BACKENDS)
     if backend == "numpy":
-        return "numpy"
+        return "numpy", "backend='numpy' was asked for"
     from ._fast import driver
-    reason = driver.not_applicable(plant, policies, traces)
+    reason = driver.not_applicable(plant, policies, states, context, channels, traces)
     if backend == "numba":
         if reason is not None:
             raise ConfigError(f"backend: the compiled engine cannot run this simulation: "
@@ -180,15 +238,22 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy],
         if not driver.available():
             raise ConfigError(f"backend: the compiled engine needs numba, which failed to "
                               f"import ({driver.import_error()!r})")
-        return "numba"
+        return "numba", None
     if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
-        return "numpy"
-    return "numba" if reason is None and driver.available() else "numpy"
+        return "numpy", f"the environment variable {BACKEND_VARIABLE} is 'numpy'"
+    if reason is None and not driver.available():
+        reason = f"numba failed to import ({driver.import_error()!r})"
+    if reason is not None:
+        logging.getLogger("commsched").info("numpy engine: %s", reason)
+        return "numpy", reason
+    return "numba", None
 
 
 def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
              seed: int | np.random.SeedSequence = 0, per_system: bool = False,
-             traces: bool = False, backend: str = "auto") -> SimulationResult:
+             traces: bool = False, backend: str = "auto",
+             channel: Channel | Sequence[tuple[int, Channel]] | None = None,
+             reset: str = "noise") -> SimulationResult:
     """Simulate ``policies`` on ``plant`` with common random numbers.
 
     Parameters
@@ -206,16 +271,25 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     per_system : bool
         Also keep the mean over runs per step and system, shape (P, T, N).
     traces : bool
-        Also keep every squared error and transmission, shape (P, R, T, N).
+        Also keep every squared error, transmission and delivery, shape (P, R, T, N).
     backend : {"auto", "numpy", "numba"}
         Which engine runs the step loop. ``"numba"`` is the compiled engine: a
-        :class:`~commsched.LinearFleet` under :class:`~commsched.RoundRobin`,
-        :class:`~commsched.Predictive` and :class:`~commsched.Adaptive` policies, without
-        ``traces``; it is compiled once and cached on disk. ``"numpy"`` runs anything.
-        ``"auto"`` (default) takes the compiled engine where it applies and numba imports,
-        unless the environment variable ``COMMSCHED_BACKEND`` is ``numpy``. Both engines
-        draw the same noise and give the same errors and transmissions bit for bit (the
-        statistics agree to rounding of their sums), so the choice changes the speed only.
+        :class:`~commsched.LinearFleet` under policies and channels that lower themselves to
+        the kernels' shapes (every built-in one does), without ``traces``; it is compiled
+        once and cached on disk. ``"numpy"`` runs anything. ``"auto"`` (default) takes the
+        compiled engine where it applies and numba imports, unless the environment variable
+        ``COMMSCHED_BACKEND`` is ``numpy``; the result's ``engine`` and ``engine_note`` say
+        which ran and why. Both engines draw the same noise and channel outcomes and give
+        the same errors and transmissions bit for bit (the statistics agree to rounding of
+        their sums), so the choice changes the speed only.
+    channel : Channel or sequence of (int, Channel), optional
+        The channel stage: one channel for the whole run, or the channel in force from each
+        step on (the first at step 0; every later step must be a change step of the
+        plant). Default: the ideal channel, which draws no random numbers.
+    reset : {"noise", "zero"}
+        What a delivered message does: ``"noise"`` (paper eq. 2) resets the error to the
+        step's noise, ``e(k+1) = w(k)``; ``"zero"`` makes it zero, ``e(k+1) = 0`` (the
+        message carries the state at reception, the convention of other codes).
 
     Returns
     -------
@@ -230,6 +304,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     """
     runs = check_int("runs", runs, minimum=1)
     steps = check_int("steps", steps, minimum=1)
+    reset = check_choice("reset", reset, RESETS)
     if not policies:
         raise ConfigError("policy: expected at least one policy, got none")
     names = [p.name for p in policies]
@@ -240,23 +315,34 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         if not 0 < step < steps:
             raise ConfigError(f"change.step: expected a step in 1..{steps - 1} (inside the "
                               f"horizon of {steps} steps), got {step}")
-    engine = _choose_backend(backend, plant, policies, traces)
-    noise_seed, policy_seed = child_seeds(as_seed_sequence(seed), 2)
+    timeline = channel_timeline(channel)
+    for start, _ in timeline[1:]:
+        if start not in change_steps:
+            raise ConfigError(f"channel: a channel change at step {start} must be a change "
+                              f"step of the plant (phase boundaries: {list(change_steps)})")
+    channels = lower_channels(tuple((s, c) for s, c in timeline if s < steps), plant.systems)
+    noise_seed, policy_seed, channel_seed = child_seeds(as_seed_sequence(seed), 3)
+    channel_context = ChannelContext(runs, plant.systems,
+                                     channel_seed.generate_state(3, np.uint64))
     rng = make_rng(noise_seed)
     context = PolicyContext(plant=plant, runs=runs, steps=steps, seed=policy_seed)
     states = [policy.init(context) for policy in policies]
+    engine, engine_note = _choose_backend(backend, plant, policies, states, context,
+                                          channels, traces)
     phase_starts = (0, *change_steps)
     phase_lengths = np.diff([*phase_starts, steps])
 
+    trace_error = trace_transmit = trace_delivered = None
     if engine == "numba":
         from ._fast.driver import simulate_compiled
-        statistics = simulate_compiled(plant, policies, states, runs=runs, steps=steps,
-                                       rng=rng, per_system=per_system)
-        trace_error = trace_transmit = None
+        statistics = simulate_compiled(plant, policies, states, context, channels,
+                                       channel_context, runs=runs, steps=steps, rng=rng,
+                                       per_system=per_system, reset=reset)
     else:
-        statistics, trace_error, trace_transmit = _simulate_numpy(
+        statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
             plant, policies, states, runs=runs, steps=steps, rng=rng, per_system=per_system,
-            traces=traces, phase_starts=phase_starts)
+            traces=traces, phase_starts=phase_starts, channels=channels,
+            channel_context=channel_context, reset=reset)
 
     diverged_step = statistics.diverged_step
     for p in np.flatnonzero(diverged_step >= 0):
@@ -269,6 +355,9 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     details = [policy.describe(state) if hasattr(policy, "describe") else {}
                for policy, state in zip(policies, states, strict=True)]
     system_sum = statistics.system_sum
+    # Delivery counts are kept only where a channel can lose messages, so results of
+    # ideal channels stay exactly what they were (and their files do too).
+    lossy = any(phase.shape is not None for phase in channels)
     return SimulationResult(
         policies=tuple(names),
         runs=runs,
@@ -277,11 +366,15 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         mean=mean,
         std=std,
         transmissions=statistics.transmit_count / runs,
+        delivered=statistics.delivered_count / runs if lossy else None,
         phase_run_mean=statistics.phase_run / phase_lengths,
         phase_system_mean=statistics.phase_system / (runs * phase_lengths[:, None]),
         system_mean=None if system_sum is None else system_sum / runs,
         squared_error=trace_error,
         transmit=trace_transmit,
+        delivered_traces=trace_delivered if lossy else None,
         diverged_step=diverged_step,
         policy_details=tuple(details),
+        engine=engine,
+        engine_note=engine_note,
     )

@@ -68,7 +68,10 @@ class SimulationResult:
         Mean over runs (and its standard deviation across runs) of the mean over systems
         of ``||e_i(k)||^2``.
     transmissions : ndarray, shape (P, T)
-        Mean number of transmissions per step.
+        Mean number of transmissions (attempts) per step.
+    delivered : ndarray, shape (P, T), optional
+        Mean number of delivered messages per step (None: every transmission delivered,
+        for results saved before channels existed).
     phase_run_mean : ndarray, shape (P, R, phases)
         Per run, the mean over a phase's steps and all systems.
     phase_system_mean : ndarray, shape (P, phases, N)
@@ -77,6 +80,8 @@ class SimulationResult:
         Mean over runs per step and system (``per_system=True``).
     squared_error, transmit : ndarray, shape (P, R, T, N), optional
         Full traces (``traces=True``).
+    delivered_traces : ndarray of bool, shape (P, R, T, N), optional
+        Which transmissions were delivered (``traces=True`` with a lossy channel).
     diverged_step : ndarray of int, shape (P,)
         First step with a non-finite error, -1 where the policy did not diverge.
     policy_details : tuple of dict
@@ -84,6 +89,10 @@ class SimulationResult:
     metadata : dict
         Experiment information added by :func:`commsched.run` (name, seed, resolved
         scenario, per-phase bounds and criteria, the paper check).
+    engine : {"numpy", "numba"}, optional
+        The engine that ran the simulation.
+    engine_note : str, optional
+        Why the compiled engine did not run it, when it did not.
     """
 
     policies: tuple[str, ...]
@@ -98,9 +107,13 @@ class SimulationResult:
     system_mean: np.ndarray | None = None
     squared_error: np.ndarray | None = None
     transmit: np.ndarray | None = None
+    delivered: np.ndarray | None = None
+    delivered_traces: np.ndarray | None = None
     diverged_step: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     policy_details: tuple[dict, ...] = ()
     metadata: dict = field(default_factory=dict)
+    engine: str | None = None
+    engine_note: str | None = None
 
     # -- derived statistics -------------------------------------------------------------
     @property
@@ -157,8 +170,27 @@ class SimulationResult:
                 "transmissions_per_step": {
                     name: self.transmissions[p, start:stop].mean()
                     for p, name in enumerate(self.policies)},
+                **self._delivery(slice(start, stop)),
             })
         return out
+
+    @property
+    def delivered_per_step(self) -> np.ndarray:
+        """Mean number of delivered messages per step, shape (P, T)."""
+        return self.transmissions if self.delivered is None else self.delivered
+
+    def _delivery(self, steps: slice) -> dict[str, Any]:
+        """``delivered_per_step`` and ``loss_rate`` (lost / attempted; None without
+        attempts) over some steps, per policy."""
+        attempted = self.transmissions[:, steps].sum(axis=1)
+        delivered = self.delivered_per_step[:, steps].sum(axis=1)
+        count = self.transmissions[:, steps].shape[1]
+        return {
+            "delivered_per_step": {name: delivered[p] / max(count, 1)
+                                   for p, name in enumerate(self.policies)},
+            "loss_rate": {name: (1.0 - delivered[p] / attempted[p] if attempted[p] > 0
+                                 else None) for p, name in enumerate(self.policies)},
+        }
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json`` (DESIGN Sec. 6), JSON-ready."""
@@ -181,6 +213,7 @@ class SimulationResult:
             "phases": phases,
             "transmissions_per_step": {name: self.transmissions[p].mean()
                                        for p, name in enumerate(self.policies)},
+            **self._delivery(slice(None)),
             "diverged": self.diverged,
             "diverged_step": {name: (int(s) if s >= 0 else None)
                               for name, s in zip(self.policies, self.diverged_step)},
@@ -219,6 +252,7 @@ class SimulationResult:
             "ci_low": low.reshape(-1),
             "ci_high": high.reshape(-1),
             "transmissions": self.transmissions.reshape(-1),
+            **({} if self.delivered is None else {"delivered": self.delivered.reshape(-1)}),
         })
 
     # -- files ----------------------------------------------------------------------------
@@ -239,8 +273,9 @@ class SimulationResult:
                                 suffixes=("_fleet", ""))
         frame.to_parquet(directory / TIMESERIES_FILE, index=False)
         arrays = {name: getattr(self, name) for name in (
-            "mean", "std", "transmissions", "phase_run_mean", "phase_system_mean",
-            "system_mean", "diverged_step") if getattr(self, name) is not None}
+            "mean", "std", "transmissions", "delivered", "phase_run_mean",
+            "phase_system_mean", "system_mean", "diverged_step")
+            if getattr(self, name) is not None}
         np.savez_compressed(directory / ARRAYS_FILE, **arrays)
         (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
         if figure:
@@ -273,14 +308,16 @@ def load(directory: str | Path) -> SimulationResult:
     details = summary.get("policy_details", {})
     metadata = {k: v for k, v in summary.items() if k not in {
         "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
-        "diverged", "diverged_step", "policy_details"}}
+        "delivered_per_step", "loss_rate", "diverged", "diverged_step", "policy_details"}}
     metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
-        "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step"}}
+        "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step",
+        "delivered_per_step", "loss_rate"}}
         for phase in summary["phases"]]
     return SimulationResult(
         policies=tuple(summary["policies"]), runs=summary["runs"], steps=summary["steps"],
         phase_starts=tuple(p["start"] for p in summary["phases"]),
         mean=arrays["mean"], std=arrays["std"], transmissions=arrays["transmissions"],
+        delivered=arrays.get("delivered"),
         phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
         system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
         policy_details=tuple(details.get(name, {}) for name in summary["policies"]),

@@ -12,15 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from ..engine import Statistics
-from ..policies.adaptive import Adaptive
-from ..policies.base import Policy
-from ..policies.schedulers import Predictive, RoundRobin
+from ..channels import IndependentLoss, MarkovLoss
+from ..engine import ChannelPhase, Statistics
+from ..policies.base import Policy, PolicyContext
+from ..policies.shapes import CyclicTable, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
 from .layout import chunk_states, noise_layout
 
-__all__ = ["available", "import_error", "not_applicable", "policy_table",
+__all__ = ["Plan", "available", "import_error", "lower_policies", "not_applicable",
            "simulate_compiled"]
 
 #: Memory allowed for the per-group copies of the accumulators (small fleets), and the
@@ -59,49 +59,128 @@ def import_error() -> BaseException | None:
     return _import_error
 
 
-def not_applicable(plant: Plant, policies: Sequence[Policy], traces: bool) -> str | None:
+def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[Any],
+                   context: PolicyContext, channels: Sequence[ChannelPhase],
+                   traces: bool) -> str | None:
     """Why the fast path cannot run this simulation, or None when it can.
 
-    It covers what the kernels implement exactly: a :class:`~commsched.LinearFleet` (not a
-    subclass, which may change its dynamics) and the built-in round-robin, predictive and
-    adaptive policies (not subclasses, which may change the rules), without full traces.
+    It covers a :class:`~commsched.LinearFleet` (not a subclass, which may change its
+    dynamics), policies that lower themselves to the kernels' shapes, and channels of the
+    known shapes, without full traces.
     """
     if traces:
         return "full traces (traces=True) are kept by the numpy engine only"
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
-    for policy in policies:
-        if type(policy) in (RoundRobin, Predictive):
-            continue
-        if (type(policy) is Adaptive and type(policy.round_robin) is RoundRobin
-                and type(policy.predictive) is Predictive):
-            continue
-        return (f"policy {policy.name!r} is a {type(policy).__name__}; the compiled engine "
-                "knows RoundRobin, Predictive and Adaptive")
+    for policy, state in zip(policies, states, strict=True):
+        lowered = policy.lower(context, state)
+        if isinstance(lowered, str):
+            return f"policy {policy.name!r}: {lowered}"
+        for segment in lowered:
+            if not isinstance(segment.shape, (CyclicTable, TopK)):
+                return (f"policy {policy.name!r} lowers to a "
+                        f"{type(segment.shape).__name__}, which the kernels do not know")
+    for phase in channels:
+        if phase.shape is not None and not isinstance(phase.shape,
+                                                      (IndependentLoss, MarkovLoss)):
+            return (f"channel {phase.channel.kind!r} lowers to a "
+                    f"{type(phase.shape).__name__}, which the kernels do not know")
     return None
 
 
-def policy_table(policies: Sequence[Policy], states: Sequence[Any],
-                 steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The policies as tables over steps: ``kind`` (0 round-robin, 1 predictive), ``slots``
-    and ``delta``, each of shape (P, T). An adaptive policy is the schedule of the schemes
-    it chose (its decisions are all taken in ``init``)."""
-    P = len(policies)
-    kind = np.zeros((P, steps), dtype=np.int64)
-    slots = np.zeros((P, steps), dtype=np.int64)
-    delta = np.zeros((P, steps))
-    for p, (policy, state) in enumerate(zip(policies, states, strict=True)):
-        if isinstance(policy, Adaptive):
-            starts = [int(s) for s in state.steps]
-            pieces = [(start, stop, policy.scheme_at(start, state)) for start, stop
-                      in zip(starts, [*starts[1:], steps], strict=True) if start < steps]
+class Plan:
+    """The policies as the kernels take them (see the step-pipeline section of
+    :mod:`commsched._fast.kernels`): a plan over steps and the tables it points into."""
+
+    def __init__(self, policies: Sequence[Policy], states: Sequence[Any],
+                 context: PolicyContext, steps: int) -> None:
+        P = len(policies)
+        self.plan = np.zeros((P, steps, 4), dtype=np.int64)
+        self.delta = np.zeros((P, steps))
+        tables: list[CyclicTable] = []
+        lookups: list[np.ndarray] = []
+        self.ranks_age = False
+        for p, (policy, state) in enumerate(zip(policies, states, strict=True)):
+            segments: tuple[Segment, ...] = policy.lower(context, state)
+            starts = [s.start for s in segments]
+            for segment, start, stop in zip(segments, starts, [*starts[1:], steps],
+                                            strict=True):
+                if start >= steps:
+                    continue
+                rows = self.plan[p, start:stop]
+                shape = segment.shape
+                self.delta[p, start:stop] = segment.delta
+                if isinstance(shape, CyclicTable):
+                    rows[:, 0] = 0
+                    rows[:, 1] = shape.slots
+                    rows[:, 2] = len(tables)
+                    tables.append(shape)
+                else:
+                    rows[:, 0] = 1
+                    rows[:, 1] = shape.slots
+                    rows[:, 3] = ("squared_error", "age", "age_lookup").index(shape.score)
+                    if shape.score != "squared_error":
+                        self.ranks_age = True
+                    if shape.score == "age_lookup":
+                        rows[:, 2] = len(lookups)
+                        lookups.append(shape.lookup)
+        table_rows, row_start, low, high = [], [np.zeros(1, np.int64)], [], []
+        first_row = first_range = 0
+        for table in tables:
+            table_rows.append((first_row, table.cycle))
+            row_start.append(table.row_start[1:] + first_range)
+            low.append(table.low)
+            high.append(table.high)
+            first_row += table.cycle
+            first_range += table.low.shape[0]
+        self.tables = np.array(table_rows or [(0, 1)], dtype=np.int64).reshape(-1, 2)
+        self.row_start = np.concatenate(row_start) if tables else np.zeros(2, np.int64)
+        self.range_low = np.concatenate(low) if tables else np.zeros(1, np.int64)
+        self.range_high = np.concatenate(high) if tables else np.zeros(1, np.int64)
+        if lookups:
+            width = max(t.shape[0] for t in lookups)
+            horizon = max(t.shape[1] for t in lookups)
+            stack = np.empty((len(lookups), width, horizon))
+            for j, table in enumerate(lookups):
+                wide = np.broadcast_to(table, (width, table.shape[1]))
+                stack[j, :, :table.shape[1]] = wide
+                stack[j, :, table.shape[1]:] = wide[:, -1:]     # beyond H: the last column
+            self.lookup = stack
         else:
-            pieces = [(0, steps, policy)]
-        for start, stop, scheme in pieces:
-            kind[p, start:stop] = 0 if isinstance(scheme, RoundRobin) else 1
-            slots[p, start:stop] = scheme.slots
-            delta[p, start:stop] = scheme.delta
-    return kind, slots, delta
+            self.lookup = np.zeros((1, 1, 1))
+
+    def schedule(self) -> tuple[np.ndarray, ...]:
+        """The tuple the kernels take."""
+        return (self.plan, self.delta, self.tables, self.row_start, self.range_low,
+                self.range_high, self.lookup)
+
+    def initial_score(self, runs: int, systems: int) -> np.ndarray:
+        """The score ranked at step 0 (ages zero), shape (P, R, N)."""
+        P = self.plan.shape[0]
+        score = np.zeros((P, runs, systems))
+        for p in range(P):
+            if self.plan[p, 0, 3] == 2:
+                table = self.lookup[self.plan[p, 0, 2]]
+                score[p] = table[:, 0] if table.shape[0] > 1 else table[0, 0]
+        return score
+
+
+def lower_policies(policies: Sequence[Policy], states: Sequence[Any], context: PolicyContext,
+                   steps: int) -> Plan:
+    """The policies' plan for the kernels (every policy must lower itself)."""
+    return Plan(policies, states, context, steps)
+
+
+def _channel_arrays(phase: ChannelPhase, systems: int) -> tuple[int, np.ndarray]:
+    """The kernels' channel kind and parameters (5, 1 or N) of one channel phase."""
+    shape = phase.shape
+    if shape is None:
+        return 0, np.zeros((5, 1))
+    if isinstance(shape, IndependentLoss):
+        params = np.zeros((5, shape.loss.shape[0]))
+        params[0] = shape.loss
+        return 1, params
+    return 2, np.ascontiguousarray(shape.table(systems))
 
 
 def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
@@ -127,12 +206,15 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
 
 
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
-                      *, runs: int, steps: int, rng: np.random.Generator,
-                      per_system: bool) -> Statistics:
+                      context: PolicyContext, channels: Sequence[ChannelPhase],
+                      channel_context: Any, *, runs: int, steps: int,
+                      rng: np.random.Generator, per_system: bool,
+                      reset: str = "noise") -> Statistics:
     """Run the kernels; ``rng`` is the generator the numpy engine hands to ``residuals``.
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws
-    them, so both engines see the same noise.
+    them, and the channel outcomes from the same keys as the numpy channel shapes, so both
+    engines see the same noise and the same losses.
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -140,10 +222,17 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     P, N, n = len(policies), plant.systems, plant.state_dim
     layout = noise_layout(runs, N)
     rng_state = chunk_states(rng, layout)
-    kind, slots, delta = policy_table(policies, states, steps)
+    plan = lower_policies(policies, states, context, steps)
+    schedule = plan.schedule()
     phases = [entry for entry in plant._noise_phases() if entry[0] < steps]
     starts = [entry[0] for entry in phases]
     stops = [*starts[1:], steps]
+    channel_at = {phase.start: phase for phase in channels}
+    keys = np.ascontiguousarray(channel_context.keys, dtype=np.uint64)
+    if plan.ranks_age:
+        memory = (np.zeros((P, runs, N), dtype=np.int64), plan.initial_score(runs, N))
+    else:
+        memory = (np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1)))
 
     error = np.zeros((P, runs, N, n))
     squared = np.zeros((P, runs, N))
@@ -151,7 +240,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     if layout.replicate_parallel:
         # Each group of chunks owns copies of the accumulators: enough groups to keep the
         # threads busy, few enough that the copies stay small (per-system ones are N wide).
-        per_group = 8 * P * (3 * steps + len(phases) * N + (steps * N if per_system else 0))
+        per_group = 8 * P * (4 * steps + len(phases) * N + (steps * N if per_system else 0))
         groups = int(np.clip(_GROUP_BYTES // per_group, 1, min(layout.chunks, _MAX_GROUPS)))
         group_edges = (np.arange(groups + 1) * layout.chunks) // groups
     else:
@@ -159,6 +248,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     step_sum = np.zeros((groups, P, steps))
     step_sum_sq = np.zeros((groups, P, steps))
     transmit_count = np.zeros((groups, P, steps))
+    delivered_count = np.zeros((groups, P, steps))
     first_nonfinite = np.full((groups, P), steps, dtype=np.int64)
     phase_system = np.zeros((groups, P, len(phases), N))
     system_sum = np.zeros((groups, P, steps, N) if per_system else (1, 1, 1, 1))
@@ -180,28 +270,40 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             "above": np.zeros((P, runs), dtype=np.int64),
             "block_sum": np.zeros((blocks, P, runs)),
             "block_sent": np.zeros((blocks, P, runs), dtype=np.int64),
+            "block_got": np.zeros((blocks, P, runs), dtype=np.int64),
         }
 
+    channel_kind, channel_params = 0, np.zeros((5, 1))
+    medium = np.zeros((1, 1), dtype=np.uint8)
     for j, ((_, parameters, factor, scale), start, stop) in enumerate(
             zip(phases, starts, stops, strict=True)):
         A, factor, scale, mean, options = _phase_arrays(parameters.A, factor, scale,
                                                         parameters.mean)
-        options[2] = per_system
+        if start in channel_at:
+            phase = channel_at[start]
+            previous = channel_kind
+            channel_kind, channel_params = _channel_arrays(phase, N)
+            # A Markov medium keeps its state across a change of its parameters.
+            if channel_kind == 2 and previous != 2:
+                medium = phase.shape.init(channel_context).astype(np.uint8)
+        options = np.array([*options[:2], per_system, reset == "zero", channel_kind,
+                            plan.ranks_age], dtype=np.int64)
+        channel = (channel_params, medium, keys)
         if layout.replicate_parallel:
             kernels.advance_replicates(
-                start, stop, j, A, factor, scale, mean, options, kind, slots, delta,
+                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
                 layout.run_edges, group_edges, rng_state, error, squared, step_sum,
-                step_sum_sq, transmit_count, first_nonfinite, phase_run, phase_system,
-                system_sum)
+                step_sum_sq, transmit_count, delivered_count, first_nonfinite, phase_run,
+                phase_system, system_sum)
         else:
             kernels.advance_blocks(
-                start, stop, j, A, factor, scale, mean, options, kind, slots, delta,
+                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
                 layout.system_edges, run_groups.astype(np.int64), rng_state, error, squared,
                 squared.view(np.uint64), work["mode"], work["threshold"], work["quota"],
                 work["hist"], work["candidates"], work["candidate_count"], work["bucket"],
                 work["rank"], work["above"], work["block_sum"], work["block_sent"],
-                step_sum, step_sum_sq, transmit_count, first_nonfinite, phase_run,
-                phase_system, system_sum)
+                work["block_got"], step_sum, step_sum_sq, transmit_count, delivered_count,
+                first_nonfinite, phase_run, phase_system, system_sum)
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
     first = first_nonfinite.min(axis=0)
@@ -209,6 +311,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
         step_sum=step_sum.sum(axis=0),
         step_sum_sq=step_sum_sq.sum(axis=0),
         transmit_count=transmit_count.sum(axis=0),
+        delivered_count=delivered_count.sum(axis=0),
         phase_run=phase_run,
         phase_system=phase_system.sum(axis=0),
         system_sum=system_sum.sum(axis=0) if per_system else None,

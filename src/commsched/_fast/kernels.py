@@ -76,6 +76,7 @@ _WINDOW = 0      # round-robin: systems low .. high - 1 hold the slots
 _THRESHOLD = 1   # predictive: above the threshold, ties at it up to a quota
 _EVERYONE = 2    # predictive with K >= N
 _NOBODY = 3      # predictive when the K-th largest squared error is NaN
+_RANGES = 4      # a cyclic table's row of several ranges, walked by a cursor
 
 
 # -- random numbers ------------------------------------------------------------------------
@@ -291,14 +292,14 @@ def _residual(i, z, buffer, row, factor, scale, mean, isotropic, has_mean):
 
 
 @njit
-def _advance(error, p, r, i, A, a, buffer, row, transmit, x):
+def _advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
     """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[row]``; return the new
     squared norm."""
     n = error.shape[3]
-    if transmit:
-        # A (0) + w is w exactly: the reset error is the residual (DESIGN Sec. 2).
+    if delivered:
+        # A (0) + w is w exactly: the reset error is the residual; or zero.
         for j in range(n):
-            error[p, r, i, j] = buffer[row, j]
+            error[p, r, i, j] = 0.0 if reset_zero else buffer[row, j]
     else:
         for j in range(n):
             acc = A[a, j, 0] * error[p, r, i, 0]
@@ -349,9 +350,12 @@ def _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic, has_mean):
 
 
 @njit(inline="always")
-def _advance4(error, p, r, i, M, buffer, row, transmit):
-    if transmit:
-        x0, x1, x2, x3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero):
+    if delivered:
+        if reset_zero:
+            x0 = x1 = x2 = x3 = 0.0
+        else:
+            x0, x1, x2, x3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
     else:
         e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
             error[p, r, i, 3]
@@ -395,77 +399,201 @@ def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean,
     return a, b, c, counter
 
 
-@njit(inline="always")
-def _holds_slot(mode, i, low, high, s, threshold, quota, taken):
-    """Whether system ``i`` holds a slot; returns ``(slot, taken)`` (ties taken so far)."""
-    if mode == _WINDOW:
-        return low <= i < high, taken
-    if mode == _THRESHOLD:
-        if s > threshold:
-            return True, taken
-        if s == threshold and taken < quota:
-            return True, taken + 1
-        return False, taken
-    return mode == _EVERYONE, taken
+# -- the step pipeline ---------------------------------------------------------------------
+#
+# A policy reaches the kernels as a plan over steps (see commsched._fast.driver):
+# ``plan[p, k] = (shape, slots, index, score)`` and ``delta[p, k]``. ``shape`` is
+# ``CYCLIC`` (``index`` a cyclic table: ``tables[index] = (first row, cycle)`` into the rows
+# ``row_start`` of ranges ``range_low .. range_high``) or ``TOP_K`` (``slots`` largest of
+# the score ``score``: the squared error, the age, or ``lookup[index]`` by age). The channel
+# is ``options[4]`` (0 ideal, 1 independent loss, 2 Markov medium) with ``channel_params``
+# (5, 1 or N), the medium's state ``medium`` (R, N) and the hash keys ``keys`` (3,).
+
+CYCLIC = 0
+TOP_K = 1
+SCORE_SQUARED, SCORE_AGE, SCORE_LOOKUP = 0, 1, 2
+CHANNEL_IDEAL, CHANNEL_INDEPENDENT, CHANNEL_MARKOV = 0, 1, 2
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_U27 = np.uint64(27)
+_U30 = np.uint64(30)
+_U31 = np.uint64(31)
 
 
 @njit(inline="always")
-def _sweep(p, r, lo, hi, A, buffer, error, squared, mode, low, high, threshold, quota,
-           delta, phase_system, g, phase, system_sum, k, per_system, x):
-    """One policy's step on systems ``lo .. hi - 1`` of run ``r``, under one decision.
-
-    Records the cost ``||e_i(k)||^2`` (before the step's message), decides, advances.
-    Returns the sum of the recorded costs (left to right) and the transmissions.
+def _channel_uniform(key, k, r, i, runs, systems):
+    """The channel's uniform number of message ``(k, r, i)``: element ``((k + 1) R + r) N
+    + i`` of the SplitMix64 stream ``key`` (as :func:`commsched.channels.channel_uniforms`).
     """
-    n = error.shape[3]
+    c = (np.uint64(k + 1) * np.uint64(runs) + np.uint64(r)) * np.uint64(systems) \
+        + np.uint64(i)
+    z = key + c * _GOLDEN
+    z = (z ^ (z >> _U30)) * _MIX1
+    z = (z ^ (z >> _U27)) * _MIX2
+    z = z ^ (z >> _U31)
+    return float(z >> _U11) * _TO_DOUBLE
+
+
+@njit(inline="always")
+def _delivered(transmit, kind, params, medium, keys, k, r, i, runs, systems):
+    """The channel stage for one message: whether it arrives."""
+    if not transmit or kind == CHANNEL_IDEAL:
+        return transmit
+    column = i if params.shape[1] > 1 else 0
+    u = _channel_uniform(keys[0], k, r, i, runs, systems)
+    if kind == CHANNEL_INDEPENDENT:
+        return not (u < params[0, column])
+    if medium[r, i] != 0:
+        return not (u < params[3, column])
+    return not (u < params[2, column])
+
+
+@njit(inline="always")
+def _move_medium(k, r, lo, hi, params, medium, keys, runs, systems):
+    """The Markov medium of systems ``lo .. hi - 1`` of run ``r`` moves on to step k + 1."""
+    for i in range(lo, hi):
+        column = i if params.shape[1] > 1 else 0
+        u = _channel_uniform(keys[1], k, r, i, runs, systems)
+        if medium[r, i] != 0:
+            if u < params[1, column]:
+                medium[r, i] = 0
+        elif u < params[0, column]:
+            medium[r, i] = 1
+
+
+@njit(inline="always")
+def _remember(p, r, i, delivered, age, score, next_score, next_index, lookup):
+    """Age after the step's delivery, and the score the next step ranks by."""
+    a = 1 if delivered else age[p, r, i] + 1
+    age[p, r, i] = a
+    if next_score == SCORE_AGE:
+        score[p, r, i] = float(a)
+    elif next_score == SCORE_LOOKUP:
+        score[p, r, i] = lookup[next_index, i if lookup.shape[1] > 1 else 0,
+                                min(a, lookup.shape[2] - 1)]
+
+
+@njit(inline="always")
+def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, range_high):
+    """Whether system ``i`` holds a slot; returns ``(slot, cursor)``. ``cursor`` counts the
+    ties taken so far (threshold) or walks the row's ranges (cyclic table)."""
+    if mode == _WINDOW:
+        return low <= i < high, cursor
+    if mode == _RANGES:
+        while cursor < high and i >= range_high[cursor]:
+            cursor += 1
+        return cursor < high and i >= range_low[cursor], cursor
+    if mode == _THRESHOLD:
+        if v > threshold:
+            return True, cursor
+        if v == threshold and cursor < quota:
+            return True, cursor + 1
+        return False, cursor
+    return mode == _EVERYONE, cursor
+
+
+@njit(inline="always")
+def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
+            schedule, channel, memory, options, phase_system, g, phase, system_sum):
+    """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
+    the trigger, the channel; then the age and next score. Returns ``(cost, transmitted,
+    delivered, cursor)``."""
+    plan, _, _, _, range_low, range_high, lookup = schedule
+    channel_params, medium, keys = channel
+    age, score = memory
+    s = squared[p, r, i]
+    phase_system[g, p, phase, i] += s
+    if options[2] != 0:
+        system_sum[g, p, k, i] += s
+    slot, cursor = _holds_slot(mode, i, low, high, score[p, r, i] if ranking else s,
+                               threshold, quota, cursor, range_low, range_high)
+    transmit = slot and s >= delta
+    delivered = _delivered(transmit, options[4], channel_params, medium, keys, k, r, i,
+                           squared.shape[1], squared.shape[2])
+    if options[5] != 0:
+        following = min(k + 1, plan.shape[1] - 1)
+        _remember(p, r, i, delivered, age, score, plan[p, following, 3],
+                  plan[p, following, 2], lookup)
+    return s, transmit, delivered, cursor
+
+
+@njit(inline="always")
+def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, threshold,
+           quota, delta, ranking, schedule, channel, memory, options, phase_system, g, phase,
+           system_sum, x):
+    """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
+
+    Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
+    (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
+    of the recorded costs (left to right), the transmissions and the deliveries.
+    """
+    # (Names inside inlined stages differ from the kernels' own: see advance_replicates.)
+    reset_zero = options[3] != 0
     shared = A.shape[0] == 1
     total = 0.0
-    taken = 0
     sent = 0
-    if n == 4:
+    got = 0
+    if error.shape[3] == 4:
         M = _matrix4(A, 0)
         for i in range(lo, hi):
-            s = squared[p, r, i]
+            s, transmit, delivered, cursor = _stages(
+                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
+                ranking, schedule, channel, memory, options, phase_system, g, phase,
+                system_sum)
             total += s
-            phase_system[g, p, phase, i] += s
-            if per_system:
-                system_sum[g, p, k, i] += s
-            slot, taken = _holds_slot(mode, i, low, high, s, threshold, quota, taken)
-            transmit = slot and s >= delta
             sent += transmit
+            got += delivered
             if not shared:
                 M = _matrix4(A, i)
-            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, transmit)
+            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, delivered,
+                                         reset_zero)
     else:
         for i in range(lo, hi):
-            s = squared[p, r, i]
+            s, transmit, delivered, cursor = _stages(
+                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
+                ranking, schedule, channel, memory, options, phase_system, g, phase,
+                system_sum)
             total += s
-            phase_system[g, p, phase, i] += s
-            if per_system:
-                system_sum[g, p, k, i] += s
-            slot, taken = _holds_slot(mode, i, low, high, s, threshold, quota, taken)
-            transmit = slot and s >= delta
             sent += transmit
+            got += delivered
             squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
-                                        i - lo, transmit, x)
-    return total, sent
+                                        i - lo, delivered, reset_zero, x)
+    return total, sent, got
 
 
 @njit(inline="always")
-def _window(k, systems, K):
-    """Round-robin's block at step ``k`` (global clock): systems ``low .. high - 1``."""
-    period = (systems + K - 1) // K
-    low = (k % period) * K
-    return low, min(low + K, systems)
+def _cyclic_row(k, index, schedule):
+    """The ranges ``first .. stop - 1`` of a cyclic table's row at step ``k``."""
+    _, _, tables, row_start, _, _, _ = schedule
+    table_row = tables[index, 0] + k % tables[index, 1]
+    return row_start[table_row], row_start[table_row + 1]
+
+
+@njit(inline="always")
+def _cyclic_decision(k, index, lo, schedule):
+    """``(mode, low, high, cursor)`` of a cyclic table at step ``k`` for systems from
+    ``lo`` on: one range is a window, several are walked from the first that reaches lo."""
+    _, _, _, _, range_low, range_high, _ = schedule
+    row_first, row_stop = _cyclic_row(k, index, schedule)
+    if row_stop - row_first == 1:
+        return _WINDOW, range_low[row_first], range_high[row_first], 0
+    if row_stop == row_first:
+        return _WINDOW, 0, 0, 0
+    walk = row_first
+    while walk < row_stop and range_high[walk] <= lo:
+        walk += 1
+    return _RANGES, 0, row_stop, walk
 
 
 # -- small fleets: replicate-parallel ------------------------------------------------------
 
 @njit(parallel=True, cache=True)
-def advance_replicates(first, stop, phase, A, factor, scale, mean, options, kind, slots, delta,
-                       run_edges, group_edges, rng_state, error, squared, step_sum,
-                       step_sum_sq, transmit_count, first_nonfinite, phase_run, phase_system,
-                       system_sum):
+def advance_replicates(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
+                       memory, run_edges, group_edges, rng_state, error, squared, step_sum,
+                       step_sum_sq, transmit_count, delivered_count, first_nonfinite,
+                       phase_run, phase_system, system_sum):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -478,25 +606,37 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, kind
         Noise factors; ``scale`` replaces them when ``options[0]`` (isotropic): one
         standard deviation per system, shape (N,), or one for all, shape (1,).
     mean : ndarray, shape (N, n)
-        Noise mean, added when ``options[1]``; ``options[2]`` keeps ``system_sum``.
-    kind, slots, delta : ndarray, shape (P, T)
-        The policy table.
+        Noise mean, added when ``options[1]``.
+    options : ndarray of int64
+        isotropic, has a mean, keep ``system_sum``, zero reset, channel kind, track ages.
+    schedule : tuple
+        ``(plan, delta, tables, row_start, range_low, range_high, lookup)``: the policies'
+        plan over steps (see the section comment above).
+    channel : tuple
+        ``(channel_params, medium, keys)``.
+    memory : tuple
+        ``(age, score)``, shape (P, R, N) each when ``options[5]``.
     run_edges : ndarray, shape (chunks + 1,)
         Runs of each chunk; ``rng_state`` (chunks, 4) holds their SFC64 states.
     group_edges : ndarray, shape (groups + 1,)
         Chunks of each group; a thread takes a group and owns its accumulators.
     error, squared : ndarray, shape (P, R, N, n) and (P, R, N)
         State, updated in place.
-    step_sum, step_sum_sq, transmit_count : ndarray, shape (groups, P, T)
+    step_sum, step_sum_sq, transmit_count, delivered_count : ndarray, shape (groups, P, T)
     first_nonfinite : ndarray, shape (groups, P)
     phase_run : ndarray, shape (P, R, phases)
     phase_system : ndarray, shape (groups, P, phases, N)
     system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
     """
-    policies, _, systems, n = error.shape
+    policies, runs, systems, n = error.shape
+    # Names distinct from those of the inlined stages: a prange body must not rebind a
+    # variable of the enclosing scope (numba would take it for a reduction).
+    policy_plan, policy_delta = schedule[0], schedule[1]
+    medium_params, medium_state, medium_keys = channel
+    ranked_score = memory[1]
     isotropic = options[0] != 0
     has_mean = options[1] != 0
-    per_system = options[2] != 0
+    markov = options[4] == CHANNEL_MARKOV
     for g in prange(group_edges.shape[0] - 1):
         buffer = np.empty((systems, n))
         z = np.empty(n)
@@ -510,26 +650,32 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, kind
                     sa, sb, sc, sw = _draw_residuals(0, systems, buffer, z, factor, scale, mean,
                                                      isotropic, has_mean, sa, sb, sc, sw)
                     for p in range(policies):
-                        K = slots[p, k]
-                        low = high = quota = 0
+                        low = high = quota = cursor = 0
                         threshold = 0.0
-                        if kind[p, k] == 0:
-                            mode = _WINDOW
-                            low, high = _window(k, systems, K)
+                        ranking = False
+                        if policy_plan[p, k, 0] == CYCLIC:
+                            mode, low, high, cursor = _cyclic_decision(k, policy_plan[p, k, 2], 0,
+                                                                       schedule)
                         else:
-                            mode, threshold, quota = _kth_largest(squared[p, r], K, top,
+                            ranking = policy_plan[p, k, 3] != SCORE_SQUARED
+                            values = ranked_score[p, r] if ranking else squared[p, r]
+                            mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1], top,
                                                                   scratch)
-                        total, sent = _sweep(p, r, 0, systems, A, buffer, error, squared, mode,
-                                             low, high, threshold, quota, delta[p, k],
-                                             phase_system, g, phase, system_sum, k, per_system,
-                                             x)
+                        total, sent, got = _sweep(
+                            p, r, 0, systems, k, A, buffer, error, squared, mode, low, high,
+                            cursor, threshold, quota, policy_delta[p, k], ranking, schedule, channel,
+                            memory, options, phase_system, g, phase, system_sum, x)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
                         transmit_count[g, p, k] += sent
+                        delivered_count[g, p, k] += got
                         phase_run[p, r, phase] += run_mean
                         if not np.isfinite(run_mean) and k < first_nonfinite[g, p]:
                             first_nonfinite[g, p] = k
+                    if markov:
+                        _move_medium(k, r, 0, systems, medium_params, medium_state,
+                                     medium_keys, runs, systems)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
 
 
@@ -544,8 +690,9 @@ def _bucket(bits, s):
 
 
 @njit(parallel=True, cache=True)
-def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode, threshold,
-                quota, hist, candidates, candidate_bits, candidate_count, bucket, rank, above):
+def _thresholds(k, runs, system_edges, plan, squared, squared_bits, score, score_bits, mode,
+                threshold, quota, hist, candidates, candidate_bits, candidate_count, bucket,
+                rank, above):
     """Predictive thresholds of step ``k`` for runs ``runs[0] .. runs[1] - 1``.
 
     Radix selection, branch-free where it touches the whole fleet: a histogram of the
@@ -553,7 +700,8 @@ def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode,
     values in that bucket collected per block (parallel), then per run a second histogram
     on the next 11 mantissa bits and an exact quickselect among the few values left. Ties
     at the threshold go to the lowest indices: when they outnumber the free slots, each
-    block gets its quota in block order.
+    block gets its quota in block order. The values ranked are the squared errors or, for
+    a policy that ranks by another score, ``score``.
     """
     policies, _, systems = squared.shape
     blocks = system_edges.shape[0] - 1
@@ -564,16 +712,20 @@ def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode,
         s0, s1 = system_edges[b], system_edges[b + 1]
         for pr in range(pairs):
             p, r = pr // span, r0 + pr % span
-            if kind[p, k] != 1 or slots[p, k] >= systems:
+            if plan[p, k, 0] != TOP_K or plan[p, k, 1] >= systems:
                 continue
             h = hist[b, pr]
             h[:] = 0
-            for i in range(s0, s1):
-                h[_bucket(squared_bits[p, r, i], squared[p, r, i])] += 1
+            if plan[p, k, 3] != SCORE_SQUARED:
+                for i in range(s0, s1):
+                    h[_bucket(score_bits[p, r, i], score[p, r, i])] += 1
+            else:
+                for i in range(s0, s1):
+                    h[_bucket(squared_bits[p, r, i], squared[p, r, i])] += 1
     for pr in prange(pairs):
         p, r = pr // span, r0 + pr % span
-        K = slots[p, k]
-        if kind[p, k] != 1:
+        K = plan[p, k, 1]
+        if plan[p, k, 0] != TOP_K:
             continue
         if K >= systems:
             mode[p, r] = _EVERYONE
@@ -598,22 +750,28 @@ def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode,
         s0, s1 = system_edges[b], system_edges[b + 1]
         for pr in range(pairs):
             p, r = pr // span, r0 + pr % span
-            if kind[p, k] != 1 or mode[p, r] != _THRESHOLD:
+            if plan[p, k, 0] != TOP_K or mode[p, r] != _THRESHOLD:
                 continue
             target = bucket[p, r]
             out = candidates[p, r]
             count = 0
-            for i in range(s0, s1):
-                s = squared[p, r, i]
-                out[s0 + count] = s
-                # Branch-free append: the write is always done, the count moves on a hit.
-                count += _bucket(squared_bits[p, r, i], s) == target
+            if plan[p, k, 3] != SCORE_SQUARED:
+                for i in range(s0, s1):
+                    s = score[p, r, i]
+                    out[s0 + count] = s
+                    count += _bucket(score_bits[p, r, i], s) == target
+            else:
+                for i in range(s0, s1):
+                    s = squared[p, r, i]
+                    out[s0 + count] = s
+                    # Branch-free append: the write is always done, the count moves on a hit.
+                    count += _bucket(squared_bits[p, r, i], s) == target
             candidate_count[b, pr] = count
     for pr in prange(pairs):
         p, r = pr // span, r0 + pr % span
-        if kind[p, k] != 1 or mode[p, r] != _THRESHOLD:
+        if plan[p, k, 0] != TOP_K or mode[p, r] != _THRESHOLD:
             continue
-        K = slots[p, k]
+        K = plan[p, k, 1]
         values = candidates[p, r]
         count = 0
         for b in range(blocks):
@@ -657,23 +815,26 @@ def _thresholds(k, runs, system_edges, kind, slots, squared, squared_bits, mode,
         else:
             for b in range(blocks):
                 inside = 0
+                ranked = score if plan[p, k, 3] != SCORE_SQUARED else squared
                 for i in range(system_edges[b], system_edges[b + 1]):
-                    if squared[p, r, i] == t:
+                    if ranked[p, r, i] == t:
                         inside += 1
                 quota[b, p, r] = min(inside, free)
                 free -= quota[b, p, r]
 
 
 @njit(parallel=True, cache=True)
-def _update_blocks(k, phase, A, factor, scale, mean, options, kind, slots, delta,
+def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
-                   block_sum, block_sent, phase_system, system_sum):
+                   block_sum, block_sent, block_got, phase_system, system_sum):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     policies, runs, systems, n = error.shape
+    policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
+    medium_params, medium_state, medium_keys = channel
     blocks = system_edges.shape[0] - 1
     isotropic = options[0] != 0
     has_mean = options[1] != 0
-    per_system = options[2] != 0
+    markov = options[4] == CHANNEL_MARKOV
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
         buffer = np.empty((s1 - s0, n))
@@ -686,32 +847,40 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, kind, slots, delta
                                     rng_state[c, 2], rng_state[c, 3])
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = state
             for p in range(policies):
-                K = slots[p, k]
-                low = high = 0
-                if kind[p, k] == 0:
-                    decision = _WINDOW
-                    low, high = _window(k, systems, K)
+                low = high = cursor = 0
+                ranking = False
+                if policy_plan[p, k, 0] == CYCLIC:
+                    decision, low, high, cursor = _cyclic_decision(k, policy_plan[p, k, 2], s0,
+                                                                   schedule)
                 else:
                     decision = mode[p, r]
-                total, sent = _sweep(p, r, s0, s1, A, buffer, error, squared, decision, low,
-                                     high, threshold[p, r], quota[b, p, r], delta[p, k],
-                                     phase_system, 0, phase, system_sum, k, per_system, x)
+                    ranking = policy_plan[p, k, 3] != SCORE_SQUARED
+                total, sent, got = _sweep(
+                    p, r, s0, s1, k, A, buffer, error, squared, decision, low, high, cursor,
+                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking, schedule, channel,
+                    memory, options, phase_system, 0, phase, system_sum, x)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
+                block_got[b, p, r] = got
+            if markov:
+                _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
+                             systems)
 
 
 @njit(cache=True)
-def _reduce_blocks(k, phase, block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
-                   first_nonfinite, phase_run, systems):
+def _reduce_blocks(k, phase, block_sum, block_sent, block_got, step_sum, step_sum_sq,
+                   transmit_count, delivered_count, first_nonfinite, phase_run, systems):
     """Per-run statistics of step ``k`` from the blocks' partial sums, in block order."""
     blocks, policies, runs = block_sum.shape
     for p in range(policies):
         sent = 0
+        got = 0
         for r in range(runs):
             total = 0.0
             for b in range(blocks):
                 total += block_sum[b, p, r]
                 sent += block_sent[b, p, r]
+                got += block_got[b, p, r]
             run_mean = total / systems
             step_sum[0, p, k] += run_mean
             step_sum_sq[0, p, k] += run_mean * run_mean
@@ -719,14 +888,16 @@ def _reduce_blocks(k, phase, block_sum, block_sent, step_sum, step_sum_sq, trans
             if not np.isfinite(run_mean) and k < first_nonfinite[0, p]:
                 first_nonfinite[0, p] = k
         transmit_count[0, p, k] += sent
+        delivered_count[0, p, k] += got
 
 
 @njit(cache=True)
-def advance_blocks(first, stop, phase, A, factor, scale, mean, options, kind, slots, delta,
-                   system_edges, run_groups, rng_state, error, squared, squared_bits, mode,
-                   threshold, quota, hist, candidates, candidate_count, bucket, rank, above,
-                   block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
-                   first_nonfinite, phase_run, phase_system, system_sum):
+def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
+                   memory, system_edges, run_groups, rng_state, error, squared, squared_bits,
+                   mode, threshold, quota, hist, candidates, candidate_count, bucket, rank,
+                   above, block_sum, block_sent, block_got, step_sum, step_sum_sq,
+                   transmit_count, delivered_count, first_nonfinite, phase_run, phase_system,
+                   system_sum):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -736,20 +907,23 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, kind, sl
     ``run_groups`` (groups + 1,) cuts the runs so that ``hist`` stays small.
     """
     policies, runs, systems, n = error.shape
+    plan = schedule[0]
+    score = memory[1]
+    score_bits = score.view(np.uint64)
     window = np.empty(2, np.int64)
     for k in range(first, stop):
         need = False
         for p in range(policies):
-            if kind[p, k] == 1:
+            if plan[p, k, 0] == TOP_K:
                 need = True
         if need:
             for g in range(run_groups.shape[0] - 1):
                 window[0], window[1] = run_groups[g], run_groups[g + 1]
-                _thresholds(k, window, system_edges, kind, slots, squared, squared_bits, mode,
-                            threshold, quota, hist, candidates, candidates.view(np.uint64),
-                            candidate_count, bucket, rank, above)
-        _update_blocks(k, phase, A, factor, scale, mean, options, kind, slots, delta,
+                _thresholds(k, window, system_edges, plan, squared, squared_bits, score,
+                            score_bits, mode, threshold, quota, hist, candidates,
+                            candidates.view(np.uint64), candidate_count, bucket, rank, above)
+        _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
-                       block_sum, block_sent, phase_system, system_sum)
-        _reduce_blocks(k, phase, block_sum, block_sent, step_sum, step_sum_sq, transmit_count,
-                       first_nonfinite, phase_run, systems)
+                       block_sum, block_sent, block_got, phase_system, system_sum)
+        _reduce_blocks(k, phase, block_sum, block_sent, block_got, step_sum, step_sum_sq,
+                       transmit_count, delivered_count, first_nonfinite, phase_run, systems)

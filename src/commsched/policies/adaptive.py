@@ -24,21 +24,33 @@ from ..bounds import LEMMA_VARIANTS, bound_criterion
 from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
 from ..errors import ConfigError, check_choice, check_int
 from ..systems.base import SystemParameters
-from .base import Policy, PolicyContext, register_policy
+from .base import Policy, PolicyContext, ShapedPolicy, initial_age, register_policy
 from .schedulers import Predictive, RoundRobin
+from .shapes import Segment
 
 __all__ = ["Adaptive", "AdaptiveState", "simulation_criterion"]
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AdaptiveState:
-    """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``."""
+    """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``.
+
+    ``segments`` are the chosen schemes' shapes from each decision step on (what both
+    engines run); ``age`` as in :class:`~commsched.policies.base.ShapedState`.
+    """
 
     steps: np.ndarray
     choices: tuple[str, ...]
     details: tuple[dict, ...]
+    segments: tuple[Segment, ...] = ()
+    age: np.ndarray | None = None
+
+    def segment_at(self, step: int) -> Segment:
+        """The segment in force at ``step``."""
+        j = int(np.searchsorted(self.steps, step, side="right")) - 1
+        return self.segments[max(j, 0)]
 
 
-class Adaptive(Policy):
+class Adaptive(ShapedPolicy):
     """Switch between round-robin and predictive triggering by a criterion.
 
     Parameters
@@ -101,27 +113,28 @@ class Adaptive(Policy):
             if len(self.decisions) != len(decision_steps):
                 raise ConfigError(f"policy.decisions: expected {len(decision_steps)} choices "
                                   f"(step 0 and each change step), got {len(self.decisions)}")
-            return AdaptiveState(np.asarray(decision_steps), self.decisions,
-                                 tuple({"given": True} for _ in decision_steps))
-        choices, details = [], []
-        for j, step in enumerate(decision_steps):
-            # Derived, not spawned: init must give the same decisions every time.
-            seed = np.random.SeedSequence(context.seed.entropy,
-                                          spawn_key=(*context.seed.spawn_key, j))
-            choice, info = self.decide(context.plant.parameters(step), seed)
-            choices.append(choice)
-            details.append(info)
-        return AdaptiveState(np.asarray(decision_steps), tuple(choices), tuple(details))
+            choices = self.decisions
+            details = tuple({"given": True} for _ in decision_steps)
+        else:
+            choices, found = [], []
+            for j, step in enumerate(decision_steps):
+                # Derived, not spawned: init must give the same decisions every time.
+                seed = np.random.SeedSequence(context.seed.entropy,
+                                              spawn_key=(*context.seed.spawn_key, j))
+                choice, info = self.decide(context.plant.parameters(step), seed)
+                choices.append(choice)
+                found.append(info)
+            choices, details = tuple(choices), tuple(found)
+        schemes = {"round-robin": self.round_robin, "predictive": self.predictive}
+        segments = tuple(Segment(step, schemes[choice].shape(context), self.delta)
+                         for step, choice in zip(decision_steps, choices, strict=True))
+        return AdaptiveState(np.asarray(decision_steps), tuple(choices), details, segments,
+                             initial_age(segments, context))
 
     def scheme_at(self, step: int, state: AdaptiveState) -> Policy:
         """The scheme in force at ``step``."""
         j = int(np.searchsorted(state.steps, step, side="right")) - 1
         return self.round_robin if state.choices[j] == "round-robin" else self.predictive
-
-    def transmit(self, step: int, squared_error: np.ndarray,
-                 state: AdaptiveState) -> tuple[np.ndarray, AdaptiveState]:
-        mask, _ = self.scheme_at(step, state).transmit(step, squared_error, None)
-        return mask, state
 
     def describe(self, state: AdaptiveState) -> dict[str, Any]:
         """The decisions taken, for the summary."""

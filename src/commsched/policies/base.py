@@ -16,18 +16,21 @@ serve several simulations.
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError, check_choice
 from ..systems.base import Plant
+from .shapes import CyclicTable, Segment, TopK
 
-__all__ = ["Policy", "PolicyContext", "check_policy", "make_policy", "policy_kinds",
-           "register_policy"]
+__all__ = ["Policy", "PolicyContext", "ShapedPolicy", "ShapedState", "check_policy",
+           "make_policy", "policy_kinds", "policy_options", "register_policy"]
 
 
 @dataclass(frozen=True)
@@ -77,10 +80,110 @@ class Policy(ABC):
     @abstractmethod
     def transmit(self, step: int, squared_error: np.ndarray,
                  state: Any) -> tuple[np.ndarray, Any]:
-        """Return the transmit mask, shape (R, N), and the next state."""
+        """Return the transmit mask, shape (R, N), and the next state.
+
+        The scheduler and trigger stages of the step pipeline: who holds a slot, and which
+        slot holders have ``||e_i(k)||^2 >= delta``.
+        """
+
+    def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
+        """Return the state after the channel stage: ``delivered`` (R, N) holds the
+        messages of ``step`` that arrived (acknowledged delivery). The default ignores it."""
+        return state
+
+    def lower(self, context: PolicyContext, state: Any) -> tuple[Segment, ...] | str:
+        """The policy as shapes the compiled engine knows, or the reason it has none.
+
+        Returns a tuple of :class:`~commsched.policies.shapes.Segment` (the shape and
+        threshold in force from each segment's start step), or a string saying why the
+        policy cannot be lowered; the simulation then runs on the numpy engine.
+        """
+        return f"{type(self).__name__} does not lower itself to a shape of the compiled engine"
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, slots={self.slots}, delta={self.delta})"
+
+
+@dataclass(frozen=True, eq=False)
+class ShapedState:
+    """State of a :class:`ShapedPolicy`: its segments and, when a segment ranks by age,
+    the ages ``a_i(k)`` of shape (R, N) (else None)."""
+
+    segments: tuple[Segment, ...]
+    age: np.ndarray | None
+
+    def segment_at(self, step: int) -> Segment:
+        """The segment in force at ``step``."""
+        for segment in reversed(self.segments):
+            if segment.start <= step:
+                return segment
+        return self.segments[0]
+
+
+def initial_age(segments: tuple[Segment, ...], context: PolicyContext) -> np.ndarray | None:
+    """Ages ``a_i(0) = 0`` of shape (R, N) when a segment ranks by age, else None."""
+    if any(isinstance(s.shape, TopK) and s.shape.score != "squared_error" for s in segments):
+        return np.zeros((context.runs, context.plant.systems), dtype=np.int64)
+    return None
+
+
+class ShapedPolicy(Policy):
+    """A policy defined by the shapes it lowers to; both engines derive it from them.
+
+    Subclasses implement :meth:`segments` (or, for one shape from step 0 on,
+    :meth:`shape`); the numpy form (:meth:`transmit`, :meth:`feedback`) and the compiled
+    form (:meth:`lower`) follow from it. See ``docs/extending.md``.
+    """
+
+    def shape(self, context: PolicyContext) -> CyclicTable | TopK:
+        """The policy's one shape (used by the default :meth:`segments`)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement shape() or "
+                                  "segments()")
+
+    def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
+        """The shapes in force from each start step (the first starts at 0)."""
+        return (Segment(0, self.shape(context), self.delta),)
+
+    def init(self, context: PolicyContext) -> ShapedState:
+        segments = tuple(self.segments(context))
+        return ShapedState(segments, initial_age(segments, context))
+
+    def transmit(self, step: int, squared_error: np.ndarray,
+                 state: ShapedState) -> tuple[np.ndarray, ShapedState]:
+        if state is None:
+            # Called without init (a stateless use, e.g. one step in a test or a script):
+            # the shapes for a fleet of this width, ages zero.
+            runs, systems = squared_error.shape
+            context = SimpleNamespace(plant=SimpleNamespace(systems=systems), runs=runs,
+                                      steps=step + 1)
+            state = ShapedState(tuple(self.segments(context)), None)
+        segment = state.segment_at(step)
+        shape = segment.shape
+        if isinstance(shape, CyclicTable):
+            holders = shape.holders(step)[None, :]
+        else:
+            age = state.age if state.age is not None else np.zeros(squared_error.shape,
+                                                                      dtype=np.int64)
+            holders = shape.holders(squared_error, age)
+        return holders & (squared_error >= segment.delta), state
+
+    def feedback(self, step: int, delivered: np.ndarray, state: ShapedState) -> ShapedState:
+        if state.age is None:
+            return state
+        return dataclasses.replace(state, age=np.where(delivered, 1, state.age + 1))
+
+    def lower(self, context: PolicyContext, state: ShapedState) -> tuple[Segment, ...] | str:
+        cls = type(self)
+        for method in ("transmit", "feedback"):
+            if getattr(cls, method) is not getattr(ShapedPolicy, method):
+                return (f"{cls.__name__} overrides {method}(), so its shapes may not say "
+                        "what it does")
+        # A subclass may change the rules through any method its parent's shape relies on:
+        # only a class that states its own shape is taken at its word.
+        if not any(name in vars(cls) for name in ("shape", "segments", "init")):
+            return (f"{cls.__name__} inherits its shape from {cls.__mro__[1].__name__}; "
+                    f"define shape() or segments() in {cls.__name__} to run it compiled")
+        return state.segments
 
 
 _REGISTRY: dict[str, Callable[..., Policy]] = {}
@@ -117,9 +220,24 @@ def policy_kinds() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
+def policy_options(kind: str) -> tuple[str, ...] | None:
+    """The options a registered policy kind takes in its ``[[policy]]`` table (besides
+    ``kind``), or None when its factory accepts any keyword."""
+    import inspect
+    factory = _REGISTRY[kind]
+    parameters = inspect.signature(factory).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return None
+    return tuple(p.name for p in parameters
+                 if p.name not in ("slots_periodic", "slots_predictive"))
+
+
 def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta: float,
                 field_name: str = "policy.kind", **options: Any) -> Policy:
     """Build a registered policy from scenario values and its own options.
+
+    An option named like a scenario value (``delta``; ``slots`` for the policy's own slot
+    count) overrides it for this policy.
 
     Parameters
     ----------
@@ -133,14 +251,29 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
         Dotted path named in error messages.
     **options
         The policy's own options from its ``[[policy]]`` table.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown kind, an unknown option (the message lists the valid ones) or an
+        invalid value.
     """
     check_choice(field_name, kind, policy_kinds())
+    table = field_name.rsplit(".", 1)[0]
+    allowed = policy_options(kind)
+    if allowed is not None:
+        for key in options:
+            if key not in allowed:
+                raise ConfigError(f"{table}.{key}: unknown option of a {kind!r} policy; "
+                                  f"expected one of: kind, {', '.join(allowed)}")
+    if "delta" in options:
+        from ..errors import check_real
+        delta = check_real(f"{table}.delta", options.pop("delta"), minimum=0.0)
     try:
         return _REGISTRY[kind](slots_periodic=slots_periodic,
                                slots_predictive=slots_predictive, delta=delta, **options)
     except TypeError as exc:  # an option the factory does not take
-        raise ConfigError(f"{field_name.rsplit('.', 1)[0]}: invalid options for a "
-                          f"{kind!r} policy ({exc})") from None
+        raise ConfigError(f"{table}: invalid options for a {kind!r} policy ({exc})") from None
 
 
 def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any
+from ..errors import check_choice, check_real
+from .base import PolicyContext, ShapedPolicy, check_slots, register_policy
+from .shapes import CyclicTable, TopK, top_k_mask
 
-import numpy as np
-
-from ..errors import check_real
-from .base import Policy, check_slots, register_policy
-
-__all__ = ["Predictive", "RoundRobin", "round_robin_block", "top_k_mask"]
+__all__ = ["ORDERS", "Predictive", "RoundRobin", "round_robin_block", "top_k_mask"]
 
 
 def round_robin_block(step: int, systems: int, slots: int) -> tuple[int, int]:
@@ -17,7 +14,8 @@ def round_robin_block(step: int, systems: int, slots: int) -> tuple[int, int]:
 
     Block ``b = step mod T_per`` with ``T_per = ceil(N / K_per)`` holds systems
     ``b K_per .. b K_per + K_per - 1``; the last block is partly empty when ``K_per``
-    does not divide ``N``. The clock is global (DESIGN Sec. 2).
+    does not divide ``N``. The clock is global (a policy that switches back to
+    round-robin continues the rotation).
 
     Parameters
     ----------
@@ -32,32 +30,16 @@ def round_robin_block(step: int, systems: int, slots: int) -> tuple[int, int]:
     return start, min(start + slots, systems)
 
 
-def top_k_mask(values: np.ndarray, k: int) -> np.ndarray:
-    """Boolean mask of the ``k`` largest entries of each row, ties to the lowest index.
-
-    Parameters
-    ----------
-    values : ndarray, shape (R, N)
-    k : int
-
-    Returns
-    -------
-    ndarray of bool, shape (R, N), exactly ``min(k, N)`` True entries per row.
-    """
-    runs, systems = values.shape
-    if k >= systems:
-        return np.ones_like(values, dtype=bool)
-    # The k-th largest value of each row; entries above it are in, ties at it are
-    # filled in index order (a stable rule that argpartition alone does not give).
-    kth = np.partition(values, systems - k, axis=1)[:, systems - k, None]
-    above = values > kth
-    tied = values == kth
-    missing = k - above.sum(axis=1, keepdims=True)
-    return above | (tied & (np.cumsum(tied, axis=1) <= missing))
+ORDERS = ("blocks", "circular")
 
 
-class RoundRobin(Policy):
+class RoundRobin(ShapedPolicy):
     """Round-robin scheduling with ``K_per`` slots and threshold ``delta``.
+
+    A cyclic slot table on the global clock: ``order="blocks"`` (the paper's reading)
+    gives step ``k`` block ``k mod T_per`` (:func:`round_robin_block`); ``"circular"``
+    gives it systems ``(k K_per + j) mod N``, ``j < K_per``, so every slot is used when
+    ``K_per`` does not divide ``N``.
 
     Parameters
     ----------
@@ -67,22 +49,28 @@ class RoundRobin(Policy):
         Trigger threshold (paper eq. 4).
     name : str
         Result name, ``"round-robin"`` by default.
+    order : {"blocks", "circular"}
+        Which systems share a step.
     """
 
-    def __init__(self, slots: int, delta: float, name: str = "round-robin") -> None:
+    def __init__(self, slots: int, delta: float, name: str = "round-robin",
+                 order: str = "blocks") -> None:
         self.slots = check_slots("slots_periodic", slots)
         self.delta = check_real("delta", delta, minimum=0.0)
         self.name = name
+        self.order = check_choice("policy.order", order, ORDERS)
 
-    def transmit(self, step: int, squared_error: np.ndarray,
-                 state: Any) -> tuple[np.ndarray, Any]:
-        mask = np.zeros(squared_error.shape, dtype=bool)
-        start, stop = round_robin_block(step, squared_error.shape[1], self.slots)
-        mask[:, start:stop] = squared_error[:, start:stop] >= self.delta
-        return mask, state
+    def table(self, systems: int) -> CyclicTable:
+        """The slot table for a fleet of ``systems``."""
+        if self.order == "blocks":
+            return CyclicTable.blocks(systems, self.slots)
+        return CyclicTable.circular(systems, self.slots)
+
+    def shape(self, context: PolicyContext) -> CyclicTable:
+        return self.table(context.plant.systems)
 
 
-class Predictive(Policy):
+class Predictive(ShapedPolicy):
     """Predictive triggering: ``K_pred`` slots to the largest squared errors.
 
     Slots go to the ``K_pred`` systems with the largest ``||e_i(k)||^2`` (ties to the
@@ -103,17 +91,16 @@ class Predictive(Policy):
         self.delta = check_real("delta", delta, minimum=0.0)
         self.name = name
 
-    def transmit(self, step: int, squared_error: np.ndarray,
-                 state: Any) -> tuple[np.ndarray, Any]:
-        mask = top_k_mask(squared_error, self.slots)
-        mask &= squared_error >= self.delta
-        return mask, state
+    def shape(self, context: PolicyContext) -> TopK:
+        return TopK(self.slots, "squared_error")
 
 
 @register_policy("round-robin")
 def _make_round_robin(*, slots_periodic: int, slots_predictive: int, delta: float,
-                      name: str = "round-robin", slots: int | None = None) -> RoundRobin:
-    return RoundRobin(slots_periodic if slots is None else slots, delta, name=name)
+                      name: str = "round-robin", slots: int | None = None,
+                      order: str = "blocks") -> RoundRobin:
+    return RoundRobin(slots_periodic if slots is None else slots, delta, name=name,
+                      order=order)
 
 
 @register_policy("predictive")

@@ -1,0 +1,231 @@
+"""The scheduler shapes both engines implement, each with its numpy form.
+
+A scheduler lowers itself (:meth:`commsched.Policy.lower`) to a sequence of
+:class:`Segment` s, each a shape in force from a step on with its threshold. The numpy
+engine runs a lowered policy through the shapes' methods below; the compiled engine
+(:mod:`commsched._fast`) implements the same shapes in its kernels. A new scheduler of one
+of these shapes therefore runs in both engines without touching either:
+
+:class:`CyclicTable`
+    a static periodic schedule: row ``k mod L`` of the table holds the slots of step
+    ``k`` (global clock). Round-robin in both orders, and any offline schedule.
+:class:`TopK`
+    the ``K`` systems with the largest per-system score, ties to the lowest index; the
+    score is the squared error (predictive triggering), the age (steps since the last
+    delivered message) or a value looked up from the age in a per-system table.
+
+Ages follow the pipeline: ``a_i(0) = 0``; ``a_i(k+1) = 1`` if system ``i``'s message of
+step ``k`` was delivered, else ``a_i(k) + 1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = ["SCORES", "CyclicTable", "Segment", "TopK", "top_k_mask"]
+
+#: Scores a :class:`TopK` shape can rank by.
+SCORES = ("squared_error", "age", "age_lookup")
+
+
+def top_k_mask(values: np.ndarray, k: int) -> np.ndarray:
+    """Boolean mask of the ``k`` largest entries of each row, ties to the lowest index.
+
+    NaN counts as the largest value (as in ``numpy.partition``).
+
+    Parameters
+    ----------
+    values : ndarray, shape (R, N)
+    k : int
+
+    Returns
+    -------
+    ndarray of bool, shape (R, N), exactly ``min(k, N)`` True entries per row.
+    """
+    runs, systems = values.shape
+    if k >= systems:
+        return np.ones_like(values, dtype=bool)
+    # The k-th largest value of each row; entries above it are in, ties at it are
+    # filled in index order (a stable rule that argpartition alone does not give).
+    kth = np.partition(values, systems - k, axis=1)[:, systems - k, None]
+    above = values > kth
+    tied = values == kth
+    missing = k - above.sum(axis=1, keepdims=True)
+    return above | (tied & (np.cumsum(tied, axis=1) <= missing))
+
+
+@dataclass(frozen=True, eq=False)
+class CyclicTable:
+    """A static periodic schedule: the slot holders of step ``k`` are row ``k mod L``.
+
+    Stored as runs of consecutive systems (compact for round-robin, whose rows are one or
+    two runs): row ``j`` is the ranges ``row_start[j] .. row_start[j + 1] - 1``, range
+    ``m`` the systems ``low[m] .. high[m] - 1``. Build it with :meth:`from_rows`,
+    :meth:`blocks` or :meth:`circular`.
+
+    Attributes
+    ----------
+    row_start : ndarray of int64, shape (L + 1,)
+    low, high : ndarray of int64, shape (ranges,)
+        Sorted, disjoint, non-adjacent ranges within each row.
+    systems : int
+        ``N``.
+    """
+
+    row_start: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    systems: int
+
+    @classmethod
+    def from_rows(cls, rows, systems: int) -> CyclicTable:
+        """Build from ``L`` collections of slot holders (sorted and made unique here).
+
+        Parameters
+        ----------
+        rows : iterable of iterables of int
+        systems : int
+        """
+        row_start, low, high = [0], [], []
+        for row in rows:
+            row = np.unique(np.asarray(row, dtype=np.int64))
+            if row.size:
+                if row[0] < 0 or row[-1] >= systems:
+                    raise ValueError(f"slot holders must lie in 0..{systems - 1}, got "
+                                     f"{row.tolist()}")
+                breaks = np.flatnonzero(np.diff(row) != 1) + 1
+                starts = np.concatenate([[0], breaks]).astype(np.int64)
+                stops = np.concatenate([breaks, [row.size]]).astype(np.int64)
+                low.extend(row[starts].tolist())
+                high.extend((row[stops - 1] + 1).tolist())
+            row_start.append(len(low))
+        if len(row_start) == 1:
+            raise ValueError("a cyclic table needs at least one row")
+        return cls(np.asarray(row_start, dtype=np.int64), np.asarray(low, dtype=np.int64),
+                   np.asarray(high, dtype=np.int64), systems)
+
+    @classmethod
+    def blocks(cls, systems: int, slots: int) -> CyclicTable:
+        """Round-robin in blocks: row ``b`` holds systems ``b K .. min(b K + K, N) - 1``,
+        ``L = ceil(N / K)`` (the last block is partly empty when ``K`` does not divide
+        ``N``)."""
+        period = -(-systems // slots)
+        low = np.arange(period, dtype=np.int64) * slots
+        return cls(np.arange(period + 1, dtype=np.int64), low,
+                   np.minimum(low + slots, systems), systems)
+
+    @classmethod
+    def circular(cls, systems: int, slots: int) -> CyclicTable:
+        """Round-robin in circular order: row ``k`` holds systems ``(k K + j) mod N``,
+        ``j = 0 .. K - 1``, every slot used; ``L = N / gcd(N, K)``."""
+        if slots >= systems:
+            return cls.blocks(systems, slots)
+        cycle = systems // math.gcd(systems, slots)
+        first = (np.arange(cycle, dtype=np.int64) * slots) % systems
+        end = first + slots
+        wraps = end > systems
+        counts = 1 + wraps.astype(np.int64)
+        row_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        low = np.empty(int(counts.sum()), dtype=np.int64)
+        high = np.empty_like(low)
+        # A wrapping row is two ranges, the one from 0 first (rows are sorted).
+        head = row_start[:-1]
+        low[head] = np.where(wraps, 0, first)
+        high[head] = np.where(wraps, end - systems, end)
+        tail = head[wraps] + 1
+        low[tail] = first[wraps]
+        high[tail] = systems
+        return cls(row_start, low, high, systems)
+
+    @property
+    def cycle(self) -> int:
+        """``L``, the number of rows."""
+        return self.row_start.shape[0] - 1
+
+    @property
+    def slots(self) -> int:
+        """The largest number of slot holders in one row."""
+        rows = np.repeat(np.arange(self.cycle), np.diff(self.row_start))
+        return int(np.bincount(rows, weights=self.high - self.low,
+                               minlength=self.cycle).max())
+
+    def row(self, step: int) -> np.ndarray:
+        """The systems holding a slot at ``step``, ascending."""
+        j = step % self.cycle
+        parts = [np.arange(lo, hi) for lo, hi in zip(
+            self.low[self.row_start[j]:self.row_start[j + 1]],
+            self.high[self.row_start[j]:self.row_start[j + 1]], strict=True)]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    def holders(self, step: int) -> np.ndarray:
+        """Boolean mask of shape (N,) of the systems holding a slot at ``step``."""
+        mask = np.zeros(self.systems, dtype=bool)
+        j = step % self.cycle
+        for m in range(self.row_start[j], self.row_start[j + 1]):
+            mask[self.low[m]:self.high[m]] = True
+        return mask
+
+
+@dataclass(frozen=True, eq=False)
+class TopK:
+    """The ``slots`` systems with the largest score, ties to the lowest index.
+
+    Attributes
+    ----------
+    slots : int
+        ``K``.
+    score : {"squared_error", "age", "age_lookup"}
+        What is ranked: ``||e_i(k)||^2``, the age ``a_i(k)``, or ``lookup[i, min(a_i(k),
+        H - 1)]``.
+    lookup : ndarray, shape (1 or N, H), optional
+        Non-negative scores by age (row 0 for every system when it has one row); only
+        for ``"age_lookup"``.
+    """
+
+    slots: int
+    score: Literal["squared_error", "age", "age_lookup"] = "squared_error"
+    lookup: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {self.score!r}")
+        if (self.score == "age_lookup") != (self.lookup is not None):
+            raise ValueError("a lookup table is given exactly for score='age_lookup'")
+        if self.lookup is not None:
+            lookup = np.ascontiguousarray(self.lookup, dtype=np.float64)
+            if lookup.ndim != 2 or lookup.shape[1] < 1:
+                raise ValueError("the lookup table must have shape (1 or N, H)")
+            if np.any(lookup < 0) or not np.all(np.isfinite(lookup)):
+                raise ValueError("lookup scores must be finite and non-negative")
+            object.__setattr__(self, "lookup", lookup)
+
+    def scores(self, squared_error: np.ndarray, age: np.ndarray) -> np.ndarray:
+        """The ranked values, shape (R, N), from the squared errors and the ages."""
+        if self.score == "squared_error":
+            return squared_error
+        if self.score == "age":
+            return age.astype(np.float64)
+        lookup = self.lookup
+        column = np.minimum(age, lookup.shape[1] - 1)
+        return lookup[0][column] if lookup.shape[0] == 1 else np.take_along_axis(
+            lookup, column.T, axis=1).T
+
+    def holders(self, squared_error: np.ndarray, age: np.ndarray) -> np.ndarray:
+        """Boolean mask of shape (R, N) of the slot holders."""
+        return top_k_mask(self.scores(squared_error, age), self.slots)
+
+
+Shape = CyclicTable | TopK
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """A lowered policy from step ``start`` on: its shape and its threshold ``delta``."""
+
+    start: int
+    shape: Shape
+    delta: float
