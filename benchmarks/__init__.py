@@ -1,4 +1,4 @@
-"""commsched's benchmark suite (issue 4): ``python -m benchmarks [--quick]``.
+"""commsched's benchmark suite: ``python -m benchmarks [--quick]``.
 
 See :mod:`benchmarks.run` for what is measured and ``benchmarks/README.md`` for how to
 read the table.

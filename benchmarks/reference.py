@@ -1,10 +1,10 @@
 """The two reference rates of every row: a plain Python loop and the normals floor.
 
 ``plain_loop_rate``
-    the recursion of DESIGN Sec. 2 written the way research code usually is: loops over
-    runs, steps, policies and systems, a small numpy product per system, ``sorted`` for
-    the top-K. Measured on a reduced size of the same workload (same fleet, policies and
-    schedule) and reported as system-steps per second.
+    the step recursion of ``docs/semantics.md`` (Sec. 2) written the way research code
+    usually is: loops over runs, steps, policies and systems, a small numpy product per
+    system, ``sorted`` for the top-K. Measured on a reduced size of the same workload (same
+    fleet, policies and schedule) and reported as system-steps per second.
 ``normals_floor``
     the rate of drawing the workload's standard normals and nothing else, with the
     fastest generator this machine has (the compiled engine's inlined SFC64 + ziggurat on

@@ -15,7 +15,7 @@ so the cart-pole fleet fits the autonomous model ``x(k+1) ~ A x(k)`` and the unk
 and noise forces end up in the residual (:mod:`commsched.systems.cartpole`).
 
 The residual statistics, mean ``mu_i`` and covariance ``Sigma_i``, are what the criteria of
-the adaptive scheme take as the noise model (DESIGN Sec. 2 and 3).
+the adaptive scheme take as the noise model (``docs/semantics.md``, Sec. 2.5 and 7).
 
 Shapes follow the engine's axis order with the step axis of a log inserted:
 ``states`` is (R, T + 1, N, n) (runs, steps, systems, state), ``inputs`` (R, T, N, m).

@@ -161,7 +161,7 @@ class SimulationResult:
         return out
 
     def summary(self) -> dict[str, Any]:
-        """The content of ``summary.json`` (DESIGN Sec. 6), JSON-ready."""
+        """The content of ``summary.json``, JSON-ready."""
         from . import __version__
         meta = dict(self.metadata)
         phase_extras = meta.pop("phases", None) or [{} for _ in self.phases]
@@ -174,7 +174,7 @@ class SimulationResult:
             "runs": self.runs,
             "steps": self.steps,
             "reproduces_paper": meta.pop("reproduces_paper", None),
-            # Always present (DESIGN Sec. 6), null for a result not built from a scenario.
+            # Always present, null for a result not built from a scenario.
             "config": meta.pop("config", None),
             **meta,
             "policies": list(self.policies),

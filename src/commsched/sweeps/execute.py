@@ -29,7 +29,8 @@ from .tasks import compute_criteria, compute_runs
 
 __all__ = ["SweepOutcome", "run_sweep"]
 
-#: System-steps per second assumed when sizing the embedded executor (DESIGN Sec. 8).
+#: System-steps per second assumed when sizing the embedded executor (a conservative rate;
+#: the README's performance table has measured ones).
 ENGINE_RATE = 1.5e7
 #: Below this estimated serial time (seconds) the embedded default runs in-process: a
 #: LocalCluster costs about 2 s to start, and small sweeps would not win that back.

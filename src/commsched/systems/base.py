@@ -12,8 +12,8 @@ so a plant is fully described by its model at each step and its one-step *residu
 ``w``. For a linear fleet with an exact model ``w`` is the process noise ``v``; for an
 identified model of a nonlinear plant (the MuJoCo cart-poles) it is the identification
 residual along the true trajectory. Because communication does not act on the plant
-(control is local, DESIGN Sec. 2), the residuals are the same for every policy: common
-random numbers come for free.
+(control is local; ``docs/semantics.md``, Sec. 2.5), the residuals are the same for every
+policy: common random numbers come for free.
 """
 
 from __future__ import annotations

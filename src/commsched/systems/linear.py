@@ -1,11 +1,12 @@
-"""Fleets of linear time-invariant systems with scheduled changes (paper eq. 1, DESIGN Sec. 2).
+"""Fleets of linear time-invariant systems with scheduled changes (paper eq. 1).
 
 .. math::
 
     x_i(k+1) = A_i x_i(k) + v_i(k), \\qquad v_i(k) \\sim \\mathcal N(\\mu_i, \\Sigma_i)
 
 The remote estimators know the current ``A_i`` (the paper assumes changes are detected and
-the systems re-identified), so the one-step residual is the process noise itself.
+the systems re-identified), so the one-step residual is the process noise itself. How
+noise, changes and phases are read: ``docs/semantics.md``, Sec. 1 and 2.4.
 """
 
 from __future__ import annotations
