@@ -1,4 +1,4 @@
-"""Least-squares identification of linear models from logged trajectories (paper Sec. 5.2).
+"""Least-squares identification of linear models from logged trajectories (paper Sec. 4.2).
 
 The paper identifies the closed-loop matrices of its cart-poles "via least-squares both
 before and after the change in the dynamics"; the remote estimators then predict with the

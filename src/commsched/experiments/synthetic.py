@@ -1,4 +1,4 @@
-"""The paper's synthetic example (Sec. 5.1), in two readings (``docs/semantics.md``, Sec. 5).
+"""The paper's synthetic example (Sec. 4.1), in two readings (``docs/semantics.md``, Sec. 5).
 
 The text describes round-robin and predictive triggering as similar at first, predictive
 better after one system becomes noisy (step 100) and round-robin better after fifteen
@@ -15,7 +15,7 @@ from .scenario import Scenario
 
 _CLAIM = ("phase 1 (steps 0-99): round-robin and predictive close; phase 2 (100-199): "
           "predictive lower; phase 3 (200-299): round-robin lower; the adaptive scheme "
-          "follows the better one (paper Sec. 5.1, Fig. 2)")
+          "follows the better one (paper Sec. 4.1, Fig. 2)")
 
 
 def _synthetic(name: str, description: str, *, variance: float, stable: bool,
@@ -37,26 +37,26 @@ def _synthetic(name: str, description: str, *, variance: float, stable: bool,
 
 
 @experiment("paper-synthetic",
-            "Sec. 5.1, reproducing reading: 20 systems, variance 0.01, system 19 -> 0.5 at "
+            "Sec. 4.1, reproducing reading: 20 systems, variance 0.01, system 19 -> 0.5 at "
             "step 100, systems 5..19 -> 0.2 at step 200, stable shared A")
 def paper_synthetic() -> Scenario:
-    """The reading of Sec. 5.1 that reproduces the paper's described behaviour."""
+    """The reading of Sec. 4.1 that reproduces the paper's described behaviour."""
     return _synthetic(
         "paper-synthetic",
-        "Paper Sec. 5.1, reproducing reading: initial variance 0.01 "
+        "Paper Sec. 4.1, reproducing reading: initial variance 0.01 "
         "(not 1), system 19 to 0.5 at step 100, systems 5..19 to 0.2 at step 200, one "
         "shared A with U[-1,1] entries redrawn until its spectral radius is below 1.",
         variance=0.01, stable=True, last_group=list(range(5, 20)))
 
 
 @experiment("paper-synthetic-literal",
-            "Sec. 5.1 read literally: variance 1, system 19 -> 0.5 at step 100, systems "
+            "Sec. 4.1 read literally: variance 1, system 19 -> 0.5 at step 100, systems "
             "4..19 (paper i >= 5) -> 0.2 at step 200, unconstrained shared A")
 def paper_synthetic_literal() -> Scenario:
-    """Sec. 5.1 with the printed parameters; it does not reproduce the described figure."""
+    """Sec. 4.1 with the printed parameters; it does not reproduce the described figure."""
     return _synthetic(
         "paper-synthetic-literal",
-        "Paper Sec. 5.1 read literally: variance 1 for all, sigma_N = 0.5 at step 100, "
+        "Paper Sec. 4.1 read literally: variance 1 for all, sigma_N = 0.5 at step 100, "
         "sigma_i = 0.2 for paper-i >= 5 (0-based 4..19) at step 200, one shared A with "
         "U[-1,1] entries and no stability constraint. The noise decreases, so this reading "
         "is not expected to show the paper's pattern.",
