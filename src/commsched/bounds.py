@@ -206,7 +206,7 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
 
 def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
                      slots_predictive: int, variant: LemmaVariant = "precise") -> float:
-    """Lemma 1 (eq. 7): the paper's bound on the squared error under predictive triggering.
+    """Lemma 1 (eq. 6): the paper's bound on the squared error under predictive triggering.
 
     Systems are sorted by gain ``zeta`` ascending; ``T = ceil(N / K_pred)`` groups of
     ``K_pred`` systems communicate in turn, each group represented by one system ``g_j``:
@@ -214,7 +214,7 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
     * ``"precise"`` (default, the proof idea made exact): ``g_j = (j - 1) K_pred`` (0-based
       sorted index, the lowest gain of group ``j``), ``b_0 = delta``,
       ``b_j = ||A_{g_j}||^2 b_{j-1} + Tr Sigma_{g_j}``, bound ``b_T``.
-    * ``"printed"``: eq. (7) as printed, with its index slips: the product starts at
+    * ``"printed"``: eq. (6) as printed, with its index slips: the product starts at
       ``s = j``, and the trace term is read as ``Tr Sigma_j`` of the ``j``-th sorted system
       (the printed ``Sigma_s`` stands outside the product that binds ``s``).
     * ``"group-max"``: ``g_j = min(j K_pred, N) - 1``, the largest gain of each group. Held

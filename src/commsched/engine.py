@@ -5,7 +5,7 @@ The step pipeline, the same in both engines, for every policy ``p`` side by side
 
 1. **record the cost** ``||e_i(k)||^2`` (before the step's message has any effect);
 2. **scheduler**: who holds a slot (a cyclic table, the top ``K`` of a score, ...);
-3. **trigger**: a slot holder transmits iff ``||e_i(k)||^2 >= delta`` (paper eq. 4);
+3. **trigger**: a slot holder transmits iff ``||e_i(k)||^2 >= delta`` (paper eq. 3);
 4. **channel**: which transmitted messages are delivered (acknowledged, so sensor and
    estimator agree on the outcome; :mod:`commsched.channels`);
 5. **reset and propagate**: ``e(k+1) = A_model(k) (1 - d(k)) e(k) + w(k)`` with ``d`` the

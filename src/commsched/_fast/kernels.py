@@ -653,18 +653,20 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                         low = high = quota = cursor = 0
                         threshold = 0.0
                         ranking = False
-                        if policy_plan[p, k, 0] == CYCLIC:
-                            mode, low, high, cursor = _cyclic_decision(k, policy_plan[p, k, 2], 0,
-                                                                       schedule)
+                        shape, K, index, ranked_by = (policy_plan[p, k, 0],
+                                                      policy_plan[p, k, 1],
+                                                      policy_plan[p, k, 2],
+                                                      policy_plan[p, k, 3])
+                        if shape == CYCLIC:
+                            mode, low, high, cursor = _cyclic_decision(k, index, 0, schedule)
                         else:
-                            ranking = policy_plan[p, k, 3] != SCORE_SQUARED
+                            ranking = ranked_by != SCORE_SQUARED
                             values = ranked_score[p, r] if ranking else squared[p, r]
-                            mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1], top,
-                                                                  scratch)
+                            mode, threshold, quota = _kth_largest(values, K, top, scratch)
                         total, sent, got = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared, mode, low, high,
-                            cursor, threshold, quota, policy_delta[p, k], ranking, schedule, channel,
-                            memory, options, phase_system, g, phase, system_sum, x)
+                            cursor, threshold, quota, policy_delta[p, k], ranking, schedule,
+                            channel, memory, options, phase_system, g, phase, system_sum, x)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean

@@ -1,6 +1,6 @@
 """The adaptive scheme: pick round-robin or predictive triggering whenever the dynamics change.
 
-As in the paper (Sec. 5.1), change times are known (detected, the systems re-identified), so
+As in the paper (Sec. 4.1), change times are known (detected, the systems re-identified), so
 the choice is made at step 0 and at every change step, from the model in force then. Two
 criteria:
 

@@ -8,7 +8,7 @@ Gymnasium's ``step``, is small and exact:
 ``transmit, state = policy.transmit(step, squared_error, state)``
     ``squared_error`` has shape (R, N) (runs, systems) and holds ``||e_i(k)||^2``;
     ``transmit`` is a boolean array of the same shape with at most ``policy.slots`` True
-    entries per row, and only where ``squared_error >= policy.delta`` (paper eq. 4).
+    entries per row, and only where ``squared_error >= policy.delta`` (paper eq. 3).
 
 The state is explicit, so a policy object is immutable configuration and one object can
 serve several simulations.
@@ -66,7 +66,7 @@ class Policy(ABC):
         Maximum number ``K`` of transmissions per step.
     delta : float
         Trigger threshold: a system with an awarded slot transmits iff
-        ``||e_i(k)||^2 >= delta`` (paper eq. 4).
+        ``||e_i(k)||^2 >= delta`` (paper eq. 3).
     """
 
     name: str

@@ -46,7 +46,7 @@ class RoundRobin(ShapedPolicy):
     slots : int
         ``K_per``, slots per step.
     delta : float
-        Trigger threshold (paper eq. 4).
+        Trigger threshold (paper eq. 3).
     name : str
         Result name, ``"round-robin"`` by default.
     order : {"blocks", "circular"}
@@ -81,7 +81,7 @@ class Predictive(ShapedPolicy):
     slots : int
         ``K_pred``, slots per step left after the priority exchange.
     delta : float
-        Trigger threshold (paper eq. 4).
+        Trigger threshold (paper eq. 3).
     name : str
         Result name, ``"predictive"`` by default.
     """
