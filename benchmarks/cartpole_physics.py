@@ -13,8 +13,8 @@ are timed for each fleet size:
     a bare loop that recomputes the control at every physics step (``mj_step`` once per
     physics step), the worst case for the Python overhead.
 
-Run: ``python benchmarks/cartpole_physics.py [--seconds 3]``. DESIGN Sec. 8 expects at least
-4e5 steps/s for 1000 carts on the 2-core development machine.
+Run: ``python benchmarks/cartpole_physics.py [--seconds 3]``. The target is at least 4e5
+steps/s for 1000 carts on a 2-core machine.
 """
 
 from __future__ import annotations
