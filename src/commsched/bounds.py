@@ -1,9 +1,9 @@
-"""Error bounds of the paper, corrected where DESIGN Sec. 3 says so. Pure functions on arrays.
+"""Error bounds of the paper, corrected where it is wrong (docs/semantics.md). Pure functions.
 
 All norms are spectral norms. Shapes: ``A`` is (n, n) (shared) or (N, n, n); ``covariance``
 is (N, n, n); results per system have shape (N,).
 
-Known limits (DESIGN Sec. 3), stated here so nobody relies on more than holds:
+Known limits, stated here so nobody relies on more than holds:
 
 * Prop. 1 as printed drops a square; :func:`periodic_bound` implements the squared form
   that its proof derives, and it holds (tested in Monte-Carlo).

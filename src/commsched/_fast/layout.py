@@ -3,7 +3,7 @@
 Both engines (the numpy step loop and the compiled kernels) consume the process noise of a
 :class:`commsched.LinearFleet` through this layout, so they see the very same numbers and
 their results agree bit for bit in the errors and transmissions, whatever the backend, the
-thread count or whether traces are kept (DESIGN Sec. 9).
+thread count or whether traces are kept (same seed, same numbers).
 
 The ``runs x systems`` grid is cut into rectangular *chunks*; each chunk owns one SFC64
 stream and draws its standard normals in (step, run, system, component) order. A compiled

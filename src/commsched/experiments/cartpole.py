@@ -1,4 +1,4 @@
-"""MuJoCo cart-pole experiments: the paper's Sec. 5.2 and the held cart of Sec. 3.3.
+"""MuJoCo cart-pole experiments: the paper's Sec. 4.2 and the held cart of Sec. 3.3.
 
 Registers the plant kind ``dynamics.kind = "cartpole"`` for scenario files and the named
 experiments ``paper-cartpole`` and ``mager-disturbance``. A cart-pole scenario::
@@ -215,20 +215,20 @@ _POLICIES = [{"kind": "round-robin"}, {"kind": "predictive"},
 _PAPER_CLAIM = ("phase 1 (steps 0-99, identical carts): round-robin and predictive "
                 "triggering almost identical; phase 2 (100-299, carts 15-19 with a third of "
                 "the cart mass): predictive triggering lower; the adaptive scheme follows the "
-                "better one (paper Sec. 5.2, Fig. 3)")
+                "better one (paper Sec. 4.2, Fig. 3)")
 _MAGER_CLAIM = ("one cart held 1 m from its set point by a force its estimator does not "
                 "model (a non-zero-mean residual): predictive triggering clearly lower than "
                 "round-robin (paper Sec. 3.3, citing Mager et al. 2021)")
 
 
 @experiment("paper-cartpole",
-            "Sec. 5.2: 20 MuJoCo cart-poles under LQR with a sine on the input, identified "
+            "Sec. 4.2: 20 MuJoCo cart-poles under LQR with a sine on the input, identified "
             "closed loops, cart mass of carts 15..19 divided by 3 at step 100")
 def paper_cartpole() -> Scenario:
-    """The paper's cart-pole experiment (Sec. 5.2, Fig. 3)."""
+    """The paper's cart-pole experiment (Sec. 4.2, Fig. 3)."""
     return Scenario.from_dict({
         "scenario": {"name": "paper-cartpole", "description": (
-            "Paper Sec. 5.2: 20 MuJoCo cart-poles (one model), local LQR state feedback "
+            "Paper Sec. 4.2: 20 MuJoCo cart-poles (one model), local LQR state feedback "
             "with a 5 N, 1 Hz sine and 0.3 N noise added to the force, closed-loop matrices "
             "identified by least squares before and after the change, the cart mass of "
             "carts 15..19 divided by 3 at step 100. K_per = 5, K_pred = 4, delta = 0.01. "

@@ -1,4 +1,4 @@
-"""Schedulers and triggers: who transmits at each step (DESIGN Sec. 2)."""
+"""Schedulers and triggers: who transmits at each step (docs/semantics.md)."""
 
 from .adaptive import Adaptive, AdaptiveState, simulation_criterion
 from .base import Policy, PolicyContext, check_policy, make_policy, policy_kinds, register_policy

@@ -1,4 +1,4 @@
-"""Fleets of MuJoCo cart-poles under local LQR control (paper Sec. 5.2 and Sec. 3.3).
+"""Fleets of MuJoCo cart-poles under local LQR control (paper Sec. 4.2 and Sec. 3.3).
 
 The state of one cart-pole, in SI units, in this order everywhere (logs, residuals,
 identified matrices, estimation errors):

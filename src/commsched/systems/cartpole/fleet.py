@@ -63,7 +63,7 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MassChange:
-    """Divide the cart mass of some carts by ``factor`` from ``step`` on (paper Sec. 5.2).
+    """Divide the cart mass of some carts by ``factor`` from ``step`` on (paper Sec. 4.2).
 
     Parameters
     ----------
