@@ -16,7 +16,7 @@ Known limits, stated here so nobody relies on more than holds:
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -31,6 +31,7 @@ __all__ = [
     "periodic_period",
     "predictive_bound",
     "predictive_period",
+    "schedule_expectation",
 ]
 
 LemmaVariant = Literal["precise", "printed", "group-max"]
@@ -157,7 +158,7 @@ def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
 
 
 def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: int,
-                         mean: np.ndarray | None = None) -> np.ndarray:
+                         mean: np.ndarray | None = None, reset: str = "noise") -> np.ndarray:
     """Exact ``E||e_i||^2`` just before a round-robin slot at ``delta = 0``, shape (N,).
 
     At ``delta = 0`` every awarded slot is used, so after a slot the error restarts from
@@ -183,14 +184,18 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
         ``K_per``.
     mean : ndarray, shape (N, n), optional
         Noise means ``mu_i``; zero when omitted.
+    reset : {"noise", "zero"}
+        The reset convention: under ``"zero"`` a delivered message makes the error zero,
+        so one step of noise less has accumulated before the next slot (``T - 1`` terms).
 
     Returns
     -------
     ndarray, shape (N,)
     """
+    check_choice("reset", reset, ("noise", "zero"))
     covariance = np.asarray(covariance, dtype=float)
     A = _per_system(A, covariance)
-    period = periodic_period(covariance.shape[0], slots_periodic)
+    period = periodic_period(covariance.shape[0], slots_periodic) - (reset == "zero")
     power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
     spread = np.zeros(covariance.shape[0])
     drift = np.zeros(covariance.shape[:2])
@@ -202,6 +207,91 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
                 drift += np.einsum("nij,nj->ni", power, mean)
             power = power @ A
     return spread if mean is None else spread + np.sum(drift ** 2, axis=-1)
+
+
+def _age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
+    """``f(h) = Tr sum_{m<h} A^m Sigma A^m'`` for ``h = 0 .. horizon``, shape (horizon + 1,)
+    for one system (``A`` (n, n), ``covariance`` (n, n))."""
+    costs = np.zeros(horizon + 1)
+    power = np.eye(A.shape[-1])
+    with np.errstate(over="ignore", invalid="ignore"):
+        for h in range(horizon):
+            costs[h + 1] = costs[h] + np.trace(power @ covariance @ power.T)
+            power = power @ A
+    return costs
+
+
+def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any = 0.0,
+                         reset: str = "noise", tolerance: float = 1e-15) -> np.ndarray:
+    r"""Exact long-run mean of ``E||e_i(k)||^2`` under a static cyclic schedule at
+    ``delta = 0`` with independent message loss, shape (N,).
+
+    At ``delta = 0`` every slot is used. With loss probability ``p_i``, the last delivery
+    before step ``k`` came at the ``m``-th previous slot with probability
+    ``(1 - p_i) p_i^(m - 1)``; at distance ``d_m(k)`` back, the error has accumulated
+    ``d_m(k)`` steps of noise (``d_m(k) - 1`` under the zero reset), so with zero-mean noise
+
+    .. math::
+
+        E\|e_i(k)\|^2 = \sum_{m \ge 1} (1 - p_i) p_i^{m-1} f_i(d_m(k)),
+        \qquad f_i(h) = \operatorname{Tr} \sum_{m<h} A_i^m \Sigma_i A_i^{m\top},
+
+    averaged over the ``L`` steps of the cycle. For round-robin in blocks it is
+    ``(1 - p) / T sum_{a >= 1} f(a) p^(ceil(a / T) - 1)``. The series converges when
+    ``p ||A^L||^2``-growth is below one; where it does not (and for a system that never
+    holds a slot) the result is ``inf``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+    covariance : ndarray, shape (N, n, n)
+    table : CyclicTable
+        The schedule (:class:`commsched.policies.shapes.CyclicTable`, e.g.
+        ``RoundRobin(K, 0).table(N)``).
+    loss : float or ndarray of shape (N,)
+        Loss probability per transmitted message (Bernoulli channel).
+    reset : {"noise", "zero"}
+    tolerance : float
+        Relative size of the last series term kept.
+    """
+    check_choice("reset", reset, ("noise", "zero"))
+    covariance = np.asarray(covariance, dtype=float)
+    A = _per_system(A, covariance)
+    systems = covariance.shape[0]
+    loss = np.broadcast_to(np.asarray(loss, dtype=float), (systems,))
+    cycle = table.cycle
+    slot_steps: list[list[int]] = [[] for _ in range(systems)]
+    for step in range(cycle):
+        for i in table.row(step):
+            slot_steps[int(i)].append(step)
+    out = np.empty(systems)
+    for i in range(systems):
+        slots = np.asarray(slot_steps[i])
+        if slots.size == 0:
+            out[i] = np.inf
+            continue
+        p = float(loss[i])
+        if p >= 1.0:
+            out[i] = np.inf
+            continue
+        # Distances back to the previous slots: the first c from one cycle, then +L.
+        steps = np.arange(cycle)[:, None]
+        first = np.sort(np.where((steps - slots) % cycle == 0, cycle,
+                                 (steps - slots) % cycle), axis=1)      # (L, c)
+        rounds = 1 if p == 0.0 else int(np.ceil(np.log(tolerance) / np.log(p))) + 1
+        distances = (first[:, None, :] + cycle * np.arange(rounds)[None, :, None]).reshape(
+            cycle, -1)                                                   # (L, rounds c)
+        weights = (1.0 - p) * p ** np.arange(distances.shape[1])
+        ages = distances - (reset == "zero")
+        costs = _age_costs(A[i], covariance[i], int(ages.max()))
+        with np.errstate(over="ignore", invalid="ignore"):
+            terms = weights * costs[ages]
+            value = float(terms.sum(axis=1).mean())
+            # The last round of terms must be negligible, else the series diverges.
+            tail = float(terms[:, -slots.size:].sum(axis=1).mean()) if p > 0 else 0.0
+        out[i] = value if np.isfinite(value) and tail <= 1e-9 * max(value, 1e-300) \
+            else np.inf
+    return out
 
 
 def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,

@@ -496,13 +496,12 @@ def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, rang
 
 @njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
-            schedule, channel, memory, options, phase_system, g, phase, system_sum):
+            schedule, channel, age, score, options, phase_system, g, phase, system_sum):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
     the trigger, the channel; then the age and next score. Returns ``(cost, transmitted,
     delivered, cursor)``."""
     plan, _, _, _, range_low, range_high, lookup = schedule
     channel_params, medium, keys = channel
-    age, score = memory
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
     if options[2] != 0:
@@ -521,15 +520,17 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
 
 @njit(inline="always")
 def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, threshold,
-           quota, delta, ranking, schedule, channel, memory, options, phase_system, g, phase,
-           system_sum, x):
+           quota, delta, ranking, schedule, channel, age, score, options, phase_system, g,
+           phase, system_sum, x):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
     (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
     of the recorded costs (left to right), the transmissions and the deliveries.
     """
-    # (Names inside inlined stages differ from the kernels' own: see advance_replicates.)
+    # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
+    # The arrays they write come as arguments, not unpacked from a tuple inside a prange
+    # body: numba loses writes of an inlined function to arrays unpacked there.)
     reset_zero = options[3] != 0
     shared = A.shape[0] == 1
     total = 0.0
@@ -540,7 +541,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, 
         for i in range(lo, hi):
             s, transmit, delivered, cursor = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel, memory, options, phase_system, g, phase,
+                ranking, schedule, channel, age, score, options, phase_system, g, phase,
                 system_sum)
             total += s
             sent += transmit
@@ -553,7 +554,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, 
         for i in range(lo, hi):
             s, transmit, delivered, cursor = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel, memory, options, phase_system, g, phase,
+                ranking, schedule, channel, age, score, options, phase_system, g, phase,
                 system_sum)
             total += s
             sent += transmit
@@ -633,7 +634,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     # variable of the enclosing scope (numba would take it for a reduction).
     policy_plan, policy_delta = schedule[0], schedule[1]
     medium_params, medium_state, medium_keys = channel
-    ranked_score = memory[1]
+    ranked_age, ranked_score = memory
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
@@ -666,7 +667,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                         total, sent, got = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared, mode, low, high,
                             cursor, threshold, quota, policy_delta[p, k], ranking, schedule,
-                            channel, memory, options, phase_system, g, phase, system_sum, x)
+                            channel, ranked_age, ranked_score, options, phase_system, g, phase,
+                            system_sum, x)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -833,6 +835,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
     medium_params, medium_state, medium_keys = channel
+    ranked_age, ranked_score = memory
     blocks = system_edges.shape[0] - 1
     isotropic = options[0] != 0
     has_mean = options[1] != 0
@@ -859,8 +862,9 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                     ranking = policy_plan[p, k, 3] != SCORE_SQUARED
                 total, sent, got = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared, decision, low, high, cursor,
-                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking, schedule, channel,
-                    memory, options, phase_system, 0, phase, system_sum, x)
+                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking, schedule,
+                    channel, ranked_age, ranked_score, options, phase_system, 0, phase,
+                    system_sum, x)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
