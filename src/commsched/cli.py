@@ -207,16 +207,16 @@ def advise_command(file, as_json, no_simulation) -> None:
     from .experiments.scenario import scenario_seed
     scenario = load_scenario(file)
     plant = build_plant(scenario)
-    s, network = scenario["scenario"], scenario["network"]
+    delta, network = scenario.scenario.delta, scenario.network
     starts = (0, *plant.change_steps)
     phases = []
     for j, start in enumerate(starts):
         seed = scenario_seed(scenario, 2).spawn(len(starts))[j]
-        analysis = analyse_model(plant.parameters(start), s["delta"],
-                                 network["slots_periodic"], network["slots_predictive"],
-                                 seed=seed, simulate_schemes=not no_simulation)
+        analysis = analyse_model(plant.parameters(start), delta, network.slots_periodic,
+                                 network.slots_predictive, seed=seed,
+                                 simulate_schemes=not no_simulation)
         phases.append({"start": start, **analysis})
-    report = {"scenario": scenario.name, "delta": s["delta"], **network,
+    report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
     if len(phases) > 1:
         report["phases"] = phases

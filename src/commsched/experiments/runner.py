@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -14,10 +15,12 @@ from ..errors import check_int
 from ..policies.adaptive import Adaptive
 from ..results import SimulationResult, confidence_interval, with_metadata
 from ..systems.base import Plant, SystemParameters
+from .config import ExpectSection
 from .registry import get_experiment
-from .scenario import Scenario, build_plant, build_policies, scenario_seed
+from .scenario import Scenario, build_plant, build_policies, engine_options, scenario_seed
 
 __all__ = ["analyse_model", "compare_schemes", "paper_check", "phase_bounds", "resolve", "run"]
+
 
 def resolve(scenario: Scenario | str, runs: int | None = None,
             seed: int | None = None) -> Scenario:
@@ -80,7 +83,8 @@ def compare_schemes(result: SimulationResult, phase: int, tie_tolerance: float =
             "close": bool(relative < tie_tolerance)}
 
 
-def paper_check(result: SimulationResult, expect: dict[str, Any]) -> dict[str, Any] | None:
+def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, Any] | None
+                ) -> dict[str, Any] | None:
     """Check a result against the expected winners of a scenario's ``[expect]`` table.
 
     Returns ``None`` when there is nothing to check. Per phase: an expected ``"tie"``
@@ -92,18 +96,20 @@ def paper_check(result: SimulationResult, expect: dict[str, Any]) -> dict[str, A
     Parameters
     ----------
     result : SimulationResult
-    expect : dict
-        The scenario's resolved ``[expect]`` table (``winners``, ``tie_tolerance``,
+    expect : ExpectSection, mapping or None
+        The scenario's ``[expect]`` record (or its table: ``winners``, ``tie_tolerance``,
         ``claim``).
     """
-    if not expect or "round-robin" not in result.policies or \
+    if isinstance(expect, Mapping):
+        expect = ExpectSection(**expect) if expect else None
+    if expect is None or "round-robin" not in result.policies or \
             "predictive" not in result.policies:
         return None
-    tolerance = expect["tie_tolerance"]
+    tolerance = expect.tie_tolerance
     adaptive = [name for name, details in zip(result.policies, result.policy_details)
                 if details.get("criterion") == "simulation"]
     phases = []
-    for j, expected in enumerate(expect["winners"]):
+    for j, expected in enumerate(expect.winners):
         comparison = compare_schemes(result, j, tolerance)
         holds = comparison["close"] if expected == "tie" else \
             comparison["observed"] == expected
@@ -117,7 +123,7 @@ def paper_check(result: SimulationResult, expect: dict[str, Any]) -> dict[str, A
                 holds = holds and tracks
         entry["holds"] = bool(holds)
         phases.append(entry)
-    return {"claim": expect.get("claim", ""), "tie_tolerance": tolerance, "phases": phases,
+    return {"claim": expect.claim, "tie_tolerance": tolerance, "phases": phases,
             "holds": all(p["holds"] for p in phases)}
 
 
@@ -175,7 +181,7 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
 
 def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
                     policies: list) -> list[dict[str, Any]]:
-    s, network = scenario["scenario"], scenario["network"]
+    delta, network = scenario.scenario.delta, scenario.network
     decisions: dict[str, dict[int, str]] = {}
     for policy, details in zip(policies, result.policy_details):
         if isinstance(policy, Adaptive):
@@ -184,8 +190,8 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
     out = []
     for start, _ in result.phases:
         entry: dict[str, Any] = {"bounds": phase_bounds(
-            plant.parameters(start), s["delta"], network["slots_periodic"],
-            network["slots_predictive"])}
+            plant.parameters(start), delta, network.slots_periodic,
+            network.slots_predictive)}
         bound_choice = bound_verdict(entry["bounds"])
         entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
         if "simulation" in decisions:
@@ -222,18 +228,18 @@ def run(scenario: Scenario | str, *, runs: int | None = None, seed: int | None =
     >>> result.summary()["phases"][1]["mean_squared_error"]       # doctest: +SKIP
     """
     scenario = resolve(scenario, runs, seed)
-    s = scenario["scenario"]
+    settings = scenario.scenario
     plant = build_plant(scenario)
     policies = build_policies(scenario)
-    result = simulate(plant, policies, runs=s["runs"], steps=s["steps"],
+    result = simulate(plant, policies, runs=settings.runs, steps=settings.steps,
                       seed=scenario_seed(scenario, 1),
-                      per_system=s["per_system"] if per_system is None else per_system,
-                      traces=traces)
-    check = paper_check(result, scenario["expect"])
+                      per_system=settings.per_system if per_system is None else per_system,
+                      traces=traces, **engine_options(scenario))
+    check = paper_check(result, scenario.expect)
     metadata: dict[str, Any] = {
         "experiment": scenario.name,
-        "seed": s["seed"],
-        "description": s["description"],
+        "seed": settings.seed,
+        "description": settings.description,
         "reproduces_paper": None if check is None else check["holds"],
         "paper_check": check,
         "config": scenario.to_dict(),

@@ -1,20 +1,28 @@
-"""Scenarios: the TOML format of DESIGN Sec. 6, validated once, and what builds from them.
+"""Scenarios: the TOML format, parsed once into typed records, and what builds from them.
 
-A :class:`Scenario` is an immutable, fully resolved and validated nested mapping with the
-same sections as the file (``scenario``, ``dynamics``, ``noise``, ``change``, ``network``,
-``policy``, ``expect``). Any field can be addressed by a dotted path
-(``"network.slots_predictive"``), which is how the CLI overrides and sweep axes work::
+A :class:`Scenario` is an immutable, fully resolved and validated scenario: one frozen record
+per section of the file (:mod:`commsched.experiments.config`), read by attribute::
 
     scenario = Scenario.from_file("fleet.toml")
+    scenario.network.slots_predictive          # 2
+    scenario.policy[0].kind                    # "round-robin"
+
+Any field can also be addressed by a dotted path (``"network.slots_predictive"``,
+``"channel.loss"``, ``"policy.0.name"``), which is how the CLI overrides and sweep axes
+work; indexing by section gives a read-only mapping like the file's table::
+
     smaller = scenario.replace({"scenario.runs": 20, "scenario.delta": 0.5})
+    smaller.get("scenario.runs")               # 20
+    scenario["network"]["slots_periodic"]      # 5
 
 Plants are built by kind (``dynamics.kind``) through a registry, so new plants (the MuJoCo
-cart-poles) plug into the same loader: :func:`register_plant`.
+cart-poles) plug into the same loader: :func:`register_plant`. The format is described by
+``docs/scenario.schema.json`` (:mod:`commsched.experiments.schema`).
 """
 
 from __future__ import annotations
 
-import copy
+import functools
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -23,61 +31,43 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import (
-    ConfigError,
-    as_matrix_stack,
-    check_choice,
-    check_covariance,
-    check_int,
-    check_mean,
-    check_real,
-)
-from ..policies.base import Policy, make_policy, policy_kinds
+from ..channels import Channel
+from ..errors import ConfigError, check_choice, check_int
+from ..policies.base import Policy, make_policy
 from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet
+from .config import (
+    ChangeSection,
+    ChannelSection,
+    ExpectSection,
+    Frozen,
+    GaussianNoise,
+    MatricesDynamics,
+    NetworkSection,
+    PluginSection,
+    PolicySection,
+    RandomUniformDynamics,
+    Record,
+    ScenarioSection,
+    TwoLevelNoise,
+    as_table,
+    as_tables,
+    freeze,
+    parse_noise,
+    plain,
+)
 
-__all__ = ["PlantKind", "Scenario", "build_plant", "build_policies", "load_scenario",
-           "plant_kinds", "read_toml", "register_plant", "scenario_seed"]
+__all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_policies",
+           "check_change_step", "engine_options", "load_scenario", "plant_kinds",
+           "read_toml", "register_plant", "scenario_seed"]
 
-_SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "policy", "expect")
-_SCENARIO_FIELDS = {"name": None, "description": "", "systems": None, "state_dim": None,
-                    "steps": 300, "runs": 200, "seed": 1, "delta": None, "per_system": False}
-_NETWORK_FIELDS = ("slots_periodic", "slots_predictive")
-_EXPECT_WINNERS = ("tie", "round-robin", "predictive")
-
-
-def _unknown(section: str, data: Mapping, allowed) -> None:
-    for key in data:
-        if key not in allowed:
-            raise ConfigError(f"{section}.{key}: unknown field; expected one of "
-                              f"{', '.join(sorted(allowed))}")
-
-
-def _table(field: str, value: Any) -> dict:
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{field}: expected a table, got {type(value).__name__}")
-    return dict(value)
-
-
-def _tables(field: str, value: Any) -> list[dict]:
-    if isinstance(value, Mapping):
-        value = [value]
-    if not isinstance(value, list):
-        raise ConfigError(f"{field}: expected an array of tables ([[{field}]]), got "
-                          f"{type(value).__name__}")
-    return [_table(f"{field}[{i}]", item) for i, item in enumerate(value)]
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Mapping):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
+#: The sections of a scenario file, in file order.
+SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "channel", "policy",
+            "expect")
+#: The policies of a scenario without ``[[policy]]`` tables.
+DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
+                    {"kind": "adaptive", "criterion": "bound"},
+                    {"kind": "adaptive", "criterion": "simulation"})
 
 
 # -- plant kinds ---------------------------------------------------------------------------
@@ -92,16 +82,23 @@ class PlantKind:
         ``validate(data) -> dict`` checks and resolves the ``dynamics`` (and, if the kind
         uses them, ``noise`` and ``change``) sections of the whole scenario mapping ``data``
         and returns the resolved ``dynamics`` table; raise :class:`ConfigError` naming
-        fields by dotted path.
+        fields by dotted path. ``data["scenario"]`` is the resolved ``[scenario]`` table; a
+        kind without ``linear_noise`` resolves ``data["noise"]`` and ``data["change"]`` in
+        place.
     build : callable
         ``build(scenario, seed) -> Plant`` with a :class:`numpy.random.SeedSequence`.
     linear_noise : bool
         Whether the kind uses the generic ``noise`` and ``change`` sections.
+    record : type, optional
+        For the built-in linear kinds: the record class ``[dynamics]`` is parsed into
+        (``validate`` is then only an adapter). Only these kinds accept channel changes,
+        because their fleet marks a phase for a change of nothing but the channel.
     """
 
     validate: Callable[[dict], dict]
     build: Callable[[Scenario, np.random.SeedSequence], Plant]
     linear_noise: bool = True
+    record: type[RandomUniformDynamics] | type[MatricesDynamics] | None = None
 
 
 _PLANTS: dict[str, PlantKind] = {}
@@ -117,7 +114,8 @@ def register_plant(kind: str, validate: Callable[[dict], dict],
     kind : str
         The value of ``dynamics.kind``.
     validate, build : callable
-        See :class:`PlantKind`.
+        See :class:`PlantKind`. ``build`` reads the resolved sections by indexing the
+        scenario (``scenario["dynamics"]``, read-only mappings).
     linear_noise : bool
         Whether the kind uses the generic ``noise`` and ``change`` sections.
     """
@@ -129,157 +127,85 @@ def plant_kinds() -> tuple[str, ...]:
     return tuple(_PLANTS)
 
 
-def _validate_random_uniform(data: dict) -> dict:
-    dyn = data["dynamics"]
-    allowed = {"kind", "low", "high", "shared", "stable", "spectral_radius"}
-    _unknown("dynamics", dyn, allowed)
-    low = check_real("dynamics.low", dyn.get("low", -1.0))
-    high = check_real("dynamics.high", dyn.get("high", 1.0))
-    if not high > low:
-        raise ConfigError(f"dynamics.high: expected a number > dynamics.low = {low}, got {high}")
-    shared = dyn.get("shared", True)
-    stable = dyn.get("stable", False)
-    for name, value in (("shared", shared), ("stable", stable)):
-        if not isinstance(value, bool):
-            raise ConfigError(f"dynamics.{name}: expected true or false, got {value!r}")
-    radius = dyn.get("spectral_radius")
-    if radius is not None:
-        radius = check_real("dynamics.spectral_radius", radius, minimum=0.0, strict=True)
-    return {"kind": "random-uniform", "low": low, "high": high, "shared": shared,
-            "stable": stable, "spectral_radius": radius}
-
-
-def _validate_matrices(data: dict) -> dict:
-    dyn = data["dynamics"]
-    _unknown("dynamics", dyn, {"kind", "A"})
-    if "A" not in dyn:
-        raise ConfigError("dynamics.A: expected a matrix or a list of N matrices, got nothing")
-    scenario = data["scenario"]
-    A = as_matrix_stack("dynamics.A", dyn["A"], systems=scenario["systems"],
-                        state_dim=scenario["state_dim"])
-    return {"kind": "matrices", "A": A.tolist()}
-
-
-def draw_random_uniform(dynamics: Mapping, systems: int, state_dim: int,
-                        rng: np.random.Generator) -> np.ndarray:
+def draw_random_uniform(dynamics: RandomUniformDynamics | Mapping, systems: int,
+                        state_dim: int, rng: np.random.Generator) -> np.ndarray:
     """Draw ``A`` for a ``random-uniform`` dynamics table.
 
     Entries are i.i.d. ``U[low, high]``; with ``stable`` the draw is repeated until the
     spectral radius is below 1; with ``spectral_radius`` the matrix is then rescaled to
     exactly that radius. Shape (n, n) when ``shared``, else (N, n, n).
+
+    Parameters
+    ----------
+    dynamics : RandomUniformDynamics or mapping
+        The record, or a mapping with its fields (``low``, ``high``, ``shared``,
+        ``stable``, ``spectral_radius``).
+    systems, state_dim : int
+        ``N`` and ``n``.
+    rng : numpy.random.Generator
     """
-    shape = (state_dim, state_dim) if dynamics["shared"] else (systems, state_dim, state_dim)
+    if isinstance(dynamics, Mapping):
+        dynamics = RandomUniformDynamics(**{key: dynamics[key] for key in
+                                            RandomUniformDynamics.field_names()
+                                            if key in dynamics})
+    low, high = dynamics.low, dynamics.high
+    shape = (state_dim, state_dim) if dynamics.shared else (systems, state_dim, state_dim)
 
     def radius(matrix):
         return np.abs(np.linalg.eigvals(matrix)).max(axis=-1)
 
-    A = rng.uniform(dynamics["low"], dynamics["high"], size=shape)
-    if dynamics["stable"]:
+    A = rng.uniform(low, high, size=shape)
+    if dynamics.stable:
         for _ in range(10_000):
             unstable = radius(A) >= 1.0
             if not np.any(unstable):
                 break
             if A.ndim == 2:
-                A = rng.uniform(dynamics["low"], dynamics["high"], size=shape)
+                A = rng.uniform(low, high, size=shape)
             else:
-                A[unstable] = rng.uniform(dynamics["low"], dynamics["high"],
+                A[unstable] = rng.uniform(low, high,
                                           size=(int(unstable.sum()), state_dim, state_dim))
         else:
             raise ConfigError("dynamics.stable: found no matrix with spectral radius < 1 in "
                               "10000 draws; widen or shift dynamics.low/high")
-    if dynamics["spectral_radius"] is not None:
+    if dynamics.spectral_radius is not None:
         current = radius(A)
         if np.any(current == 0):
             raise ConfigError("dynamics.spectral_radius: drew a nilpotent matrix that cannot "
                               "be rescaled")
-        A = A * (dynamics["spectral_radius"] / current)[..., None, None] if A.ndim == 3 \
-            else A * (dynamics["spectral_radius"] / current)
+        A = A * (dynamics.spectral_radius / current)[..., None, None] if A.ndim == 3 \
+            else A * (dynamics.spectral_radius / current)
     return A
 
 
-def _noise_covariance(noise: Mapping, systems: int, state_dim: int) -> np.ndarray:
-    if noise["kind"] == "two-level":
-        variances = np.full(systems, noise["variance"])
-        disturbed = int(round(noise["fraction"] * systems))
-        variances[systems - disturbed:] *= noise["ratio"]
-        return variances
-    if "covariance" in noise:
-        return np.asarray(noise["covariance"], dtype=float)
-    return np.asarray(noise["variance"], dtype=float)
-
-
 def _build_linear(scenario: Scenario, seed: np.random.SeedSequence) -> LinearFleet:
-    dyn, s = scenario["dynamics"], scenario["scenario"]
-    if dyn["kind"] == "matrices":
-        A = np.asarray(dyn["A"], dtype=float)
+    settings, dynamics, noise = scenario.scenario, scenario.dynamics, scenario.noise
+    if isinstance(dynamics, MatricesDynamics):
+        A = np.array(dynamics.A)
     else:
-        A = draw_random_uniform(dyn, s["systems"], s["state_dim"],
+        A = draw_random_uniform(dynamics, settings.systems, settings.state_dim,
                                 np.random.default_rng(seed))
-    noise = scenario["noise"]
-    changes = [Change(step=c["step"], systems=c.get("systems"), A=c.get("A"),
-                      variance=c.get("variance"), covariance=c.get("covariance"),
-                      mean=c.get("mean")) for c in scenario["change"]]
-    return LinearFleet(A, covariance=_noise_covariance(noise, s["systems"], s["state_dim"]),
-                       mean=noise.get("mean"), systems=s["systems"], changes=changes)
+    # A change of nothing but the channel becomes an empty Change: it only marks a phase.
+    changes = [Change(step=c.step, systems=c.systems, A=c.A, variance=c.variance,
+                      covariance=c.covariance, mean=c.mean) for c in scenario.change]
+    return LinearFleet(A, covariance=noise.covariance_argument(settings.systems),
+                       mean=noise.mean, systems=settings.systems, changes=changes)
 
 
-register_plant("random-uniform", _validate_random_uniform, _build_linear)
-register_plant("matrices", _validate_matrices, _build_linear)
+def _validate_with(record: type[RandomUniformDynamics] | type[MatricesDynamics]
+                   ) -> Callable[[dict], dict]:
+    """The plugin-style ``validate(data) -> dict`` of a built-in kind (for :class:`PlantKind`
+    users; the loader parses built-in kinds into their records directly)."""
+    def validate(data: dict) -> dict:
+        settings = data["scenario"]
+        return record.parse("dynamics", data["dynamics"], systems=settings["systems"],
+                            state_dim=settings["state_dim"]).to_dict()
+    return validate
 
 
-# -- sections -----------------------------------------------------------------------------
-
-def _validate_scenario_section(raw: dict) -> dict:
-    _unknown("scenario", raw, _SCENARIO_FIELDS)
-    out = {key: raw.get(key, default) for key, default in _SCENARIO_FIELDS.items()}
-    for key in ("systems", "state_dim", "delta"):
-        if out[key] is None:
-            raise ConfigError(f"scenario.{key}: required field is missing")
-    out["systems"] = check_int("scenario.systems", out["systems"], minimum=2)
-    out["state_dim"] = check_int("scenario.state_dim", out["state_dim"], minimum=1)
-    out["steps"] = check_int("scenario.steps", out["steps"], minimum=1)
-    out["runs"] = check_int("scenario.runs", out["runs"], minimum=1)
-    out["seed"] = check_int("scenario.seed", out["seed"], minimum=0)
-    out["delta"] = check_real("scenario.delta", out["delta"], minimum=0.0)
-    if not isinstance(out["per_system"], bool):
-        raise ConfigError(f"scenario.per_system: expected true or false, got "
-                          f"{out['per_system']!r}")
-    for key in ("name", "description"):
-        if out[key] is not None and not isinstance(out[key], str):
-            raise ConfigError(f"scenario.{key}: expected a string, got {out[key]!r}")
-    return out
-
-
-def _validate_noise(raw: dict, systems: int, state_dim: int) -> dict:
-    kind = check_choice("noise.kind", raw.get("kind", "gaussian"), ("gaussian", "two-level"))
-    if kind == "two-level":
-        _unknown("noise", raw, {"kind", "variance", "ratio", "fraction", "mean"})
-        out = {"kind": kind,
-               "variance": check_real("noise.variance", raw.get("variance", 0.01),
-                                      minimum=0.0),
-               "ratio": check_real("noise.ratio", raw.get("ratio", 10.0), minimum=0.0),
-               "fraction": check_real("noise.fraction", raw.get("fraction", 0.1),
-                                      minimum=0.0)}
-        if out["fraction"] > 1:
-            raise ConfigError(f"noise.fraction: expected a fraction in [0, 1], got "
-                              f"{out['fraction']}")
-    else:
-        _unknown("noise", raw, {"kind", "variance", "covariance", "mean"})
-        if "variance" in raw and "covariance" in raw:
-            raise ConfigError("noise: expected one of noise.variance or noise.covariance, "
-                              "got both")
-        out = {"kind": kind}
-        if "covariance" in raw:
-            out["covariance"] = check_covariance("noise.covariance", raw["covariance"],
-                                                 systems=systems, state_dim=state_dim).tolist()
-        else:
-            variance = raw.get("variance", 1.0)
-            check_covariance("noise.variance", variance, systems=systems, state_dim=state_dim)
-            out["variance"] = _jsonable(variance)
-    if "mean" in raw:
-        check_mean("noise.mean", raw["mean"], systems=systems, state_dim=state_dim)
-        out["mean"] = _jsonable(raw["mean"])
-    return out
+for _kind, _record in (("random-uniform", RandomUniformDynamics),
+                       ("matrices", MatricesDynamics)):
+    _PLANTS[_kind] = PlantKind(_validate_with(_record), _build_linear, True, _record)
 
 
 def check_change_step(field: str, change: Mapping[str, Any], steps: int) -> int:
@@ -303,108 +229,7 @@ def check_change_step(field: str, change: Mapping[str, Any], steps: int) -> int:
     return step
 
 
-def _validate_changes(raw: list[dict], systems: int, state_dim: int, steps: int) -> list[dict]:
-    out = []
-    for index, change in enumerate(raw):
-        field = f"change[{index}]"
-        _unknown(field, change, {"step", "systems", "variance", "covariance", "mean", "A"})
-        resolved: dict[str, Any] = {"step": check_change_step(field, change, steps)}
-        if "systems" in change:
-            indices = change["systems"]
-            if (not isinstance(indices, list) or not indices
-                    or not all(isinstance(i, int) and not isinstance(i, bool) for i in indices)):
-                raise ConfigError(f"{field}.systems: expected a non-empty list of 0-based "
-                                  f"system indices, got {indices!r}")
-            bad = [i for i in indices if not 0 <= i < systems]
-            if bad:
-                raise ConfigError(f"{field}.systems: expected indices in 0..{systems - 1}, "
-                                  f"got {bad[0]}")
-            resolved["systems"] = list(indices)
-        count = len(resolved.get("systems", range(systems)))
-        if "variance" in change and "covariance" in change:
-            raise ConfigError(f"{field}: expected one of variance or covariance, got both")
-        for key in ("variance", "covariance"):
-            if key in change:
-                check_covariance(f"{field}.{key}", change[key], systems=count,
-                                 state_dim=state_dim)
-                resolved[key] = _jsonable(change[key])
-        if "mean" in change:
-            check_mean(f"{field}.mean", change["mean"], systems=count, state_dim=state_dim)
-            resolved["mean"] = _jsonable(change["mean"])
-        if "A" in change:
-            A = as_matrix_stack(f"{field}.A", change["A"], state_dim=state_dim)
-            if A.ndim == 3 and A.shape[0] != count:
-                raise ConfigError(f"{field}.A: expected {count} matrices, one per changed "
-                                  f"system, got {A.shape[0]}")
-            resolved["A"] = A.tolist()
-        out.append(resolved)
-    return out
-
-
-def _validate_network(raw: dict, systems: int, policies: list[dict]) -> dict:
-    _unknown("network", raw, _NETWORK_FIELDS)
-    kinds = {p["kind"] for p in policies}
-    out = {}
-    for key in _NETWORK_FIELDS:
-        if key not in raw:
-            raise ConfigError(f"network.{key}: required field is missing")
-        out[key] = check_int(f"network.{key}", raw[key], minimum=1)
-    needs_periodic = kinds & {"round-robin", "adaptive"}
-    needs_predictive = kinds & {"predictive", "adaptive"}
-    for key, needed in (("slots_periodic", needs_periodic),
-                        ("slots_predictive", needs_predictive)):
-        if needed and out[key] >= systems:
-            raise ConfigError(f"network.{key}: expected fewer slots than systems (K < N = "
-                              f"{systems}) for {', '.join(sorted(needed))}, got {out[key]}")
-    if out["slots_predictive"] > out["slots_periodic"]:
-        raise ConfigError(
-            f"network.slots_predictive: expected at most network.slots_periodic = "
-            f"{out['slots_periodic']} (priorities cost bandwidth, K_pred <= K_per), got "
-            f"{out['slots_predictive']}")
-    return out
-
-
-def _validate_policies(raw: list[dict]) -> list[dict]:
-    if not raw:
-        raw = [{"kind": "round-robin"}, {"kind": "predictive"},
-               {"kind": "adaptive", "criterion": "bound"},
-               {"kind": "adaptive", "criterion": "simulation"}]
-    out = []
-    for index, policy in enumerate(raw):
-        if "kind" not in policy:
-            raise ConfigError(f"policy[{index}].kind: required field is missing; expected one "
-                              f"of {', '.join(policy_kinds())}")
-        check_choice(f"policy[{index}].kind", policy["kind"], policy_kinds())
-        out.append(dict(policy))
-    return out
-
-
-def _validate_expect(raw: dict, phases: int) -> dict:
-    if not raw:
-        return {}
-    _unknown("expect", raw, {"winners", "tie_tolerance", "claim"})
-    winners = raw.get("winners")
-    if not isinstance(winners, list) or len(winners) != phases:
-        raise ConfigError(f"expect.winners: expected a list of {phases} entries (one per "
-                          f"phase), got {winners!r}")
-    for i, w in enumerate(winners):
-        check_choice(f"expect.winners[{i}]", w, _EXPECT_WINNERS)
-    tolerance = check_real("expect.tie_tolerance", raw.get("tie_tolerance", 0.1), minimum=0.0)
-    return {"winners": list(winners), "tie_tolerance": tolerance,
-            "claim": str(raw.get("claim", ""))}
-
-
 # -- the scenario -------------------------------------------------------------------------
-
-def _get(data: Mapping, path: str) -> Any:
-    node: Any = data
-    for part in path.split("."):
-        if isinstance(node, list):
-            node = node[int(part)]
-        else:
-            node = node[part]
-    return node
-
 
 def _set(data: dict, path: str, value: Any) -> None:
     parts = path.split(".")
@@ -417,9 +242,9 @@ def _set(data: dict, path: str, value: Any) -> None:
                 raise ConfigError(f"{path}: no entry {part!r} in {'.'.join(parts[:depth])}"
                                   ) from None
         else:
-            if part not in _SECTIONS and depth == 0:
+            if part not in SECTIONS and depth == 0:
                 raise ConfigError(f"{path}: unknown section {part!r}; expected one of "
-                                  f"{', '.join(_SECTIONS)}")
+                                  f"{', '.join(SECTIONS)}")
             node = node.setdefault(part, {})
     last = parts[-1]
     if isinstance(node, list):
@@ -431,87 +256,222 @@ def _set(data: dict, path: str, value: Any) -> None:
         node[last] = value
 
 
+def _step(change: ChangeSection | PluginSection) -> int:
+    return change.step if isinstance(change, ChangeSection) else int(change["step"])
+
+
+def _channel_timeline(base: ChannelSection, changes: tuple[ChangeSection, ...],
+                      systems: int) -> tuple[tuple[int, ChannelSection], ...]:
+    """The channel in force from step 0 and from each change of the channel on.
+
+    A change's ``channel`` table updates the channel in force before it; a change to
+    another ``kind`` starts from the given fields alone (the old kind's fields do not apply
+    to it). Each resulting channel is validated like ``[channel]``.
+    """
+    timeline = [(0, base)]
+    order = sorted(range(len(changes)), key=lambda i: changes[i].step)
+    for index in order:
+        change = changes[index]
+        if change.channel is None:
+            continue
+        current = timeline[-1][1].to_dict()
+        update = plain(change.channel)
+        table = update if update.get("kind", current["kind"]) != current["kind"] \
+            else {**current, **update}
+        section = ChannelSection.parse(f"change[{index}].channel", table, systems=systems)
+        if timeline[-1][0] == change.step:
+            timeline[-1] = (change.step, section)
+        else:
+            timeline.append((change.step, section))
+    return tuple(timeline)
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
-    """A validated, fully resolved scenario (see the module docstring).
+    """A validated, fully resolved scenario: one typed, frozen record per section.
 
-    Use :meth:`from_dict`, :meth:`from_file` or a registered experiment to make one; index
-    it like the file (``scenario["network"]["slots_periodic"]``) or by dotted path
-    (:meth:`get`).
+    Make one with :meth:`from_dict`, :meth:`from_file` or a registered experiment. Read it
+    by attribute (``scenario.network.slots_periodic``), by dotted path (:meth:`get`) or, as
+    a read-only mapping like the file's table, by section (``scenario["network"]``).
+
+    Attributes
+    ----------
+    scenario : ScenarioSection
+    dynamics : RandomUniformDynamics, MatricesDynamics or PluginSection
+    noise : GaussianNoise, TwoLevelNoise or PluginSection
+    change : tuple of ChangeSection (or PluginSection)
+        In file order.
+    network : NetworkSection
+    channel : ChannelSection
+        The channel from step 0 on (:attr:`channels` has those after changes).
+    policy : tuple of PolicySection
+    expect : ExpectSection or None
     """
 
-    data: dict
+    scenario: ScenarioSection
+    dynamics: RandomUniformDynamics | MatricesDynamics | PluginSection
+    noise: GaussianNoise | TwoLevelNoise | PluginSection
+    change: tuple[ChangeSection | PluginSection, ...]
+    network: NetworkSection
+    channel: ChannelSection
+    policy: tuple[PolicySection, ...]
+    expect: ExpectSection | None = None
 
     @classmethod
     def from_dict(cls, mapping: Mapping[str, Any]) -> Scenario:
         """Validate ``mapping`` (the parsed TOML) and fill in defaults.
+
+        Parameters
+        ----------
+        mapping : mapping
+            Sections by name, as :func:`tomllib.load` returns them.
 
         Raises
         ------
         ConfigError
             naming the first invalid field by dotted path and what was expected.
         """
-        raw = copy.deepcopy(dict(mapping))
-        _unknown("<file>", raw, _SECTIONS)
-        scenario = _validate_scenario_section(_table("scenario", raw.get("scenario", {})))
-        policies = _validate_policies(_tables("policy", raw.get("policy", [])))
-        data: dict[str, Any] = {"scenario": scenario,
-                                "dynamics": _table("dynamics", raw.get("dynamics", {})),
-                                "noise": _table("noise", raw.get("noise", {})),
-                                "change": _tables("change", raw.get("change", []))}
-        kind = check_choice("dynamics.kind", data["dynamics"].get("kind", "random-uniform"),
+        raw = as_table("scenario file", mapping)
+        for key in raw:
+            if key not in SECTIONS:
+                raise ConfigError(f"{key}: unknown section; expected one of "
+                                  f"{', '.join(SECTIONS)}")
+        settings = ScenarioSection.parse("scenario", raw.get("scenario", {}))
+        N, n, T = settings.systems, settings.state_dim, settings.steps
+        policies = tuple(PolicySection.parse(f"policy[{i}]", table) for i, table in
+                         enumerate(as_tables("policy", raw.get("policy", []))
+                                   or DEFAULT_POLICIES))
+        dynamics_table = as_table("dynamics", raw.get("dynamics", {}))
+        kind = check_choice("dynamics.kind", dynamics_table.get("kind", "random-uniform"),
                             plant_kinds())
-        data["dynamics"].setdefault("kind", kind)
+        dynamics_table["kind"] = kind
         plant = _PLANTS[kind]
-        N, n, T = scenario["systems"], scenario["state_dim"], scenario["steps"]
+        noise_table = as_table("noise", raw.get("noise", {}))
+        change_tables = as_tables("change", raw.get("change", []))
+        if plant.record is None:
+            for index, table in enumerate(change_tables):
+                if "channel" in table:
+                    raise ConfigError(
+                        f"change[{index}].channel: channel changes need a linear fleet "
+                        f"(dynamics.kind 'random-uniform' or 'matrices'), whose phases they "
+                        f"mark; dynamics.kind = {kind!r} cannot; give one channel for the "
+                        f"whole run in [channel]")
+        noise: GaussianNoise | TwoLevelNoise | PluginSection
+        changes: tuple[ChangeSection | PluginSection, ...]
         if plant.linear_noise:
-            data["noise"] = _validate_noise(data["noise"], N, n)
-            data["change"] = _validate_changes(data["change"], N, n, T)
-        data["dynamics"] = plant.validate(data)
-        data["network"] = _validate_network(_table("network", raw.get("network", {})), N,
-                                            policies)
-        data["policy"] = policies
-        phases = 1 + len({c["step"] for c in data["change"]})
-        data["expect"] = _validate_expect(_table("expect", raw.get("expect", {})), phases)
-        # Building the policies checks their options now, before anything runs.
-        build_policies(cls(data))
-        return cls(data)
+            noise = parse_noise("noise", noise_table, systems=N, state_dim=n)
+            changes = tuple(ChangeSection.parse(f"change[{i}]", table, systems=N,
+                                                state_dim=n, steps=T)
+                            for i, table in enumerate(change_tables))
+        dynamics: RandomUniformDynamics | MatricesDynamics | PluginSection
+        if plant.record is not None:
+            dynamics = plant.record.parse("dynamics", dynamics_table, systems=N, state_dim=n)
+        else:
+            data: dict[str, Any] = {
+                "scenario": {key: getattr(settings, key)
+                             for key in ScenarioSection.field_names()},
+                "dynamics": dynamics_table,
+                "noise": noise.to_dict() if plant.linear_noise else noise_table,
+                "change": ([c.to_dict() for c in changes] if plant.linear_noise
+                           else change_tables)}
+            dynamics = PluginSection(Frozen(plain(plant.validate(data))))
+            if not plant.linear_noise:
+                noise = PluginSection(Frozen(plain(data["noise"])))
+                changes = tuple(PluginSection(Frozen(plain(c))) for c in data["change"])
+        network = NetworkSection.parse("network", raw.get("network", {}), systems=N,
+                                       policies=policies)
+        for index, policy in enumerate(policies):
+            policy.check_slots(f"policy[{index}]", systems=N, network=network)
+        channel = ChannelSection.parse("channel", raw.get("channel", {}), systems=N)
+        phases = 1 + len({_step(c) for c in changes})
+        expect = ExpectSection.parse("expect", raw.get("expect", {}), phases=phases)
+        scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect)
+        scenario.channels  # noqa: B018 -- channel changes are validated now, not at run time
+        # Building the policies checks their own options now, before anything runs.
+        build_policies(scenario)
+        return scenario
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
-        """Read and validate a TOML scenario file."""
+        """Read and validate a TOML scenario file.
+
+        Parameters
+        ----------
+        path : str or Path
+        """
         return load_scenario(path)
 
     def __getitem__(self, section: str) -> Any:
-        return self.data[section]
+        """The section as a read-only mapping like the file's table (tuples for arrays)."""
+        if section not in SECTIONS:
+            raise KeyError(section)
+        return freeze(self.to_dict()[section])
 
     def get(self, path: str) -> Any:
-        """The value at a dotted path, e.g. ``"network.slots_predictive"``."""
+        """The value at a dotted path, e.g. ``"network.slots_predictive"``, as plain data.
+
+        Parameters
+        ----------
+        path : str
+            Sections, fields and 0-based array indices joined by dots
+            (``"change.0.variance"``); an unset optional field gives ``None``.
+        """
+        parts = path.split(".")
         try:
-            return _get(self.data, path)
+            if parts[0] not in SECTIONS:
+                raise KeyError(parts[0])
+            node: Any = getattr(self, parts[0])
+            for part in parts[1:]:
+                if isinstance(node, (tuple, np.ndarray)):
+                    node = node[int(part)]
+                elif isinstance(node, (Record, PluginSection)):
+                    node = node.lookup(part)
+                elif isinstance(node, Mapping):
+                    node = node[part]
+                else:
+                    raise KeyError(part)
         except (KeyError, IndexError, ValueError, TypeError):
             raise ConfigError(f"{path}: no such field in the scenario") from None
+        return plain(node)
 
     def replace(self, updates: Mapping[str, Any]) -> Scenario:
-        """A new, re-validated scenario with dotted-path fields set to new values."""
-        data = copy.deepcopy(self.data)
+        """A new, re-validated scenario with dotted-path fields set to new values.
+
+        Parameters
+        ----------
+        updates : mapping
+            Dotted path -> new value (``{"channel.loss": 0.2}``).
+        """
+        data = self.to_dict()
         for path, value in updates.items():
             _set(data, path, value)
         return Scenario.from_dict(data)
 
     def to_dict(self) -> dict:
         """The resolved scenario as plain JSON/TOML-ready data (a deep copy)."""
-        return _jsonable(copy.deepcopy(self.data))
+        return {"scenario": self.scenario.to_dict(), "dynamics": plain(self.dynamics),
+                "noise": plain(self.noise), "change": [plain(c) for c in self.change],
+                "network": self.network.to_dict(), "channel": self.channel.to_dict(),
+                "policy": [p.to_dict() for p in self.policy],
+                "expect": self.expect.to_dict() if self.expect is not None else {}}
 
     @property
     def name(self) -> str:
         """The scenario's name (``scenario.name``, or ``"scenario"``)."""
-        return self.data["scenario"]["name"] or "scenario"
+        return self.scenario.name or "scenario"
 
     @property
     def change_steps(self) -> tuple[int, ...]:
         """Sorted distinct change steps."""
-        return tuple(sorted({c["step"] for c in self.data["change"]}))
+        return tuple(sorted({_step(c) for c in self.change}))
+
+    @functools.cached_property
+    def channels(self) -> tuple[tuple[int, ChannelSection], ...]:
+        """The channel in force from step 0 and from each step whose change sets it."""
+        if not any(isinstance(c, ChangeSection) and c.channel is not None
+                   for c in self.change):
+            return ((0, self.channel),)
+        return _channel_timeline(self.channel, self.change, self.scenario.systems)
 
 
 def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
@@ -558,8 +518,15 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def scenario_seed(scenario: Scenario, purpose: int) -> np.random.SeedSequence:
-    """Independent, reproducible streams of one scenario seed: 0 plant, 1 simulation."""
-    return np.random.SeedSequence(scenario["scenario"]["seed"], spawn_key=(purpose,))
+    """Independent, reproducible streams of one scenario seed: 0 plant, 1 simulation.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    purpose : int
+        The stream (0 plant, 1 simulation, 2 the advice's simulated comparison).
+    """
+    return np.random.SeedSequence(scenario.scenario.seed, spawn_key=(purpose,))
 
 
 def build_plant(scenario: Scenario, seed: np.random.SeedSequence | None = None) -> Plant:
@@ -572,12 +539,16 @@ def build_plant(scenario: Scenario, seed: np.random.SeedSequence | None = None) 
         Source of the plant's random draws (e.g. a random A); by default stream 0 of
         ``scenario.seed``, so the plant does not depend on the number of runs.
     """
-    kind = scenario["dynamics"]["kind"]
+    kind = scenario.dynamics["kind"] if isinstance(scenario.dynamics, PluginSection) \
+        else scenario.dynamics.kind
     return _PLANTS[kind].build(scenario, scenario_seed(scenario, 0) if seed is None else seed)
 
 
 def build_policies(scenario: Scenario) -> list[Policy]:
     """Build the scenario's policies, in file order.
+
+    Each gets ``network.slots_periodic``, ``network.slots_predictive`` and its threshold
+    (its own ``delta`` or ``scenario.delta``), plus its table's other options.
 
     Parameters
     ----------
@@ -586,18 +557,68 @@ def build_policies(scenario: Scenario) -> list[Policy]:
     Raises
     ------
     ConfigError
-        For invalid policy options or duplicate names.
+        For invalid policy options (naming the table, ``policy[j]``) or duplicate names.
     """
-    network, delta = scenario["network"], scenario["scenario"]["delta"]
+    network, delta = scenario.network, scenario.scenario.delta
     policies = []
-    for index, spec in enumerate(scenario["policy"]):
-        options = {k: v for k, v in spec.items() if k != "kind"}
-        policies.append(make_policy(spec["kind"], slots_periodic=network["slots_periodic"],
-                                    slots_predictive=network["slots_predictive"], delta=delta,
-                                    field_name=f"policy[{index}].kind", **options))
+    for index, spec in enumerate(scenario.policy):
+        field = f"policy[{index}]"
+        try:
+            policies.append(make_policy(
+                spec.kind, slots_periodic=network.slots_periodic,
+                slots_predictive=network.slots_predictive,
+                delta=delta if spec.delta is None else spec.delta,
+                field_name=f"{field}.kind", **spec.factory_options()))
+        except ConfigError as exc:
+            if str(exc).startswith(field):
+                raise
+            article = "an" if spec.kind[:1] in "aeiou" else "a"
+            raise ConfigError(f"{field}: invalid options for {article} {spec.kind!r} policy "
+                              f"({exc})") from None
     names = [p.name for p in policies]
     for index, name in enumerate(names):
         if names.index(name) != index:
             raise ConfigError(f"policy[{index}].name: expected unique policy names, "
                               f"{name!r} is used twice")
     return policies
+
+
+def build_channel(scenario: Scenario) -> Channel | list[tuple[int, Channel]] | None:
+    """The scenario's channel as :func:`commsched.simulate` takes it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+
+    Returns
+    -------
+    Channel, list of (step, Channel) or None
+        None where every channel is ideal (the engine's default), one channel without
+        channel changes, else the channel in force from step 0 and from each change on.
+    """
+    timeline = scenario.channels
+    if all(section.kind == "ideal" for _, section in timeline):
+        return None
+    if len(timeline) == 1:
+        return timeline[0][1].build()
+    return [(step, section.build()) for step, section in timeline]
+
+
+def engine_options(scenario: Scenario) -> dict[str, Any]:
+    """The keyword arguments of :func:`commsched.simulate` that the scenario sets beyond
+    the plant, policies, runs, steps and seed: ``channel`` and ``reset``.
+
+    Each is left out where it is the engine's default (an ideal channel, ``reset =
+    "noise"``), so a scenario without them runs exactly as the engine does by default.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    """
+    options: dict[str, Any] = {}
+    channel = build_channel(scenario)
+    if channel is not None:
+        options["channel"] = channel
+    if scenario.scenario.reset != "noise":
+        options["reset"] = scenario.scenario.reset
+    return options

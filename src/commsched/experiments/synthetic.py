@@ -1,4 +1,4 @@
-"""The paper's synthetic example (Sec. 5.1), in the two readings of DESIGN Sec. 4.
+"""The paper's synthetic example (Sec. 5.1), in two readings.
 
 The text describes round-robin and predictive triggering as similar at first, predictive
 better after one system becomes noisy (step 100) and round-robin better after fifteen
@@ -43,7 +43,7 @@ def paper_synthetic() -> Scenario:
     """The reading of Sec. 5.1 that reproduces the paper's described behaviour."""
     return _synthetic(
         "paper-synthetic",
-        "Paper Sec. 5.1, reproducing reading (DESIGN Sec. 4): initial variance 0.01 "
+        "Paper Sec. 5.1, reproducing reading: initial variance 0.01 "
         "(not 1), system 19 to 0.5 at step 100, systems 5..19 to 0.2 at step 200, one "
         "shared A with U[-1,1] entries redrawn until its spectral radius is below 1.",
         variance=0.01, stable=True, last_group=list(range(5, 20)))

@@ -101,7 +101,7 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
         for i, scenario in enumerate(sweep.points)
         for j, (start, stop) in enumerate(zip((0, *scenario.change_steps),
                                               (*scenario.change_steps,
-                                               scenario["scenario"]["steps"]), strict=True))])
+                                               scenario.scenario.steps), strict=True))])
     extra = criteria.drop(columns=["start"])
     out = axes.merge(phases, on="point").merge(table, on=["point", "phase"]) \
         .merge(extra, on=["point", "phase"])

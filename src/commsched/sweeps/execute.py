@@ -29,7 +29,8 @@ from .tasks import compute_criteria, compute_runs
 
 __all__ = ["SweepOutcome", "run_sweep"]
 
-#: System-steps per second assumed when sizing the embedded executor (DESIGN Sec. 8).
+#: System-steps per second assumed when sizing the embedded executor (a cautious rate:
+#: the numpy engine's; the compiled engine is faster).
 ENGINE_RATE = 1.5e7
 #: Below this estimated serial time (seconds) the embedded default runs in-process: a
 #: LocalCluster costs about 2 s to start, and small sweeps would not win that back.
@@ -86,12 +87,13 @@ def _runs_call(sweep: Sweep, task: Task, criteria: Any) -> tuple[Callable, tuple
 
 def _task_cost(sweep: Sweep, task: Task) -> float:
     """Estimated system-steps of a task, to choose the embedded executor."""
-    s = sweep.points[task.point]["scenario"]
+    point = sweep.points[task.point]
+    settings = point.scenario
     if task.kind == "runs":
-        return task.runs * s["steps"] * s["systems"] * len(sweep.points[task.point]["policy"])
+        return task.runs * settings.steps * settings.systems * len(point.policy)
     # The simulation criterion: 2 schemes, 200 steps, about min(100, 2e5 / N) runs.
-    runs = min(100, max(4, 200_000 // s["systems"]))
-    return (1 + len(sweep.points[task.point].change_steps)) * 2 * 200 * runs * s["systems"]
+    runs = min(100, max(4, 200_000 // settings.systems))
+    return (1 + len(point.change_steps)) * 2 * 200 * runs * settings.systems
 
 
 class _InProcess:

@@ -195,16 +195,16 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
 
 
 def _fixed_description(sweep: Sweep) -> str:
-    s, network = sweep.base["scenario"], sweep.base["network"]
+    s, network = sweep.base.scenario, sweep.base.network
     swept = {a.path for a in sweep.axes}
     parts = []
-    for path, text in (("scenario.systems", f"N = {s['systems']}"),
-                       ("scenario.state_dim", f"n = {s['state_dim']}"),
-                       ("network.slots_periodic", f"K_per = {network['slots_periodic']}"),
-                       ("network.slots_predictive", f"K_pred = {network['slots_predictive']}"),
-                       ("scenario.delta", f"δ = {s['delta']:g}"),
-                       ("scenario.steps", f"{s['steps']} steps"),
-                       ("scenario.runs", f"{s['runs']} runs per cell")):
+    for path, text in (("scenario.systems", f"N = {s.systems}"),
+                       ("scenario.state_dim", f"n = {s.state_dim}"),
+                       ("network.slots_periodic", f"K_per = {network.slots_periodic}"),
+                       ("network.slots_predictive", f"K_pred = {network.slots_predictive}"),
+                       ("scenario.delta", f"δ = {s.delta:g}"),
+                       ("scenario.steps", f"{s.steps} steps"),
+                       ("scenario.runs", f"{s.runs} runs per cell")):
         if path not in swept:
             parts.append(text)
     return ", ".join(parts)

@@ -1,6 +1,6 @@
 """Sweep files: a base scenario plus a ``[sweep]`` table, validated once, and the task list.
 
-A sweep file is a scenario file (DESIGN Sec. 6) with one more table::
+A sweep file is a scenario file with one more table::
 
     [sweep]
     seed = 7                 # Monte-Carlo seed of the whole sweep (default: scenario.seed)
@@ -18,7 +18,7 @@ Grid points are numbered in the order of :func:`itertools.product` over the axes
 order (the last axis varies fastest). Every point is validated as a full scenario before
 anything runs; a value that makes a scenario invalid is refused naming the axis and value.
 
-Seeds (DESIGN Sec. 9: same seed, same numbers whatever the workers): the runs of chunk
+Seeds (same seed, same numbers whatever the workers): the runs of chunk
 ``c`` of point ``p`` use ``SeedSequence(seed, spawn_key=(0, p, c))``, the simulation
 criterion of phase ``j`` of point ``p`` uses ``SeedSequence(seed, spawn_key=(1, p, j))``.
 Random matrices (``dynamics.kind = "random-uniform"``) come from ``scenario.seed`` as in
@@ -40,10 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, check_choice, check_int
+from ..errors import ConfigError
+from ..experiments.config import Choice, Integer, Record, Table, Text, Value, entry
 from ..experiments.scenario import Scenario, build_policies, read_toml
 
-__all__ = ["Axis", "PlotSettings", "Sweep", "Task", "load_sweep"]
+__all__ = ["Axis", "PlotSettings", "SweepSection", "Sweep", "Task", "load_sweep"]
 
 #: Version of the output layout and of the seeding scheme; part of the sweep digest.
 FORMAT = 1
@@ -56,16 +57,7 @@ COMPARED = ("round-robin", "predictive")
 #: near 10% or below, and a sweep still has many tasks to spread over the workers.
 TASK_SYSTEM_STEPS = 8_000_000
 _STREAM_RUNS, _STREAM_CRITERIA = 0, 1
-_SWEEP_FIELDS = ("seed", "runs_per_task", "axes", "plot")
-_PLOT_FIELDS = ("x", "y", "phase", "scale")
 SCALES = ("relative", "absolute")
-
-
-def _check_fields(section: str, data: Mapping, allowed: tuple[str, ...]) -> None:
-    for key in data:
-        if key not in allowed:
-            raise ConfigError(f"{section}.{key}: unknown field; expected one of "
-                              f"{', '.join(allowed)}")
 
 
 def _canonical(value: Any) -> str:
@@ -85,9 +77,9 @@ class Axis:
     values: tuple[Any, ...]
 
 
-@dataclass(frozen=True)
-class PlotSettings:
-    """What the phase diagram shows (``[sweep.plot]``).
+@dataclass(frozen=True, eq=False)
+class PlotSettings(Record):
+    """``[sweep.plot]``: what the phase diagram shows.
 
     Attributes
     ----------
@@ -100,10 +92,11 @@ class PlotSettings:
         Colour by ``(RR - pred) / max(RR, pred)`` or by the difference itself.
     """
 
-    x: str | None
-    y: str | None
-    phase: int = 0
-    scale: str = "relative"
+    x: str | None = entry(Text(), None, doc="axis on the horizontal axis (default: the first)")
+    y: str | None = entry(Text(), None, doc="axis on the vertical axis (default: the second)")
+    phase: int = entry(Integer(minimum=0), 0, doc="phase whose errors are compared")
+    scale: str = entry(Choice(SCALES), "relative",
+                       doc="colour by the relative or the absolute difference")
 
 
 @dataclass(frozen=True)
@@ -140,32 +133,61 @@ class Task:
                 "first_run": self.first_run, "runs": self.runs}
 
 
-def _parse_axes(raw: Any) -> tuple[Axis, ...]:
-    if raw is None:
-        return ()
-    if not isinstance(raw, Mapping):
-        raise ConfigError(f"sweep.axes: expected a table of dotted scenario paths to value "
-                          f"lists, got {type(raw).__name__}")
-    axes = []
-    for path, values in raw.items():
-        field = _axis_field(path)
-        if not isinstance(values, list):
-            raise ConfigError(f"{field}: expected a list of values, got {values!r}")
-        if not values:
-            raise ConfigError(f"{field}: expected a non-empty list of values, got []")
-        seen: set[str] = set()
-        for value in values:
-            key = _canonical(value)
-            if key in seen:
-                raise ConfigError(f"{field}: expected distinct values, got {value!r} twice")
-            seen.add(key)
-        axes.append(Axis(str(path), tuple(values)))
-    return tuple(axes)
+class Axes(Value):
+    """``[sweep.axes]``: dotted scenario paths to non-empty lists of distinct values."""
+
+    def check(self, field: str, value: Any) -> tuple[Axis, ...]:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{field}: expected a table of dotted scenario paths to value "
+                              f"lists, got {type(value).__name__}")
+        axes = []
+        for path, values in value.items():
+            name = _axis_field(path)
+            if not isinstance(values, list):
+                raise ConfigError(f"{name}: expected a list of values, got {values!r}")
+            if not values:
+                raise ConfigError(f"{name}: expected a non-empty list of values, got []")
+            seen: set[str] = set()
+            for item in values:
+                key = _canonical(item)
+                if key in seen:
+                    raise ConfigError(f"{name}: expected distinct values, got {item!r} twice")
+                seen.add(key)
+            axes.append(Axis(str(path), tuple(values)))
+        return tuple(axes)
+
+    def schema(self) -> dict[str, Any]:
+        return {"type": "object",
+                "propertyNames": {"pattern": r"^[a-z_]+(\.[A-Za-z0-9_]+)+$"},
+                "additionalProperties": {"type": "array", "minItems": 1}}
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class SweepSection(Record):
+    """``[sweep]``: the grid over scenario fields, its seed, its task size and its plot.
+
+    Attributes
+    ----------
+    seed : int, optional
+        Monte-Carlo seed of the whole sweep (default: ``scenario.seed``).
+    runs_per_task : int, optional
+        Replicates simulated together in one task (default: sized).
+    axes : tuple of Axis
+    plot : PlotSettings, optional
+    """
+
+    seed: int | None = entry(Integer(minimum=0), None,
+                             doc="Monte-Carlo seed of the sweep (default: scenario.seed)")
+    runs_per_task: int | None = entry(Integer(minimum=1), None,
+                                      doc="replicates per task (default: sized to the work)")
+    axes: tuple[Axis, ...] = entry(Axes(), (), doc="dotted scenario paths -> values; the "
+                                                   "grid is their product")
+    plot: Any = entry(Table(PlotSettings.schema), None, doc="what the phase diagram shows")
 
 
 def _sweepable(scenario: Scenario) -> Scenario:
     """Check what a sweep needs beyond a valid scenario; return the scenario."""
-    runs = scenario["scenario"]["runs"]
+    runs = scenario.scenario.runs
     if runs < 2:
         raise ConfigError(f"scenario.runs: expected at least 2 runs per grid point (the "
                           f"phase diagram's confidence intervals need them), got {runs}")
@@ -199,22 +221,20 @@ def _check_point(base: Scenario, assignment: dict[str, Any], point: int) -> Scen
 
 
 def _default_runs_per_task(base: Scenario) -> int:
-    s = base["scenario"]
-    cost = s["steps"] * s["systems"] * len(base["policy"])
+    settings = base.scenario
+    cost = settings.steps * settings.systems * len(base.policy)
     target = max(1, TASK_SYSTEM_STEPS // cost)
     # Equal chunks (e.g. 2 x 100 rather than 166 + 34) keep the task times even.
-    chunks = math.ceil(s["runs"] / target)
-    return math.ceil(s["runs"] / chunks)
+    chunks = math.ceil(settings.runs / target)
+    return math.ceil(settings.runs / chunks)
 
 
 def _parse_plot(raw: Any, axes: tuple[Axis, ...], phases: int) -> PlotSettings:
-    if not isinstance(raw, Mapping):
-        raise ConfigError(f"sweep.plot: expected a table, got {type(raw).__name__}")
-    _check_fields("sweep.plot", raw, _PLOT_FIELDS)
+    given = PlotSettings(**PlotSettings.read("sweep.plot", raw))
     paths = [axis.path for axis in axes]
     chosen = {}
     for key, default in (("x", 0), ("y", 1)):
-        value = raw.get(key)
+        value = getattr(given, key)
         if value is None:
             value = paths[default] if len(paths) > default else None
         elif value not in paths:
@@ -226,12 +246,10 @@ def _parse_plot(raw: Any, axes: tuple[Axis, ...], phases: int) -> PlotSettings:
                           f"{chosen['x']!r}, got the same")
     if chosen["y"] is not None and chosen["x"] is None:
         raise ConfigError("sweep.plot.x: required when sweep.plot.y is given")
-    phase = check_int("sweep.plot.phase", raw.get("phase", 0), minimum=0)
-    if phase >= phases:
+    if given.phase >= phases:
         raise ConfigError(f"sweep.plot.phase: expected a phase in 0..{phases - 1} (every "
-                          f"grid point has {phases} phases), got {phase}")
-    scale = check_choice("sweep.plot.scale", raw.get("scale", "relative"), SCALES)
-    return PlotSettings(chosen["x"], chosen["y"], phase, scale)
+                          f"grid point has {phases} phases), got {given.phase}")
+    return PlotSettings(chosen["x"], chosen["y"], given.phase, given.scale)
 
 
 @dataclass(frozen=True, eq=False)
@@ -278,22 +296,18 @@ class Sweep:
         if table is None:
             raise ConfigError("sweep: required table is missing; a sweep file is a scenario "
                               "plus a [sweep] table with [sweep.axes]")
-        if not isinstance(table, Mapping):
-            raise ConfigError(f"sweep: expected a table, got {type(table).__name__}")
-        _check_fields("sweep", table, _SWEEP_FIELDS)
+        settings = SweepSection(**SweepSection.read("sweep", table))
         base = Scenario.from_dict(raw)
-        seed = check_int("sweep.seed", table.get("seed", base["scenario"]["seed"]),
-                         minimum=0)
-        axes = _parse_axes(table.get("axes"))
+        seed = base.scenario.seed if settings.seed is None else settings.seed
+        axes = settings.axes
         points = []
         for index, values in enumerate(itertools.product(*(a.values for a in axes))):
             assignment = {axis.path: value for axis, value in zip(axes, values, strict=True)}
             points.append(_check_point(base, assignment, index))
-        runs_per_task = table.get("runs_per_task")
-        runs_per_task = (_default_runs_per_task(base) if runs_per_task is None
-                         else check_int("sweep.runs_per_task", runs_per_task, minimum=1))
+        runs_per_task = (_default_runs_per_task(base) if settings.runs_per_task is None
+                         else settings.runs_per_task)
         phases = min(1 + len(p.change_steps) for p in points)
-        plot = _parse_plot(table.get("plot", {}), axes, phases)
+        plot = _parse_plot(settings.plot or {}, axes, phases)
         return cls(base, axes, seed, runs_per_task, plot, tuple(points), source)
 
     @classmethod
@@ -321,7 +335,7 @@ class Sweep:
         out = []
         for point, scenario in enumerate(self.points):
             out.append(Task("criteria", point))
-            runs = scenario["scenario"]["runs"]
+            runs = scenario.scenario.runs
             for chunk, first in enumerate(range(0, runs, self.runs_per_task)):
                 out.append(Task("runs", point, chunk, first,
                                 min(self.runs_per_task, runs - first)))

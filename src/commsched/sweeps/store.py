@@ -173,7 +173,7 @@ class SweepStore:
                      "scale": sweep.plot.scale},
             "grid": {"axes": [a.path for a in sweep.axes], "shape": list(sweep.shape),
                      "points": [{"point": i, "values": sweep.values(i),
-                                 "runs": s["scenario"]["runs"]}
+                                 "runs": s.scenario.runs}
                                 for i, s in enumerate(sweep.points)]},
             "tasks": [task.to_dict() for task in sweep.tasks()],
         }

@@ -29,7 +29,7 @@ import numpy as np
 from ..criteria import phase_bounds
 from ..engine import simulate
 from ..errors import CommschedError, DivergenceWarning
-from ..experiments.scenario import Scenario, build_plant, build_policies
+from ..experiments.scenario import Scenario, build_plant, build_policies, engine_options
 from ..policies.adaptive import Adaptive
 from ..policies.base import Policy
 
@@ -61,9 +61,9 @@ def _simulation_reference(scenario: Scenario, policies: Sequence[Policy]) -> Ada
     for policy in policies:
         if isinstance(policy, Adaptive) and policy.criterion == "simulation":
             return policy
-    network = scenario["network"]
-    return Adaptive(network["slots_periodic"], network["slots_predictive"],
-                    scenario["scenario"]["delta"], criterion="simulation")
+    network = scenario.network
+    return Adaptive(network.slots_periodic, network.slots_predictive, scenario.scenario.delta,
+                    criterion="simulation")
 
 
 def compute_criteria(scenario: Scenario, point: int,
@@ -84,15 +84,15 @@ def compute_criteria(scenario: Scenario, point: int,
     list of dict
         ``bound_choice`` is the paper's criterion (Sec. 3.3: predictive iff the precise
         Lemma 1 bound is below the worst Prop. 1 bound); ``simulation_choice`` the
-        simulation criterion (DESIGN Sec. 3); ``decisions`` a JSON object mapping each
-        adaptive policy's name to its choice for the phase.
+        simulation criterion (simulate both schemes on the model); ``decisions`` a JSON
+        object mapping each adaptive policy's name to its choice for the phase.
     """
     plant = build_plant(scenario)
     policies = build_policies(scenario)
     adaptive = [p for p in policies if isinstance(p, Adaptive)]
     reference = _simulation_reference(scenario, policies)
-    delta = scenario["scenario"]["delta"]
-    network = scenario["network"]
+    delta = scenario.scenario.delta
+    network = scenario.network
     starts = (0, *plant.change_steps)
     if len(seeds) != len(starts):
         raise CommschedError(f"compute_criteria: expected {len(starts)} seeds (one per "
@@ -105,8 +105,8 @@ def compute_criteria(scenario: Scenario, point: int,
         for policy in [reference, *(p for p in adaptive if p.decisions is None)]:
             if _settings(policy) not in decided:
                 decided[_settings(policy)] = policy.decide(parameters, seeds[phase])
-        values = phase_bounds(parameters, delta, network["slots_periodic"],
-                              network["slots_predictive"])
+        values = phase_bounds(parameters, delta, network.slots_periodic,
+                              network.slots_predictive)
         worst = values["periodic_worst"]
         bound_choice = ("predictive" if worst is not None and values["predictive"] < worst
                         else "round-robin")
@@ -180,10 +180,11 @@ def compute_runs(scenario: Scenario, point: int, chunk: int, first_run: int, run
     """
     plant = build_plant(scenario)
     policies = _with_decisions(scenario, criteria)
-    steps = scenario["scenario"]["steps"]
+    steps = scenario.scenario.steps
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DivergenceWarning)  # kept as non-finite values
-        result = simulate(plant, policies, runs=runs, steps=steps, seed=seed)
+        result = simulate(plant, policies, runs=runs, steps=steps, seed=seed,
+                          **engine_options(scenario))
     P, R, J = result.phase_run_mean.shape
     transmissions = np.array([result.transmissions[:, start:stop].mean(axis=1)
                               for start, stop in result.phases]).T       # (P, J)
