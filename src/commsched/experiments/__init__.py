@@ -9,8 +9,10 @@ from .registry import ExperimentSpec, experiment, experiment_names, get_experime
 from .runner import analyse_model, compare_schemes, paper_check, run
 from .scenario import (
     Scenario,
+    build_channel,
     build_plant,
     build_policies,
+    engine_options,
     load_scenario,
     plant_kinds,
     register_plant,
@@ -29,9 +31,11 @@ __all__ = [
     "ExperimentSpec",
     "Scenario",
     "analyse_model",
+    "build_channel",
     "build_plant",
     "build_policies",
     "compare_schemes",
+    "engine_options",
     "experiment",
     "experiment_names",
     "get_experiment",

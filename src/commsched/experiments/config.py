@@ -346,7 +346,7 @@ class Numbers(Value):
         return array
 
     def schema(self) -> dict[str, Any]:
-        return {"$ref": "#/$defs/numbers"}
+        return {"$ref": "#/definitions/numbers"}
 
 
 class Indices(Value):
@@ -804,7 +804,7 @@ def _channel_update_schema() -> dict[str, Any]:
         options += [o for o in channel_options(kind) if o not in options]
     properties: dict[str, Any] = {"kind": {"enum": list(channel_kinds()),
                                            "description": "channel kind from this step on"}}
-    properties.update({o: {"$ref": "#/$defs/probabilities"} for o in options})
+    properties.update({o: {"$ref": "#/definitions/probabilities"} for o in options})
     return {"type": "object", "properties": properties, "additionalProperties": False,
             "description": "fields of [channel] that change (a new kind starts afresh)"}
 

@@ -353,8 +353,8 @@ class Scenario:
                 if "channel" in table:
                     raise ConfigError(
                         f"change[{index}].channel: channel changes need a linear fleet "
-                        f"(dynamics.kind 'random-uniform' or 'matrices'), whose phases they "
-                        f"mark; dynamics.kind = {kind!r} cannot; give one channel for the "
+                        f"(dynamics.kind 'random-uniform' or 'matrices') to mark their "
+                        f"phases; dynamics.kind = {kind!r} cannot, give one channel for the "
                         f"whole run in [channel]")
         noise: GaussianNoise | TwoLevelNoise | PluginSection
         changes: tuple[ChangeSection | PluginSection, ...]
