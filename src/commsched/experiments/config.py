@@ -31,7 +31,7 @@ import inspect
 import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import MISSING, dataclass
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +48,7 @@ from ..errors import (
 from ..policies.base import policy_kinds
 
 __all__ = [
+    "COMMON_POLICY_OPTIONS",
     "RESETS",
     "ChangeSection",
     "ChannelSection",
@@ -80,8 +81,6 @@ PREDICTIVE_BUDGET = frozenset({"predictive", "random-priority"})
 BOTH_BUDGETS = frozenset({"adaptive"})
 #: Factory arguments that come from ``[network]``, not from the ``[[policy]]`` table.
 _NETWORK_ARGUMENTS = ("slots_periodic", "slots_predictive")
-#: Options every policy kind may share; typed here, the rest by the policy's constructor.
-_COMMON_OPTIONS = ("name", "slots", "delta")
 
 
 # -- plain and frozen data -------------------------------------------------------------------
@@ -392,6 +391,12 @@ class Table(Value):
         return self.json_schema() if self.json_schema else {"type": "object"}
 
 
+#: Options every policy kind may share, typed here; a kind's other options are checked by
+#: its constructor.
+COMMON_POLICY_OPTIONS: dict[str, Value] = {"name": Text(), "slots": Integer(minimum=1),
+                                           "delta": Real(minimum=0.0)}
+
+
 def entry(value: Value, default: Any = MISSING, *, doc: str, missing: str | None = None
           ) -> Any:
     """A record field: its value type, default (none: required) and one-line description.
@@ -420,9 +425,6 @@ class Record:
     Subclasses are ``@dataclass(frozen=True, kw_only=True, eq=False)``; a field whose
     default is ``None`` is optional and left out of :meth:`to_dict` when unset.
     """
-
-    #: Title of the record's JSON Schema (defaults to the docstring's first line).
-    title: ClassVar[str] = ""
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -480,7 +482,7 @@ class Record:
             elif f.default is not None and f.name != "kind":
                 prop["default"] = plain(f.default)
             properties[f.name] = prop
-        out: dict[str, Any] = {"title": cls.title or (cls.__doc__ or "").split("\n")[0],
+        out: dict[str, Any] = {"title": (cls.__doc__ or "").split("\n")[0],
                                "type": "object", "properties": properties,
                                "additionalProperties": False}
         if required:
@@ -1040,8 +1042,8 @@ def policy_options(kind: str) -> dict[str, Any] | None:
              and name not in (*_NETWORK_ARGUMENTS, "self")]
     if "delta" not in names:
         names.append("delta")
-    ordered = [n for n in _COMMON_OPTIONS if n in names] + \
-        [n for n in names if n not in _COMMON_OPTIONS]
+    ordered = [n for n in COMMON_POLICY_OPTIONS if n in names] + \
+        [n for n in names if n not in COMMON_POLICY_OPTIONS]
     return {name: hints.get(name, Any) for name in ordered}
 
 
@@ -1070,9 +1072,6 @@ class PolicySection(Record):
     delta: float | None = None
     options: Frozen = dataclasses.field(default_factory=Frozen)
 
-    _COMMON: ClassVar[dict[str, Value]] = {"name": Text(), "slots": Integer(minimum=1),
-                                           "delta": Real(minimum=0.0)}
-
     @classmethod
     def parse(cls, field: str, table: Any) -> PolicySection:
         """Read one policy table: its kind, unknown options, the shared options' types.
@@ -1093,8 +1092,8 @@ class PolicySection(Record):
         if allowed is not None:
             _refuse_unknown(field, table, ("kind", *allowed),
                             f"unknown option of {_article(kind)} policy")
-        given = {key: table.pop(key) for key in _COMMON_OPTIONS if key in table}
-        common = {key: cls._COMMON[key].check(f"{field}.{key}", value)
+        given = {key: table.pop(key) for key in COMMON_POLICY_OPTIONS if key in table}
+        common = {key: COMMON_POLICY_OPTIONS[key].check(f"{field}.{key}", value)
                   for key, value in given.items() if value is not None}
         return cls(kind=kind, **common, options=Frozen(table))
 
@@ -1137,19 +1136,19 @@ class PolicySection(Record):
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"kind": self.kind}
-        out.update({key: getattr(self, key) for key in _COMMON_OPTIONS
+        out.update({key: getattr(self, key) for key in COMMON_POLICY_OPTIONS
                     if getattr(self, key) is not None})
         out.update(plain(self.options))
         return out
 
     def lookup(self, key: str) -> Any:
-        if key in ("kind", *_COMMON_OPTIONS):
+        if key in ("kind", *COMMON_POLICY_OPTIONS):
             return getattr(self, key)
         return self.options[key]
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
-        return ("kind", *_COMMON_OPTIONS)
+        return ("kind", *COMMON_POLICY_OPTIONS)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

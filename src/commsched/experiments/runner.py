@@ -101,7 +101,7 @@ def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, A
         ``claim``).
     """
     if isinstance(expect, Mapping):
-        expect = ExpectSection(**expect) if expect else None
+        expect = ExpectSection(**ExpectSection.read("expect", expect)) if expect else None
     if expect is None or "round-robin" not in result.policies or \
             "predictive" not in result.policies:
         return None

@@ -58,7 +58,7 @@ from .config import (
 )
 
 __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_policies",
-           "check_change_step", "engine_options", "load_scenario", "plant_kinds",
+           "check_change_step", "engine_options", "load_scenario", "plant_kind", "plant_kinds",
            "read_toml", "register_plant", "scenario_seed"]
 
 #: The sections of a scenario file, in file order.
@@ -125,6 +125,17 @@ def register_plant(kind: str, validate: Callable[[dict], dict],
 def plant_kinds() -> tuple[str, ...]:
     """Registered ``dynamics.kind`` values."""
     return tuple(_PLANTS)
+
+
+def plant_kind(kind: str) -> PlantKind:
+    """How the registered ``dynamics.kind`` ``kind`` is validated and built.
+
+    Parameters
+    ----------
+    kind : str
+        A registered kind (:func:`plant_kinds`).
+    """
+    return _PLANTS[check_choice("dynamics.kind", kind, plant_kinds())]
 
 
 def draw_random_uniform(dynamics: RandomUniformDynamics | Mapping, systems: int,
@@ -405,7 +416,8 @@ class Scenario:
         """The section as a read-only mapping like the file's table (tuples for arrays)."""
         if section not in SECTIONS:
             raise KeyError(section)
-        return freeze(self.to_dict()[section])
+        value = getattr(self, section)
+        return Frozen() if value is None else freeze(plain(value))
 
     def get(self, path: str) -> Any:
         """The value at a dotted path, e.g. ``"network.slots_predictive"``, as plain data.

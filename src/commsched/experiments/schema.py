@@ -30,16 +30,16 @@ from typing import Any
 from ..channels import channel_kinds, channel_options
 from ..policies.base import policy_kinds
 from .config import (
+    COMMON_POLICY_OPTIONS,
     ChangeSection,
     ExpectSection,
     GaussianNoise,
     NetworkSection,
-    PolicySection,
     ScenarioSection,
     TwoLevelNoise,
     policy_options,
 )
-from .scenario import _PLANTS, SECTIONS
+from .scenario import SECTIONS, plant_kind, plant_kinds
 
 __all__ = ["DEFAULT_PATH", "main", "scenario_schema", "schema_text"]
 
@@ -108,7 +108,7 @@ def _policy(kind: str) -> dict[str, Any]:
         return {"type": "object", "properties": properties, "required": ["kind"]}
     for name, annotation in options.items():
         if name in _COMMON_DOCS:
-            properties[name] = {**PolicySection._COMMON[name].schema(),
+            properties[name] = {**COMMON_POLICY_OPTIONS[name].schema(),
                                 "description": _COMMON_DOCS[name]}
         else:
             properties[name] = _annotation(annotation)
@@ -171,9 +171,9 @@ def scenario_schema() -> dict[str, Any]:
     """
     from ..sweeps.spec import PlotSettings, SweepSection  # sweeps import experiments
 
-    builtin = {kind: plant.record for kind, plant in _PLANTS.items() if plant.record}
-    plugins = [kind for kind, plant in _PLANTS.items() if plant.record is None]
-    own_noise = [kind for kind in plugins if not _PLANTS[kind].linear_noise]
+    plants = {kind: plant_kind(kind) for kind in plant_kinds()}
+    builtin = {kind: plant.record for kind, plant in plants.items() if plant.record}
+    own_noise = [kind for kind, plant in plants.items() if not plant.linear_noise]
     definitions: dict[str, Any] = {
         "numbers": {"description": "a number or a (nested) list of numbers",
                     "anyOf": [{"type": "number"},
@@ -184,7 +184,7 @@ def scenario_schema() -> dict[str, Any]:
                                      "items": {"type": "number", "minimum": 0,
                                                "maximum": 1}}]},
         "scenario": ScenarioSection.schema(),
-        "dynamics": _tagged("dynamics", list(_PLANTS), "random-uniform",
+        "dynamics": _tagged("dynamics", list(plants), "random-uniform",
                             "[dynamics]: the plant kind and its fields"),
         "noise.linear": _tagged("noise", ["gaussian", "two-level"], "gaussian",
                                 "[noise] of a linear fleet"),
@@ -199,7 +199,7 @@ def scenario_schema() -> dict[str, Any]:
         "sweep": SweepSection.schema(),
         "sweep.plot": PlotSettings.schema(),
     }
-    for kind in _PLANTS:
+    for kind in plants:
         definitions[f"dynamics.{kind}"] = (builtin[kind].schema() if kind in builtin
                                            else _plugin_dynamics(kind))
     for kind in channel_kinds():
