@@ -45,8 +45,13 @@ def format_summary(summary: dict[str, Any]) -> str:
         for name in policies:
             value = _format_value(phase["mean_squared_error"][name])
             tx = phase["transmissions_per_step"][name]
-            lines.append(f"    {name:<{width}} mean squared error {value}   "
-                         f"transmissions/step {tx:.2f}")
+            line = (f"    {name:<{width}} mean squared error {value}   "
+                    f"transmissions/step {tx:.2f}")
+            loss = (phase.get("loss_rate") or {}).get(name)
+            if loss:      # a lossy channel: what arrived
+                line += (f"   delivered/step {phase['delivered_per_step'][name]:.2f} "
+                         f"(loss {100 * loss:.1f}%)")
+            lines.append(line)
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
@@ -203,18 +208,27 @@ def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None
 def advise_command(file, as_json, no_simulation) -> None:
     """Which scheme to deploy for the fleet in scenario FILE: bounds, exact periodic
     expectations, simulated means and the verdict of each criterion, per phase."""
+    from .channels import channel_timeline
     from .experiments import analyse_model, build_plant, load_scenario
-    from .experiments.scenario import scenario_seed
+    from .experiments.scenario import engine_options, scenario_seed
     scenario = load_scenario(file)
     plant = build_plant(scenario)
     delta, network = scenario.scenario.delta, scenario.network
+    options = engine_options(scenario)
+    timeline = channel_timeline(options.get("channel"))
+    orders = [p.options.get("order", "blocks") for p in scenario.policy
+              if p.kind == "round-robin"]
     starts = (0, *plant.change_steps)
     phases = []
     for j, start in enumerate(starts):
         seed = scenario_seed(scenario, 2).spawn(len(starts))[j]
+        channel = [c for s, c in timeline if s <= start][-1]
         analysis = analyse_model(plant.parameters(start), delta, network.slots_periodic,
                                  network.slots_predictive, seed=seed,
-                                 simulate_schemes=not no_simulation)
+                                 simulate_schemes=not no_simulation,
+                                 channel=None if channel.kind == "ideal" else channel,
+                                 reset=options.get("reset", "noise"),
+                                 order=orders[0] if orders else "blocks")
         phases.append({"start": start, **analysis})
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
@@ -234,12 +248,20 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
         lines.append("")
         lines.append(f"from step {phase['start']}:")
         lines.append(f"  {'system':>6} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
-                     f"{'E_per(delta=0)':>15}")
+                     f"{'E_per before slot':>18} {'RR mean':>10}")
         for row in phase["systems"]:
             lines.append(f"  {row['system']:>6} {row['gain']:>10.4g} "
                          f"{'yes' if row['assumption1'] else 'no':>5} "
                          f"{row['periodic_bound']:>13.4g} "
-                         f"{row['periodic_expectation_delta0']:>15.4g}")
+                         f"{row['periodic_expectation_delta0']:>18.4g} "
+                         f"{row['periodic_mean_delta0']:>10.4g}")
+        lines.append("  (E_per before slot: exact E||e||^2 just before a round-robin slot at "
+                     "delta = 0, ideal channel;")
+        mean = phase["periodic_mean"]
+        lines.append(f"   RR mean: exact long-run mean at delta = 0 over the "
+                     f"{mean['channel']} channel, {mean['order']} order, {mean['reset']} "
+                     f"reset" + (f": {mean['note']})" if "note" in mean else
+                                 f"; fleet mean {mean['fleet_delta0']:.4g})"))
         bounds = phase["predictive_bound"]
         lines.append(f"  worst Prop. 1 bound: {phase['periodic_worst']:.4g}" if
                      phase["periodic_worst"] is not None else "  worst Prop. 1 bound: n/a")

@@ -88,8 +88,8 @@ def bound_verdict(values: dict[str, Any], variant: str = "precise") -> str:
 def simulation_criterion(parameters: SystemParameters, delta: float, slots_periodic: int,
                          slots_predictive: int, *, horizon: int = 200,
                          runs: int | None = None, objective: str = "mean",
-                         seed: int | np.random.SeedSequence = 0
-                         ) -> tuple[str, dict[str, Any]]:
+                         seed: int | np.random.SeedSequence = 0, channel: Any = None,
+                         reset: str = "noise") -> tuple[str, dict[str, Any]]:
     """Choose the scheme with the lower simulated error on a fixed model.
 
     Both schemes are simulated (common random numbers) on ``parameters`` from zero error
@@ -108,6 +108,10 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
         Replicates; by default ``min(100, max(4, 200000 // N))`` so large fleets stay cheap.
     objective : {"mean", "worst"}
     seed : int or SeedSequence
+    channel : Channel, optional
+        The channel both schemes are simulated over (default: ideal).
+    reset : {"noise", "zero"}
+        The reset convention.
 
     Returns
     -------
@@ -130,7 +134,8 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     fleet = LinearFleet(parameters.A, covariance=parameters.covariance, mean=parameters.mean,
                         systems=systems, changes=[Change(step=burn_in)])
     schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed)
+    result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed, channel=channel,
+                      reset=reset)
     window = result.phase_statistics()[1]
     values: dict[str, Any] = {}
     for p, name in enumerate(result.policies):

@@ -44,6 +44,7 @@ from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .policies.base import Policy, PolicyContext
 from .results import SimulationResult
+from .seeding import as_seed_sequence, child_seeds, make_rng
 from .systems.base import Plant
 
 __all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
@@ -54,34 +55,6 @@ BACKENDS = ("auto", "numpy", "numba")
 BACKEND_VARIABLE = "COMMSCHED_BACKEND"
 #: Values of ``simulate(..., reset=...)``: what a delivered message does to the error.
 RESETS = ("noise", "zero")
-
-
-def as_seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
-    """Return ``seed`` as a :class:`numpy.random.SeedSequence`."""
-    if isinstance(seed, np.random.SeedSequence):
-        return seed
-    return np.random.SeedSequence(check_int("seed", seed, minimum=0))
-
-
-def child_seeds(seed: np.random.SeedSequence, count: int) -> list[np.random.SeedSequence]:
-    """The first ``count`` children of ``seed``, derived without advancing it.
-
-    Equal to ``seed.spawn(count)`` on a fresh sequence, but calling it twice on the same
-    object gives the same children, so passing one SeedSequence to two simulations gives
-    bit-identical results (``spawn`` would hand out new children each time).
-
-    Parameters
-    ----------
-    seed : numpy.random.SeedSequence
-    count : int
-    """
-    return [np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, i),
-                                   pool_size=seed.pool_size) for i in range(count)]
-
-
-def make_rng(seed: np.random.SeedSequence) -> np.random.Generator:
-    """The engine's generator: SFC64, the fastest of numpy's bit generators here."""
-    return np.random.Generator(np.random.SFC64(seed))
 
 
 @dataclass
@@ -325,7 +298,8 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     channel_context = ChannelContext(runs, plant.systems,
                                      channel_seed.generate_state(3, np.uint64))
     rng = make_rng(noise_seed)
-    context = PolicyContext(plant=plant, runs=runs, steps=steps, seed=policy_seed)
+    context = PolicyContext(plant=plant, runs=runs, steps=steps, seed=policy_seed,
+                            channel=timeline, reset=reset)
     states = [policy.init(context) for policy in policies]
     engine, engine_note = _choose_backend(backend, plant, policies, states, context,
                                           channels, traces)

@@ -127,14 +127,21 @@ def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, A
             "holds": all(p["holds"] for p in phases)}
 
 
+#: Largest fleet for which the exact round-robin mean under loss is evaluated per system.
+_MEAN_SYSTEMS = 2000
+
+
 def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: int,
                   slots_predictive: int, *, seed: np.random.SeedSequence | int = 0,
-                  simulate_schemes: bool = True) -> dict[str, Any]:
+                  simulate_schemes: bool = True, channel: Any = None, reset: str = "noise",
+                  order: str = "blocks") -> dict[str, Any]:
     """Everything ``commsched advise`` reports about one model, JSON-ready.
 
-    Per system the gain, the Assumption 1 check, the Prop. 1 bound and the exact periodic
-    expectation at ``delta = 0``; Lemma 1 in each variant; the simulated mean error of
-    each scheme with its CI; the verdict of each criterion.
+    Per system the gain, the Assumption 1 check, the Prop. 1 bound, the exact periodic
+    expectation at ``delta = 0`` just before a slot (ideal channel) and the exact long-run
+    mean of round-robin at ``delta = 0`` over the channel (where a closed form exists: the
+    ideal and the Bernoulli channel); Lemma 1 in each variant; the simulated mean error of
+    each scheme with its CI (over the channel); the verdict of each criterion.
 
     Parameters
     ----------
@@ -148,7 +155,15 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         Seed of the simulated comparison.
     simulate_schemes : bool
         Also simulate both schemes (the simulation criterion); bounds only otherwise.
+    channel : Channel, optional
+        The channel in force (default: ideal).
+    reset : {"noise", "zero"}
+        The reset convention.
+    order : {"blocks", "circular"}
+        Round-robin's order, for its exact mean.
     """
+    from ..channels import IndependentLoss
+    from ..policies.schedulers import RoundRobin
     A, covariance = parameters.A, parameters.covariance
     bound_values = phase_bounds(parameters, delta, slots_periodic, slots_predictive)
     systems: list[dict[str, Any]] = []
@@ -156,26 +171,47 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     holds = bounds.assumption1_holds(A, covariance)
     if bound_values.get("periodic_worst") is not None:
         periodic = bounds.periodic_bound(A, covariance, delta, slots_periodic)
-        exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean)
+        exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean,
+                                            reset=reset)
     else:
         periodic = exact = np.full(parameters.systems, np.nan)
+    shape = None if channel is None else channel.lower(parameters.systems)
+    mean_note = None
+    if shape is not None and not isinstance(shape, IndependentLoss):
+        mean_note = f"no closed form for a {channel.kind!r} channel"
+    elif parameters.systems > _MEAN_SYSTEMS:
+        mean_note = f"not evaluated for more than {_MEAN_SYSTEMS} systems"
+    elif np.any(parameters.mean):
+        mean_note = "the closed form assumes zero-mean noise"
+    if mean_note is None:
+        loss = 0.0 if shape is None else shape.loss
+        table = RoundRobin(slots_periodic, 0.0, order=order).table(parameters.systems)
+        long_run = bounds.schedule_expectation(A, covariance, table, loss=loss, reset=reset)
+    else:
+        long_run = np.full(parameters.systems, np.nan)
     for i in range(parameters.systems):
         systems.append({"system": i, "gain": float(gains[i]),
                         "assumption1": bool(holds[i]),
                         "periodic_bound": float(periodic[i]),
-                        "periodic_expectation_delta0": float(exact[i])})
+                        "periodic_expectation_delta0": float(exact[i]),
+                        "periodic_mean_delta0": float(long_run[i])})
     bound_choice, _ = bounds.bound_criterion(A, covariance, delta, slots_periodic,
                                              slots_predictive)
     verdict = {"bound": bound_choice}
     simulated = None
     if simulate_schemes:
         choice, simulated = simulation_criterion(parameters, delta, slots_periodic,
-                                                 slots_predictive, seed=seed)
+                                                 slots_predictive, seed=seed,
+                                                 channel=channel, reset=reset)
         verdict["simulation"] = choice
     return {"systems": systems,
             "predictive_bound": {k: v for k, v in bound_values.items()
                                  if k.startswith("predictive")},
             "periodic_worst": bound_values.get("periodic_worst"),
+            "periodic_mean": {"fleet_delta0": float(np.mean(long_run)),
+                              "order": order, "reset": reset,
+                              "channel": "ideal" if channel is None else channel.kind,
+                              **({"note": mean_note} if mean_note else {})},
             "simulated": simulated, "verdict": verdict}
 
 

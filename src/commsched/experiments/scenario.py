@@ -34,6 +34,7 @@ import numpy as np
 from ..channels import Channel
 from ..errors import ConfigError, check_choice, check_int
 from ..policies.base import Policy, make_policy
+from ..seeding import stream
 from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet
 from .config import (
@@ -538,7 +539,7 @@ def scenario_seed(scenario: Scenario, purpose: int) -> np.random.SeedSequence:
     purpose : int
         The stream (0 plant, 1 simulation, 2 the advice's simulated comparison).
     """
-    return np.random.SeedSequence(scenario.scenario.seed, spawn_key=(purpose,))
+    return stream(scenario.scenario.seed, purpose)
 
 
 def build_plant(scenario: Scenario, seed: np.random.SeedSequence | None = None) -> Plant:

@@ -23,6 +23,7 @@ import numpy as np
 from ..bounds import LEMMA_VARIANTS, bound_criterion
 from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
 from ..errors import ConfigError, check_choice, check_int
+from ..seeding import child_seed
 from ..systems.base import SystemParameters
 from .base import Policy, PolicyContext, ShapedPolicy, initial_age, register_policy
 from .schedulers import Predictive, RoundRobin
@@ -95,9 +96,14 @@ class Adaptive(ShapedPolicy):
             check_choice(f"policy.decisions[{i}]", choice, ("round-robin", "predictive"))
             for i, choice in enumerate(decisions))
 
-    def decide(self, parameters: SystemParameters,
-               seed: np.random.SeedSequence) -> tuple[str, dict[str, Any]]:
-        """The criterion's choice for a model, with the numbers it compared."""
+    def decide(self, parameters: SystemParameters, seed: np.random.SeedSequence,
+               channel: Any = None, reset: str = "noise") -> tuple[str, dict[str, Any]]:
+        """The criterion's choice for a model, with the numbers it compared.
+
+        The simulation criterion simulates over ``channel`` (a
+        :class:`~commsched.channels.Channel`, None for the ideal one) with ``reset``; the
+        bound criterion is the paper's and knows no channel.
+        """
         if self.criterion == "bound":
             return bound_criterion(parameters.A, parameters.covariance, self.delta,
                                    self.round_robin.slots, self.predictive.slots,
@@ -105,7 +111,7 @@ class Adaptive(ShapedPolicy):
         return simulation_criterion(parameters, self.delta, self.round_robin.slots,
                                     self.predictive.slots, horizon=self.horizon,
                                     runs=self.criterion_runs, objective=self.objective,
-                                    seed=seed)
+                                    seed=seed, channel=channel, reset=reset)
 
     def init(self, context: PolicyContext) -> AdaptiveState:
         decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
@@ -119,9 +125,9 @@ class Adaptive(ShapedPolicy):
             choices, found = [], []
             for j, step in enumerate(decision_steps):
                 # Derived, not spawned: init must give the same decisions every time.
-                seed = np.random.SeedSequence(context.seed.entropy,
-                                              spawn_key=(*context.seed.spawn_key, j))
-                choice, info = self.decide(context.plant.parameters(step), seed)
+                seed = child_seed(context.seed, j)
+                choice, info = self.decide(context.plant.parameters(step), seed,
+                                           context.channel_at(step), context.reset)
                 choices.append(choice)
                 found.append(info)
             choices, details = tuple(choices), tuple(found)

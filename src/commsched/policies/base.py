@@ -47,12 +47,26 @@ class PolicyContext:
         Horizon of the simulation.
     seed : numpy.random.SeedSequence
         Source of randomness for policies that need it (e.g. the simulation criterion).
+    channel : tuple of (int, Channel)
+        The channel in force from each step on (empty: the ideal channel).
+    reset : {"noise", "zero"}
+        The reset convention of the simulation.
     """
 
     plant: Plant
     runs: int
     steps: int
     seed: np.random.SeedSequence = field(default_factory=lambda: np.random.SeedSequence(0))
+    channel: tuple = ()
+    reset: str = "noise"
+
+    def channel_at(self, step: int):
+        """The channel in force at ``step`` (None for the ideal channel)."""
+        current = None
+        for start, channel in self.channel:
+            if start <= step:
+                current = channel
+        return current
 
 
 class Policy(ABC):

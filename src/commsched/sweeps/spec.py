@@ -43,6 +43,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..experiments.config import Choice, Integer, Record, Table, Text, Value, entry
 from ..experiments.scenario import Scenario, build_policies, read_toml
+from ..seeding import stream
 
 __all__ = ["Axis", "PlotSettings", "SweepSection", "Sweep", "Task", "load_sweep"]
 
@@ -344,11 +345,11 @@ class Sweep:
     # -- seeds ------------------------------------------------------------------------------
     def runs_seed(self, point: int, chunk: int) -> np.random.SeedSequence:
         """Seed of the Monte-Carlo runs of one chunk of one grid point."""
-        return np.random.SeedSequence(self.seed, spawn_key=(_STREAM_RUNS, point, chunk))
+        return stream(self.seed, _STREAM_RUNS, point, chunk)
 
     def criteria_seed(self, point: int, phase: int) -> np.random.SeedSequence:
         """Seed of the simulation criterion for one phase of one grid point."""
-        return np.random.SeedSequence(self.seed, spawn_key=(_STREAM_CRITERIA, point, phase))
+        return stream(self.seed, _STREAM_CRITERIA, point, phase)
 
     # -- identity ---------------------------------------------------------------------------
     def resolved(self) -> dict[str, Any]:

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from ..criteria import phase_bounds
+from ..channels import channel_timeline
+from ..criteria import bound_verdict, phase_bounds
 from ..engine import simulate
 from ..errors import CommschedError, DivergenceWarning
 from ..experiments.scenario import Scenario, build_plant, build_policies, engine_options
@@ -97,19 +98,22 @@ def compute_criteria(scenario: Scenario, point: int,
     if len(seeds) != len(starts):
         raise CommschedError(f"compute_criteria: expected {len(starts)} seeds (one per "
                              f"phase), got {len(seeds)}")
+    options = engine_options(scenario)
+    timeline = channel_timeline(options.get("channel"))
     records = []
     for phase, start in enumerate(starts):
         parameters = plant.parameters(start)
+        channel = [c for s, c in timeline if s <= start][-1]
         # Adaptive policies with equal settings share one decision (and its cost).
         decided: dict[tuple, tuple[str, dict[str, Any]]] = {}
         for policy in [reference, *(p for p in adaptive if p.decisions is None)]:
             if _settings(policy) not in decided:
-                decided[_settings(policy)] = policy.decide(parameters, seeds[phase])
+                decided[_settings(policy)] = policy.decide(
+                    parameters, seeds[phase], channel, options.get("reset", "noise"))
         values = phase_bounds(parameters, delta, network.slots_periodic,
                               network.slots_predictive)
         worst = values["periodic_worst"]
-        bound_choice = ("predictive" if worst is not None and values["predictive"] < worst
-                        else "round-robin")
+        bound_choice = bound_verdict(values)
         simulation_choice, simulated = decided[_settings(reference)]
         rr, pred = simulated["round-robin"], simulated["predictive"]
         records.append({

@@ -32,6 +32,7 @@ import numpy as np
 
 from ...errors import ConfigError, check_int, check_real
 from ...identification import LinearFit, fit_transition, one_step_residuals, residual_statistics
+from ...seeding import child_seed, make_rng
 from ..base import SystemParameters
 from .model import (
     CART_POSITION,
@@ -353,9 +354,7 @@ def _identification_log(fleet: CartPoleFleet, configuration: _Configuration,
     """Identification log of one fixed configuration, after settling: states
     (R, T + 1, N, 4), sine forces (R, T, N) and the balance check. ``key`` extends the
     identification seed's spawn key, so that every log has its own stream."""
-    seed = np.random.SeedSequence(fleet.identification_seed.entropy,
-                                  spawn_key=(*fleet.identification_seed.spawn_key, *key))
-    rng = np.random.Generator(np.random.SFC64(seed))
+    rng = make_rng(child_seed(fleet.identification_seed, *key))
     fixed = (_Configuration(0, configuration.cart_mass, configuration.hold_position),)
     rollout = Rollout(fleet, fixed, fleet.identification_runs, fleet.identification_steps,
                       rng, log_sine=True)
