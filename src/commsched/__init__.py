@@ -6,7 +6,8 @@ periodic state estimation under bandwidth constraints" (IFAC World Congress 2023
 
 __version__ = "0.1.0"
 
-from . import bounds
+from . import bounds, channels
+from .channels import Bernoulli, Channel, GilbertElliott, Ideal
 from .engine import simulate
 from .errors import CommschedError, ConfigError, DivergenceWarning
 from .experiments import Scenario, get_experiment, load_scenario, run
@@ -16,6 +17,7 @@ from .policies import (
                        PolicyContext,
                        Predictive,
                        RoundRobin,
+                       ShapedPolicy,
                        check_policy,
                        make_policy,
                        register_policy,
@@ -25,10 +27,14 @@ from .systems import Change, LinearFleet, Plant, SystemParameters
 
 __all__ = [
     "Adaptive",
+    "Bernoulli",
     "Change",
+    "Channel",
     "CommschedError",
     "ConfigError",
     "DivergenceWarning",
+    "GilbertElliott",
+    "Ideal",
     "LinearFleet",
     "Plant",
     "Policy",
@@ -36,10 +42,12 @@ __all__ = [
     "Predictive",
     "RoundRobin",
     "Scenario",
+    "ShapedPolicy",
     "SimulationResult",
     "SystemParameters",
     "__version__",
     "bounds",
+    "channels",
     "check_policy",
     "get_experiment",
     "load",

@@ -1,19 +1,45 @@
-"""Schedulers and triggers: who transmits at each step (docs/semantics.md)."""
+"""Schedulers and triggers: who transmits at each step (docs/semantics.md).
+
+A scheduler lowers itself to a shape both engines implement (:mod:`.shapes`): subclass
+:class:`ShapedPolicy` and return a :class:`CyclicTable` or a :class:`TopK` (see
+``docs/extending.md``), or subclass :class:`Policy` for a numpy-only scheduler.
+"""
 
 from .adaptive import Adaptive, AdaptiveState, simulation_criterion
-from .base import Policy, PolicyContext, check_policy, make_policy, policy_kinds, register_policy
-from .schedulers import Predictive, RoundRobin, round_robin_block, top_k_mask
+from .base import (
+    Policy,
+    PolicyContext,
+    ShapedPolicy,
+    ShapedState,
+    check_policy,
+    check_slots,
+    make_policy,
+    policy_kinds,
+    policy_options,
+    register_policy,
+)
+from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
+from .shapes import SCORES, CyclicTable, Segment, TopK, top_k_mask
 
 __all__ = [
+    "ORDERS",
+    "SCORES",
     "Adaptive",
     "AdaptiveState",
+    "CyclicTable",
     "Policy",
     "PolicyContext",
     "Predictive",
     "RoundRobin",
+    "Segment",
+    "ShapedPolicy",
+    "ShapedState",
+    "TopK",
     "check_policy",
+    "check_slots",
     "make_policy",
     "policy_kinds",
+    "policy_options",
     "register_policy",
     "round_robin_block",
     "simulation_criterion",
