@@ -1,4 +1,4 @@
-"""Benchmark suite of commsched's engines (issue 4).
+"""Benchmark suite of commsched's engines.
 
 Run from the repository root::
 
@@ -36,8 +36,10 @@ if not __package__:                       # run as a script: make the package im
 from benchmarks.reference import normals_per_second, plain_loop_rate  # noqa: E402
 from benchmarks.workloads import Workload, large_fleet, suite  # noqa: E402
 
-#: Acceptance thresholds of issue 4 (system-steps per second on the 2-core machine).
+#: Targets (system-steps per second on the 2-core development machine).
 TARGETS = {"round-robin": 5e7, "predictive": 3e7}
+#: A lossy channel's rate must stay at least this fraction of the same lossless workload's.
+LOSSY_FRACTION = 0.8
 PLAIN_LOOP_FACTOR = 200
 CLI_SECONDS = 5.0
 HELP_SECONDS = 1.0
@@ -103,6 +105,9 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
         entry = {"workload": label, "policies": policies, "system_steps":
                  workload.system_steps, "plain_loop": plain, "plain_loop_size": size,
                  "normals_floor": floor, "engines": {}}
+        if workload.channel is not None:
+            entry["channel"] = repr(workload.channel)
+            entry["lossless"] = label.replace(f", {workload.channel!r}", "")
         for backend in engines:
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
             times = _time(workload, "numba" if backend == "compiled" else backend, reps)
@@ -195,8 +200,10 @@ def cli_timings(quick: bool, log=print) -> dict | None:
 
 
 def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
-    """Issue 4's acceptance criteria, checked against this run's numbers (informational)."""
+    """The targets, checked against this run's numbers (informational)."""
     lines = []
+    lossless = {row["workload"]: row["engines"].get("compiled", {}).get("rate")
+                for row in rows}
     for row in rows:
         compiled = row["engines"].get("compiled")
         if compiled is None:
@@ -210,6 +217,13 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             target = TARGETS[row["policies"][0]]
             lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
                          f"{rate:.3g} (target {target:.0e})")
+            if row.get("channel"):
+                base = lossless.get(row["lossless"])
+                if base:
+                    ratio = rate / base
+                    lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
+                                 f"{row['workload']}: {ratio:.2f} of the lossless rate "
+                                 f"(target {LOSSY_FRACTION})")
     if cli is not None and cli["runs"] == 1000:
         run, help_ = float(np.median(cli["run"])), float(np.median(cli["help"]))
         lines.append(f"{'meets' if run < CLI_SECONDS else 'BELOW'}: commsched run "
@@ -267,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
               f"paper-synthetic --runs {cli['runs']}: {np.median(cli['run']):.2f} s "
               f"(median of {len(cli['run'])}, figure and files included)")
     if not args.quick:
-        print("\nAcceptance (issue 4):")
+        print("\nTargets:")
         for line in acceptance(rows, cli):
             print(f"- {line}")
     if args.json is not None:

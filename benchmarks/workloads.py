@@ -1,4 +1,4 @@
-"""The fixed workloads of the benchmark suite (issue 4).
+"""The fixed workloads of the benchmark suite.
 
 (a) the paper's synthetic experiment, exactly as ``commsched run paper-synthetic`` builds
     it (N = 20, n = 4, T = 300, all its policies together), with R = 1000 replicates;
@@ -7,6 +7,8 @@
 
 (b) and (c) scale the paper's network: ``K_per = N / 4`` and ``K_pred = N / 10`` slots,
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
+(b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
+the channel stage's cost against the same workload without it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import commsched
-from commsched import LinearFleet, Policy, Predictive, RoundRobin
+from commsched import Channel, LinearFleet, Policy, Predictive, RoundRobin
+from commsched.channels import Bernoulli, GilbertElliott
 
 STATE_DIM = 4
 DELTA = 0.1
@@ -34,6 +37,7 @@ class Workload:
     steps: int
     seed: int = 1
     notes: dict = field(default_factory=dict)
+    channel: Channel | None = None
 
     @property
     def system_steps(self) -> int:
@@ -43,11 +47,12 @@ class Workload:
     def simulate(self, backend: str = "auto") -> commsched.SimulationResult:
         """Run the workload once."""
         return commsched.simulate(self.plant, self.policies, runs=self.runs,
-                                  steps=self.steps, seed=self.seed, backend=backend)
+                                  steps=self.steps, seed=self.seed, backend=backend,
+                                  channel=self.channel)
 
 
 def stable_matrix(rng: np.random.Generator, n: int = STATE_DIM) -> np.ndarray:
-    """U[-1, 1] entries, redrawn until the spectral radius is below 1 (DESIGN Sec. 4)."""
+    """U[-1, 1] entries, redrawn until the spectral radius is below 1 (as paper-synthetic)."""
     while True:
         A = rng.uniform(-1.0, 1.0, (n, n))
         if np.abs(np.linalg.eigvals(A)).max() < 1.0:
@@ -77,15 +82,17 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 
 
 def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
-                label: str) -> Workload:
+                label: str, channel: Channel | None = None) -> Workload:
     """Workloads (b) and (c): one policy on a large fleet, one replicate."""
     rng = np.random.default_rng(2023)
     A = stable_matrix(rng) if shared else stable_matrices(rng, systems)
     plant = LinearFleet(A, covariance=VARIANCE, systems=systems)
     scheme = (RoundRobin(max(1, systems // 4), DELTA) if policy == "round-robin"
               else Predictive(max(1, systems // 10), DELTA))
+    lossy = "" if channel is None else f", {channel!r}"
     return Workload(f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, "
-                    f"{policy}", plant, [scheme], runs=1, steps=steps)
+                    f"{policy}{lossy}", plant, [scheme], runs=1, steps=steps,
+                    channel=channel)
 
 
 def suite(quick: bool = False) -> list[Workload]:
@@ -97,6 +104,10 @@ def suite(quick: bool = False) -> list[Workload]:
     for shared in (True, False):
         for policy in ("round-robin", "predictive"):
             rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)"))
+    for channel in (Bernoulli(0.1), GilbertElliott(0.05, 0.3)):
+        for policy in ("round-robin", "predictive"):
+            rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
+                                    channel=channel))
     for policy in ("round-robin", "predictive"):
         rows.append(large_fleet(size_c, steps_c, policy, shared=True, label="(c)"))
     return rows

@@ -496,42 +496,37 @@ def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, rang
 
 @njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
-            schedule, channel, age, score, options, phase_system, g, phase, system_sum):
+            range_low, range_high, channel_kind, channel_params, medium, keys, track_age,
+            age, score, next_score, next_index, lookup, per_system, phase_system, g, phase,
+            system_sum):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
     the trigger, the channel; then the age and next score. Returns ``(cost, transmitted,
-    delivered, cursor)``."""
-    plan, _, _, _, range_low, range_high, lookup = schedule
-    channel_params, medium, keys = channel
+    delivered, cursor)``. Loop invariants come in as scalars (hoisted by the caller)."""
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
-    if options[2] != 0:
+    if per_system:
         system_sum[g, p, k, i] += s
     slot, cursor = _holds_slot(mode, i, low, high, score[p, r, i] if ranking else s,
                                threshold, quota, cursor, range_low, range_high)
     transmit = slot and s >= delta
-    delivered = _delivered(transmit, options[4], channel_params, medium, keys, k, r, i,
-                           squared.shape[1], squared.shape[2])
-    if options[5] != 0:
-        following = min(k + 1, plan.shape[1] - 1)
-        _remember(p, r, i, delivered, age, score, plan[p, following, 3],
-                  plan[p, following, 2], lookup)
+    delivered = transmit
+    if channel_kind != CHANNEL_IDEAL:
+        delivered = _delivered(transmit, channel_kind, channel_params, medium, keys, k, r, i,
+                               squared.shape[1], squared.shape[2])
+    if track_age:
+        _remember(p, r, i, delivered, age, score, next_score, next_index, lookup)
     return s, transmit, delivered, cursor
 
 
 @njit(inline="always")
-def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, threshold,
-           quota, delta, ranking, schedule, channel, age, score, options, phase_system, g,
-           phase, system_sum, x):
-    """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
-
-    Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
-    (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
-    of the recorded costs (left to right), the transmissions and the deliveries.
-    """
-    # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
-    # The arrays they write come as arguments, not unpacked from a tuple inside a prange
-    # body: numba loses writes of an inlined function to arrays unpacked there.)
-    reset_zero = options[3] != 0
+def _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, following,
+          schedule, channel, channel_kind, track_age, age, score, per_system, reset_zero,
+          phase_system, g, phase, system_sum, x):
+    """The systems ``lo .. hi - 1`` through the pipeline (see :func:`_sweep`)."""
+    mode, low, high, cursor, threshold, quota = decision
+    next_score, next_index = following
+    _, _, _, _, range_low, range_high, lookup = schedule
+    channel_params, medium, keys = channel
     shared = A.shape[0] == 1
     total = 0.0
     sent = 0
@@ -541,8 +536,9 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, 
         for i in range(lo, hi):
             s, transmit, delivered, cursor = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel, age, score, options, phase_system, g, phase,
-                system_sum)
+                ranking, range_low, range_high, channel_kind, channel_params, medium, keys,
+                track_age, age, score, next_score, next_index, lookup, per_system,
+                phase_system, g, phase, system_sum)
             total += s
             sent += transmit
             got += delivered
@@ -554,14 +550,45 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, 
         for i in range(lo, hi):
             s, transmit, delivered, cursor = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel, age, score, options, phase_system, g, phase,
-                system_sum)
+                ranking, range_low, range_high, channel_kind, channel_params, medium, keys,
+                track_age, age, score, next_score, next_index, lookup, per_system,
+                phase_system, g, phase, system_sum)
             total += s
             sent += transmit
             got += delivered
             squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
                                         i - lo, delivered, reset_zero, x)
     return total, sent, got
+
+
+@njit(inline="always")
+def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, threshold,
+           quota, delta, ranking, next_score, next_index, schedule, channel, age, score,
+           flags, phase_system, g, phase, system_sum, x):
+    """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
+
+    Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
+    (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
+    of the recorded costs (left to right), the transmissions and the deliveries.
+    ``flags`` are the kernel call's invariants: keep per-system sums, zero reset, channel
+    kind, track ages.
+    """
+    # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
+    # The arrays they write come as arguments, not unpacked from a tuple inside a prange
+    # body: numba loses writes of an inlined function to arrays unpacked there. Calls to
+    # inlined functions keep at most 30 arguments: CPython passes more as *args, which
+    # numba cannot inline.)
+    per_system, reset_zero, channel_kind, track_age = flags
+    decision = (mode, low, high, cursor, threshold, quota)
+    if channel_kind == CHANNEL_IDEAL and not track_age and not ranking:
+        # The paper's setting (no channel, no ages): the same loop with constants, so that
+        # the compiler drops the stages that do nothing here.
+        return _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, False,
+                     (0, 0), schedule, channel, CHANNEL_IDEAL, False, age, score,
+                     per_system, reset_zero, phase_system, g, phase, system_sum, x)
+    return _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
+                 (next_score, next_index), schedule, channel, channel_kind, track_age, age,
+                 score, per_system, reset_zero, phase_system, g, phase, system_sum, x)
 
 
 @njit(inline="always")
@@ -638,37 +665,50 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    steps = policy_plan.shape[1]
     for g in prange(group_edges.shape[0] - 1):
         buffer = np.empty((systems, n))
         z = np.empty(n)
         x = np.empty(n)
         top = np.empty(_INSERTION_SLOTS)
         scratch = np.empty(systems)
+        # What a cyclic table decides at step k is the same for every run: once per step.
+        table_mode = np.zeros(policies, np.int64)
+        table_low = np.zeros(policies, np.int64)
+        table_high = np.zeros(policies, np.int64)
+        table_cursor = np.zeros(policies, np.int64)
         for c in range(group_edges[g], group_edges[g + 1]):
             sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
             for k in range(first, stop):
+                for p in range(policies):
+                    if policy_plan[p, k, 0] == CYCLIC:
+                        (table_mode[p], table_low[p], table_high[p],
+                         table_cursor[p]) = _cyclic_decision(k, policy_plan[p, k, 2], 0,
+                                                             schedule)
+                following = min(k + 1, steps - 1)
                 for r in range(run_edges[c], run_edges[c + 1]):
                     sa, sb, sc, sw = _draw_residuals(0, systems, buffer, z, factor, scale, mean,
                                                      isotropic, has_mean, sa, sb, sc, sw)
                     for p in range(policies):
-                        low = high = quota = cursor = 0
+                        quota = 0
                         threshold = 0.0
                         ranking = False
-                        shape, K, index, ranked_by = (policy_plan[p, k, 0],
-                                                      policy_plan[p, k, 1],
-                                                      policy_plan[p, k, 2],
-                                                      policy_plan[p, k, 3])
-                        if shape == CYCLIC:
-                            mode, low, high, cursor = _cyclic_decision(k, index, 0, schedule)
+                        if policy_plan[p, k, 0] == CYCLIC:
+                            mode, low, high, cursor = (table_mode[p], table_low[p],
+                                                       table_high[p], table_cursor[p])
                         else:
-                            ranking = ranked_by != SCORE_SQUARED
+                            low = high = cursor = 0
+                            ranking = policy_plan[p, k, 3] != SCORE_SQUARED
                             values = ranked_score[p, r] if ranking else squared[p, r]
-                            mode, threshold, quota = _kth_largest(values, K, top, scratch)
+                            mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1],
+                                                                  top, scratch)
                         total, sent, got = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared, mode, low, high,
-                            cursor, threshold, quota, policy_delta[p, k], ranking, schedule,
-                            channel, ranked_age, ranked_score, options, phase_system, g, phase,
-                            system_sum, x)
+                            cursor, threshold, quota, policy_delta[p, k], ranking,
+                            policy_plan[p, following, 3], policy_plan[p, following, 2],
+                            schedule, channel, ranked_age, ranked_score, invariants,
+                            phase_system, g, phase, system_sum, x)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -840,6 +880,8 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    following = min(k + 1, policy_plan.shape[1] - 1)
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
         buffer = np.empty((s1 - s0, n))
@@ -862,8 +904,9 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                     ranking = policy_plan[p, k, 3] != SCORE_SQUARED
                 total, sent, got = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared, decision, low, high, cursor,
-                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking, schedule,
-                    channel, ranked_age, ranked_score, options, phase_system, 0, phase,
+                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking,
+                    policy_plan[p, following, 3], policy_plan[p, following, 2], schedule,
+                    channel, ranked_age, ranked_score, invariants, phase_system, 0, phase,
                     system_sum, x)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
