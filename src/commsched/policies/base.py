@@ -236,7 +236,13 @@ def policy_kinds() -> tuple[str, ...]:
 
 def policy_options(kind: str) -> tuple[str, ...] | None:
     """The options a registered policy kind takes in its ``[[policy]]`` table (besides
-    ``kind``), or None when its factory accepts any keyword."""
+    ``kind``), or None when its factory accepts any keyword.
+
+    Parameters
+    ----------
+    kind : str
+        A registered kind (:func:`policy_kinds`).
+    """
     import inspect
     factory = _REGISTRY[kind]
     parameters = inspect.signature(factory).parameters.values()
@@ -338,7 +344,17 @@ def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
 
 
 def check_slots(field_name: str, slots: Any, systems: int | None = None) -> int:
-    """Validate a slot count ``K >= 1`` (and ``K < N`` when ``systems`` is given)."""
+    """Validate a slot count ``K >= 1`` (and ``K < N`` when ``systems`` is given).
+
+    Parameters
+    ----------
+    field_name : str
+        Dotted path named in error messages.
+    slots : int
+        The slot count.
+    systems : int, optional
+        ``N``, when known.
+    """
     from ..errors import check_int
     slots = check_int(field_name, slots, minimum=1)
     if systems is not None and slots >= systems:
