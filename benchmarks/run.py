@@ -75,6 +75,20 @@ def _time(workload: Workload, backend: str, repeats: int) -> list[float]:
     return times
 
 
+def _time_paired(workload: Workload, backend: str, repeats: int) -> tuple[list[float],
+                                                                          list[float]]:
+    """Times of ``workload`` and of the same workload without its channel, alternated."""
+    from dataclasses import replace
+    twin = replace(workload, channel=None)
+    times, twin_times = [], []
+    for _ in range(repeats):
+        for target, out in ((workload, times), (twin, twin_times)):
+            start = time.perf_counter()
+            target.simulate(backend)
+            out.append(time.perf_counter() - start)
+    return times, twin_times
+
+
 def _warm_up(engines: list[str]) -> float:
     """Compile the kernels (first use) or load them from numba's cache; return seconds."""
     start = time.perf_counter()
@@ -110,13 +124,27 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
             entry["lossless"] = label.replace(f", {workload.channel!r}", "")
         for backend in engines:
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
-            times = _time(workload, "numba" if backend == "compiled" else backend, reps)
+            engine = "numba" if backend == "compiled" else backend
+            if workload.channel is None:
+                times = _time(workload, engine, reps)
+            else:
+                # The channel's cost is a ratio: time the same workload without the
+                # channel in alternation, so that the machine's drift cancels.
+                times, twin = _time_paired(workload, engine, reps)
+                entry.setdefault("paired_lossless", {})[backend] = twin
             rate = workload.system_steps / float(np.median(times))
             entry["engines"][backend] = {"rate": rate, "seconds": times}
             log(f"  {label}: {backend} {rate:.3g} system-steps/s "
                 f"(median of {reps}: {np.median(times):.3f} s)")
         rows.append(entry)
     return rows
+
+
+def lossy_ratio(row: dict, backend: str = "compiled") -> float:
+    """A lossy row's rate over that of the same workload without the channel, from the
+    median times of the two, measured in alternation."""
+    lossy = float(np.median(row["engines"][backend]["seconds"]))
+    return float(np.median(row["paired_lossless"][backend])) / lossy
 
 
 def format_table(rows: list[dict]) -> str:
@@ -136,6 +164,9 @@ def format_table(rows: list[dict]) -> str:
                          f"| {rate / floor:.2f} |")
     notes = [f"{row['workload'].split(',')[0]}: policies {', '.join(row['policies'])}"
              for row in rows if len(row["policies"]) > 1]
+    notes += [f"{row['workload']}: {lossy_ratio(row, backend):.2f} of the rate without the "
+              f"channel ({backend}, timed in alternation)"
+              for row in rows if row.get("channel") for backend in row["engines"]]
     return "\n".join(lines + [""] + notes)
 
 
@@ -202,8 +233,6 @@ def cli_timings(quick: bool, log=print) -> dict | None:
 def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
     """The targets, checked against this run's numbers (informational)."""
     lines = []
-    lossless = {row["workload"]: row["engines"].get("compiled", {}).get("rate")
-                for row in rows}
     for row in rows:
         compiled = row["engines"].get("compiled")
         if compiled is None:
@@ -218,12 +247,10 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
                          f"{rate:.3g} (target {target:.0e})")
             if row.get("channel"):
-                base = lossless.get(row["lossless"])
-                if base:
-                    ratio = rate / base
-                    lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
-                                 f"{row['workload']}: {ratio:.2f} of the lossless rate "
-                                 f"(target {LOSSY_FRACTION})")
+                ratio = lossy_ratio(row)
+                lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
+                             f"{row['workload']}: {ratio:.2f} of the lossless rate, timed "
+                             f"in alternation (target {LOSSY_FRACTION})")
     if cli is not None and cli["runs"] == 1000:
         run, help_ = float(np.median(cli["run"])), float(np.median(cli["help"]))
         lines.append(f"{'meets' if run < CLI_SECONDS else 'BELOW'}: commsched run "

@@ -361,3 +361,62 @@ def test_channel_registry_and_option_errors():
                     channel=[(0, Ideal()), (3, Bernoulli(0.1))])
     with pytest.raises(ConfigError, match=r"^reset: expected one of"):
         cs.simulate(fleet, [cs.RoundRobin(1, 0.0)], runs=1, steps=10, reset="state")
+
+
+def test_advise_and_run_report_the_channel(tmp_path, capsys):
+    """From a scenario file: advise prints round-robin's exact mean over the channel, and a
+    run's summary and time series carry the deliveries."""
+    from commsched.cli import main
+    config = tmp_path / "lossy.toml"
+    config.write_text("""
+[scenario]
+name = "lossy"
+systems = 6
+state_dim = 2
+steps = 60
+runs = 20
+delta = 0.0
+reset = "zero"
+[dynamics]
+kind = "matrices"
+A = [[0.9, 0.1], [0.0, 0.8]]
+[noise]
+variance = 0.1
+[channel]
+kind = "bernoulli"
+loss = 0.25
+[[change]]
+step = 30
+channel = {loss = 0.5}
+[network]
+slots_periodic = 2
+slots_predictive = 1
+[[policy]]
+kind = "round-robin"
+order = "circular"
+[[policy]]
+kind = "predictive"
+""")
+    assert main(["advise", str(config), "--json", "--no-simulation"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    covariance = np.broadcast_to(0.1 * np.eye(2), (6, 2, 2))
+    table = cs.RoundRobin(2, 0.0, order="circular").table(6)
+    for phase, loss in zip(report["phases"], (0.25, 0.5), strict=True):
+        expected = bounds.schedule_expectation(A, covariance, table, loss=loss, reset="zero")
+        np.testing.assert_allclose([s["periodic_mean_delta0"] for s in phase["systems"]],
+                                   expected)
+        assert phase["periodic_mean"]["channel"] == "bernoulli"
+        assert phase["periodic_mean"]["order"] == "circular"
+    out = tmp_path / "out"
+    assert main(["run", "--config", str(config), "--out", str(out)]) == 0
+    console = capsys.readouterr().out
+    assert "delivered/step" in console and "loss" in console
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["channel"]["kind"] == "bernoulli"
+    assert summary["config"]["scenario"]["reset"] == "zero"
+    rates = [phase["loss_rate"]["round-robin"] for phase in summary["phases"]]
+    assert 0.1 < rates[0] < 0.4 and 0.35 < rates[1] < 0.65
+    import pandas as pd
+    frame = pd.read_parquet(out / "timeseries.parquet")
+    assert {"transmissions", "delivered"} <= set(frame.columns)
