@@ -36,7 +36,7 @@ def random_covariances(rng: np.random.Generator, count: int, n: int,
 
 
 def stable_uniform_matrix(seed: int, n: int = 4) -> np.ndarray:
-    """DESIGN Sec. 4: entries U[-1, 1], redrawn until the spectral radius is below 1."""
+    """docs/semantics.md: entries U[-1, 1], redrawn until the spectral radius is below 1."""
     rng = np.random.default_rng(seed)
     while True:
         A = rng.uniform(-1.0, 1.0, size=(n, n))

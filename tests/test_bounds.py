@@ -1,4 +1,4 @@
-"""Bounds of DESIGN Sec. 3: closed forms by hand, theory against simulation.
+"""Bounds of docs/semantics.md: closed forms by hand, theory against simulation.
 
 Kinds of test here (STYLE point 10):
 
@@ -6,7 +6,7 @@ Kinds of test here (STYLE point 10):
   periodic expectation against a brute-force computation;
 * theory against simulation: the engine's round-robin error at ``delta = 0`` equals the
   exact expectation; Prop. 1 (squared form) holds in Monte-Carlo with ``delta > 0``;
-  Lemma 1 ``"precise"`` *fails* on the counterexample of DESIGN Sec. 3 and ``"group-max"``
+  Lemma 1 ``"precise"`` *fails* on the counterexample of docs/semantics.md and ``"group-max"``
   holds there.
 
 Monte-Carlo checks are k-sigma checks (``K_SIGMA`` in conftest) with fixed seeds.
@@ -111,7 +111,7 @@ def test_bound_criterion_tie_goes_to_round_robin():
 
 
 def test_prop1_as_printed_without_the_square_is_not_a_bound():
-    """The printed Prop. 1 has ``||A^m||`` where its proof has ``||A^m||^2`` (DESIGN Sec. 3).
+    """The printed Prop. 1 has ``||A^m||`` where its proof has ``||A^m||^2`` (docs/semantics.md).
 
     For ``A = 1.5 I`` the exact expectation at ``delta = 0`` exceeds the printed form, while
     the squared form implemented in ``periodic_bound`` equals it.
@@ -273,7 +273,7 @@ def test_prop1_holds_in_monte_carlo(helpers, name):
     assert 0 < result.transmit[0].sum() < runs * awarded
 
 
-# -- Lemma 1: the counterexample of DESIGN Sec. 3 ------------------------------------------
+# -- Lemma 1: the counterexample of docs/semantics.md ------------------------------------------
 
 def _counterexample():
     """A = I (n = 4), variance 0.01 for systems 0..18 and 1 for system 19."""
@@ -316,7 +316,7 @@ def test_lemma1_precise_fails_on_counterexample_documented_failure_of_the_papers
         helpers, counterexample_run):
     """Documents a FAILURE of the paper's Lemma 1: it is not a valid bound in general.
 
-    DESIGN Sec. 3: with A_i = I (n = 4), variance 0.01 for 19 systems and 1 for one,
+    docs/semantics.md: with A_i = I (n = 4), variance 0.01 for 19 systems and 1 for one,
     delta = 0.1, N = 20 and K_pred = 2, the ``"precise"`` bound (the proof idea made exact)
     is 0.5, yet the noisy system's error satisfies E||e(k)||^2 >= Tr Sigma = 4 at every
     step k >= 1, because e(k) = (1 - gamma) e(k-1) + v(k-1) with v independent of the past.

@@ -175,7 +175,7 @@ def test_reproduce_writes_table(tmp_path, capsys):
 
 
 def test_paper_synthetic_reproduces_described_pattern(tmp_path):
-    """Acceptance of issue 2: the reproducing reading shows the paper's pattern in its own
+    """The reproducing reading shows the paper's pattern in its own
     numbers (500 runs, seed 1), the literal reading does not and says so."""
     out = tmp_path / "syn"
     assert main(["run", "paper-synthetic", "--runs", "500", "--seed", "1", "--out", str(out),

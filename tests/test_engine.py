@@ -1,4 +1,4 @@
-"""The engine (DESIGN Sec. 2): step semantics, statistics, seeding, changes, validation.
+"""The engine (docs/semantics.md): step semantics, statistics, seeding, changes, validation.
 
 Kinds of test here (STYLE point 10): a two-system example computed by hand step by step; a
 pure-Python reference of the recursion ``e(k+1) = A (1 - gamma) e + v`` on the engine's own
@@ -81,7 +81,7 @@ def test_two_systems_by_hand(helpers):
 # -- a pure-Python reference on the engine's own noise -------------------------------------
 
 def reference_simulation(A, residuals, steps, slots_rule, delta):
-    """Pure-Python recursion of DESIGN Sec. 2 for one run: lists, loops, no numpy tricks.
+    """Pure-Python recursion of docs/semantics.md for one run: lists, loops, no numpy tricks.
 
     ``slots_rule(step, squared)`` returns the systems that hold a slot. Returns the squared
     errors and transmissions, shape (steps, N), and the number of slots left unused.
@@ -202,7 +202,7 @@ def test_different_seeds_differ():
 
 
 def test_common_random_numbers_across_policies():
-    """Every policy sees the same noise (DESIGN Sec. 2): two copies of one policy under
+    """Every policy sees the same noise (docs/semantics.md): two copies of one policy under
     different names give identical traces, and so do two policies that never transmit."""
     fleet = LinearFleet(0.9 * np.eye(2), covariance=[0.1, 0.5, 1.0])
     result = simulate(fleet, [RoundRobin(1, 0.1, name="a"), RoundRobin(1, 0.1, name="b"),

@@ -1,4 +1,4 @@
-"""The compiled engine (issue 4) against the numpy engine, closed forms and its contract.
+"""The compiled engine against the numpy engine, closed forms and its contract.
 
 Kinds of test here (STYLE point 10): the inlined random generator against numpy's, bit for
 bit; the two engines on the same noise, which must give identical decisions and errors (the
@@ -236,7 +236,7 @@ def test_results_do_not_depend_on_the_thread_count():
 @needs_numba
 def test_large_fleet_round_robin_matches_the_exact_periodic_expectation(helpers):
     """delta = 0, per-system A, N = 6000 (system-parallel kernel): just before its slot a
-    system's mean squared error is sum_{m<T} Tr(A^m Sigma A^m') (DESIGN Sec. 3)."""
+    system's mean squared error is sum_{m<T} Tr(A^m Sigma A^m') (docs/semantics.md)."""
     rng = np.random.default_rng(8)
     N, n, K = 6000, 4, 2000                          # T_per = 3
     A = helpers.random_matrices(rng, N, n, rng.uniform(0.3, 1.1, N))

@@ -1,9 +1,9 @@
-"""Policies of DESIGN Sec. 2-3: the slot rules, the threshold, conformance, the adaptive scheme.
+"""Policies of docs/semantics.md: the slot rules, the threshold, conformance, the adaptive scheme.
 
 Kinds of test here (STYLE point 10): property tests (hypothesis) of ``top_k_mask``,
 ``Predictive`` and ``RoundRobin`` against brute-force references; the conformance check run
 over every registered policy kind; error paths; the adaptive policy's decisions on the
-paper's synthetic scenario (DESIGN Sec. 4) and its global round-robin clock.
+paper's synthetic scenario (docs/semantics.md) and its global round-robin clock.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def test_round_robin_visits_every_system_once_per_period(systems, data):
         mask, _ = policy.transmit(step, squared, None)
         assert np.all(mask.sum(axis=1) <= slots)
         first, stop = round_robin_block(step, systems, slots)
-        # Block b = step mod T holds the systems b K .. b K + K - 1 (DESIGN Sec. 2).
+        # Block b = step mod T holds the systems b K .. b K + K - 1 (docs/semantics.md).
         assert first == (step % period) * slots and stop == min(first + slots, systems)
         np.testing.assert_array_equal(np.flatnonzero(mask[0]), np.arange(first, stop))
         visits += mask
@@ -264,7 +264,7 @@ def test_bad_policy_configuration_names_the_field(build, field):
 # -- the adaptive policy -------------------------------------------------------------------
 
 def synthetic_fleet(A: np.ndarray) -> LinearFleet:
-    """DESIGN Sec. 4, reproducing reading: variance 0.01, system 19 -> 0.5 at step 100,
+    """docs/semantics.md, reproducing reading: variance 0.01, system 19 -> 0.5 at step 100,
     systems 5..19 -> 0.2 at step 200, one shared stable A."""
     return LinearFleet(A, covariance=0.01, systems=20, changes=[
         Change(step=100, systems=[19], variance=0.5),
@@ -275,7 +275,7 @@ def synthetic_fleet(A: np.ndarray) -> LinearFleet:
 def test_adaptive_simulation_criterion_on_the_synthetic_scenario(helpers, criterion_seed):
     """Round-robin, then predictive (one noisy system), then round-robin (fifteen).
 
-    Phase 1 is close (DESIGN Sec. 4: "round-robin and predictive close") and its winner
+    Phase 1 is close (docs/semantics.md: "round-robin and predictive close") and its winner
     depends on the draw of A: for this draw round-robin is lower by about 7% (0.130 against
     0.139), for others predictive is lower by a few percent, and the criterion follows.
     """

@@ -1,4 +1,4 @@
-"""Result containers (DESIGN Sec. 6): the tidy frame, save/load, the summary."""
+"""Result containers (docs/semantics.md): the tidy frame, save/load, the summary."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Parameter sweeps (issue 5): validation, seeding, Dask execution, crash and resume, outputs.
+"""Parameter sweeps: validation, seeding, Dask execution, crash and resume, outputs.
 
 Sweeps here are tiny (few systems, short horizons, few runs) so that the whole module,
 two LocalCluster start-ups included, stays well under two minutes on two cores.
