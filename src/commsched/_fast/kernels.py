@@ -2,10 +2,13 @@
 
 Everything a step of a linear fleet needs is fused into one pass over the systems: draw the
 residual from the chunk's SFC64 stream (an inlined copy of numpy's ziggurat, so the numbers
-equal ``Generator(SFC64).standard_normal`` bit for bit), then, for every policy, accumulate
-the statistics of ``||e_i(k)||^2``, apply the policy's decision and advance the error
+equal ``Generator(SFC64).standard_normal`` bit for bit), then, for every policy, run the
+step pipeline (:func:`_stages`, :func:`_sweep`): record ``||e_i(k)||^2``, the scheduler's
+slot, the trigger, the channel, then reset and propagate
 
-.. math:: e_i(k+1) = A_i\\,(1 - \\gamma_i(k))\\,e_i(k) + v_i(k).
+.. math:: e_i(k+1) = A_i\\,(1 - d_i(k))\\,e_i(k) + v_i(k)
+
+with ``d_i(k)`` the delivered messages (or the zero reset).
 
 All policies see the same residual (common random numbers). The arithmetic repeats the
 numpy engine's operation for operation (sums left to right, no fused multiply-add, numba's
@@ -20,9 +23,10 @@ Two kernels, after the two cuts of :mod:`commsched._fast.layout`:
     large fleets: one run is split into blocks of systems; every step is a few parallel
     passes over the blocks, because predictive triggering ranks all systems of a run.
 
-A policy is given to the kernels as a table over steps: ``kind`` (0 round-robin,
-1 predictive), ``slots`` and ``delta``; the adaptive policy, whose decisions are made before
-the first step, is one such table.
+A policy reaches the kernels lowered to its shapes (a plan over steps, see the
+step-pipeline section below): a cyclic slot table, or the top K of a score (squared error,
+age, or an age-indexed table). An adaptive policy, whose decisions are made before the
+first step, is one such plan. The kernels know policies and channels only by these shapes.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ from numba.np.random._constants import (
     ziggurat_nor_inv_r,
     ziggurat_nor_r,
 )
+
+from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
 # suite checks the resulting stream against numpy's own generator, bit for bit.
@@ -414,9 +420,6 @@ TOP_K = 1
 SCORE_SQUARED, SCORE_AGE, SCORE_LOOKUP = 0, 1, 2
 CHANNEL_IDEAL, CHANNEL_INDEPENDENT, CHANNEL_MARKOV = 0, 1, 2
 
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
 _U27 = np.uint64(27)
 _U30 = np.uint64(30)
 _U31 = np.uint64(31)
