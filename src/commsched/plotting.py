@@ -79,7 +79,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
         artists["changes"].append(ax.axvline(change, color="black", linestyle="--",
                                              linewidth=0.8, alpha=0.6))
     if artists["changes"]:
-        artists["changes"][0].set_label("dynamics change")
+        artists["changes"][0].set_label("change step")
     ax.set_xlabel("time step k")
     ax.set_ylabel(r"mean of $\|e_i(k)\|^2$ over systems")
     ax.set_xlim(0, result.steps - 1)
