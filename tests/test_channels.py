@@ -28,6 +28,7 @@ from commsched.channels import (
     make_channel,
 )
 from commsched.errors import ConfigError
+from commsched.policies import Aloha
 from commsched.policies.base import ShapedPolicy
 from commsched.policies.shapes import CyclicTable, TopK
 
@@ -294,7 +295,7 @@ def test_engines_agree_bit_for_bit_under_loss(helpers, systems, channel):
                                     cs.Change(step=35)])
     policies = [cs.RoundRobin(3, 0.01), cs.RoundRobin(4, 0.0, name="circular",
                                                       order="circular"),
-                cs.Predictive(2, 0.01), MaxAgeForTest(3, 0.0),
+                cs.Predictive(2, 0.01), MaxAgeForTest(3, 0.0), Aloha(3, 0.01, 0.5),
                 LookupForTest(2, 0.01, lookup), TableForTest(),
                 cs.Adaptive(3, 2, 0.01, criterion="bound")]
     for reset in ("noise", "zero"):
@@ -304,6 +305,8 @@ def test_engines_agree_bit_for_bit_under_loss(helpers, systems, channel):
         _assert_same(numpy, numba)
         assert np.all(numba.delivered_per_step <= numba.transmissions)
         assert numba.summary()["loss_rate"]["predictive"] > 0
+        np.testing.assert_array_equal(numpy.collisions, numba.collisions)
+        assert numba.summary()["collisions_per_step"]["aloha"] > 0
 
 
 def test_loss_draws_are_common_to_all_policies():
@@ -420,3 +423,40 @@ kind = "predictive"
     import pandas as pd
     frame = pd.read_parquet(out / "timeseries.parquet")
     assert {"transmissions", "delivered"} <= set(frame.columns)
+
+
+# -- contention access ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("systems, channels, q", [(10, 3, 0.4), (30, 5, 0.15), (5000, 400, 0.05)])
+def test_aloha_deliveries_match_slotted_aloha_at_delta_zero(helpers, systems, channels, q):
+    """Every system contends at delta = 0: deliveries per step are
+    K (N q / K) (1 - q / K)^(N - 1), in both engines (N = 5000 runs the block kernel), and
+    every attempt is either delivered or collided."""
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=systems)
+    runs = 400 if systems < 100 else 4
+    numpy, numba = _both(fleet, [Aloha(channels, 0.0, q)], runs=runs, steps=100, seed=11)
+    _assert_same(numpy, numba)
+    np.testing.assert_array_equal(numpy.collisions, numba.collisions)
+    expected = channels * (systems * q / channels) * (1 - q / channels) ** (systems - 1)
+    delivered = numba.delivered[0]
+    helpers.assert_within(delivered.mean(), expected,
+                          delivered.std(ddof=1) / math.sqrt(delivered.size) + 1e-12,
+                          "deliveries per step")
+    np.testing.assert_allclose(numba.transmissions[0], delivered + numba.collisions[0])
+    helpers.assert_within(numba.transmissions[0].mean(), systems * q,
+                          numba.transmissions[0].std(ddof=1) / 10 + 1e-12, "attempts")
+    summary = numba.summary()
+    assert summary["collisions_per_step"]["aloha"] == pytest.approx(
+        numba.collisions[0].mean())
+    assert "collisions_per_step" in summary["phases"][0]
+
+
+def test_aloha_is_a_registered_kind_with_its_options():
+    policy = cs.make_policy("aloha", slots_periodic=3, slots_predictive=2, delta=0.1,
+                            access_probability=0.5)
+    assert isinstance(policy, Aloha) and policy.slots == 3
+    with pytest.raises(ConfigError, match=r"policy.access_probability: expected a "
+                                          r"probability in \(0, 1\]"):
+        Aloha(3, 0.1, 1.5)
+    with pytest.raises(ConfigError, match=r"policy.access_probability: expected a number > 0"):
+        Aloha(3, 0.1, 0.0)

@@ -43,6 +43,7 @@ import numpy as np
 from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .policies.base import Policy, PolicyContext
+from .policies.shapes import RandomAccess
 from .results import SimulationResult
 from .seeding import as_seed_sequence, child_seeds, make_rng
 from .systems.base import Plant
@@ -67,6 +68,7 @@ class Statistics:
     step_sum_sq: np.ndarray       # (P, T) sum over runs of its square
     transmit_count: np.ndarray    # (P, T) transmissions summed over runs and systems
     delivered_count: np.ndarray   # (P, T) deliveries summed over runs and systems
+    collision_count: np.ndarray   # (P, T) messages lost to contention (random access)
     phase_run: np.ndarray         # (P, R, phases) sum over the phase's steps of run means
     phase_system: np.ndarray      # (P, phases, N) sum over runs and the phase's steps
     system_sum: np.ndarray | None  # (P, T, N) sum over runs
@@ -122,6 +124,7 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     step_sum_sq = np.zeros((P, steps))
     transmit_count = np.zeros((P, steps))
     delivered_count = np.zeros((P, steps))
+    collision_count = np.zeros((P, steps))
     phase_run = np.zeros((P, runs, len(phase_starts)))
     phase_system = np.zeros((P, len(phase_starts), N))
     system_sum = np.zeros((P, steps, N)) if per_system else None
@@ -164,11 +167,14 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             # 2-3. Scheduler and trigger.
             for p, policy in enumerate(policies):
                 mask[p], states[p] = policy.transmit(k, squared[p], states[p])
-            # 4. Channel.
+            # 4. Channel: contention for the medium (random access), then the channel.
+            survived = np.stack([policy.contend(k, mask[p], states[p])
+                                 for p, policy in enumerate(policies)])
+            collision_count[:, k] = (mask & ~survived).sum(axis=(1, 2))
             if channel is None:
-                delivered = mask
+                delivered = survived
             else:
-                delivered, medium = channel.deliver(k, mask, medium, channel_context)
+                delivered, medium = channel.deliver(k, survived, medium, channel_context)
             for p, policy in enumerate(policies):
                 states[p] = policy.feedback(k, delivered[p], states[p])
             transmit_count[:, k] = mask.sum(axis=(1, 2))
@@ -189,8 +195,9 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
 
     statistics = Statistics(step_sum=step_sum, step_sum_sq=step_sum_sq,
                             transmit_count=transmit_count, delivered_count=delivered_count,
-                            phase_run=phase_run, phase_system=phase_system,
-                            system_sum=system_sum, diverged_step=diverged_step)
+                            collision_count=collision_count, phase_run=phase_run,
+                            phase_system=phase_system, system_sum=system_sum,
+                            diverged_step=diverged_step)
     return statistics, trace_error, trace_transmit, trace_delivered
 
 
@@ -331,7 +338,10 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     system_sum = statistics.system_sum
     # Delivery counts are kept only where a channel can lose messages, so results of
     # ideal channels stay exactly what they were (and their files do too).
-    lossy = any(phase.shape is not None for phase in channels)
+    contention = any(type(policy).contend is not Policy.contend and any(
+        isinstance(segment.shape, RandomAccess) for segment in getattr(state, "segments", ()))
+        for policy, state in zip(policies, states, strict=True))
+    lossy = contention or any(phase.shape is not None for phase in channels)
     return SimulationResult(
         policies=tuple(names),
         runs=runs,
@@ -341,6 +351,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         std=std,
         transmissions=statistics.transmit_count / runs,
         delivered=statistics.delivered_count / runs if lossy else None,
+        collisions=statistics.collision_count / runs if contention else None,
         phase_run_mean=statistics.phase_run / phase_lengths,
         phase_system_mean=statistics.phase_system / (runs * phase_lengths[:, None]),
         system_mean=None if system_sum is None else system_sum / runs,

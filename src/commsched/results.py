@@ -82,6 +82,8 @@ class SimulationResult:
         Full traces (``traces=True``).
     delivered_traces : ndarray of bool, shape (P, R, T, N), optional
         Which transmissions were delivered (``traces=True`` with a lossy channel).
+    collisions : ndarray, shape (P, T), optional
+        Mean number of messages lost to contention per step (random access only).
     diverged_step : ndarray of int, shape (P,)
         First step with a non-finite error, -1 where the policy did not diverge.
     policy_details : tuple of dict
@@ -109,6 +111,7 @@ class SimulationResult:
     transmit: np.ndarray | None = None
     delivered: np.ndarray | None = None
     delivered_traces: np.ndarray | None = None
+    collisions: np.ndarray | None = None
     diverged_step: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     policy_details: tuple[dict, ...] = ()
     metadata: dict = field(default_factory=dict)
@@ -185,12 +188,16 @@ class SimulationResult:
         attempted = self.transmissions[:, steps].sum(axis=1)
         delivered = self.delivered_per_step[:, steps].sum(axis=1)
         count = self.transmissions[:, steps].shape[1]
-        return {
+        out = {
             "delivered_per_step": {name: delivered[p] / max(count, 1)
                                    for p, name in enumerate(self.policies)},
             "loss_rate": {name: (1.0 - delivered[p] / attempted[p] if attempted[p] > 0
                                  else None) for p, name in enumerate(self.policies)},
         }
+        if self.collisions is not None:
+            out["collisions_per_step"] = {name: self.collisions[p, steps].mean()
+                                          for p, name in enumerate(self.policies)}
+        return out
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``, JSON-ready."""
@@ -273,7 +280,7 @@ class SimulationResult:
                                 suffixes=("_fleet", ""))
         frame.to_parquet(directory / TIMESERIES_FILE, index=False)
         arrays = {name: getattr(self, name) for name in (
-            "mean", "std", "transmissions", "delivered", "phase_run_mean",
+            "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
             "phase_system_mean", "system_mean", "diverged_step")
             if getattr(self, name) is not None}
         np.savez_compressed(directory / ARRAYS_FILE, **arrays)
@@ -308,16 +315,17 @@ def load(directory: str | Path) -> SimulationResult:
     details = summary.get("policy_details", {})
     metadata = {k: v for k, v in summary.items() if k not in {
         "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
-        "delivered_per_step", "loss_rate", "diverged", "diverged_step", "policy_details"}}
+        "delivered_per_step", "loss_rate", "collisions_per_step", "diverged",
+        "diverged_step", "policy_details"}}
     metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
         "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step",
-        "delivered_per_step", "loss_rate"}}
+        "delivered_per_step", "loss_rate", "collisions_per_step"}}
         for phase in summary["phases"]]
     return SimulationResult(
         policies=tuple(summary["policies"]), runs=summary["runs"], steps=summary["steps"],
         phase_starts=tuple(p["start"] for p in summary["phases"]),
         mean=arrays["mean"], std=arrays["std"], transmissions=arrays["transmissions"],
-        delivered=arrays.get("delivered"),
+        delivered=arrays.get("delivered"), collisions=arrays.get("collisions"),
         phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
         system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
         policy_details=tuple(details.get(name, {}) for name in summary["policies"]),

@@ -14,8 +14,8 @@ import numpy as np
 
 from ..channels import IndependentLoss, MarkovLoss
 from ..engine import ChannelPhase, Statistics
-from ..policies.base import Policy, PolicyContext
-from ..policies.shapes import CyclicTable, Segment, TopK
+from ..policies.base import Policy, PolicyContext, access_keys
+from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
 from .layout import chunk_states, noise_layout
@@ -77,7 +77,7 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
         if isinstance(lowered, str):
             return f"policy {policy.name!r}: {lowered}"
         for segment in lowered:
-            if not isinstance(segment.shape, (CyclicTable, TopK)):
+            if not isinstance(segment.shape, (CyclicTable, TopK, RandomAccess)):
                 return (f"policy {policy.name!r} lowers to a "
                         f"{type(segment.shape).__name__}, which the kernels do not know")
     for phase in channels:
@@ -97,6 +97,9 @@ class Plan:
         P = len(policies)
         self.plan = np.zeros((P, steps, 4), dtype=np.int64)
         self.delta = np.zeros((P, steps))
+        self.access = np.ones((P, steps))
+        self.keys = np.ascontiguousarray(access_keys(context), dtype=np.uint64)
+        self.contention = False
         tables: list[CyclicTable] = []
         lookups: list[np.ndarray] = []
         self.ranks_age = False
@@ -115,6 +118,11 @@ class Plan:
                     rows[:, 1] = shape.slots
                     rows[:, 2] = len(tables)
                     tables.append(shape)
+                elif isinstance(shape, RandomAccess):
+                    rows[:, 0] = 2
+                    rows[:, 1] = shape.channels
+                    self.access[p, start:stop] = shape.access_probability
+                    self.contention = True
                 else:
                     rows[:, 0] = 1
                     rows[:, 1] = shape.slots
@@ -152,7 +160,7 @@ class Plan:
     def schedule(self) -> tuple[np.ndarray, ...]:
         """The tuple the kernels take."""
         return (self.plan, self.delta, self.tables, self.row_start, self.range_low,
-                self.range_high, self.lookup)
+                self.range_high, self.lookup, self.access, self.keys)
 
     def initial_score(self, runs: int, systems: int) -> np.ndarray:
         """The score ranked at step 0 (ages zero), shape (P, R, N)."""
@@ -249,6 +257,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     step_sum_sq = np.zeros((groups, P, steps))
     transmit_count = np.zeros((groups, P, steps))
     delivered_count = np.zeros((groups, P, steps))
+    collision_count = np.zeros((groups, P, steps))
+    channels_max = int(max(1, plan.plan[:, :, 1][plan.plan[:, :, 0] == 2].max(initial=1)))
     first_nonfinite = np.full((groups, P), steps, dtype=np.int64)
     phase_system = np.zeros((groups, P, len(phases), N))
     system_sum = np.zeros((groups, P, steps, N) if per_system else (1, 1, 1, 1))
@@ -271,6 +281,11 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             "block_sum": np.zeros((blocks, P, runs)),
             "block_sent": np.zeros((blocks, P, runs), dtype=np.int64),
             "block_got": np.zeros((blocks, P, runs), dtype=np.int64),
+            "block_hit": np.zeros((blocks, P, runs), dtype=np.int64),
+            "block_counts": np.zeros((blocks, P, runs, channels_max) if plan.contention
+                                     else (1, 1, 1, 1), dtype=np.int64),
+            "counts": np.zeros((P, runs, channels_max) if plan.contention else (1, 1, 1),
+                               dtype=np.int64),
         }
 
     channel_kind, channel_params = 0, np.zeros((5, 1))
@@ -293,8 +308,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             kernels.advance_replicates(
                 start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
                 layout.run_edges, group_edges, rng_state, error, squared, step_sum,
-                step_sum_sq, transmit_count, delivered_count, first_nonfinite, phase_run,
-                phase_system, system_sum)
+                step_sum_sq, transmit_count, delivered_count, collision_count,
+                first_nonfinite, phase_run, phase_system, system_sum, channels_max)
         else:
             kernels.advance_blocks(
                 start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
@@ -302,7 +317,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                 squared.view(np.uint64), work["mode"], work["threshold"], work["quota"],
                 work["hist"], work["candidates"], work["candidate_count"], work["bucket"],
                 work["rank"], work["above"], work["block_sum"], work["block_sent"],
-                work["block_got"], step_sum, step_sum_sq, transmit_count, delivered_count,
+                work["block_got"], work["block_hit"], work["block_counts"], work["counts"],
+                step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
                 first_nonfinite, phase_run, phase_system, system_sum)
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
@@ -312,6 +328,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
         step_sum_sq=step_sum_sq.sum(axis=0),
         transmit_count=transmit_count.sum(axis=0),
         delivered_count=delivered_count.sum(axis=0),
+        collision_count=collision_count.sum(axis=0),
         phase_run=phase_run,
         phase_system=phase_system.sum(axis=0),
         system_sum=system_sum.sum(axis=0) if per_system else None,

@@ -83,6 +83,7 @@ _THRESHOLD = 1   # predictive: above the threshold, ties at it up to a quota
 _EVERYONE = 2    # predictive with K >= N
 _NOBODY = 3      # predictive when the K-th largest squared error is NaN
 _RANGES = 4      # a cyclic table's row of several ranges, walked by a cursor
+_CONTEND = 5     # random access: each triggered system draws whether and where to send
 
 
 # -- random numbers ------------------------------------------------------------------------
@@ -417,6 +418,7 @@ def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean,
 
 CYCLIC = 0
 TOP_K = 1
+RANDOM_ACCESS = 2
 SCORE_SQUARED, SCORE_AGE, SCORE_LOOKUP = 0, 1, 2
 CHANNEL_IDEAL, CHANNEL_INDEPENDENT, CHANNEL_MARKOV = 0, 1, 2
 
@@ -498,106 +500,119 @@ def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, rang
 
 
 @njit(inline="always")
+def _access(k, r, i, runs, systems, keys, access_q, channels):
+    """Random access for a triggered system: whether it sends, and on which channel."""
+    if not (_channel_uniform(keys[0], k, r, i, runs, systems) < access_q):
+        return False, 0
+    u = _channel_uniform(keys[1], k, r, i, runs, systems)
+    return True, min(np.int64(u * channels), channels - 1)
+
+
+@njit(inline="always")
+def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
+    """Count the messages of systems ``lo .. hi - 1`` per channel (random access) into
+    ``counts`` (not cleared here)."""
+    runs, systems = squared.shape[1], squared.shape[2]
+    for i in range(lo, hi):
+        if squared[p, r, i] >= delta:
+            sends, where = _access(k, r, i, runs, systems, keys, access_q, channels)
+            if sends:
+                counts[where] += 1
+
+
+@njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
-            range_low, range_high, channel_kind, channel_params, medium, keys, track_age,
-            age, score, next_score, next_index, lookup, per_system, phase_system, g, phase,
-            system_sum):
+            schedule, channel_kind, channel, track_age, age, score, next_score, next_index,
+            per_system, phase_system, g, phase, system_sum, access_q, counts):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
-    the trigger, the channel; then the age and next score. Returns ``(cost, transmitted,
-    delivered, cursor)``. Loop invariants come in as scalars (hoisted by the caller)."""
+    the trigger, the channel (contention, then loss); then the age and next score.
+    Returns ``(cost, transmitted, delivered, cursor, collided)``. Loop invariants come in
+    as scalars (hoisted by the caller)."""
+    range_low, range_high, lookup, keys = schedule[4], schedule[5], schedule[6], schedule[8]
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
     if per_system:
         system_sum[g, p, k, i] += s
-    slot, cursor = _holds_slot(mode, i, low, high, score[p, r, i] if ranking else s,
-                               threshold, quota, cursor, range_low, range_high)
-    transmit = slot and s >= delta
-    delivered = transmit
+    collided = False
+    if mode == _CONTEND:
+        transmit = False
+        if s >= delta:
+            transmit, where = _access(k, r, i, squared.shape[1], squared.shape[2], keys,
+                                      access_q, high)
+            collided = transmit and counts[where] != 1
+    else:
+        slot, cursor = _holds_slot(mode, i, low, high, score[p, r, i] if ranking else s,
+                                   threshold, quota, cursor, range_low, range_high)
+        transmit = slot and s >= delta
+    delivered = transmit and not collided
     if channel_kind != CHANNEL_IDEAL:
-        delivered = _delivered(transmit, channel_kind, channel_params, medium, keys, k, r, i,
-                               squared.shape[1], squared.shape[2])
+        channel_params, medium, channel_keys = channel
+        delivered = _delivered(delivered, channel_kind, channel_params, medium, channel_keys,
+                               k, r, i, squared.shape[1], squared.shape[2])
     if track_age:
         _remember(p, r, i, delivered, age, score, next_score, next_index, lookup)
-    return s, transmit, delivered, cursor
+    return s, transmit, delivered, cursor, collided
 
 
 @njit(inline="always")
-def _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, following,
-          schedule, channel, channel_kind, track_age, age, score, per_system, reset_zero,
-          phase_system, g, phase, system_sum, x):
-    """The systems ``lo .. hi - 1`` through the pipeline (see :func:`_sweep`)."""
-    mode, low, high, cursor, threshold, quota = decision
-    next_score, next_index = following
-    _, _, _, _, range_low, range_high, lookup = schedule
-    channel_params, medium, keys = channel
-    shared = A.shape[0] == 1
-    total = 0.0
-    sent = 0
-    got = 0
-    if error.shape[3] == 4:
-        M = _matrix4(A, 0)
-        for i in range(lo, hi):
-            s, transmit, delivered, cursor = _stages(
-                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, range_low, range_high, channel_kind, channel_params, medium, keys,
-                track_age, age, score, next_score, next_index, lookup, per_system,
-                phase_system, g, phase, system_sum)
-            total += s
-            sent += transmit
-            got += delivered
-            if not shared:
-                M = _matrix4(A, i)
-            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, delivered,
-                                         reset_zero)
-    else:
-        for i in range(lo, hi):
-            s, transmit, delivered, cursor = _stages(
-                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, range_low, range_high, channel_kind, channel_params, medium, keys,
-                track_age, age, score, next_score, next_index, lookup, per_system,
-                phase_system, g, phase, system_sum)
-            total += s
-            sent += transmit
-            got += delivered
-            squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
-                                        i - lo, delivered, reset_zero, x)
-    return total, sent, got
-
-
-@njit(inline="always")
-def _sweep(p, r, lo, hi, k, A, buffer, error, squared, mode, low, high, cursor, threshold,
-           quota, delta, ranking, next_score, next_index, schedule, channel, age, score,
-           flags, phase_system, g, phase, system_sum, x):
+def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, next_score,
+           next_index, schedule, channel, age, score, flags, phase_system, g, phase,
+           system_sum, x, access_q, counts):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
     (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
-    of the recorded costs (left to right), the transmissions and the deliveries.
-    ``flags`` are the kernel call's invariants: keep per-system sums, zero reset, channel
-    kind, track ages.
+    of the recorded costs (left to right), the transmissions, the deliveries and the
+    collisions. ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``flags``
+    the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
+    ages.
     """
     # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
     # The arrays they write come as arguments, not unpacked from a tuple inside a prange
     # body: numba loses writes of an inlined function to arrays unpacked there. Calls to
     # inlined functions keep at most 30 arguments: CPython passes more as *args, which
     # numba cannot inline.)
+    mode, low, high, cursor, threshold, quota = decision
     per_system, reset_zero, channel_kind, track_age = flags
-    decision = (mode, low, high, cursor, threshold, quota)
-    if channel_kind == CHANNEL_IDEAL and not track_age and not ranking:
-        # The paper's setting (no channel, no ages): the same loop with constants, so that
-        # the compiler drops the stages that do nothing here.
-        return _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, False,
-                     (0, 0), schedule, channel, CHANNEL_IDEAL, False, age, score,
-                     per_system, reset_zero, phase_system, g, phase, system_sum, x)
-    return _loop(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
-                 (next_score, next_index), schedule, channel, channel_kind, track_age, age,
-                 score, per_system, reset_zero, phase_system, g, phase, system_sum, x)
+    shared = A.shape[0] == 1
+    total = 0.0
+    sent = 0
+    got = 0
+    hit = 0
+    if error.shape[3] == 4:
+        M = _matrix4(A, 0)
+        for i in range(lo, hi):
+            s, transmit, delivered, cursor, collided = _stages(
+                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
+                ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
+                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+            total += s
+            sent += transmit
+            got += delivered
+            hit += collided
+            if not shared:
+                M = _matrix4(A, i)
+            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, delivered,
+                                         reset_zero)
+    else:
+        for i in range(lo, hi):
+            s, transmit, delivered, cursor, collided = _stages(
+                p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
+                ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
+                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+            total += s
+            sent += transmit
+            got += delivered
+            hit += collided
+            squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
+                                        i - lo, delivered, reset_zero, x)
+    return total, sent, got, hit
 
 
 @njit(inline="always")
 def _cyclic_row(k, index, schedule):
     """The ranges ``first .. stop - 1`` of a cyclic table's row at step ``k``."""
-    _, _, tables, row_start, _, _, _ = schedule
+    tables, row_start = schedule[2], schedule[3]
     table_row = tables[index, 0] + k % tables[index, 1]
     return row_start[table_row], row_start[table_row + 1]
 
@@ -606,7 +621,7 @@ def _cyclic_row(k, index, schedule):
 def _cyclic_decision(k, index, lo, schedule):
     """``(mode, low, high, cursor)`` of a cyclic table at step ``k`` for systems from
     ``lo`` on: one range is a window, several are walked from the first that reaches lo."""
-    _, _, _, _, range_low, range_high, _ = schedule
+    range_low, range_high = schedule[4], schedule[5]
     row_first, row_stop = _cyclic_row(k, index, schedule)
     if row_stop - row_first == 1:
         return _WINDOW, range_low[row_first], range_high[row_first], 0
@@ -623,8 +638,8 @@ def _cyclic_decision(k, index, lo, schedule):
 @njit(parallel=True, cache=True)
 def advance_replicates(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
                        memory, run_edges, group_edges, rng_state, error, squared, step_sum,
-                       step_sum_sq, transmit_count, delivered_count, first_nonfinite,
-                       phase_run, phase_system, system_sum):
+                       step_sum_sq, transmit_count, delivered_count, collision_count,
+                       first_nonfinite, phase_run, phase_system, system_sum, channels_max):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -653,16 +668,20 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         Chunks of each group; a thread takes a group and owns its accumulators.
     error, squared : ndarray, shape (P, R, N, n) and (P, R, N)
         State, updated in place.
-    step_sum, step_sum_sq, transmit_count, delivered_count : ndarray, shape (groups, P, T)
+    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count : ndarray
+        Shape (groups, P, T).
     first_nonfinite : ndarray, shape (groups, P)
     phase_run : ndarray, shape (P, R, phases)
     phase_system : ndarray, shape (groups, P, phases, N)
     system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
+    channels_max : int
+        The most channels of a random-access policy (1 when there is none).
     """
     policies, runs, systems, n = error.shape
     # Names distinct from those of the inlined stages: a prange body must not rebind a
     # variable of the enclosing scope (numba would take it for a reduction).
     policy_plan, policy_delta = schedule[0], schedule[1]
+    access_probability, access_keys = schedule[7], schedule[8]
     medium_params, medium_state, medium_keys = channel
     ranked_age, ranked_score = memory
     isotropic = options[0] != 0
@@ -681,6 +700,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         table_low = np.zeros(policies, np.int64)
         table_high = np.zeros(policies, np.int64)
         table_cursor = np.zeros(policies, np.int64)
+        channel_count = np.zeros(channels_max, np.int64)
         for c in range(group_edges[g], group_edges[g + 1]):
             sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
             for k in range(first, stop):
@@ -697,26 +717,35 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                         quota = 0
                         threshold = 0.0
                         ranking = False
-                        if policy_plan[p, k, 0] == CYCLIC:
+                        shape = policy_plan[p, k, 0]
+                        if shape == CYCLIC:
                             mode, low, high, cursor = (table_mode[p], table_low[p],
                                                        table_high[p], table_cursor[p])
+                        elif shape == RANDOM_ACCESS:
+                            mode, low, high, cursor = _CONTEND, 0, policy_plan[p, k, 1], 0
+                            channel_count[:high] = 0
+                            _contend(p, r, 0, systems, k, squared, policy_delta[p, k],
+                                     access_probability[p, k], high, access_keys,
+                                     channel_count)
                         else:
                             low = high = cursor = 0
                             ranking = policy_plan[p, k, 3] != SCORE_SQUARED
                             values = ranked_score[p, r] if ranking else squared[p, r]
                             mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1],
                                                                   top, scratch)
-                        total, sent, got = _sweep(
-                            p, r, 0, systems, k, A, buffer, error, squared, mode, low, high,
-                            cursor, threshold, quota, policy_delta[p, k], ranking,
-                            policy_plan[p, following, 3], policy_plan[p, following, 2],
-                            schedule, channel, ranked_age, ranked_score, invariants,
-                            phase_system, g, phase, system_sum, x)
+                        total, sent, got, hit = _sweep(
+                            p, r, 0, systems, k, A, buffer, error, squared,
+                            (mode, low, high, cursor, threshold, quota), policy_delta[p, k],
+                            ranking, policy_plan[p, following, 3],
+                            policy_plan[p, following, 2], schedule, channel, ranked_age,
+                            ranked_score, invariants, phase_system, g, phase, system_sum, x,
+                            access_probability[p, k], channel_count)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
                         transmit_count[g, p, k] += sent
                         delivered_count[g, p, k] += got
+                        collision_count[g, p, k] += hit
                         phase_run[p, r, phase] += run_mean
                         if not np.isfinite(run_mean) and k < first_nonfinite[g, p]:
                             first_nonfinite[g, p] = k
@@ -871,12 +900,42 @@ def _thresholds(k, runs, system_edges, plan, squared, squared_bits, score, score
 
 
 @njit(parallel=True, cache=True)
+def _contention_blocks(k, system_edges, schedule, squared, block_counts, counts):
+    """Random access at step ``k``: messages per channel of every random-access policy and
+    run, counted per block in parallel, then summed in block order into ``counts``."""
+    policy_plan, policy_delta = schedule[0], schedule[1]    # names: see advance_replicates
+    access_probability, access_keys = schedule[7], schedule[8]
+    policies, runs, _ = squared.shape
+    blocks = system_edges.shape[0] - 1
+    for b in prange(blocks):
+        for p in range(policies):
+            if policy_plan[p, k, 0] != RANDOM_ACCESS:
+                continue
+            channels = policy_plan[p, k, 1]
+            for r in range(runs):
+                block_counts[b, p, r, :channels] = 0
+                _contend(p, r, system_edges[b], system_edges[b + 1], k, squared,
+                         policy_delta[p, k], access_probability[p, k], channels, access_keys,
+                         block_counts[b, p, r])
+    for p in range(policies):
+        if policy_plan[p, k, 0] != RANDOM_ACCESS:
+            continue
+        channels = policy_plan[p, k, 1]
+        for r in range(runs):
+            counts[p, r, :channels] = 0
+            for b in range(blocks):
+                counts[p, r, :channels] += block_counts[b, p, r, :channels]
+
+
+@njit(parallel=True, cache=True)
 def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
-                   block_sum, block_sent, block_got, phase_system, system_sum):
+                   block_sum, block_sent, block_got, block_hit, counts, phase_system,
+                   system_sum):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
+    access_probability = schedule[7]
     medium_params, medium_state, medium_keys = channel
     ranked_age, ranked_score = memory
     blocks = system_edges.shape[0] - 1
@@ -899,40 +958,48 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
             for p in range(policies):
                 low = high = cursor = 0
                 ranking = False
-                if policy_plan[p, k, 0] == CYCLIC:
+                shape = policy_plan[p, k, 0]
+                if shape == CYCLIC:
                     decision, low, high, cursor = _cyclic_decision(k, policy_plan[p, k, 2], s0,
                                                                    schedule)
+                elif shape == RANDOM_ACCESS:
+                    decision, high = _CONTEND, policy_plan[p, k, 1]
                 else:
                     decision = mode[p, r]
                     ranking = policy_plan[p, k, 3] != SCORE_SQUARED
-                total, sent, got = _sweep(
-                    p, r, s0, s1, k, A, buffer, error, squared, decision, low, high, cursor,
-                    threshold[p, r], quota[b, p, r], policy_delta[p, k], ranking,
-                    policy_plan[p, following, 3], policy_plan[p, following, 2], schedule,
-                    channel, ranked_age, ranked_score, invariants, phase_system, 0, phase,
-                    system_sum, x)
+                total, sent, got, hit = _sweep(
+                    p, r, s0, s1, k, A, buffer, error, squared,
+                    (decision, low, high, cursor, threshold[p, r], quota[b, p, r]),
+                    policy_delta[p, k], ranking, policy_plan[p, following, 3],
+                    policy_plan[p, following, 2], schedule, channel, ranked_age,
+                    ranked_score, invariants, phase_system, 0, phase, system_sum, x,
+                    access_probability[p, k], counts[p, r])
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
+                block_hit[b, p, r] = hit
             if markov:
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
 
 
 @njit(cache=True)
-def _reduce_blocks(k, phase, block_sum, block_sent, block_got, step_sum, step_sum_sq,
-                   transmit_count, delivered_count, first_nonfinite, phase_run, systems):
+def _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
+                   step_sum_sq, transmit_count, delivered_count, collision_count,
+                   first_nonfinite, phase_run, systems):
     """Per-run statistics of step ``k`` from the blocks' partial sums, in block order."""
     blocks, policies, runs = block_sum.shape
     for p in range(policies):
         sent = 0
         got = 0
+        hit = 0
         for r in range(runs):
             total = 0.0
             for b in range(blocks):
                 total += block_sum[b, p, r]
                 sent += block_sent[b, p, r]
                 got += block_got[b, p, r]
+                hit += block_hit[b, p, r]
             run_mean = total / systems
             step_sum[0, p, k] += run_mean
             step_sum_sq[0, p, k] += run_mean * run_mean
@@ -941,15 +1008,16 @@ def _reduce_blocks(k, phase, block_sum, block_sent, block_got, step_sum, step_su
                 first_nonfinite[0, p] = k
         transmit_count[0, p, k] += sent
         delivered_count[0, p, k] += got
+        collision_count[0, p, k] += hit
 
 
 @njit(cache=True)
 def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
                    memory, system_edges, run_groups, rng_state, error, squared, squared_bits,
                    mode, threshold, quota, hist, candidates, candidate_count, bucket, rank,
-                   above, block_sum, block_sent, block_got, step_sum, step_sum_sq,
-                   transmit_count, delivered_count, first_nonfinite, phase_run, phase_system,
-                   system_sum):
+                   above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
+                   step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
+                   first_nonfinite, phase_run, phase_system, system_sum):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -965,9 +1033,14 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     window = np.empty(2, np.int64)
     for k in range(first, stop):
         need = False
+        contention = False
         for p in range(policies):
             if plan[p, k, 0] == TOP_K:
                 need = True
+            if plan[p, k, 0] == RANDOM_ACCESS:
+                contention = True
+        if contention:
+            _contention_blocks(k, system_edges, schedule, squared, block_counts, counts)
         if need:
             for g in range(run_groups.shape[0] - 1):
                 window[0], window[1] = run_groups[g], run_groups[g + 1]
@@ -976,6 +1049,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                             candidates.view(np.uint64), candidate_count, bucket, rank, above)
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
-                       block_sum, block_sent, block_got, phase_system, system_sum)
-        _reduce_blocks(k, phase, block_sum, block_sent, block_got, step_sum, step_sum_sq,
-                       transmit_count, delivered_count, first_nonfinite, phase_run, systems)
+                       block_sum, block_sent, block_got, block_hit, counts, phase_system,
+                       system_sum)
+        _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
+                       step_sum_sq, transmit_count, delivered_count, collision_count,
+                       first_nonfinite, phase_run, systems)

@@ -18,18 +18,21 @@ from .base import (
     policy_options,
     register_policy,
 )
+from .contention import Aloha
 from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
-from .shapes import SCORES, CyclicTable, Segment, TopK, top_k_mask
+from .shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK, top_k_mask
 
 __all__ = [
     "ORDERS",
     "SCORES",
     "Adaptive",
     "AdaptiveState",
+    "Aloha",
     "CyclicTable",
     "Policy",
     "PolicyContext",
     "Predictive",
+    "RandomAccess",
     "RoundRobin",
     "Segment",
     "ShapedPolicy",

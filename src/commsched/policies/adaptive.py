@@ -25,14 +25,22 @@ from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
 from ..errors import ConfigError, check_choice, check_int
 from ..seeding import child_seed
 from ..systems.base import SystemParameters
-from .base import Policy, PolicyContext, ShapedPolicy, initial_age, register_policy
+from .base import (
+    Policy,
+    PolicyContext,
+    ShapedPolicy,
+    _SegmentedState,
+    access_keys,
+    initial_age,
+    register_policy,
+)
 from .schedulers import Predictive, RoundRobin
 from .shapes import Segment
 
 __all__ = ["Adaptive", "AdaptiveState", "simulation_criterion"]
 
 @dataclass(frozen=True, eq=False)
-class AdaptiveState:
+class AdaptiveState(_SegmentedState):
     """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``.
 
     ``segments`` are the chosen schemes' shapes from each decision step on (what both
@@ -44,6 +52,7 @@ class AdaptiveState:
     details: tuple[dict, ...]
     segments: tuple[Segment, ...] = ()
     age: np.ndarray | None = None
+    keys: np.ndarray | None = None
 
     def segment_at(self, step: int) -> Segment:
         """The segment in force at ``step``."""
@@ -135,7 +144,7 @@ class Adaptive(ShapedPolicy):
         segments = tuple(Segment(step, schemes[choice].shape(context), self.delta)
                          for step, choice in zip(decision_steps, choices, strict=True))
         return AdaptiveState(np.asarray(decision_steps), tuple(choices), details, segments,
-                             initial_age(segments, context))
+                             initial_age(segments, context), access_keys(context))
 
     def scheme_at(self, step: int, state: AdaptiveState) -> Policy:
         """The scheme in force at ``step``."""

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import ConfigError, check_choice
 from ..systems.base import Plant
-from .shapes import CyclicTable, Segment, TopK
+from .shapes import CyclicTable, RandomAccess, Segment, TopK
 
 __all__ = ["Policy", "PolicyContext", "ShapedPolicy", "ShapedState", "check_policy",
            "make_policy", "policy_kinds", "policy_options", "register_policy"]
@@ -100,6 +100,11 @@ class Policy(ABC):
         slot holders have ``||e_i(k)||^2 >= delta``.
         """
 
+    def contend(self, step: int, transmit: np.ndarray, state: Any) -> np.ndarray:
+        """The access stage, for schedulers without slots: which of the transmitted
+        messages (R, N) survive contention for the medium (default: all of them)."""
+        return transmit
+
     def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
         """Return the state after the channel stage: ``delivered`` (R, N) holds the
         messages of ``step`` that arrived (acknowledged delivery). The default ignores it."""
@@ -118,13 +123,25 @@ class Policy(ABC):
         return f"{type(self).__name__}(name={self.name!r}, slots={self.slots}, delta={self.delta})"
 
 
+#: Spawn key, below the policies' seed, of the random-access draws (common to all
+#: policies of a simulation).
+ACCESS_STREAM = 0x41434345
+
+
+def access_keys(context: PolicyContext) -> np.ndarray:
+    """The two hash keys (transmit or not, which channel) of random-access draws."""
+    from ..seeding import child_seed
+    return child_seed(context.seed, ACCESS_STREAM).generate_state(2, np.uint64)
+
+
 @dataclass(frozen=True, eq=False)
 class ShapedState:
-    """State of a :class:`ShapedPolicy`: its segments and, when a segment ranks by age,
-    the ages ``a_i(k)`` of shape (R, N) (else None)."""
+    """State of a :class:`ShapedPolicy`: its segments; when a segment ranks by age, the
+    ages ``a_i(k)`` of shape (R, N) (else None); the random-access keys."""
 
     segments: tuple[Segment, ...]
     age: np.ndarray | None
+    keys: np.ndarray | None = None
 
     def segment_at(self, step: int) -> Segment:
         """The segment in force at ``step``."""
@@ -139,6 +156,10 @@ def initial_age(segments: tuple[Segment, ...], context: PolicyContext) -> np.nda
     if any(isinstance(s.shape, TopK) and s.shape.score != "squared_error" for s in segments):
         return np.zeros((context.runs, context.plant.systems), dtype=np.int64)
     return None
+
+
+class _SegmentedState:
+    """Marker base of states that carry segments besides :class:`ShapedState`."""
 
 
 class ShapedPolicy(Policy):
@@ -160,7 +181,7 @@ class ShapedPolicy(Policy):
 
     def init(self, context: PolicyContext) -> ShapedState:
         segments = tuple(self.segments(context))
-        return ShapedState(segments, initial_age(segments, context))
+        return ShapedState(segments, initial_age(segments, context), access_keys(context))
 
     def transmit(self, step: int, squared_error: np.ndarray,
                  state: ShapedState) -> tuple[np.ndarray, ShapedState]:
@@ -173,6 +194,9 @@ class ShapedPolicy(Policy):
             state = ShapedState(tuple(self.segments(context)), None)
         segment = state.segment_at(step)
         shape = segment.shape
+        if isinstance(shape, RandomAccess):
+            keys = state.keys if state.keys is not None else np.zeros(2, np.uint64)
+            return shape.attempts(step, squared_error, segment.delta, keys), state
         if isinstance(shape, CyclicTable):
             holders = shape.holders(step)[None, :]
         else:
@@ -181,14 +205,23 @@ class ShapedPolicy(Policy):
             holders = shape.holders(squared_error, age)
         return holders & (squared_error >= segment.delta), state
 
+    def contend(self, step: int, transmit: np.ndarray, state: ShapedState) -> np.ndarray:
+        # A subclass with a state of its own (its own init) keeps the default stages.
+        if not isinstance(state, (ShapedState, _SegmentedState)):
+            return transmit
+        shape = state.segment_at(step).shape
+        if isinstance(shape, RandomAccess):
+            return shape.survivors(step, transmit, state.keys)
+        return transmit
+
     def feedback(self, step: int, delivered: np.ndarray, state: ShapedState) -> ShapedState:
-        if state.age is None:
+        if getattr(state, "age", None) is None:
             return state
         return dataclasses.replace(state, age=np.where(delivered, 1, state.age + 1))
 
     def lower(self, context: PolicyContext, state: ShapedState) -> tuple[Segment, ...] | str:
         cls = type(self)
-        for method in ("transmit", "feedback"):
+        for method in ("transmit", "contend", "feedback"):
             if getattr(cls, method) is not getattr(ShapedPolicy, method):
                 return (f"{cls.__name__} overrides {method}(), so its shapes may not say "
                         "what it does")
@@ -300,9 +333,9 @@ def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
                  seed: int = 0) -> None:
     """Check that ``policy`` honours the contract; raise ``AssertionError`` if not.
 
-    Checks shapes and dtype, the slot budget, the threshold, and determinism (two
-    passes over the same squared errors give the same masks), on heavy-tailed random
-    squared errors with ties and zeros.
+    Checks shapes and dtype, the slot budget (of the messages that survive contention),
+    the threshold, and determinism (two passes over the same squared errors give the same
+    masks), on heavy-tailed random squared errors with ties and zeros.
 
     Parameters
     ----------
@@ -332,9 +365,14 @@ def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
             assert mask.shape == (runs, systems), (
                 f"{policy.name}: mask shape {mask.shape}, expected {(runs, systems)}")
             assert mask.dtype == bool, f"{policy.name}: mask dtype {mask.dtype}, expected bool"
-            assert mask.sum(axis=1).max() <= policy.slots, (
-                f"{policy.name}: {mask.sum(axis=1).max()} transmissions at step {step}, "
-                f"budget {policy.slots}")
+            # The budget holds for what uses the medium: the messages that survive
+            # contention (all of them for a scheduler with slots).
+            survivors = np.asarray(policy.contend(step, mask, state))
+            assert not np.any(survivors & ~mask), (
+                f"{policy.name}: contend() added messages at step {step}")
+            assert survivors.sum(axis=1).max() <= policy.slots, (
+                f"{policy.name}: {survivors.sum(axis=1).max()} messages on the medium at "
+                f"step {step}, budget {policy.slots}")
             assert np.all(squared[mask] >= policy.delta), (
                 f"{policy.name}: transmitted below the threshold delta={policy.delta}")
             run_masks.append(mask)

@@ -107,3 +107,4 @@ def _make_round_robin(*, slots_periodic: int, slots_predictive: int, delta: floa
 def _make_predictive(*, slots_periodic: int, slots_predictive: int, delta: float,
                      name: str = "predictive", slots: int | None = None) -> Predictive:
     return Predictive(slots_predictive if slots is None else slots, delta, name=name)
+

@@ -13,6 +13,10 @@ of these shapes therefore runs in both engines without touching either:
     the ``K`` systems with the largest per-system score, ties to the lowest index; the
     score is the squared error (predictive triggering), the age (steps since the last
     delivered message) or a value looked up from the age in a per-system table.
+:class:`RandomAccess`
+    contention without a scheduler: every triggered system transmits with a probability on
+    one of ``K`` channels chosen uniformly; a channel that carries exactly one message
+    delivers it, two or more collide and all are lost.
 
 Ages follow the pipeline: ``a_i(0) = 0``; ``a_i(k+1) = 1`` if system ``i``'s message of
 step ``k`` was delivered, else ``a_i(k) + 1``.
@@ -26,7 +30,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["SCORES", "CyclicTable", "Segment", "TopK", "top_k_mask"]
+__all__ = ["SCORES", "CyclicTable", "RandomAccess", "Segment", "TopK", "top_k_mask"]
 
 #: Scores a :class:`TopK` shape can rank by.
 SCORES = ("squared_error", "age", "age_lookup")
@@ -219,7 +223,61 @@ class TopK:
         return top_k_mask(self.scores(squared_error, age), self.slots)
 
 
-Shape = CyclicTable | TopK
+@dataclass(frozen=True, eq=False)
+class RandomAccess:
+    """Contention (slotted ALOHA): who transmits is decided by each sensor alone.
+
+    Every system with ``||e_i(k)||^2 >= delta`` transmits with probability
+    ``access_probability`` on one of ``channels`` channels chosen uniformly at random; a
+    message is delivered only if it is alone on its channel (acknowledged, so the senders
+    learn the outcome). The draws of ``(step, run, system)`` are hashes of the
+    simulation's access keys, common to every policy.
+
+    Attributes
+    ----------
+    channels : int
+        ``K``, the channels per step.
+    access_probability : float
+        ``q``, in (0, 1].
+    """
+
+    channels: int
+    access_probability: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.channels < 1:
+            raise ValueError("a random-access shape needs at least one channel")
+        if not 0.0 < self.access_probability <= 1.0:
+            raise ValueError("access_probability must lie in (0, 1]")
+
+    def attempts(self, step: int, squared_error: np.ndarray, delta: float,
+                 keys: np.ndarray) -> np.ndarray:
+        """Boolean mask (R, N) of the messages sent at ``step``."""
+        from ..channels import channel_uniforms
+        runs, systems = squared_error.shape
+        triggered = np.nonzero(squared_error >= delta)
+        sent = np.zeros((runs, systems), dtype=bool)
+        if triggered[0].size:
+            u = channel_uniforms(keys[0], step, runs, systems, *triggered)
+            sent[triggered] = u < self.access_probability
+        return sent
+
+    def survivors(self, step: int, sent: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """The sent messages that are alone on their channel, shape (R, N)."""
+        from ..channels import channel_uniforms
+        runs, systems = sent.shape
+        run, system = np.nonzero(sent)
+        alone = np.zeros_like(sent)
+        if run.size:
+            u = channel_uniforms(keys[1], step, runs, systems, run, system)
+            channel = np.minimum((u * self.channels).astype(np.int64), self.channels - 1)
+            slot = run * self.channels + channel
+            counts = np.bincount(slot, minlength=runs * self.channels)
+            alone[run, system] = counts[slot] == 1
+        return alone
+
+
+Shape = CyclicTable | TopK | RandomAccess
 
 
 @dataclass(frozen=True, eq=False)
