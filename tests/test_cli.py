@@ -197,3 +197,42 @@ def test_paper_synthetic_reproduces_described_pattern(tmp_path):
     summary = json.loads((literal / "summary.json").read_text())
     assert summary["reproduces_paper"] is False
     assert not all(p["holds"] for p in summary["paper_check"]["phases"])
+
+
+@pytest.mark.parametrize("command", [["run", "--config"], ["advise"], ["sweep"]])
+def test_a_scenario_file_that_is_not_utf8_exits_2_naming_the_file(tmp_path, capsys,
+                                                                   command):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(BASE.replace('"small"', '"k\xe4lte"').encode("latin-1"))
+    out = tmp_path / "out"
+    extra = ["--out", str(out)] if command[0] in ("run", "sweep") else []
+    assert main([*command, str(path), *extra]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: the " in err and "is not UTF-8" in err
+    assert not out.exists()
+
+
+def test_load_scenario_names_a_file_that_is_not_utf8(tmp_path):
+    from commsched import ConfigError, load_scenario
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b'[scenario]\nname = "k\xe4lte"\n')
+    with pytest.raises(ConfigError, match=r"latin1.toml: the scenario file is not UTF-8"):
+        load_scenario(path)
+
+
+def test_run_without_name_or_config_says_what_to_give(capsys):
+    assert main(["run"]) == 2
+    err = capsys.readouterr().err
+    assert "give an experiment NAME" in err and "not both" not in err
+    assert main(["run", "paper-synthetic", "--config", "x.toml"]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_help_and_console_name_every_file_a_run_writes(scenario_file, tmp_path, capsys):
+    assert main(["run", "--help"]) == 0
+    assert "statistics.npz" in capsys.readouterr().out
+    out = tmp_path / "out"
+    assert main(["run", "--config", str(scenario_file), "--out", str(out)]) == 0
+    console = capsys.readouterr().out
+    for written in sorted(p.name for p in out.iterdir()):
+        assert written in console

@@ -71,7 +71,10 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def _load(name: str | None, config: str | None):
     from .experiments import get_experiment, load_scenario
-    if (name is None) == (config is None):
+    if name is None and config is None:
+        raise click.UsageError("give an experiment NAME (see 'commsched list') or "
+                               "--config FILE")
+    if name is not None and config is not None:
         raise click.UsageError("give an experiment NAME (see 'commsched list') or "
                                "--config FILE, not both")
     return load_scenario(config) if config else get_experiment(name)
@@ -86,7 +89,7 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet)
     summary = result.summary()
     if not quiet:
         click.echo(format_summary(summary))
-        click.echo(f"  wrote {out}/summary.json, timeseries.parquet"
+        click.echo(f"  wrote {out}/summary.json, timeseries.parquet, statistics.npz"
                    + (", figure.png, figure.pdf" if figure else ""))
     return summary
 
@@ -141,7 +144,8 @@ def _apply(options):
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 def run_command(name, config, runs, seed, out, per_system, no_figure, quiet) -> None:
     """Run experiment NAME (or --config FILE) and write summary.json,
-    timeseries.parquet, figure.png and figure.pdf."""
+    timeseries.parquet, statistics.npz (the arrays commsched.load reads back), figure.png
+    and figure.pdf."""
     scenario = _load(name, config)
     if runs is not None or seed is not None:
         from .experiments.runner import resolve

@@ -503,9 +503,13 @@ def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the {what} file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        # TOML files are UTF-8 by definition; say where the file is not.
+        raise ConfigError(f"{path}: the {what} file is not UTF-8 text (TOML files must be "
+                          f"UTF-8): undecodable byte at position {exc.start}") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
