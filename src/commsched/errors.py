@@ -118,13 +118,20 @@ def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) ->
     """
     array = _as_float_array(field, value)
     eye = np.eye(state_dim)
-    if array.ndim == 0:
-        array = np.broadcast_to(array * eye, (systems, state_dim, state_dim))
-    elif array.ndim == 1:
-        if array.shape[0] != systems:
+    if array.ndim <= 1:
+        # Variances: Sigma = v I is symmetric, and positive semi-definite iff v >= 0, so
+        # the checks of full matrices below (an eigen-decomposition per system) are not
+        # needed.
+        if array.ndim == 1 and array.shape[0] != systems:
             raise ConfigError(f"{field}: expected a variance or a list of {systems} variances, "
                               f"got a list of {array.shape[0]}")
-        array = array[:, None, None] * eye
+        variances = np.broadcast_to(array, (systems,))
+        if np.any(variances < 0):
+            system = int(np.flatnonzero(variances < 0)[0])
+            raise ConfigError(
+                f"{field}: expected a positive semi-definite covariance (a variance >= 0), "
+                f"got smallest eigenvalue {float(variances[system]):.3g} for system {system}")
+        return variances[:, None, None] * eye
     else:
         array = as_matrix_stack(field, array, systems=systems, state_dim=state_dim)
         array = np.broadcast_to(array, (systems, state_dim, state_dim))

@@ -86,16 +86,28 @@ def noise_factor(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]
     covariance = np.asarray(covariance, dtype=float)
     n = covariance.shape[-1]
     diagonal = np.diagonal(covariance, axis1=-2, axis2=-1)
-    isotropic = np.allclose(covariance, diagonal[:, :1, None] * np.eye(n), rtol=0, atol=0)
+    isotropic = bool(np.array_equal(covariance, diagonal[:, :1, None] * np.eye(n)))
     scale = np.sqrt(diagonal[:, 0]) if isotropic else None
-    factor = np.empty_like(covariance)
-    for i, sigma in enumerate(covariance):
-        try:
-            factor[i] = np.linalg.cholesky(sigma)
-        except np.linalg.LinAlgError:
-            values, vectors = np.linalg.eigh(sigma)
-            factor[i] = vectors * np.sqrt(np.clip(values, 0.0, None))
-    return factor, scale
+    if isotropic:
+        # The Cholesky factor of v I is sqrt(v) I, exactly: no factorisation per system.
+        return scale[:, None, None] * np.eye(n), scale
+    if np.all(covariance == covariance[:1]):
+        # One covariance for all systems: factorise it once.
+        return np.repeat(_factor(covariance[0])[None], covariance.shape[0], axis=0), scale
+    try:
+        return np.linalg.cholesky(covariance), scale      # one batched LAPACK call
+    except np.linalg.LinAlgError:                         # some are singular
+        return np.stack([_factor(sigma) for sigma in covariance]), scale
+
+
+def _factor(sigma: np.ndarray) -> np.ndarray:
+    """``L`` with ``L L^T = Sigma`` for one matrix: Cholesky, or the symmetric square root
+    of a singular one."""
+    try:
+        return np.linalg.cholesky(sigma)
+    except np.linalg.LinAlgError:
+        values, vectors = np.linalg.eigh(sigma)
+        return vectors * np.sqrt(np.clip(values, 0.0, None))
 
 
 @runtime_checkable
