@@ -47,6 +47,15 @@ def _spectral_norm(matrices: np.ndarray) -> np.ndarray:
     return np.linalg.norm(matrices, ord=2, axis=(-2, -1))
 
 
+def _norms_per_system(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """``||A_i||`` for every system, shape (N,); a shared A is normed once."""
+    A = np.asarray(A, dtype=float)
+    systems = np.asarray(covariance).shape[0]
+    if A.ndim == 2:
+        return np.full(systems, _spectral_norm(A))
+    return _spectral_norm(A)
+
+
 def _power_norms(A: np.ndarray, count: int) -> np.ndarray:
     """``||A^m||^2`` for ``m = 0 .. count - 1``: shape (count, N), or (count,) for one A.
 
@@ -98,8 +107,8 @@ def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
     delta : float
         Trigger threshold.
     """
-    A = _per_system(A, covariance)
-    return _spectral_norm(A) ** 2 * delta + np.trace(covariance, axis1=-2, axis2=-1)
+    return _norms_per_system(A, covariance) ** 2 * delta + np.trace(covariance, axis1=-2,
+                                                                     axis2=-1)
 
 
 def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
@@ -120,9 +129,8 @@ def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     -------
     ndarray of bool, shape (N,)
     """
-    A = _per_system(A, covariance)
     trace = np.trace(covariance, axis1=-2, axis2=-1)
-    return (trace > 0) & (_spectral_norm(A) >= 1.0 - 1e-12)
+    return (trace > 0) & (_norms_per_system(A, covariance) >= 1.0 - 1e-12)
 
 
 def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
@@ -329,11 +337,10 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
     float
     """
     check_choice("variant", variant, LEMMA_VARIANTS)
-    A = _per_system(A, covariance)
     systems = covariance.shape[0]
     period = predictive_period(systems, slots_predictive)
     order = np.argsort(gain(A, covariance, delta), kind="stable")
-    norms = _spectral_norm(A)[order] ** 2
+    norms = _norms_per_system(A, covariance)[order] ** 2
     traces = np.trace(covariance, axis1=-2, axis2=-1)[order]
     groups = np.arange(1, period + 1)
     if variant == "group-max":
