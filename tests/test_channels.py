@@ -28,7 +28,7 @@ from commsched.channels import (
     make_channel,
 )
 from commsched.errors import ConfigError
-from commsched.policies import Aloha
+from commsched.policies import Aloha, Whittle
 from commsched.policies.base import ShapedPolicy
 from commsched.policies.shapes import CyclicTable, TopK
 
@@ -296,6 +296,7 @@ def test_engines_agree_bit_for_bit_under_loss(helpers, systems, channel):
     policies = [cs.RoundRobin(3, 0.01), cs.RoundRobin(4, 0.0, name="circular",
                                                       order="circular"),
                 cs.Predictive(2, 0.01), MaxAgeForTest(3, 0.0), Aloha(3, 0.01, 0.5),
+                Whittle(2, 0.01),
                 LookupForTest(2, 0.01, lookup), TableForTest(),
                 cs.Adaptive(3, 2, 0.01, criterion="bound")]
     for reset in ("noise", "zero"):

@@ -6,6 +6,7 @@ A scheduler lowers itself to a shape both engines implement (:mod:`.shapes`): su
 """
 
 from .adaptive import Adaptive, AdaptiveState, simulation_criterion
+from .age import MaxAge, Whittle, age_costs, whittle_index
 from .base import (
     Policy,
     PolicyContext,
@@ -26,6 +27,8 @@ __all__ = [
     "ORDERS",
     "SCORES",
     "Adaptive",
+    "MaxAge",
+    "Whittle",
     "AdaptiveState",
     "Aloha",
     "CyclicTable",
@@ -38,6 +41,7 @@ __all__ = [
     "ShapedPolicy",
     "ShapedState",
     "TopK",
+    "age_costs",
     "check_policy",
     "check_slots",
     "make_policy",
@@ -47,4 +51,5 @@ __all__ = [
     "round_robin_block",
     "simulation_criterion",
     "top_k_mask",
+    "whittle_index",
 ]
