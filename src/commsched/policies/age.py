@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import check_real
-from .base import PolicyContext, ShapedPolicy, check_slots, register_policy
+from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import Segment, TopK
 
 __all__ = ["MaxAge", "Whittle", "age_costs", "whittle_index"]
@@ -82,7 +81,7 @@ def whittle_index(costs: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(index, nan=top, posinf=top), 0.0, None)
 
 
-class MaxAge(ShapedPolicy):
+class MaxAge(SlottedPolicy):
     """The ``K_per`` systems with the largest age hold the slots, ties to the lowest index.
 
     Greedy oldest-first: optimal for symmetric networks (Kadota et al. 2018).
@@ -97,16 +96,13 @@ class MaxAge(ShapedPolicy):
         Result name, ``"max-age"`` by default.
     """
 
-    def __init__(self, slots: int, delta: float, name: str = "max-age") -> None:
-        self.slots = check_slots("slots_periodic", slots)
-        self.delta = check_real("delta", delta, minimum=0.0)
-        self.name = name
+    default_name = "max-age"
 
     def shape(self, context: PolicyContext) -> TopK:
         return TopK(self.slots, "age")
 
 
-class Whittle(ShapedPolicy):
+class Whittle(SlottedPolicy):
     """The ``K_per`` systems with the largest age-based Whittle index hold the slots.
 
     The index (:func:`whittle_index`) comes from each system's model through its cost by
@@ -122,10 +118,7 @@ class Whittle(ShapedPolicy):
         Result name, ``"whittle"`` by default.
     """
 
-    def __init__(self, slots: int, delta: float, name: str = "whittle") -> None:
-        self.slots = check_slots("slots_periodic", slots)
-        self.delta = check_real("delta", delta, minimum=0.0)
-        self.name = name
+    default_name = "whittle"
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
         plant = context.plant

@@ -29,7 +29,8 @@ from ..errors import ConfigError, check_choice
 from ..systems.base import Plant
 from .shapes import CyclicTable, RandomAccess, Segment, TopK
 
-__all__ = ["Policy", "PolicyContext", "ShapedPolicy", "ShapedState", "check_policy",
+__all__ = ["Policy", "PolicyContext", "ShapedPolicy", "ShapedState", "SlottedPolicy",
+           "check_policy",
            "make_policy", "policy_kinds", "policy_options", "register_policy"]
 
 
@@ -231,6 +232,30 @@ class ShapedPolicy(Policy):
             return (f"{cls.__name__} inherits its shape from {cls.__mro__[1].__name__}; "
                     f"define shape() or segments() in {cls.__name__} to run it compiled")
         return state.segments
+
+
+class SlottedPolicy(ShapedPolicy):
+    """A shaped policy with a slot count, a threshold and a name: the constructor that the
+    built-in schedulers share.
+
+    Parameters
+    ----------
+    slots : int
+        ``K``, named ``slots_field`` (the network field the slots come from) in messages.
+    delta : float
+        Trigger threshold (paper eq. 3).
+    name : str, optional
+        Result name; the class's ``default_name`` when omitted.
+    """
+
+    slots_field = "slots_periodic"
+    default_name = "policy"
+
+    def __init__(self, slots: int, delta: float, name: str | None = None) -> None:
+        self.slots = check_slots(self.slots_field, slots)
+        from ..errors import check_real
+        self.delta = check_real("delta", delta, minimum=0.0)
+        self.name = self.default_name if name is None else name
 
 
 _REGISTRY: dict[str, Callable[..., Policy]] = {}

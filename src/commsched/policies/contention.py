@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from ..errors import ConfigError, check_real
-from .base import PolicyContext, ShapedPolicy, check_slots, register_policy
+from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import RandomAccess
 
 __all__ = ["Aloha"]
 
 
-class Aloha(ShapedPolicy):
+class Aloha(SlottedPolicy):
     """Contention without a scheduler (slotted ALOHA on ``K_per`` channels).
 
     Every system with ``||e_i(k)||^2 >= delta`` transmits with probability
@@ -32,16 +32,16 @@ class Aloha(ShapedPolicy):
         Result name, ``"aloha"`` by default.
     """
 
+    default_name = "aloha"
+
     def __init__(self, slots: int, delta: float, access_probability: float = 1.0,
                  name: str = "aloha") -> None:
-        self.slots = check_slots("slots_periodic", slots)
-        self.delta = check_real("delta", delta, minimum=0.0)
+        super().__init__(slots, delta, name)
         self.access_probability = check_real("policy.access_probability",
                                              access_probability, minimum=0.0, strict=True)
         if self.access_probability > 1.0:
             raise ConfigError(f"policy.access_probability: expected a probability in (0, 1], "
                               f"got {self.access_probability}")
-        self.name = name
 
     def shape(self, context: PolicyContext) -> RandomAccess:
         return RandomAccess(self.slots, self.access_probability)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from ..errors import check_choice, check_real
-from .base import PolicyContext, ShapedPolicy, check_slots, register_policy
+from ..errors import check_choice
+from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import CyclicTable, TopK, top_k_mask
 
 __all__ = ["ORDERS", "Predictive", "RoundRobin", "round_robin_block", "top_k_mask"]
@@ -33,7 +33,7 @@ def round_robin_block(step: int, systems: int, slots: int) -> tuple[int, int]:
 ORDERS = ("blocks", "circular")
 
 
-class RoundRobin(ShapedPolicy):
+class RoundRobin(SlottedPolicy):
     """Round-robin scheduling with ``K_per`` slots and threshold ``delta``.
 
     A cyclic slot table on the global clock: ``order="blocks"`` (the paper's reading)
@@ -53,11 +53,11 @@ class RoundRobin(ShapedPolicy):
         Which systems share a step.
     """
 
+    default_name = "round-robin"
+
     def __init__(self, slots: int, delta: float, name: str = "round-robin",
                  order: str = "blocks") -> None:
-        self.slots = check_slots("slots_periodic", slots)
-        self.delta = check_real("delta", delta, minimum=0.0)
-        self.name = name
+        super().__init__(slots, delta, name)
         self.order = check_choice("policy.order", order, ORDERS)
 
     def table(self, systems: int) -> CyclicTable:
@@ -70,7 +70,7 @@ class RoundRobin(ShapedPolicy):
         return self.table(context.plant.systems)
 
 
-class Predictive(ShapedPolicy):
+class Predictive(SlottedPolicy):
     """Predictive triggering: ``K_pred`` slots to the largest squared errors.
 
     Slots go to the ``K_pred`` systems with the largest ``||e_i(k)||^2`` (ties to the
@@ -86,10 +86,8 @@ class Predictive(ShapedPolicy):
         Result name, ``"predictive"`` by default.
     """
 
-    def __init__(self, slots: int, delta: float, name: str = "predictive") -> None:
-        self.slots = check_slots("slots_predictive", slots)
-        self.delta = check_real("delta", delta, minimum=0.0)
-        self.name = name
+    slots_field = "slots_predictive"
+    default_name = "predictive"
 
     def shape(self, context: PolicyContext) -> TopK:
         return TopK(self.slots, "squared_error")
