@@ -23,6 +23,7 @@ import numpy as np
 from .errors import check_choice
 
 __all__ = [
+    "age_costs",
     "assumption1_holds",
     "bound_criterion",
     "gain",
@@ -217,14 +218,31 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
     return spread if mean is None else spread + np.sum(drift ** 2, axis=-1)
 
 
-def _age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
-    """``f(h) = Tr sum_{m<h} A^m Sigma A^m'`` for ``h = 0 .. horizon``, shape (horizon + 1,)
-    for one system (``A`` (n, n), ``covariance`` (n, n))."""
-    costs = np.zeros(horizon + 1)
-    power = np.eye(A.shape[-1])
+def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
+    """``f_i(h) = Tr sum_{m<h} A_i^m Sigma_i A_i^m'`` for ``h = 0 .. horizon``.
+
+    The expected squared error at age ``h`` (steps since the last delivery) under the
+    model with zero-mean noise: what age-based schedulers rank by and what
+    :func:`schedule_expectation` averages.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+    covariance : ndarray, shape (N, n, n)
+    horizon : int
+
+    Returns
+    -------
+    ndarray, shape (N, horizon + 1)
+    """
+    covariance = np.asarray(covariance, dtype=float)
+    A = _per_system(A, covariance)
+    costs = np.zeros((covariance.shape[0], horizon + 1))
+    power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
     with np.errstate(over="ignore", invalid="ignore"):
         for h in range(horizon):
-            costs[h + 1] = costs[h] + np.trace(power @ covariance @ power.T)
+            costs[:, h + 1] = costs[:, h] + np.einsum("nij,njk,nik->n", power, covariance,
+                                                      power)
             power = power @ A
     return costs
 
@@ -291,7 +309,7 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
             cycle, -1)                                                   # (L, rounds c)
         weights = (1.0 - p) * p ** np.arange(distances.shape[1])
         ages = distances - (reset == "zero")
-        costs = _age_costs(A[i], covariance[i], int(ages.max()))
+        costs = age_costs(A[i], covariance[i:i + 1], int(ages.max()))[0]
         with np.errstate(over="ignore", invalid="ignore"):
             terms = weights * costs[ages]
             value = float(terms.sum(axis=1).mean())

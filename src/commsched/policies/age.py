@@ -10,38 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..bounds import age_costs
 from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import Segment, TopK
 
 __all__ = ["MaxAge", "Whittle", "age_costs", "whittle_index"]
-
-
-def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
-    """``f_i(h) = Tr sum_{m<h} A_i^m Sigma_i A_i^m'`` for ``h = 0 .. horizon``.
-
-    The expected squared error at age ``h`` under the model with zero-mean noise
-    (``delta = 0``).
-
-    Parameters
-    ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
-    horizon : int
-
-    Returns
-    -------
-    ndarray, shape (N, horizon + 1)
-    """
-    covariance = np.asarray(covariance, dtype=float)
-    A = np.broadcast_to(np.asarray(A, dtype=float), covariance.shape)
-    costs = np.zeros((covariance.shape[0], horizon + 1))
-    power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
-    with np.errstate(over="ignore", invalid="ignore"):
-        for h in range(horizon):
-            costs[:, h + 1] = costs[:, h] + np.einsum("nij,njk,nik->n", power, covariance,
-                                                      power)
-            power = power @ A
-    return costs
 
 
 def whittle_index(costs: np.ndarray) -> np.ndarray:
