@@ -303,6 +303,39 @@ def test_the_heterogeneous_fleet_favours_predictive(tmp_path):
     assert winners[1000] == "predictive"
 
 
+def test_best_policy_map_names_the_lowest_mean_and_its_significance(tmp_path):
+    """``show = "best"``: any policies (no round-robin/predictive pair needed); ``best`` is
+    the policy of the lowest mean, its margin the paired runner-up minus best."""
+    text = sweep_text(systems=8, slots=(2, 1), runs=16, runs_per_task=8, steps=60,
+                      axes='"noise.ratio" = [1, 1000]', adaptive=False, change=False)
+    text = text.replace('[[policy]]\nkind = "round-robin"\n', "") \
+        .replace('[[policy]]\nkind = "predictive"\n',
+                 '[[policy]]\nkind = "predictive"\n[[policy]]\nkind = "max-age"\n'
+                 '[[policy]]\nkind = "whittle"\n') + '[sweep.plot]\nshow = "best"\n'
+    sweep = load_sweep(write(tmp_path, text))
+    outcome = run_sweep(sweep, tmp_path / "out", workers=1, progress=False)
+    summary = outcome.summary
+    assert "difference" not in summary.columns  # no round-robin here
+    names = ["predictive", "max-age", "whittle"]
+    means = summary[[f"mean_squared_error[{n}]" for n in names]].to_numpy()
+    assert list(summary["best"]) == [names[i] for i in means.argmin(axis=1)]
+    ordered = np.sort(means, axis=1)
+    assert np.allclose(summary["best_margin"], ordered[:, 1] - ordered[:, 0], rtol=1e-9)
+    assert ((summary["best_margin_ci_low"] > 0) == summary["best_significant"]).all()
+    from commsched.sweeps.plot import phase_diagram
+    fig = phase_diagram(sweep, summary)
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any(label.startswith(summary["best"].iloc[0]) for label in labels)
+    assert (tmp_path / "out" / "phase_diagram.png").stat().st_size > 0
+
+
+def test_difference_map_needs_the_pair():
+    text = sweep_text(adaptive=False).replace('[[policy]]\nkind = "round-robin"\n',
+                                              '[[policy]]\nkind = "max-age"\n')
+    with pytest.raises(ConfigError, match=r"missing 'round-robin'.*show = \"best\""):
+        Sweep.from_dict(__import__("tomllib").loads(text))
+
+
 # -- executors ---------------------------------------------------------------------------------
 
 def test_existing_cluster_matches_in_process_bit_for_bit(reference, cluster, tmp_path):

@@ -309,17 +309,24 @@ def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
         return
     summary = outcome.summary
     selected = summary[summary["phase"] == sweep.plot.phase]
-    winners = selected["winner"].value_counts()
     ran = (f"{outcome.computed} run now {outcome.executor}, {outcome.skipped} finished before"
            if outcome.computed else "all finished before")
     click.echo(f"{outcome.directory}: {len(sweep.points)} grid points, {outcome.tasks} tasks "
                f"({ran}) in {outcome.wall_time:.1f} s")
-    click.echo(f"  phase {sweep.plot.phase}: predictive better in "
-               f"{winners.get('predictive', 0)} of {len(selected)} cells, round-robin in "
-               f"{winners.get('round-robin', 0)}, not significant in "
-               f"{winners.get('tie', 0)}; bound criterion picks predictive in "
-               f"{int((selected['bound_choice'] == 'predictive').sum())}, simulation "
-               f"criterion in {int((selected['simulation_choice'] == 'predictive').sum())}")
+    if sweep.plot.show == "best":
+        best = selected["best"].value_counts()
+        clear = selected[selected["best_significant"]]["best"].value_counts()
+        click.echo(f"  phase {sweep.plot.phase}: lowest error in {len(selected)} cells: "
+                   + ", ".join(f"{name} {count} ({clear.get(name, 0)} significant)"
+                               for name, count in best.items()))
+    else:
+        winners = selected["winner"].value_counts()
+        click.echo(f"  phase {sweep.plot.phase}: predictive better in "
+                   f"{winners.get('predictive', 0)} of {len(selected)} cells, round-robin in "
+                   f"{winners.get('round-robin', 0)}, not significant in "
+                   f"{winners.get('tie', 0)}; bound criterion picks predictive in "
+                   f"{int((selected['bound_choice'] == 'predictive').sum())}, simulation "
+                   f"criterion in {int((selected['simulation_choice'] == 'predictive').sum())}")
     click.echo("  wrote " + ", ".join(p.name for p in outcome.files)
                + ", sweep.json, runs/, criteria/")
 

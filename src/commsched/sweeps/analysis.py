@@ -34,6 +34,57 @@ def _interval(mean: pd.Series, std: pd.Series, runs: pd.Series) -> tuple[np.ndar
     return low, high
 
 
+def _pair_columns(table: pd.DataFrame, errors: pd.DataFrame, groups: list[str]) -> None:
+    """The paired comparison round-robin minus predictive triggering."""
+    first, second = COMPARED
+    difference = (errors[first] - errors[second]).groupby(level=groups)
+    mean, std = difference.mean(), difference.std(ddof=1)
+    low, high = _interval(mean, std, table["runs"])
+    table["difference"] = mean
+    table["difference_ci_low"], table["difference_ci_high"] = low, high
+    larger = np.maximum(table[f"mean_squared_error[{first}]"],
+                        table[f"mean_squared_error[{second}]"])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        table["relative_difference"] = np.where(larger > 0, mean / larger, 0.0)
+    finite = np.isfinite(mean) & np.isfinite(low) & np.isfinite(high)
+    table["significant"] = finite & ((low > 0) | (high < 0))
+    table["winner"] = np.select(
+        [~np.isfinite(mean), table["significant"] & (low > 0),
+         table["significant"] & (high < 0)],
+        ["undecided (diverged)", second, first], default="tie")
+
+
+def _best_columns(table: pd.DataFrame, errors: pd.DataFrame, groups: list[str],
+                  policies: list[str]) -> None:
+    """Which policy has the lowest mean, and whether it beats the runner-up.
+
+    The margin is the paired mean difference runner-up minus best over the runs, with its
+    Student-t 95% interval; ``best_significant`` when that interval excludes 0. A policy
+    whose mean is not finite (it diverged) is never best unless every one diverged, then
+    ``best`` is ``"undecided (diverged)"``.
+    """
+    means = np.column_stack([table[f"mean_squared_error[{p}]"].to_numpy() for p in policies])
+    finite = np.isfinite(means)
+    ranked = np.argsort(np.where(finite, means, np.inf), axis=1, kind="stable")
+    names = np.asarray(policies, dtype=object)
+    best, second = ranked[:, 0], ranked[:, 1]
+    values = errors[policies].to_numpy()
+    codes = table.index  # the (point, phase) of each row, in the table's order
+    position = errors.index.droplevel([n for n in errors.index.names if n not in groups])
+    row_of = pd.Series(np.arange(len(codes)), index=codes).reindex(position).to_numpy()
+    pick = np.arange(len(values))
+    margin = values[pick, second[row_of]] - values[pick, best[row_of]]
+    grouped = pd.Series(margin, index=errors.index).groupby(level=groups)
+    mean, std = grouped.mean().reindex(codes), grouped.std(ddof=1).reindex(codes)
+    low, high = _interval(mean, std, table["runs"])
+    decided = finite[np.arange(len(best)), best]
+    table["best"] = np.where(decided, names[best], "undecided (diverged)")
+    table["runner_up"] = names[second]
+    table["best_margin"] = mean.to_numpy()
+    table["best_margin_ci_low"], table["best_margin_ci_high"] = low, high
+    table["best_significant"] = decided & np.isfinite(low) & (low > 0)
+
+
 def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.DataFrame:
     """One row per grid point and phase.
 
@@ -51,10 +102,14 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
         Columns: ``point``, one column per axis (named by its path), ``phase``, ``start``,
         ``stop``, ``runs``; per policy ``mean_squared_error[<policy>]`` with ``ci_low[...]``,
         ``ci_high[...]`` and ``transmissions_per_step[...]``; the paired comparison
-        ``difference`` (round-robin minus predictive), ``difference_ci_low``,
+        ``difference`` (round-robin minus predictive, where the sweep has policies of
+        those names), ``difference_ci_low``,
         ``difference_ci_high``, ``relative_difference`` (difference over the larger mean),
         ``significant`` (the 95% interval excludes 0) and ``winner`` (``"predictive"``,
-        ``"round-robin"``, ``"tie"`` or ``"undecided (diverged)"``); then the criteria
+        ``"round-robin"``, ``"tie"`` or ``"undecided (diverged)"``); the policy with the
+        lowest mean ``best``, the ``runner_up``, the paired margin ``best_margin`` (runner-up
+        minus best) with ``best_margin_ci_low``/``_high`` and ``best_significant`` (its 95%
+        interval excludes 0); then the criteria
         columns (``bound_choice``, ``simulation_choice``, the bounds and simulated means).
     """
     per_run = runs.set_index(["point", "phase", "run", "policy"])
@@ -75,22 +130,9 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
         table[f"ci_low[{policy}]"], table[f"ci_high[{policy}]"] = low, high
         table[f"transmissions_per_step[{policy}]"] = \
             transmissions[policy].groupby(level=groups).mean()
-    first, second = COMPARED
-    difference = (errors[first] - errors[second]).groupby(level=groups)
-    mean, std = difference.mean(), difference.std(ddof=1)
-    low, high = _interval(mean, std, table["runs"])
-    table["difference"] = mean
-    table["difference_ci_low"], table["difference_ci_high"] = low, high
-    larger = np.maximum(table[f"mean_squared_error[{first}]"],
-                        table[f"mean_squared_error[{second}]"])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        table["relative_difference"] = np.where(larger > 0, mean / larger, 0.0)
-    finite = np.isfinite(mean) & np.isfinite(low) & np.isfinite(high)
-    table["significant"] = finite & ((low > 0) | (high < 0))
-    table["winner"] = np.select(
-        [~np.isfinite(mean), table["significant"] & (low > 0),
-         table["significant"] & (high < 0)],
-        ["undecided (diverged)", second, first], default="tie")
+    if all(name in policies for name in COMPARED):
+        _pair_columns(table, errors, groups)
+    _best_columns(table, errors, groups, policies)
     table = table.reset_index()
 
     axes = pd.DataFrame([{"point": i, **{path: _axis_column(v)

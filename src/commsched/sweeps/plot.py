@@ -8,6 +8,11 @@ predictive triggering has the lower error, blue where round-robin has. Hatched c
 the paper's bound criterion picks predictive triggering, a dashed one (drawn a little
 inside the cells) those where the simulation criterion does. Further axes make one panel
 per combination of their values.
+
+With ``[sweep.plot] show = "best"`` the diagram is categorical instead: each cell has the
+colour of the policy with the lowest mean error there, and is hatched where the paired 95%
+interval of the runner-up minus the best contains 0 (the best is not significantly better
+than the runner-up, whose name is written under the best's).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import pandas as pd
 from ..plotting import _pyplot
 from .spec import Sweep
 
-__all__ = ["phase_diagram", "plot_phase_diagram"]
+__all__ = ["best_diagram", "phase_diagram", "plot_best_diagram", "plot_phase_diagram"]
 
 #: Readable names of commonly swept fields (the axis label also shows the path).
 LABELS = {
@@ -35,12 +40,13 @@ LABELS = {
     "scenario.systems": "systems $N$",
     "scenario.state_dim": "state dimension $n$",
     "dynamics.spectral_radius": "spectral radius of $A$",
+    "channel.loss": "message loss probability",
 }
 #: Short names for panel titles.
 SYMBOLS = {"noise.fraction": "fraction", "noise.ratio": "ratio", "noise.variance": "variance",
            "network.slots_predictive": "K_pred", "network.slots_periodic": "K_per",
            "scenario.delta": "δ", "scenario.systems": "N", "scenario.state_dim": "n",
-           "dynamics.spectral_radius": "ρ(A)"}
+           "dynamics.spectral_radius": "ρ(A)", "channel.loss": "loss"}
 _BOUND_STYLE = {"colors": "black", "linewidths": 2.6, "linestyles": ["solid"]}
 _SIMULATION_STYLE = {"colors": "black", "linewidths": 1.6, "linestyles": [(0, (3, 1.6))]}
 _HATCH = "////"
@@ -178,18 +184,7 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
                                  color="white" if dark else "black"))
     bound = _outline(ax, cells["bound"], 0.0, _BOUND_STYLE)
     simulation = _outline(ax, cells["simulation"], 0.12, _SIMULATION_STYLE)
-    paths = [a.path for a in sweep.axes]
-    ax.set_xlim(-0.5, nx - 0.5)
-    ax.set_ylim(-0.5, ny - 0.5)
-    ax.set_xticks(range(nx))
-    ax.set_xticklabels([_format(v) for v in sweep.axes[paths.index(x)].values] if x else [""])
-    ax.set_yticks(range(ny))
-    ax.set_yticklabels([_format(v) for v in sweep.axes[paths.index(y)].values] if y else [""])
-    if x:
-        ax.set_xlabel(_label(x))
-    if y:
-        ax.set_ylabel(_label(y))
-    ax.tick_params(length=0)
+    _set_ticks(ax, sweep, x, y, nx, ny)
     return {"mesh": mesh, "hatches": hatches, "texts": texts, "bound": bound,
             "simulation": simulation}
 
@@ -210,30 +205,26 @@ def _fixed_description(sweep: Sweep) -> str:
     return ", ".join(parts)
 
 
-def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
-                  y: str | None = None, phase: int | None = None, scale: str | None = None):
-    """The whole phase diagram: one panel per combination of the other axes, a colour bar
-    and a legend with the cell counts.
+def _policy_order(summary: pd.DataFrame) -> list[str]:
+    """The policies of a summary, in the scenario's order (that of its columns)."""
+    prefix = "mean_squared_error["
+    return [c[len(prefix):-1] for c in summary.columns if c.startswith(prefix)]
 
-    Parameters
-    ----------
-    sweep : Sweep
-    summary : DataFrame
-        From :func:`commsched.sweeps.summarise`.
-    x, y, phase, scale
-        As for :func:`plot_phase_diagram`; default to the sweep's ``[sweep.plot]``.
 
-    Returns
-    -------
-    matplotlib.figure.Figure
-    """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-    settings = sweep.plot
-    x = settings.x if x is None else x
-    y = settings.y if y is None else y
-    phase = settings.phase if phase is None else phase
-    scale = settings.scale if scale is None else scale
+def _policy_colours(policies: list[str]) -> dict[str, Any]:
+    """One colour per policy: the built-in styles' colours first, then a qualitative map."""
+    plt = _pyplot()
+    from ..plotting import POLICY_STYLES
+    # tab20 hues other than the built-in styles' blue, red, green and grey, dark then light.
+    palette = [plt.get_cmap("tab20")(i) for i in (8, 2, 18, 10, 12, 16, 9, 3, 19, 11, 13, 17)]
+    colours, spare = {}, iter(palette * 3)
+    for name in policies:
+        colours[name] = POLICY_STYLES.get(name, {}).get("color") or next(spare)
+    return colours
+
+
+def _panel_grid(sweep: Sweep, x: str | None, y: str | None):
+    """The figure and axes of one panel per combination of the axes other than x and y."""
     plt = _pyplot()
     others = [a for a in sweep.axes if a.path not in (x, y)]
     combos = list(itertools.product(*(range(len(a.values)) for a in others)))
@@ -246,20 +237,16 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     fig, grid = plt.subplots(rows, columns, squeeze=False, layout="constrained",
                              sharex=True, sharey=True,
                              figsize=(max(7.0, width * columns + 1.8), height * rows + 1.6))
-    selected = summary[summary["phase"] == phase]
-    column = "relative_difference" if scale == "relative" else "difference"
-    finite = np.abs(selected[column][np.isfinite(selected[column])])
-    limit = float(finite.max()) if len(finite) and finite.max() > 0 else 1.0
-    artists = None
+    return fig, grid, others, combos, columns
+
+
+def _label_panels(grid, others, combos, columns) -> None:
+    """Panel titles, outer axis labels only, unused panels hidden."""
     for index, (ax, combo) in enumerate(zip(grid.flat, combos, strict=False)):
-        where = {a.path: i for a, i in zip(others, combo, strict=True)}
-        artists = plot_phase_diagram(sweep, summary, ax, x=x, y=y, phase=phase, scale=scale,
-                                     where=where, limit=limit)
         if others:
             ax.set_title(", ".join(f"{SYMBOLS.get(a.path, a.path)} = {_format(a.values[i])}"
                                    for a, i in zip(others, combo, strict=True)), fontsize=9)
-        # Axis labels on the outer panels only; a panel with no panel below it (the last
-        # row may be short) keeps its tick labels.
+        # A panel with no panel below it (the last row may be short) keeps its tick labels.
         if index + columns < len(combos):
             ax.set_xlabel("")
         else:
@@ -268,6 +255,174 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
             ax.set_ylabel("")
     for ax in list(grid.flat)[len(combos):]:
         ax.set_visible(False)
+
+
+def _set_ticks(ax, sweep: Sweep, x: str | None, y: str | None, nx: int, ny: int) -> None:
+    paths = [a.path for a in sweep.axes]
+    ax.set_xlim(-0.5, nx - 0.5)
+    ax.set_ylim(-0.5, ny - 0.5)
+    ax.set_xticks(range(nx))
+    ax.set_xticklabels([_format(v) for v in sweep.axes[paths.index(x)].values] if x else [""])
+    ax.set_yticks(range(ny))
+    ax.set_yticklabels([_format(v) for v in sweep.axes[paths.index(y)].values] if y else [""])
+    if x:
+        ax.set_xlabel(_label(x))
+    if y:
+        ax.set_ylabel(_label(y))
+    ax.tick_params(length=0)
+
+
+def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | None = None,
+                      y: str | None = None, phase: int | None = None,
+                      where: dict[str, int] | None = None,
+                      colours: dict[str, Any] | None = None,
+                      annotate: bool | None = None) -> dict[str, Any]:
+    """Draw one panel of the categorical diagram: the best policy per cell.
+
+    Parameters
+    ----------
+    sweep, summary, ax, x, y, phase, where, annotate
+        As for :func:`plot_phase_diagram`.
+    colours : dict, optional
+        Policy name -> colour (default: one per policy of the summary).
+
+    Returns
+    -------
+    dict
+        ``{"patches", "hatches", "texts", "best"}``: the cell rectangles, the hatches of the
+        cells where the best is not significantly better than the runner-up, the labels,
+        and the (rows, cols) array of best policy names (None where there is no cell).
+    """
+    from matplotlib.patches import Rectangle
+    settings = sweep.plot
+    x = settings.x if x is None else x
+    y = settings.y if y is None else y
+    phase = settings.phase if phase is None else phase
+    colours = colours or _policy_colours(_policy_order(summary))
+    if ax is None:
+        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+    paths = [a.path for a in sweep.axes]
+    nx = len(sweep.axes[paths.index(x)].values) if x else 1
+    ny = len(sweep.axes[paths.index(y)].values) if y else 1
+    best = np.full((ny, nx), None, dtype=object)
+    runner = np.full((ny, nx), None, dtype=object)
+    significant = np.zeros((ny, nx), bool)
+    for row in summary[summary["phase"] == phase].itertuples(index=False):
+        record = row._asdict()
+        index = (dict(zip(paths, np.unravel_index(int(record["point"]), sweep.shape),
+                          strict=True)) if paths else {})
+        if any(index[p] != i for p, i in (where or {}).items()):
+            continue
+        cell = (index[y] if y else 0, index[x] if x else 0)
+        best[cell], runner[cell] = record["best"], record["runner_up"]
+        significant[cell] = record["best_significant"]
+    if annotate is None:
+        annotate = nx * ny <= 120
+    patches, hatches, texts = [], [], []
+    for i, j in itertools.product(range(ny), range(nx)):
+        name = best[i, j]
+        if name is None:
+            continue
+        colour = colours.get(name, "0.6")
+        patches.append(ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor=colour,
+                                              edgecolor="white", linewidth=0.8)))
+        if not significant[i, j]:
+            hatches.append(ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False,
+                                                  hatch=_HATCH, edgecolor="0.3",
+                                                  linewidth=0)))
+        if annotate:
+            label = name if significant[i, j] else f"{name}\n≈ {runner[i, j]}"
+            size = 6.5 if nx <= 6 else 5.5
+            texts.append(ax.text(j, i, label, ha="center", va="center", fontsize=size,
+                                 bbox={"facecolor": "white", "alpha": 0.75, "linewidth": 0,
+                                       "boxstyle": "round,pad=0.15"}))
+    _set_ticks(ax, sweep, x, y, nx, ny)
+    return {"patches": patches, "hatches": hatches, "texts": texts, "best": best}
+
+
+def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
+                 y: str | None = None, phase: int | None = None):
+    """The whole categorical diagram: one panel per combination of the other axes and a
+    legend with the number of cells each policy wins.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.patches import Patch
+    settings = sweep.plot
+    x = settings.x if x is None else x
+    y = settings.y if y is None else y
+    phase = settings.phase if phase is None else phase
+    policies = _policy_order(summary)
+    colours = _policy_colours(policies)
+    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
+    for ax, combo in zip(grid.flat, combos, strict=False):
+        where = {a.path: i for a, i in zip(others, combo, strict=True)}
+        plot_best_diagram(sweep, summary, ax, x=x, y=y, phase=phase, where=where,
+                          colours=colours)
+    _label_panels(grid, others, combos, columns)
+    selected = summary[summary["phase"] == phase]
+    counts = selected["best"].value_counts()
+    clear = selected[selected["best_significant"]]["best"].value_counts()
+    handles = [Patch(facecolor=colours[name], label=f"{name} ({counts.get(name, 0)} cells, "
+                     f"{clear.get(name, 0)} significant)")
+               for name in policies if counts.get(name, 0)]
+    handles.append(Patch(facecolor="white", edgecolor="0.3", hatch=_HATCH,
+                         label="not significantly better than the runner-up (95%)"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=2 if columns > 1 else 1,
+               fontsize=8, frameon=False)
+    title = f"Which policy has the lowest mean squared error?  ({len(selected)} cells"
+    starts = selected["start"].unique()
+    if len(starts) == 1:
+        title += f", phase {phase}: steps {int(starts[0])}–{int(selected['stop'].iloc[0]) - 1}"
+    fig.suptitle(f"{title})\n{_fixed_description(sweep)}", fontsize=10)
+    return fig
+
+
+def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
+                  y: str | None = None, phase: int | None = None, scale: str | None = None,
+                  show: str | None = None):
+    """The whole phase diagram: one panel per combination of the other axes, a colour bar
+    and a legend with the cell counts (or, with ``show = "best"``, :func:`best_diagram`).
+
+    Parameters
+    ----------
+    sweep : Sweep
+    summary : DataFrame
+        From :func:`commsched.sweeps.summarise`.
+    x, y, phase, scale
+        As for :func:`plot_phase_diagram`; default to the sweep's ``[sweep.plot]``.
+    show : {"difference", "best"}, optional
+        Default: the sweep's ``[sweep.plot] show``.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    settings = sweep.plot
+    x = settings.x if x is None else x
+    y = settings.y if y is None else y
+    phase = settings.phase if phase is None else phase
+    scale = settings.scale if scale is None else scale
+    if show is None:
+        show = settings.show
+    if show == "best":
+        return best_diagram(sweep, summary, x=x, y=y, phase=phase)
+    plt = _pyplot()
+    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
+    selected = summary[summary["phase"] == phase]
+    column = "relative_difference" if scale == "relative" else "difference"
+    finite = np.abs(selected[column][np.isfinite(selected[column])])
+    limit = float(finite.max()) if len(finite) and finite.max() > 0 else 1.0
+    artists = None
+    for ax, combo in zip(grid.flat, combos, strict=False):
+        where = {a.path: i for a, i in zip(others, combo, strict=True)}
+        artists = plot_phase_diagram(sweep, summary, ax, x=x, y=y, phase=phase, scale=scale,
+                                     where=where, limit=limit)
+    _label_panels(grid, others, combos, columns)
     bar = fig.colorbar(artists["mesh"], ax=grid.ravel().tolist(), shrink=0.9, pad=0.02)
     bar.set_label("round-robin − predictive\n(relative to the larger mean)" if
                   scale == "relative" else "round-robin − predictive\n(mean squared error)")

@@ -13,6 +13,7 @@ A sweep file is a scenario file with one more table::
     y = "noise.ratio"
     phase = 0
     scale = "relative"       # or "absolute"
+    show = "difference"      # or "best": which policy has the lowest error, per cell
 
 Grid points are numbered in the order of :func:`itertools.product` over the axes in file
 order (the last axis varies fastest). Every point is validated as a full scenario before
@@ -59,6 +60,9 @@ COMPARED = ("round-robin", "predictive")
 TASK_SYSTEM_STEPS = 8_000_000
 _STREAM_RUNS, _STREAM_CRITERIA = 0, 1
 SCALES = ("relative", "absolute")
+#: What the diagram shows: the paired difference round-robin minus predictive triggering,
+#: or which of the sweep's policies has the lowest error (a categorical map).
+SHOWS = ("difference", "best")
 
 
 def _canonical(value: Any) -> str:
@@ -91,6 +95,9 @@ class PlotSettings(Record):
         Phase (interval between change steps, 0-based) whose errors are compared.
     scale : {"relative", "absolute"}
         Colour by ``(RR - pred) / max(RR, pred)`` or by the difference itself.
+    show : {"difference", "best"}
+        The round-robin minus predictive difference (needs policies of those names), or
+        which policy has the lowest error in each cell (any two or more policies).
     """
 
     x: str | None = entry(Text(), None, doc="axis on the horizontal axis (default: the first)")
@@ -98,6 +105,8 @@ class PlotSettings(Record):
     phase: int = entry(Integer(minimum=0), 0, doc="phase whose errors are compared")
     scale: str = entry(Choice(SCALES), "relative",
                        doc="colour by the relative or the absolute difference")
+    show: str = entry(Choice(SHOWS), "difference",
+                      doc="the round-robin minus predictive difference, or the best policy")
 
 
 @dataclass(frozen=True)
@@ -186,25 +195,32 @@ class SweepSection(Record):
     plot: Any = entry(Table(PlotSettings.schema), None, doc="what the phase diagram shows")
 
 
-def _sweepable(scenario: Scenario) -> Scenario:
+def _sweepable(scenario: Scenario, show: str = "difference") -> Scenario:
     """Check what a sweep needs beyond a valid scenario; return the scenario."""
     runs = scenario.scenario.runs
     if runs < 2:
         raise ConfigError(f"scenario.runs: expected at least 2 runs per grid point (the "
                           f"phase diagram's confidence intervals need them), got {runs}")
     names = [policy.name for policy in build_policies(scenario)]
+    if show == "best":
+        if len(names) < 2:
+            raise ConfigError(f"policy: sweep.plot.show = 'best' compares policies; "
+                              f"expected at least 2, got {names}")
+        return scenario
     missing = [name for name in COMPARED if name not in names]
     if missing:
         raise ConfigError(f"policy: a sweep compares round-robin and predictive triggering; "
                           f"expected policies named {' and '.join(map(repr, COMPARED))}, "
-                          f"missing {', '.join(map(repr, missing))} (have {names})")
+                          f"missing {', '.join(map(repr, missing))} (have {names}); or set "
+                          f"sweep.plot.show = \"best\" to map which policy is best")
     return scenario
 
 
-def _check_point(base: Scenario, assignment: dict[str, Any], point: int) -> Scenario:
+def _check_point(base: Scenario, assignment: dict[str, Any], point: int,
+                 show: str = "difference") -> Scenario:
     """The scenario of one grid point, or a ConfigError naming the axis and value."""
     try:
-        return _sweepable(base.replace(assignment))
+        return _sweepable(base.replace(assignment), show)
     except ConfigError as exc:
         if not assignment:
             raise
@@ -212,7 +228,7 @@ def _check_point(base: Scenario, assignment: dict[str, Any], point: int) -> Scen
         # combination is at fault (e.g. K_pred > K_per only with both axes' values).
         for path, value in assignment.items():
             try:
-                _sweepable(base.replace({path: value}))
+                _sweepable(base.replace({path: value}), show)
             except ConfigError as alone:
                 raise ConfigError(f"{_axis_field(path)} = {value!r}: makes the scenario "
                                   f"invalid: {alone}") from None
@@ -250,7 +266,7 @@ def _parse_plot(raw: Any, axes: tuple[Axis, ...], phases: int) -> PlotSettings:
     if given.phase >= phases:
         raise ConfigError(f"sweep.plot.phase: expected a phase in 0..{phases - 1} (every "
                           f"grid point has {phases} phases), got {given.phase}")
-    return PlotSettings(chosen["x"], chosen["y"], given.phase, given.scale)
+    return PlotSettings(chosen["x"], chosen["y"], given.phase, given.scale, given.show)
 
 
 @dataclass(frozen=True, eq=False)
@@ -301,10 +317,11 @@ class Sweep:
         base = Scenario.from_dict(raw)
         seed = base.scenario.seed if settings.seed is None else settings.seed
         axes = settings.axes
+        show = PlotSettings(**PlotSettings.read("sweep.plot", settings.plot or {})).show
         points = []
         for index, values in enumerate(itertools.product(*(a.values for a in axes))):
             assignment = {axis.path: value for axis, value in zip(axes, values, strict=True)}
-            points.append(_check_point(base, assignment, index))
+            points.append(_check_point(base, assignment, index, show))
         runs_per_task = (_default_runs_per_task(base) if settings.runs_per_task is None
                          else settings.runs_per_task)
         phases = min(1 + len(p.change_steps) for p in points)
