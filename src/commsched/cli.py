@@ -51,6 +51,9 @@ def format_summary(summary: dict[str, Any]) -> str:
             if loss:      # a lossy channel: what arrived
                 line += (f"   delivered/step {phase['delivered_per_step'][name]:.2f} "
                          f"(loss {100 * loss:.1f}%)")
+            collisions = (phase.get("collisions_per_step") or {}).get(name)
+            if collisions:  # contention: messages lost because two shared a channel
+                line += f"   collisions/step {collisions:.2f}"
             lines.append(line)
     check = summary.get("paper_check")
     if check:

@@ -18,7 +18,7 @@ from .scenario import (
     register_plant,
 )
 
-_EXPERIMENT_MODULES = ("synthetic", "cartpole")
+_EXPERIMENT_MODULES = ("synthetic", "cartpole", "schedulers")
 
 for _module in _EXPERIMENT_MODULES:
     try:
