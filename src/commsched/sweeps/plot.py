@@ -52,6 +52,14 @@ _SIMULATION_STYLE = {"colors": "black", "linewidths": 1.6, "linestyles": [(0, (3
 _HATCH = "////"
 
 
+def _defaults(sweep: Sweep, x: str | None, y: str | None, phase: int | None
+              ) -> tuple[str | None, str | None, int]:
+    """``x``, ``y`` and ``phase``, each defaulting to the sweep's ``[sweep.plot]``."""
+    settings = sweep.plot
+    return (settings.x if x is None else x, settings.y if y is None else y,
+            settings.phase if phase is None else phase)
+
+
 def _format(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:g}"
@@ -143,11 +151,8 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
     """
     from matplotlib.colors import Normalize
     from matplotlib.patches import Rectangle
-    settings = sweep.plot
-    x = settings.x if x is None else x
-    y = settings.y if y is None else y
-    phase = settings.phase if phase is None else phase
-    scale = settings.scale if scale is None else scale
+    x, y, phase = _defaults(sweep, x, y, phase)
+    scale = sweep.plot.scale if scale is None else scale
     if ax is None:
         plt = _pyplot()
         _, ax = plt.subplots(figsize=(7, 5), layout="constrained")
@@ -294,10 +299,7 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
         and the (rows, cols) array of best policy names (None where there is no cell).
     """
     from matplotlib.patches import Rectangle
-    settings = sweep.plot
-    x = settings.x if x is None else x
-    y = settings.y if y is None else y
-    phase = settings.phase if phase is None else phase
+    x, y, phase = _defaults(sweep, x, y, phase)
     colours = colours or _policy_colours(_policy_order(summary))
     if ax is None:
         _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
@@ -350,10 +352,7 @@ def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     matplotlib.figure.Figure
     """
     from matplotlib.patches import Patch
-    settings = sweep.plot
-    x = settings.x if x is None else x
-    y = settings.y if y is None else y
-    phase = settings.phase if phase is None else phase
+    x, y, phase = _defaults(sweep, x, y, phase)
     policies = _policy_order(summary)
     colours = _policy_colours(policies)
     fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
@@ -402,13 +401,9 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
-    settings = sweep.plot
-    x = settings.x if x is None else x
-    y = settings.y if y is None else y
-    phase = settings.phase if phase is None else phase
-    scale = settings.scale if scale is None else scale
-    if show is None:
-        show = settings.show
+    x, y, phase = _defaults(sweep, x, y, phase)
+    scale = sweep.plot.scale if scale is None else scale
+    show = sweep.plot.show if show is None else show
     if show == "best":
         return best_diagram(sweep, summary, x=x, y=y, phase=phase)
     plt = _pyplot()
