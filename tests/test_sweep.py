@@ -396,6 +396,7 @@ def test_killed_or_interrupted_sweep_resumes_to_the_same_dataset(tmp_path):
     _, err = process.communicate(timeout=60)
     assert process.returncode == 130, err
     assert "run the same command again" in err
+    assert "aborted" not in err, err
     after_interrupt = len(list((out / "runs").glob("*.parquet")))
 
     process = _start(path, out)
@@ -413,6 +414,30 @@ def test_killed_or_interrupted_sweep_resumes_to_the_same_dataset(tmp_path):
     runs, _ = datasets(out)
     assert not runs.duplicated(["point", "run", "phase", "policy"]).any()
     assert runs.groupby("point")["run"].nunique().eq(120).all()
+
+
+@pytest.mark.parametrize(("said", "quiet", "expected"), [
+    (True, False, "interrupted: 3 of 8 tasks are saved in OUT; run the same command again "
+                  "to finish the rest\n"),
+    # click ends the terminal's "^C" echo with a blank line before the generic message
+    (True, True, "\naborted\n"),       # --quiet: the interruption still says something
+    (False, False, "\naborted\n"),     # interrupted before the sweep said anything
+])
+def test_ctrl_c_during_a_sweep_says_it_once(tmp_path, monkeypatch, capsys, said, quiet,
+                                           expected):
+    """Ctrl-C mid-sweep: exit 130 with the sweep's own "interrupted ..." line and no
+    generic "aborted" after it (the subprocess test above sends a real SIGINT)."""
+    def interrupted_sweep(sweep, out, *, log, **options):
+        if said:
+            log("interrupted: 3 of 8 tasks are saved in OUT; run the same command again "
+                "to finish the rest")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("commsched.sweeps.run_sweep", interrupted_sweep)
+    path = write(tmp_path, sweep_text(adaptive=False, change=False))
+    quiet_flag = ["--quiet"] if quiet else []
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), *quiet_flag]) == 130
+    assert capsys.readouterr().err == expected
 
 
 def test_changed_sweep_refused_unless_forced(tmp_path, capsys):

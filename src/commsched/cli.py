@@ -302,9 +302,20 @@ def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
     from .sweeps import load_sweep, run_sweep
     sweep = load_sweep(file)  # every grid point is validated before anything runs
     out_dir = Path(out) if out else Path("results") / Path(file).stem
-    say = (lambda message: None) if quiet else (lambda message: click.echo(message, err=True))
-    outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, force=force,
-                        progress=not quiet, log=say)
+    said: list[str] = []
+
+    def say(message: str) -> None:
+        said.append(message)
+        if not quiet:
+            click.echo(message, err=True)
+
+    try:
+        outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
+                            force=force, progress=not quiet, log=say)
+    except KeyboardInterrupt:
+        if quiet or not any(m.startswith("interrupted") for m in said):
+            raise  # nothing said yet: the generic "aborted"
+        raise click.exceptions.Exit(130) from None  # "interrupted: ..." said it all
     if quiet:
         return
     summary = outcome.summary
@@ -328,8 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
     from .errors import CommschedError, ConfigError
     try:
-        cli.main(args=list(sys.argv[1:] if argv is None else argv),
-                 prog_name="commsched", standalone_mode=False)
+        # Not standalone, click returns an Exit's code instead of raising it.
+        code = cli.main(args=list(sys.argv[1:] if argv is None else argv),
+                        prog_name="commsched", standalone_mode=False)
     except ConfigError as exc:
         click.echo(f"error: {exc}", err=True)
         return 2
@@ -344,7 +356,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommschedError as exc:
         click.echo(f"error: {exc}", err=True)
         return 1
-    return 0
+    return code if isinstance(code, int) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover
