@@ -138,7 +138,8 @@ def _apply(options):
               help="TOML scenario file instead of a named experiment.")
 @_apply(_run_options)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Output folder [default: results/NAME].")
+              help="Output folder [default: results/NAME; for --config FILE, the "
+                   "scenario's name, else the file's name].")
 @click.option("--per-system", is_flag=True, help="Add per-system rows to the time series.")
 @click.option("--no-figure", is_flag=True, help="Skip figure.png and figure.pdf.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")

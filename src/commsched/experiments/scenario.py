@@ -522,7 +522,9 @@ def load_scenario(path: str | Path) -> Scenario:
     Parameters
     ----------
     path : str or Path
-        The file; a ``[sweep]`` table in it is ignored.
+        The file; a ``[sweep]`` table in it is ignored. A scenario without
+        ``scenario.name`` is named after the file (``fleet.toml``: ``fleet``), which names
+        its output folder and titles.
 
     Raises
     ------
@@ -531,6 +533,9 @@ def load_scenario(path: str | Path) -> Scenario:
     """
     raw = read_toml(path, "scenario")
     raw.pop("sweep", None)  # a sweep file is a scenario plus a [sweep] table
+    settings = raw.get("scenario")
+    if isinstance(settings, dict) and "name" not in settings:
+        settings["name"] = Path(path).stem
     return Scenario.from_dict(raw)
 
 
