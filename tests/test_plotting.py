@@ -107,7 +107,7 @@ def test_adaptive_policies_are_drawn_beneath_with_staggered_markers(adaptive_run
         assert line.get_zorder() < lines["round-robin"].get_zorder()
         assert line.get_linewidth() < lines["round-robin"].get_linewidth()
     marked = [set(line.get_markevery()) for line in followers]
-    assert all(len(m) >= 5 for m in marked)            # one per ~T/30 steps (T = 60)
+    assert all(len(m) >= 5 for m in marked)            # one per ~T/20 steps (T = 60)
     assert not marked[0] & marked[1], "the two adaptive policies' markers coincide"
     assert followers[0].get_marker() != followers[1].get_marker()
     # The legend shows the markers too.

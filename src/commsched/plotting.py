@@ -64,9 +64,9 @@ def _styles(result, names: list[str], means: list[np.ndarray]) -> list[dict[str,
     """Line keyword arguments per drawn policy (``means``: the drawn values): colours,
     dashes, and for the policies that follow another one staggered hollow markers."""
     followers = [name for name in names if _follows_another(result, result.index(name), name)]
-    # About 30 markers per follower; follower j marks in the j-th part of each period,
+    # About 20 markers per follower; follower j marks in the j-th part of each period,
     # so that no two followers mark the same step.
-    every = max(len(followers), round(result.steps / 30), 1)
+    every = max(len(followers), round(result.steps / 20), 1)
     width = every // max(len(followers), 1)
     styles = []
     for number, (name, values) in enumerate(zip(names, means)):

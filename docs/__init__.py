@@ -1,0 +1,1 @@
+"""Documentation tooling: ``python -m docs.figures`` regenerates the README figures."""

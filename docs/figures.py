@@ -1,0 +1,492 @@
+"""The README's figures and every number quoted beside them, from one script.
+
+Run from the repository root::
+
+    python -m docs.figures                 # run everything (a few minutes on 2 cores) and
+                                           # write docs/images/*.png, docs/images/numbers.json
+                                           # and the README's figure captions
+    python -m docs.figures --check         # run again, compare with what is written (exit 1
+                                           # on a difference); writes nothing
+    python -m docs.figures --captions      # only re-render the captions from numbers.json
+    python -m docs.figures --only paper-synthetic     # a subset (repeatable)
+
+Each figure is what its caption's command writes as ``figure.png`` (the sweep's
+``phase_diagram.png``). The captions are rendered from the numbers, comparisons included
+("lower", "higher", "close"), into the README between ``<!-- figures:NAME -->`` and
+``<!-- /figures:NAME -->``: edit the templates here, not the README. ``tests/test_figures.py``
+checks the README against ``numbers.json`` and ``numbers.json`` against a fresh run of the
+parts that fit in the test suite's time (see there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGES = ROOT / "docs" / "images"
+NUMBERS = IMAGES / "numbers.json"
+README = ROOT / "README.md"
+SWEEP_FILE = "examples/sweep-heterogeneity.toml"
+
+__all__ = ["CAPTIONS", "FIGURES", "compute", "render_captions", "sweep_cells"]
+
+
+# -- runs ------------------------------------------------------------------------------------
+
+def _run(scenario, runs: int, seed: int, directory: Path | None, image: str | None):
+    """``commsched run``: the run, its files, and its figure copied to docs/images."""
+    import commsched
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # divergence would be in the numbers
+        result = commsched.run(scenario, runs=runs, seed=seed)
+    if directory is not None and image is not None:
+        result.save(directory / "run")
+        shutil.copyfile(directory / "run" / "figure.png", IMAGES / image)
+    return result
+
+
+def _run_numbers(result, **settings: Any) -> dict[str, Any]:
+    """Per phase and policy: the mean squared error and its 95% CI; the adaptive choices."""
+    summary = result.summary()
+    phases = []
+    for phase in summary["phases"]:
+        phases.append({
+            "start": phase["start"], "stop": phase["stop"],
+            "mean_squared_error": {name: entry["mean"]
+                                   for name, entry in phase["mean_squared_error"].items()},
+            "ci95": {name: entry["ci95"] for name, entry in phase["mean_squared_error"].items()},
+        })
+    decisions = {name: [d["choice"] for d in details["decisions"]]
+                 for name, details in summary["policy_details"].items()
+                 if "decisions" in details}
+    balance = (summary.get("plant") or {}).get("balance") or {}
+    return {"settings": {"runs": result.runs, "steps": result.steps, **settings},
+            "phases": phases, "decisions": decisions,
+            "diverged": [name for name, flag in summary["diverged"].items() if flag],
+            "all_balanced": balance.get("all_balanced"),
+            "reproduces_paper": summary["reproduces_paper"]}
+
+
+def paper_synthetic(directory: Path | None) -> dict[str, Any]:
+    result = _run("paper-synthetic", 500, 1, directory, "paper_synthetic.png")
+    return _run_numbers(result, experiment="paper-synthetic", seed=1)
+
+
+def paper_cartpole(directory: Path | None) -> dict[str, Any]:
+    result = _run("paper-cartpole", 50, 1, directory, "paper_cartpole.png")
+    numbers = _run_numbers(result, experiment="paper-cartpole", seed=1)
+    # Where the phase-2 gap between the schemes lies: the share in the first 50 steps.
+    start = numbers["phases"][1]["start"]
+    gap = (result.mean[result.index("round-robin"), start:]
+           - result.mean[result.index("predictive"), start:])
+    numbers["gap_share_first_50_steps"] = float(gap[:50].sum() / gap.sum())
+    return numbers
+
+
+def mager_disturbance(directory: Path | None) -> dict[str, Any]:
+    result = _run("mager-disturbance", 50, 1, directory, "mager_disturbance.png")
+    return _run_numbers(result, experiment="mager-disturbance", seed=1)
+
+
+def cartpole_sine(directory: Path | None) -> dict[str, Any]:
+    """paper-cartpole with the sine fitted as a known input (no figure)."""
+    import commsched
+    scenario = commsched.get_experiment("paper-cartpole").replace(
+        {"dynamics.identify_with_sine": True})
+    result = _run(scenario, 20, 1, None, None)
+    return _run_numbers(result, experiment="paper-cartpole", seed=1,
+                        identify_with_sine=True)
+
+
+# -- the sweep -------------------------------------------------------------------------------
+
+def _cell_rows(sweep, summary) -> list[dict[str, Any]]:
+    """The phase diagram's cells: axes, the winner, the means and the criteria's choices."""
+    rows = []
+    selected = summary[summary["phase"] == sweep.plot.phase]
+    for _, row in selected.sort_values("point").iterrows():
+        rows.append({
+            "point": int(row["point"]),
+            **{axis.path: _plain(row[axis.path]) for axis in sweep.axes},
+            "winner": row["winner"],
+            "relative_difference": float(row["relative_difference"]),
+            "round_robin": float(row["mean_squared_error[round-robin]"]),
+            "predictive": float(row["mean_squared_error[predictive]"]),
+            "bound_choice": row["bound_choice"],
+            "simulation_choice": row["simulation_choice"],
+        })
+    return rows
+
+
+def _plain(value: Any) -> Any:
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _counts(cells: list[dict[str, Any]], slots_axis: str = "network.slots_predictive",
+            ratio_axis: str = "noise.ratio") -> dict[str, Any]:
+    """What the caption says about the cells, counted from them."""
+    def count(condition: Callable[[dict], bool]) -> int:
+        return sum(1 for c in cells if condition(c))
+
+    decided = [c for c in cells if c["winner"] in ("predictive", "round-robin")]
+    slots = sorted({c[slots_axis] for c in cells})
+    homogeneous = [c for c in cells if c[ratio_axis] == 1]
+    return {
+        "cells": len(cells),
+        "predictive_better": count(lambda c: c["winner"] == "predictive"),
+        "round_robin_better": count(lambda c: c["winner"] == "round-robin"),
+        "not_significant": count(lambda c: c["winner"] == "tie"),
+        "bound_picks_predictive": count(lambda c: c["bound_choice"] == "predictive"),
+        "simulation_picks_predictive": count(lambda c: c["simulation_choice"] == "predictive"),
+        "decided": len(decided),
+        "simulation_picks_winner": sum(c["simulation_choice"] == c["winner"] for c in decided),
+        "fewest_slots": slots[0],
+        "cells_with_fewest_slots": count(lambda c: c[slots_axis] == slots[0]),
+        "predictive_better_with_fewest_slots": count(
+            lambda c: c[slots_axis] == slots[0] and c["winner"] == "predictive"),
+        # Equal variances: every fraction is the same fleet, so one winner per K_pred.
+        "homogeneous_winner": {str(k): (winners.pop() if len(winners := {
+            c["winner"] for c in homogeneous if c[slots_axis] == k}) == 1 else "mixed")
+            for k in slots},
+    }
+
+
+def sweep_heterogeneity(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
+    from commsched.sweeps import load_sweep, run_sweep
+    sweep = load_sweep(ROOT / SWEEP_FILE)
+    with tempfile.TemporaryDirectory() as scratch:  # never a stale, resumed sweep
+        out = Path(scratch) / "sweep"
+        outcome = run_sweep(sweep, out, workers=workers, progress=sys.stderr.isatty(),
+                            plot=directory is not None)
+        if directory is not None:
+            shutil.copyfile(out / "phase_diagram.png", IMAGES / "phase_diagram.png")
+    cells = _cell_rows(sweep, outcome.summary)
+    settings = {"file": SWEEP_FILE, "phase": sweep.plot.phase,
+                "slots_periodic": sweep.base.network.slots_periodic}
+    return {"settings": settings, **_counts(cells), "cell_table": cells}
+
+
+def sweep_cells(points: list[int]) -> list[dict[str, Any]]:
+    """The cells of some grid points of the sweep, computed afresh in this process with the
+    sweep's own seeds (what the sweep gives for them, whatever else it runs)."""
+    import pandas as pd
+
+    from commsched.sweeps import compute_criteria, compute_runs, load_sweep, summarise
+    sweep = load_sweep(ROOT / SWEEP_FILE)
+    runs, criteria = [], []
+    for task in sweep.tasks():
+        if task.point not in points:
+            continue
+        scenario = sweep.points[task.point]
+        if task.kind == "criteria":
+            seeds = [sweep.criteria_seed(task.point, j)
+                     for j in range(1 + len(scenario.change_steps))]
+            criteria.extend(compute_criteria(scenario, task.point, seeds))
+        else:
+            runs.append(pd.DataFrame(compute_runs(
+                scenario, task.point, task.chunk, task.first_run, task.runs,
+                sweep.runs_seed(task.point, task.chunk))))
+    summary = summarise(sweep, pd.concat(runs, ignore_index=True), pd.DataFrame(criteria))
+    return _cell_rows(sweep, summary)
+
+
+# -- captions --------------------------------------------------------------------------------
+
+def _f(value: float) -> str:
+    """Three significant digits, trailing zeros kept (0.110, 0.00109, 1.45)."""
+    return f"{value:#.3g}".rstrip(".")
+
+
+def _compare(a: str, x: float, b: str, y: float, *, close: float = 0.05,
+             why: str = "") -> str:
+    """"A is lower (x vs y)" or "the schemes are close (x vs y)", from the numbers;
+    ``why`` goes inside the parentheses."""
+    why = f": {why}" if why else ""
+    if abs(x - y) <= close * max(abs(x), abs(y)):
+        return f"the schemes are close ({_f(x)} vs {_f(y)}{why})"
+    low = a if x < y else b
+    return f"{low} is lower ({_f(min(x, y))} vs {_f(max(x, y))}{why})"
+
+
+def _phase(numbers: dict, j: int, policy: str) -> float:
+    return numbers["phases"][j]["mean_squared_error"][policy]
+
+
+def _better(numbers: dict, j: int) -> str:
+    rr, pred = _phase(numbers, j, "round-robin"), _phase(numbers, j, "predictive")
+    return "round-robin" if rr <= pred else "predictive"
+
+
+def _follows(numbers: dict, policy: str) -> str:
+    choices = numbers["decisions"][policy]
+    better = [_better(numbers, j) for j in range(len(numbers["phases"]))]
+    hits = sum(c == b for c, b in zip(choices, better))
+    if len(set(choices)) == 1:
+        what = f"stays on {choices[0]}"
+    else:
+        what = "picks " + ", then ".join(choices)
+    return f"{what}, the lower scheme in {hits} of {len(better)} phases"
+
+
+def caption_paper_synthetic(n: dict) -> str:
+    s = n["paper-synthetic"]
+    settings = s["settings"]
+    rr = "round-robin"
+    pr = "predictive triggering"
+    return (
+        f"*`commsched run paper-synthetic --runs {settings['runs']} --seed {settings['seed']}`:"
+        " mean squared error per step (95% confidence bands over runs; dashed vertical lines:"
+        " the dynamics change). Steps 0-99: "
+        + _compare(rr, _phase(s, 0, "round-robin"), pr, _phase(s, 0, "predictive"))
+        + "; after system 19 becomes noisy (step 100) "
+        + _compare(rr, _phase(s, 1, "round-robin"), pr, _phase(s, 1, "predictive"))
+        + "; after 15 systems become noisier (step 200) "
+        + _compare(rr, _phase(s, 2, "round-robin"), pr, _phase(s, 2, "predictive"))
+        + ". The adaptive scheme with the simulation criterion (circles) "
+        + _follows(s, "adaptive-simulation")
+        + "; with the paper's bound criterion (triangles) it "
+        + _follows(s, "adaptive-bound")
+        + ' (see "Bounds" below). Adaptive curves are drawn beneath the others, their'
+        " markers on the curve they follow.*")
+
+
+def caption_paper_cartpole(n: dict) -> str:
+    c, m, s = n["paper-cartpole"], n["mager-disturbance"], n["cartpole-sine"]
+    rr, pr = "round-robin", "predictive triggering"
+    mager_rr, mager_pr = _phase(m, 0, "round-robin"), _phase(m, 0, "predictive")
+    reduction = 1 - mager_pr / mager_rr
+    mager = (f"predictive triggering is {100 * reduction:.0f}% lower than round-robin"
+             if reduction > 0 else
+             f"predictive triggering is {100 * -reduction:.0f}% higher than round-robin")
+    sine_before, sine_after = (
+        _compare(rr, _phase(s, j, "round-robin"), pr, _phase(s, j, "predictive"))
+        .replace("the schemes are close", "they are close") for j in (0, 1))
+    return (
+        f"*`commsched run paper-cartpole --runs {c['settings']['runs']} --seed "
+        f"{c['settings']['seed']}`: five carts lighter by a factor of 3 at step 100. Before the"
+        " change "
+        + _compare(rr, _phase(c, 0, "round-robin"), pr, _phase(c, 0, "predictive"),
+                   why="errors are mostly below delta = 0.01, so little is sent")
+        + "; after it "
+        + _compare(rr, _phase(c, 1, "round-robin"), pr, _phase(c, 1, "predictive"))
+        + f", {100 * c['gap_share_first_50_steps']:.0f}% of the gap in the 50 steps after"
+        " the change. In `mager-disturbance` (cart 19 held at 1 m by a force its estimator"
+        f" does not model; K_pred = 2, K_per = 3; {m['settings']['runs']} runs) {mager}"
+        f" ({_f(mager_pr)} vs {_f(mager_rr)}). The paper gives no physical, controller or"
+        " noise values: ours are documented in `commsched.systems.cartpole`. With the sine"
+        " fitted as a known input instead (`identify_with_sine = true` in `[dynamics]`,"
+        f" {s['settings']['runs']} runs), the estimators, which predict without it, carry the"
+        f" sine in every cart's error (round-robin {_f(_phase(s, 0, 'round-robin'))} before"
+        f" and {_f(_phase(s, 1, 'round-robin'))} after the change, against"
+        f" {_f(_phase(c, 0, 'round-robin'))} and {_f(_phase(c, 1, 'round-robin'))} with the"
+        f" default fit); before the change {sine_before}, after it {sine_after}: which scheme"
+        " wins depends on what the estimator is assumed to know."
+        + "".join(f" In {x['settings']['experiment']}"
+                  + (" with the sine fitted" if x["settings"].get("identify_with_sine") else "")
+                  + " a pole left its angle bound in some run (see its summary.json)."
+                  for x in (c, m, s) if x["all_balanced"] is False) + "*")
+
+
+def caption_phase_diagram(n: dict) -> str:
+    s = n["sweep-heterogeneity"]
+    cells = s["cells"]
+    matched = ("every cell with a significant winner" if s["simulation_picks_winner"]
+               == s["decided"] else f"{s['simulation_picks_winner']} of {s['decided']} "
+               "cells with a significant winner")
+
+    def listed(winner: str) -> str:
+        values = [k for k, w in s["homogeneous_winner"].items() if w == winner]
+        return " and ".join(values) if values else "none"
+
+    return (
+        f"*`commsched sweep {s['settings']['file']}`, phase {s['settings']['phase']}. Red:"
+        " predictive triggering lower (paired difference relative to the larger mean;"
+        f" {s['predictive_better']} of {cells} cells); blue: round-robin lower"
+        f" ({s['round_robin_better']}); hatched: not significant at 95%"
+        f" ({s['not_significant']}). Solid outline: the paper's bound criterion picks"
+        f" predictive ({s['bound_picks_predictive']} of {cells} cells); dashed: the simulation"
+        f" criterion picks predictive ({s['simulation_picks_predictive']} cells; it picks the"
+        f" lower scheme in {matched}). Heterogeneity (few, strongly disturbed systems)"
+        " favours predictive triggering: with K_pred ="
+        f" {s['fewest_slots']} against K_per = {s['settings']['slots_periodic']} it is lower"
+        f" in {s['predictive_better_with_fewest_slots']} of {s['cells_with_fewest_slots']}"
+        " cells. In homogeneous fleets (variance ratio 1) round-robin is lower with K_pred ="
+        f" {listed('round-robin')} and predictive triggering with K_pred ="
+        f" {listed('predictive')}"
+        + (f"; mixed with K_pred = {listed('mixed')}" if "mixed" in
+           s["homogeneous_winner"].values() else "") + ".*")
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One computation of the script: its numbers, and the image it writes (if any)."""
+
+    key: str
+    image: str | None
+    compute: Callable[..., dict[str, Any]]
+
+
+FIGURES: dict[str, Figure] = {f.key: f for f in [
+    Figure("paper-synthetic", "paper_synthetic.png", paper_synthetic),
+    Figure("paper-cartpole", "paper_cartpole.png", paper_cartpole),
+    Figure("mager-disturbance", "mager_disturbance.png", mager_disturbance),
+    Figure("cartpole-sine", None, cartpole_sine),
+    Figure("sweep-heterogeneity", "phase_diagram.png", sweep_heterogeneity),
+]}
+
+#: README caption blocks: name -> (the computations it quotes, its template).
+CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
+    "paper-synthetic": (("paper-synthetic",), caption_paper_synthetic),
+    "paper-cartpole": (("paper-cartpole", "mager-disturbance", "cartpole-sine"),
+                       caption_paper_cartpole),
+    "phase-diagram": (("sweep-heterogeneity",), caption_phase_diagram),
+}
+
+_BLOCK = re.compile(r"<!-- figures:(?P<name>[\w-]+) -->\n(?P<body>.*?)\n"
+                    r"<!-- /figures:(?P=name) -->", re.S)
+
+
+def readme_captions(text: str) -> dict[str, str]:
+    """The caption blocks of the README text, by name."""
+    return {m["name"]: m["body"] for m in _BLOCK.finditer(text)}
+
+
+def _wrap(text: str, width: int = 92) -> str:
+    """Wrap at spaces outside backticks (Markdown joins the lines again)."""
+    lines, line = [], ""
+    for word in re.findall(r"(?:`[^`]*`|\S)+", text):
+        if line and len(line) + 1 + len(word) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}" if line else word
+    return "\n".join([*lines, line])
+
+
+def render_captions(numbers: dict[str, Any]) -> dict[str, str]:
+    """Every caption block whose computations are in ``numbers``, wrapped as in the README."""
+    return {name: _wrap(template(numbers)) for name, (needs, template) in CAPTIONS.items()
+            if all(key in numbers for key in needs)}
+
+
+def write_captions(captions: dict[str, str], path: Path = README) -> None:
+    text = path.read_text()
+    found = readme_captions(text)
+    missing = sorted(set(captions) - set(found))
+    if missing:
+        raise SystemExit(f"{path}: no <!-- figures:{missing[0]} --> block to write into")
+
+    def replace(match: re.Match) -> str:
+        body = captions.get(match["name"], match["body"])
+        return f"<!-- figures:{match['name']} -->\n{body}\n<!-- /figures:{match['name']} -->"
+
+    path.write_text(_BLOCK.sub(replace, text))
+
+
+# -- comparing -------------------------------------------------------------------------------
+
+def differences(stored: Any, fresh: Any, path: str = "", rtol: float = 1e-9) -> list[str]:
+    """Where two numbers records differ (floats to ``rtol``), as "path: stored != fresh"."""
+    if isinstance(stored, dict) and isinstance(fresh, dict):
+        out = []
+        for key in sorted(set(stored) | set(fresh)):
+            if key not in stored or key not in fresh:
+                out.append(f"{path}{key}: only in {'fresh' if key in fresh else 'stored'}")
+            else:
+                out.extend(differences(stored[key], fresh[key], f"{path}{key}.", rtol))
+        return out
+    if isinstance(stored, list) and isinstance(fresh, list):
+        if len(stored) != len(fresh):
+            return [f"{path.rstrip('.')}: {len(stored)} entries != {len(fresh)}"]
+        return [d for j, (a, b) in enumerate(zip(stored, fresh))
+                for d in differences(a, b, f"{path}{j}.", rtol)]
+    if isinstance(stored, float) or isinstance(fresh, float):
+        if (isinstance(stored, (int, float)) and isinstance(fresh, (int, float))
+                and math.isclose(stored, fresh, rel_tol=rtol, abs_tol=1e-300)):
+            return []
+    elif stored == fresh:
+        return []
+    return [f"{path.rstrip('.')}: stored {stored!r} != fresh {fresh!r}"]
+
+
+def compute(keys: list[str], directory: Path | None, workers: int | None = None,
+            log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run the computations ``keys``; with ``directory``, also write their images."""
+    numbers = {}
+    for key in keys:
+        started = time.perf_counter()
+        figure = FIGURES[key]
+        options = {"workers": workers} if key == "sweep-heterogeneity" else {}
+        numbers[key] = figure.compute(directory, **options)
+        log(f"{key}: {time.perf_counter() - started:.1f} s"
+            + (f", wrote docs/images/{figure.image}" if directory and figure.image else ""))
+    return numbers
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m docs.figures", description=(
+        "Regenerate the README's figures (docs/images/*.png), the numbers quoted beside "
+        "them (docs/images/numbers.json) and the README's captions."))
+    parser.add_argument("--only", action="append", choices=sorted(FIGURES),
+                        help="run only this computation (repeatable)")
+    parser.add_argument("--check", action="store_true",
+                        help="compare a fresh run with numbers.json and the README; write "
+                             "nothing; exit 1 on a difference")
+    parser.add_argument("--captions", action="store_true",
+                        help="only re-render the README captions from numbers.json")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes for the sweep (default: as commsched sweep)")
+    args = parser.parse_args(argv)
+    stored = json.loads(NUMBERS.read_text()) if NUMBERS.exists() else {}
+    stored.pop("about", None)
+    if args.captions:
+        write_captions(render_captions(stored))
+        print(f"wrote the captions of {README.name} from {NUMBERS.relative_to(ROOT)}")
+        return 0
+    keys = args.only or list(FIGURES)
+    if args.check:
+        fresh = compute(keys, None, args.workers)
+        problems = [d for key in keys
+                    for d in differences(stored.get(key), fresh[key], f"{key}.")]
+        expected = render_captions({**stored, **fresh})
+        quoted = readme_captions(README.read_text())
+        problems += [f"README caption {name!r} is not what the numbers give"
+                     for name, text in expected.items() if quoted.get(name) != text]
+        for problem in problems:
+            print(problem)
+        print("numbers.json and the README captions match a fresh run" if not problems
+              else f"{len(problems)} difference(s)")
+        return 1 if problems else 0
+    import matplotlib
+    matplotlib.use("Agg")
+    IMAGES.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as scratch:
+        fresh = compute(keys, Path(scratch), args.workers)
+    import commsched
+    numbers = {**stored, **fresh}
+    about = {"generated_by": "python -m docs.figures", "commsched": commsched.__version__,
+             "note": "every number quoted in the README's figure captions; the captions "
+                     "are rendered from these"}
+    NUMBERS.write_text(json.dumps({"about": about, **{k: numbers[k] for k in FIGURES
+                                                      if k in numbers}}, indent=1) + "\n")
+    write_captions(render_captions(numbers))
+    print(f"wrote {NUMBERS.relative_to(ROOT)} and the captions of {README.name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
