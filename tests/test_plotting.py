@@ -186,6 +186,8 @@ def test_titles_name_the_scenario_never_a_bare_placeholder(adaptive_run, tmp_pat
     # A plain simulation: no name to give.
     plain = _result(np.ones((1, 5)), runs=3)
     assert figure_title(plain) == "Mean over 3 runs, 95% CI bands"
+    assert figure_title(plain, bands=False) == "Mean over 3 runs"
+    assert figure_title(_result(np.ones((1, 5)), runs=1)) == "One run"
     assert figure_title(_result(np.ones((1, 5)), metadata={"experiment": "x"})).startswith(
         "x: ")
     # A loaded run keeps its title.

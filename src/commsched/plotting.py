@@ -100,10 +100,18 @@ def _off_scale(peaks: list[float]) -> list[bool]:
     return off
 
 
-def figure_title(result) -> str:
+def figure_title(result, bands: bool = True) -> str:
     """The title of :func:`plot_mean_squared_error`: the scenario's name, or for a scenario
-    without one its size and network, then the runs."""
-    runs = f"mean over {result.runs} runs, 95% CI bands"
+    without one its size and network, then the runs (and the bands, when drawn).
+
+    Parameters
+    ----------
+    result : SimulationResult
+    bands : bool
+        Whether the figure shades the 95% confidence bands.
+    """
+    runs = (f"mean over {result.runs} runs" + (", 95% CI bands" if bands else "")
+            if result.runs > 1 else "one run")
     metadata = result.metadata
     config = metadata.get("config") or {}
     settings, network = config.get("scenario") or {}, config.get("network") or {}
@@ -231,7 +239,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small",
               frameon=False)
-    ax.set_title(figure_title(result) if title is None else title, fontsize="medium")
+    ax.set_title(figure_title(result, bands) if title is None else title, fontsize="medium")
     return artists
 
 
