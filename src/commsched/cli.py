@@ -141,7 +141,8 @@ def _apply(options):
               help="TOML scenario file instead of a named experiment.")
 @_apply(_run_options)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Output folder [default: results/NAME].")
+              help="Output folder [default: results/NAME; for --config FILE, the "
+                   "scenario's name, else the file's name].")
 @click.option("--per-system", is_flag=True, help="Add per-system rows to the time series.")
 @click.option("--no-figure", is_flag=True, help="Skip figure.png and figure.pdf.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
@@ -305,9 +306,20 @@ def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
     from .sweeps import load_sweep, run_sweep
     sweep = load_sweep(file)  # every grid point is validated before anything runs
     out_dir = Path(out) if out else Path("results") / Path(file).stem
-    say = (lambda message: None) if quiet else (lambda message: click.echo(message, err=True))
-    outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, force=force,
-                        progress=not quiet, log=say)
+    said: list[str] = []
+
+    def say(message: str) -> None:
+        said.append(message)
+        if not quiet:
+            click.echo(message, err=True)
+
+    try:
+        outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
+                            force=force, progress=not quiet, log=say)
+    except KeyboardInterrupt:
+        if quiet or not any(m.startswith("interrupted") for m in said):
+            raise  # nothing said yet: the generic "aborted"
+        raise click.exceptions.Exit(130) from None  # "interrupted: ..." said it all
     if quiet:
         return
     summary = outcome.summary
@@ -338,8 +350,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
     from .errors import CommschedError, ConfigError
     try:
-        cli.main(args=list(sys.argv[1:] if argv is None else argv),
-                 prog_name="commsched", standalone_mode=False)
+        # Not standalone, click returns an Exit's code instead of raising it.
+        code = cli.main(args=list(sys.argv[1:] if argv is None else argv),
+                        prog_name="commsched", standalone_mode=False)
     except ConfigError as exc:
         click.echo(f"error: {exc}", err=True)
         return 2
@@ -354,7 +367,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CommschedError as exc:
         click.echo(f"error: {exc}", err=True)
         return 1
-    return 0
+    return code if isinstance(code, int) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover
