@@ -33,6 +33,7 @@ __all__ = [
     "predictive_bound",
     "predictive_period",
     "schedule_expectation",
+    "stationary_costs",
 ]
 
 LemmaVariant = Literal["precise", "printed", "group-max"]
@@ -247,6 +248,194 @@ def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray
     return costs
 
 
+def _distinct_models(A: np.ndarray, covariance: np.ndarray,
+                    *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group systems with identical models: alike systems are computed once.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+    covariance : ndarray, shape (N, n, n)
+    *extra : ndarray, shape (N, ...)
+        Further per-system values that must agree too (e.g. a loss probability).
+
+    Returns
+    -------
+    first : ndarray of int, shape (C,)
+        One representative system of each class.
+    inverse : ndarray of int, shape (N,)
+        The class of each system (``first[inverse[i]]`` has system ``i``'s model).
+    """
+    covariance = np.asarray(covariance, dtype=float)
+    systems = covariance.shape[0]
+    parts = [covariance.reshape(systems, -1)]
+    A = np.asarray(A, dtype=float)
+    if A.ndim == 3:
+        parts.append(A.reshape(systems, -1))
+    parts.extend(np.asarray(e, dtype=float).reshape(systems, -1) for e in extra)
+    key = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+    if systems == 0 or bool(np.all(key == key[:1])):   # one model for all: no sort
+        return np.zeros(min(systems, 1), dtype=np.int64), np.zeros(systems, dtype=np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return first.astype(np.int64), inverse.reshape(-1).astype(np.int64)
+
+
+def stationary_costs(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    r"""``lim_h f_i(h) = Tr sum_{m >= 0} A_i^m Sigma_i A_i^m'``: the long-run mean of
+    ``E||e_i||^2`` of a system that never delivers a message, shape (N,).
+
+    Finite for a stable ``A_i`` (the trace of the solution of the discrete Lyapunov
+    equation ``P = A P A' + Sigma``), ``inf`` where the sum diverges. Computed by doubling,
+    ``P <- P + A^(2^j) P A^(2^j)'``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n) or (N, n, n)
+    covariance : ndarray, shape (N, n, n)
+    """
+    covariance = np.asarray(covariance, dtype=float)
+    power = _per_system(A, covariance).copy()
+    total = covariance.copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(64):
+            increment = power @ total @ np.swapaxes(power, -1, -2)
+            total = total + increment
+            power = power @ power
+            small = np.trace(increment, axis1=-2, axis2=-1) <= \
+                1e-15 * np.trace(total, axis1=-2, axis2=-1)
+            if np.all(small | ~np.isfinite(np.trace(total, axis1=-2, axis2=-1))):
+                break
+        value = np.trace(total, axis1=-2, axis2=-1)
+        converged = np.trace(increment, axis1=-2, axis2=-1) <= 1e-12 * value
+    return np.where(np.isfinite(value) & converged, value, np.inf)
+
+
+def _table_slots(table) -> tuple[np.ndarray, np.ndarray]:
+    """The slots of a cyclic table as ``(systems, steps)``, sorted by system, then step.
+
+    Parameters
+    ----------
+    table : CyclicTable
+    """
+    counts = table.high - table.low
+    rows = np.repeat(np.arange(table.cycle, dtype=np.int64), np.diff(table.row_start))
+    steps = np.repeat(rows, counts)
+    first = np.cumsum(counts) - counts
+    systems = np.repeat(table.low - first, counts) + np.arange(int(counts.sum()))
+    order = np.lexsort((steps, systems))
+    return systems[order], steps[order]
+
+
+def _cumulative_costs(costs: np.ndarray, reset: str = "noise") -> np.ndarray:
+    """``F(x)``: the expected squared error summed over the ``x`` steps after a delivery,
+    ``sum_{a=1}^{x} f(a)`` (``sum_{a=1}^{x} f(a - 1)`` under the zero reset).
+
+    Parameters
+    ----------
+    costs : ndarray, shape (..., H + 1)
+        ``f(0) .. f(H)`` (:func:`age_costs`).
+    reset : {"noise", "zero"}
+
+    Returns
+    -------
+    ndarray, shape (..., H + 1)
+        ``F(0) .. F(H)``; non-finite sums are ``inf``.
+    """
+    costs = np.nan_to_num(np.asarray(costs, dtype=float), nan=np.inf)
+    zero = np.zeros(costs.shape[:-1] + (1,))
+    with np.errstate(over="ignore", invalid="ignore"):
+        if reset == "zero":
+            summed = np.concatenate([zero, np.cumsum(costs[..., :-1], axis=-1)], axis=-1)
+        else:
+            summed = np.concatenate([zero, np.cumsum(costs[..., 1:], axis=-1)], axis=-1)
+    return np.nan_to_num(summed, nan=np.inf)
+
+
+def _loss_terms(loss: float, tolerance: float = 1e-15) -> int:
+    """How many previous slots the series of a loss probability keeps: ``p^(m - 1) <=
+    tolerance`` for the last (1 for a lossless channel)."""
+    if loss <= 0.0:
+        return 1
+    return int(np.ceil(np.log(tolerance) / np.log(loss))) + 1
+
+
+#: Entries (slots times series terms) handled at once by :func:`_slot_costs`.
+_SLOT_CHUNK = 1 << 21
+
+
+def _slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
+               systems: np.ndarray, steps: np.ndarray, cycle: int, count: int,
+               terms: int) -> tuple[np.ndarray, np.ndarray]:
+    r"""The long-run mean of ``E||e_i||^2`` of systems with slots in a cyclic schedule.
+
+    For the gap ``g_t`` after slot ``t`` and the sum ``E_{t,m}`` of the ``m`` gaps that end
+    with it, the ``g_t`` steps of that gap contribute
+    ``sum_m (1 - p) p^(m - 1) (F(E_{t,m}) - F(E_{t,m} - g_t))`` (the last delivery was the
+    ``m``-th slot back); the mean over the cycle divides by ``L``.
+
+    Parameters
+    ----------
+    cumulative : ndarray, shape (C, H + 1)
+        :func:`_cumulative_costs` of each model class, ``H >= terms * cycle``.
+    model : ndarray of int, shape (count,)
+        The class of each system.
+    loss : ndarray, shape (count,)
+        Loss probability of each system (below 1).
+    systems, steps : ndarray of int, shape (M,)
+        The slots, sorted by system, then step (:func:`_table_slots`); a system's slots
+        all appear.
+    cycle : int
+        ``L``.
+    count : int
+        Number of systems (length of the outputs).
+    terms : int
+        Previous slots kept in the series (:func:`_loss_terms` of the largest loss).
+
+    Returns
+    -------
+    costs : ndarray, shape (count,)
+        Zero for systems without slots (the caller knows what they cost).
+    converged : ndarray of bool, shape (count,)
+        Whether the last term kept is negligible (always for a lossless channel).
+    """
+    out = np.zeros(count)
+    tail = np.zeros(count)
+    slots = systems.shape[0]
+    if slots == 0:
+        return out, np.ones(count, dtype=bool)
+    per_system = np.bincount(systems, minlength=count)
+    first = (np.cumsum(per_system) - per_system)[systems]
+    own = per_system[systems]
+    entry = np.arange(slots)
+    position = entry - first
+    last = position == own - 1
+    gap = steps[np.where(last, first, entry + 1)] - steps + cycle * last
+    prefix = np.concatenate([[0], np.cumsum(gap)])
+    p = loss[systems]
+    m = np.arange(1, terms + 1)
+    chunk = max(1, _SLOT_CHUNK // terms)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for lo in range(0, slots, chunk):
+            part = slice(lo, min(slots, lo + chunk))
+            c = own[part, None]
+            rounds, rest = np.divmod(m[None, :], c)
+            back = position[part, None] + 1 - rest
+            wrap = back < 0
+            ending = (rounds * cycle + prefix[entry[part, None] + 1]
+                      - prefix[first[part, None] + back + c * wrap] + cycle * wrap)
+            weights = (1.0 - p[part, None]) * p[part, None] ** (m[None, :] - 1)
+            rows = model[systems[part], None]
+            span = cumulative[rows, ending] - cumulative[rows, ending - gap[part, None]]
+            span = np.where(np.isnan(span), np.inf, span)
+            contribution = np.where(weights > 0, weights * span, 0.0)
+            out += np.bincount(systems[part], weights=contribution.sum(axis=1),
+                               minlength=count)
+            tail += np.bincount(systems[part], weights=contribution[:, -1], minlength=count)
+        out = np.where(np.isnan(out), np.inf, out) / cycle
+        converged = (loss <= 0.0) | (terms == 1) | (tail / cycle <= 1e-9 * out)
+    return out, converged
+
+
 def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any = 0.0,
                          reset: str = "noise", tolerance: float = 1e-15) -> np.ndarray:
     r"""Exact long-run mean of ``E||e_i(k)||^2`` under a static cyclic schedule at
@@ -264,8 +453,12 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
 
     averaged over the ``L`` steps of the cycle. For round-robin in blocks it is
     ``(1 - p) / T sum_{a >= 1} f(a) p^(ceil(a / T) - 1)``. The series converges when
-    ``p ||A^L||^2``-growth is below one; where it does not (and for a system that never
-    holds a slot) the result is ``inf``.
+    ``p ||A^L||^2``-growth is below one; where it does not the result is ``inf``. A
+    system that never holds a slot (or loses every message) is never reset: its long-run
+    mean is :func:`stationary_costs`, finite for a stable ``A_i`` and ``inf`` otherwise.
+
+    Systems with the same model and loss are computed once, and the slots of all systems
+    at once (no loop over systems), so large fleets cost what their distinct models do.
 
     Parameters
     ----------
@@ -278,46 +471,47 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
         Loss probability per transmitted message (Bernoulli channel).
     reset : {"noise", "zero"}
     tolerance : float
-        Relative size of the last series term kept.
+        Weight ``p^(m - 1)`` of the last series term kept.
     """
     check_choice("reset", reset, ("noise", "zero"))
     covariance = np.asarray(covariance, dtype=float)
-    A = _per_system(A, covariance)
+    A = np.asarray(A, dtype=float)
     systems = covariance.shape[0]
     loss = np.broadcast_to(np.asarray(loss, dtype=float), (systems,))
+    first, model = _distinct_models(A, covariance)
+    A_model = A if A.ndim == 2 else A[first]
+    covariance_model = covariance[first]
+    slot_system, slot_step = _table_slots(table)
+    served = (np.bincount(slot_system, minlength=systems) > 0) & (loss < 1.0)
+    keep = served[slot_system]
+    slot_system, slot_step = slot_system[keep], slot_step[keep]
+    out = stationary_costs(A_model, covariance_model)[model]
+    if not served.any():
+        return out
+    terms = _loss_terms(float(loss[served].max()), tolerance)
     cycle = table.cycle
-    slot_steps: list[list[int]] = [[] for _ in range(systems)]
-    for step in range(cycle):
-        for i in table.row(step):
-            slot_steps[int(i)].append(step)
-    out = np.empty(systems)
-    for i in range(systems):
-        slots = np.asarray(slot_steps[i])
-        if slots.size == 0:
-            out[i] = np.inf
-            continue
-        p = float(loss[i])
-        if p >= 1.0:
-            out[i] = np.inf
-            continue
-        # Distances back to the previous slots: the first c from one cycle, then +L.
-        steps = np.arange(cycle)[:, None]
-        first = np.sort(np.where((steps - slots) % cycle == 0, cycle,
-                                 (steps - slots) % cycle), axis=1)      # (L, c)
-        rounds = 1 if p == 0.0 else int(np.ceil(np.log(tolerance) / np.log(p))) + 1
-        distances = (first[:, None, :] + cycle * np.arange(rounds)[None, :, None]).reshape(
-            cycle, -1)                                                   # (L, rounds c)
-        weights = (1.0 - p) * p ** np.arange(distances.shape[1])
-        ages = distances - (reset == "zero")
-        costs = age_costs(A[i], covariance[i:i + 1], int(ages.max()))[0]
-        with np.errstate(over="ignore", invalid="ignore"):
-            terms = weights * costs[ages]
-            value = float(terms.sum(axis=1).mean())
-            # The last round of terms must be negligible, else the series diverges.
-            tail = float(terms[:, -slots.size:].sum(axis=1).mean()) if p > 0 else 0.0
-        out[i] = value if np.isfinite(value) and tail <= 1e-9 * max(value, 1e-300) \
-            else np.inf
-    return out
+    classes = first.shape[0]
+    # Age costs per model class up to the longest distance the series reaches, a block of
+    # classes at a time so that memory stays bounded for many distinct models.
+    for attempt in range(2):
+        block = max(1, _SLOT_CHUNK // (terms * cycle + 1))
+        costs = np.zeros(systems)
+        converged = np.ones(systems, dtype=bool)
+        for lo in range(0, classes, block):
+            hi = min(classes, lo + block)
+            inside = (model[slot_system] >= lo) & (model[slot_system] < hi)
+            A_block = A_model if A.ndim == 2 else A_model[lo:hi]
+            cumulative = _cumulative_costs(age_costs(A_block, covariance_model[lo:hi],
+                                                    terms * cycle), reset)
+            part, ok = _slot_costs(cumulative, model - lo, loss, slot_system[inside],
+                                  slot_step[inside], cycle, systems, terms)
+            mine = (model >= lo) & (model < hi)
+            costs[mine] = part[mine]
+            converged[mine] = ok[mine]
+        if np.all(converged[served]) or terms == 1:
+            break
+        terms *= 4          # a slowly converging series (a lossy unstable system)
+    return np.where(served, np.where(converged, costs, np.inf), out)
 
 
 def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
