@@ -399,6 +399,52 @@ def _slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
         Whether the last term kept is negligible (always for a lossless channel).
     """
     out = np.zeros(count)
+    slots = systems.shape[0]
+    if slots == 0:
+        return out, np.ones(count, dtype=bool)
+    per_system = np.bincount(systems, minlength=count)
+    first = (np.cumsum(per_system) - per_system)[systems]
+    entry = np.arange(slots)
+    last = entry - first == per_system[systems] - 1
+    gap = steps[np.where(last, first, entry + 1)] - steps + cycle * last
+    # Systems with the same model, loss and gaps (in order from their first slot) cost the
+    # same: each such pattern is computed once (alike systems of a regular table share
+    # a few).
+    if slots * terms <= _SLOT_CHUNK // 64:          # small: finding patterns costs more
+        return _pattern_costs(cumulative, model, loss, systems, gap, cycle, count, terms)
+    shared = _patterns(model, loss, systems, gap, per_system)
+    keep = shared[systems] == systems
+    value, converged = _pattern_costs(cumulative, model, loss, systems[keep], gap[keep],
+                                      cycle, count, terms)
+    return value[shared], converged[shared]
+
+
+def _patterns(model: np.ndarray, loss: np.ndarray, systems: np.ndarray, gap: np.ndarray,
+              per_system: np.ndarray) -> np.ndarray:
+    """Which systems repeat another's (model, loss, gap sequence): ``shared[i]`` is the
+    first system with ``i``'s pattern (``i`` itself for a new one or without slots)."""
+    count = model.shape[0]
+    served = np.flatnonzero(per_system > 0)
+    starts = (np.cumsum(per_system) - per_system)[served]
+    position = np.arange(systems.shape[0]) - np.repeat(starts, per_system[served])
+    hashes = []
+    for base in (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F)):
+        powers = np.cumprod(np.full(max(1, int(per_system.max())), base, dtype=np.uint64))
+        hashes.append(np.add.reduceat(gap.astype(np.uint64) * powers[position], starts))
+    key = np.stack([model[served].astype(np.uint64), per_system[served].astype(np.uint64),
+                    np.ascontiguousarray(loss[served], dtype=np.float64).view(np.uint64),
+                    *hashes], axis=1)
+    shared = np.arange(count)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    shared[served] = served[first[inverse.reshape(-1)]]
+    return shared
+
+
+def _pattern_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
+                   systems: np.ndarray, gap: np.ndarray, cycle: int, count: int,
+                   terms: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_slot_costs` from each system's gaps (sorted by system, in slot order)."""
+    out = np.zeros(count)
     tail = np.zeros(count)
     slots = systems.shape[0]
     if slots == 0:
@@ -408,8 +454,6 @@ def _slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
     own = per_system[systems]
     entry = np.arange(slots)
     position = entry - first
-    last = position == own - 1
-    gap = steps[np.where(last, first, entry + 1)] - steps + cycle * last
     prefix = np.concatenate([[0], np.cumsum(gap)])
     p = loss[systems]
     m = np.arange(1, terms + 1)

@@ -20,6 +20,7 @@ from .base import (
     register_policy,
 )
 from .contention import Aloha
+from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
 from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
 from .shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK, top_k_mask
 
@@ -28,6 +29,8 @@ __all__ = [
     "SCORES",
     "Adaptive",
     "MaxAge",
+    "OptimisedPeriodic",
+    "PeriodicSchedule",
     "Whittle",
     "AdaptiveState",
     "Aloha",
@@ -45,6 +48,7 @@ __all__ = [
     "check_policy",
     "check_slots",
     "make_policy",
+    "optimise_schedule",
     "policy_kinds",
     "policy_options",
     "register_policy",
