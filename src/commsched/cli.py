@@ -29,6 +29,20 @@ def _format_value(entry: dict[str, Any]) -> str:
     return f"{mean:.4g} [{low:.4g}, {high:.4g}]"
 
 
+def _number(value: Any) -> str:
+    return "inf" if value is None else f"{value:.4g}"
+
+
+def _schedule_at(summary: dict[str, Any], name: str, start: int) -> dict[str, Any] | None:
+    """The optimised table a policy (or the candidate an adaptive policy follows) used in
+    the phase from ``start``, from ``policy_details``."""
+    details = (summary.get("policy_details") or {}).get(name) or {}
+    for entry in [*details.get("phases", ()), *details.get("decisions", ())]:
+        if entry.get("step") == start and entry.get("schedule"):
+            return entry["schedule"]
+    return None
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     """A readable console table of a run's ``summary.json``."""
     lines = []
@@ -51,7 +65,17 @@ def format_summary(summary: dict[str, Any]) -> str:
             if loss:      # a lossy channel: what arrived
                 line += (f"   delivered/step {phase['delivered_per_step'][name]:.2f} "
                          f"(loss {100 * loss:.1f}%)")
+            choice = (phase.get("adaptive") or {}).get(name)
+            if choice:    # an adaptive policy: the candidate it follows in this phase
+                line += f"   -> {choice}"
             lines.append(line)
+            schedule = _schedule_at(summary, name, phase["start"])
+            if schedule:
+                lines.append(f"    {'':<{width}} optimised table: cycle {schedule['cycle']}, "
+                             f"exact {schedule['objective']} at delta = 0 "
+                             f"{_number(schedule['cost'])} (round-robin "
+                             f"{_number(schedule['round_robin_cost'])}, "
+                             f"{schedule['channel']} channel)")
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"

@@ -13,6 +13,7 @@ and the adaptive policy.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -89,13 +90,15 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
                          slots_predictive: int, *, horizon: int = 200,
                          runs: int | None = None, objective: str = "mean",
                          seed: int | np.random.SeedSequence = 0, channel: Any = None,
-                         reset: str = "noise") -> tuple[str, dict[str, Any]]:
+                         reset: str = "noise", schemes: Sequence[Any] | None = None
+                         ) -> tuple[str, dict[str, Any]]:
     """Choose the scheme with the lower simulated error on a fixed model.
 
-    Both schemes are simulated (common random numbers) on ``parameters`` from zero error
-    for ``horizon`` steps; the first ``min(horizon // 2, 2 T_pred)`` steps are a burn-in.
+    The schemes (round-robin and predictive triggering unless ``schemes`` are given) are
+    simulated (common random numbers) on ``parameters`` from zero error for ``horizon``
+    steps; the first ``min(horizon // 2, 2 T_pred)`` steps are a burn-in.
     ``objective="mean"`` compares the mean over steps, systems and runs; ``"worst"`` the
-    largest per-system mean. Ties go to round-robin.
+    largest per-system mean. Ties go to the scheme listed first (round-robin).
 
     Parameters
     ----------
@@ -112,11 +115,14 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
         The channel both schemes are simulated over (default: ideal).
     reset : {"noise", "zero"}
         The reset convention.
+    schemes : sequence of Policy, optional
+        The policies compared, with distinct names (default: ``RoundRobin(slots_periodic,
+        delta)`` and ``Predictive(slots_predictive, delta)``).
 
     Returns
     -------
     choice : str
-        ``"round-robin"`` or ``"predictive"``.
+        The name of the chosen scheme (``"round-robin"`` or ``"predictive"`` by default).
     details : dict
         The compared values with 95% confidence intervals, the horizon and the runs.
     """
@@ -133,9 +139,10 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     # A change that changes nothing marks the start of the measuring window.
     fleet = LinearFleet(parameters.A, covariance=parameters.covariance, mean=parameters.mean,
                         systems=systems, changes=[Change(step=burn_in)])
-    schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed, channel=channel,
-                      reset=reset)
+    if schemes is None:
+        schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
+    result = simulate(fleet, list(schemes), runs=runs, steps=horizon, seed=seed,
+                      channel=channel, reset=reset)
     window = result.phase_statistics()[1]
     values: dict[str, Any] = {}
     for p, name in enumerate(result.policies):
@@ -144,7 +151,9 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
                         "ci95": [float(v) for v in entry["ci95"]],
                         "worst_system_mean": float(result.phase_system_mean[p, 1].max())}
     key = "mean" if objective == "mean" else "worst_system_mean"
-    choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
-              else "round-robin")
+    choice = result.policies[0]
+    for name in result.policies[1:]:          # strictly lower wins: ties to the first
+        if values[name][key] < values[choice][key]:
+            choice = name
     return choice, {**values, "objective": objective, "horizon": horizon, "runs": runs,
                     "burn_in": burn_in}

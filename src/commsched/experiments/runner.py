@@ -219,10 +219,14 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
                     policies: list) -> list[dict[str, Any]]:
     delta, network = scenario.scenario.delta, scenario.network
     decisions: dict[str, dict[int, str]] = {}
+    chosen: dict[str, dict[int, str]] = {}
     for policy, details in zip(policies, result.policy_details):
         if isinstance(policy, Adaptive):
-            decisions.setdefault(policy.criterion, {
-                d["step"]: d["choice"] for d in details["decisions"]})
+            steps = {d["step"]: d["choice"] for d in details["decisions"]}
+            chosen[policy.name] = steps
+            # The criteria's verdicts between the paper's two schemes.
+            if policy.default_candidates:
+                decisions.setdefault(policy.criterion, steps)
     out = []
     for start, _ in result.phases:
         entry: dict[str, Any] = {"bounds": phase_bounds(
@@ -232,6 +236,8 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
         entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
         if "simulation" in decisions:
             entry["criterion"]["simulation"] = decisions["simulation"][start]
+        if chosen:
+            entry["adaptive"] = {name: steps[start] for name, steps in chosen.items()}
         out.append(entry)
     return out
 

@@ -95,6 +95,8 @@ def _annotation(annotation: Any) -> dict[str, Any]:
         if any(not option for option in options):
             return {}
         return options[0] if len(options) == 1 else {"anyOf": options}
+    if origin in (dict, collections.abc.Mapping):
+        return {"type": "object"}
     if origin in (list, tuple, collections.abc.Sequence):
         items = _annotation(args[0]) if args else {}
         return {"type": "array", "items": items} if items else {"type": "array"}

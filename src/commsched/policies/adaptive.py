@@ -1,20 +1,23 @@
-"""The adaptive scheme: pick round-robin or predictive triggering whenever the dynamics change.
+"""The adaptive scheme: pick a scheduler whenever the dynamics change.
 
 As in the paper (Sec. 4.1), change times are known (detected, the systems re-identified), so
-the choice is made at step 0 and at every change step, from the model in force then. Two
+the choice is made at step 0 and at every change step, from the model in force then. The
+candidates are the paper's two schemes, round-robin and predictive triggering, unless
+``candidates`` names others (any registered kind with a shape, with its options). Two
 criteria:
 
 ``"bound"``
     the paper's: predictive iff Lemma 1's bound is below the worst Prop. 1 bound
-    (:func:`commsched.bounds.bound_criterion`);
+    (:func:`commsched.bounds.bound_criterion`); defined for the paper's two schemes only;
 ``"simulation"``
-    beyond the paper (:mod:`commsched.criteria`): simulate both schemes on the current model for a
-    short horizon and take the one with the lower mean (or worst-system) squared error.
+    beyond the paper (:mod:`commsched.criteria`): simulate every candidate on the current
+    model for a short horizon and take the one with the lower mean (or worst-system) squared
+    error.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +25,7 @@ import numpy as np
 
 from ..bounds import LEMMA_VARIANTS, bound_criterion
 from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
-from ..errors import ConfigError, check_choice, check_int
+from ..errors import CommschedError, ConfigError, check_choice, check_int
 from ..seeding import child_seed
 from ..systems.base import SystemParameters
 from .base import (
@@ -32,19 +35,25 @@ from .base import (
     _SegmentedState,
     access_keys,
     initial_age,
+    make_policy,
     register_policy,
 )
-from .schedulers import Predictive, RoundRobin
+from .schedulers import Predictive, RoundRobin  # noqa: F401 (the paper's kinds register first)
 from .shapes import Segment
 
-__all__ = ["Adaptive", "AdaptiveState", "simulation_criterion"]
+__all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "simulation_criterion"]
+
+#: The candidates of an adaptive policy by default: the paper's two schemes.
+DEFAULT_CANDIDATES = ("round-robin", "predictive")
 
 @dataclass(frozen=True, eq=False)
 class AdaptiveState(_SegmentedState):
     """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``.
 
-    ``segments`` are the chosen schemes' shapes from each decision step on (what both
-    engines run); ``age`` as in :class:`~commsched.policies.base.ShapedState`.
+    ``segments`` are the chosen candidates' shapes from each decision step on (what both
+    engines run); ``age`` as in :class:`~commsched.policies.base.ShapedState`;
+    ``schedules`` what the chosen candidate reports of its phase (an optimised table), or
+    None, per decision.
     """
 
     steps: np.ndarray
@@ -53,22 +62,25 @@ class AdaptiveState(_SegmentedState):
     segments: tuple[Segment, ...] = ()
     age: np.ndarray | None = None
     keys: np.ndarray | None = None
+    schedules: tuple = ()
 
     def segment_at(self, step: int) -> Segment:
         """The segment in force at ``step``."""
-        j = int(np.searchsorted(self.steps, step, side="right")) - 1
-        return self.segments[max(j, 0)]
+        for segment in reversed(self.segments):
+            if segment.start <= step:
+                return segment
+        return self.segments[0]
 
 
 class Adaptive(ShapedPolicy):
-    """Switch between round-robin and predictive triggering by a criterion.
+    """Switch between schedulers by a criterion at step 0 and every change step.
 
     Parameters
     ----------
     slots_periodic, slots_predictive : int
-        ``K_per`` and ``K_pred``.
+        ``K_per`` and ``K_pred``; each candidate takes the slots of its kind.
     delta : float
-        Trigger threshold of both schemes.
+        Trigger threshold of the candidates.
     criterion : {"bound", "simulation"}
     name : str, optional
         Defaults to ``"adaptive-<criterion>"``.
@@ -76,51 +88,86 @@ class Adaptive(ShapedPolicy):
         Lemma 1 variant used by the bound criterion.
     horizon, runs, objective
         Settings of the simulation criterion (:func:`simulation_criterion`).
-    decisions : sequence of {"round-robin", "predictive"}, optional
-        Choices already made, one per decision step (step 0 and each change step): the
-        criterion is not evaluated. A sweep decides once per grid point and hands the
-        decisions to every chunk of runs, so all chunks follow the same schedule.
+    decisions : sequence of str, optional
+        Choices already made (candidate names), one per decision step (step 0 and each
+        change step): the criterion is not evaluated. A sweep decides once per grid point
+        and hands the decisions to every chunk of runs, so all chunks follow the same
+        schedule.
+    candidates : sequence of str or mapping, optional
+        The schedulers to choose from: registered kinds (``"max-age"``), or tables with a
+        ``kind`` and that kind's options (``{"kind": "optimised-periodic", "objective":
+        "worst"}``); at least two, with distinct names. Default: round-robin and
+        predictive triggering. Only the simulation criterion takes other candidates.
     """
 
     def __init__(self, slots_periodic: int, slots_predictive: int, delta: float,
                  criterion: str = "simulation", name: str | None = None,
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
-                 objective: str = "mean", decisions: Sequence[str] | None = None) -> None:
+                 objective: str = "mean", decisions: Sequence[str] | None = None,
+                 candidates: Sequence[str | Mapping[str, Any]] | None = None) -> None:
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
         self.horizon = check_int("policy.horizon", horizon, minimum=2)
         self.criterion_runs = None if runs is None else check_int("policy.runs", runs,
                                                                   minimum=2)
-        self.round_robin = RoundRobin(slots_periodic, delta)
-        self.predictive = Predictive(slots_predictive, delta)
-        self.delta = self.round_robin.delta
-        self.slots = max(self.round_robin.slots, self.predictive.slots)
+        self.candidate_specs = _candidate_specs(candidates)
+        self.candidates = tuple(
+            _build_candidate(i, kind, options, slots_periodic, slots_predictive, delta)
+            for i, (kind, options) in enumerate(self.candidate_specs))
+        names = [c.name for c in self.candidates]
+        for i, candidate_name in enumerate(names):
+            if names.index(candidate_name) != i:
+                raise ConfigError(f"policy.candidates[{i}]: a second candidate named "
+                                  f"{candidate_name!r}; give one of them its own name")
+        kinds = sorted(kind for kind, _ in self.candidate_specs)
+        if self.criterion == "bound" and kinds != sorted(DEFAULT_CANDIDATES):
+            raise ConfigError(
+                f"policy.candidates: the bound criterion compares round-robin and predictive "
+                f"triggering only (Prop. 1 against Lemma 1); expected exactly those two "
+                f"kinds, got {[kind for kind, _ in self.candidate_specs]}; use criterion = "
+                f"'simulation' to choose among other schedulers")
+        by_kind = {kind: c for (kind, _), c in zip(self.candidate_specs, self.candidates)}
+        # The paper's pair, for the bound criterion (and code that asks for them).
+        self.round_robin = by_kind.get("round-robin")
+        self.predictive = by_kind.get("predictive")
+        self.delta = self.candidates[0].delta
+        self.network_slots = (slots_periodic, slots_predictive)
+        self.slots = max(c.slots for c in self.candidates)
         self.name = name or f"adaptive-{criterion}"
         if decisions is not None and (isinstance(decisions, str)
                                       or not isinstance(decisions, Sequence)):
-            raise ConfigError(f"policy.decisions: expected a list of 'round-robin' or "
-                              f"'predictive', one per decision step, got {decisions!r}")
+            raise ConfigError(f"policy.decisions: expected a list of candidate names "
+                              f"({', '.join(map(repr, names))}), one per decision step, got "
+                              f"{decisions!r}")
         self.decisions = None if decisions is None else tuple(
-            check_choice(f"policy.decisions[{i}]", choice, ("round-robin", "predictive"))
+            check_choice(f"policy.decisions[{i}]", choice, tuple(names))
             for i, choice in enumerate(decisions))
+
+    @property
+    def default_candidates(self) -> bool:
+        """Whether the candidates are the paper's two schemes with their defaults."""
+        return self.candidate_specs == tuple((kind, ()) for kind in DEFAULT_CANDIDATES)
 
     def decide(self, parameters: SystemParameters, seed: np.random.SeedSequence,
                channel: Any = None, reset: str = "noise") -> tuple[str, dict[str, Any]]:
-        """The criterion's choice for a model, with the numbers it compared.
+        """The criterion's choice (a candidate's name) for a model, with the numbers it
+        compared.
 
-        The simulation criterion simulates over ``channel`` (a
+        The simulation criterion simulates every candidate over ``channel`` (a
         :class:`~commsched.channels.Channel`, None for the ideal one) with ``reset``; the
         bound criterion is the paper's and knows no channel.
         """
         if self.criterion == "bound":
-            return bound_criterion(parameters.A, parameters.covariance, self.delta,
-                                   self.round_robin.slots, self.predictive.slots,
-                                   self.variant)
-        return simulation_criterion(parameters, self.delta, self.round_robin.slots,
-                                    self.predictive.slots, horizon=self.horizon,
-                                    runs=self.criterion_runs, objective=self.objective,
-                                    seed=seed, channel=channel, reset=reset)
+            kind, values = bound_criterion(parameters.A, parameters.covariance, self.delta,
+                                           self.round_robin.slots, self.predictive.slots,
+                                           self.variant)
+            chosen = self.round_robin if kind == "round-robin" else self.predictive
+            return chosen.name, values
+        return simulation_criterion(parameters, self.delta, *self.network_slots,
+                                    horizon=self.horizon, runs=self.criterion_runs,
+                                    objective=self.objective, seed=seed, channel=channel,
+                                    reset=reset, schemes=self.candidates)
 
     def init(self, context: PolicyContext) -> AdaptiveState:
         decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
@@ -140,28 +187,117 @@ class Adaptive(ShapedPolicy):
                 choices.append(choice)
                 found.append(info)
             choices, details = tuple(choices), tuple(found)
-        schemes = {"round-robin": self.round_robin, "predictive": self.predictive}
-        segments = tuple(Segment(step, schemes[choice].shape(context), self.delta)
-                         for step, choice in zip(decision_steps, choices, strict=True))
+        # Each phase runs the chosen candidate's own lowering for that phase (a candidate
+        # that recomputes itself at changes brings the shape of the new model).
+        lowered: dict[str, tuple[tuple[Segment, ...], dict[str, Any]]] = {}
+        for choice in dict.fromkeys(choices):
+            candidate = self.candidate(choice)
+            state = candidate.init(context)
+            segments = candidate.lower(context, state)
+            if isinstance(segments, str):
+                raise CommschedError(f"{self.name}: candidate {choice!r} has no shape to "
+                                     f"switch to: {segments}")
+            about = candidate.describe(state) if hasattr(candidate, "describe") else {}
+            lowered[choice] = (tuple(segments), about)
+        stops = [*decision_steps[1:], context.steps]
+        segments: list[Segment] = []
+        for start, stop, choice in zip(decision_steps, stops, choices, strict=True):
+            own = lowered[choice][0]
+            for index, segment in enumerate(own):
+                end = own[index + 1].start if index + 1 < len(own) else context.steps
+                if segment.start < stop and end > start:
+                    segments.append(Segment(max(start, segment.start), segment.shape,
+                                            segment.delta))
+        schedules = tuple(_phase_entry(lowered[c][1], s)
+                          for s, c in zip(decision_steps, choices, strict=True))
+        segments = tuple(segments)
         return AdaptiveState(np.asarray(decision_steps), tuple(choices), details, segments,
-                             initial_age(segments, context), access_keys(context))
+                             initial_age(segments, context), access_keys(context),
+                             schedules)
+
+    def candidate(self, name: str) -> ShapedPolicy:
+        """The candidate called ``name``."""
+        for candidate in self.candidates:
+            if candidate.name == name:
+                return candidate
+        raise KeyError(f"no candidate {name!r}; have {[c.name for c in self.candidates]}")
 
     def scheme_at(self, step: int, state: AdaptiveState) -> Policy:
-        """The scheme in force at ``step``."""
+        """The candidate in force at ``step``."""
         j = int(np.searchsorted(state.steps, step, side="right")) - 1
-        return self.round_robin if state.choices[j] == "round-robin" else self.predictive
+        return self.candidate(state.choices[max(j, 0)])
 
     def describe(self, state: AdaptiveState) -> dict[str, Any]:
-        """The decisions taken, for the summary."""
-        return {"criterion": self.criterion, "decisions": [
-            {"step": int(s), "choice": c, "details": d}
-            for s, c, d in zip(state.steps, state.choices, state.details)]}
+        """The decisions taken, for the summary (and the candidates, when not the
+        paper's two)."""
+        out: dict[str, Any] = {"criterion": self.criterion}
+        if not self.default_candidates:
+            out["candidates"] = [c.name for c in self.candidates]
+        schedules = state.schedules or (None,) * len(state.choices)
+        out["decisions"] = [{"step": int(s), "choice": c, "details": d,
+                             **({"schedule": e} if e is not None else {})}
+                            for s, c, d, e in zip(state.steps, state.choices, state.details,
+                                                  schedules)]
+        return out
+
+
+def _phase_entry(about: dict[str, Any], step: int) -> Any:
+    """A candidate's own report for the phase from ``step`` (its ``phases`` entry's
+    ``schedule``), or None."""
+    for entry in about.get("phases", ()):
+        if entry.get("step") == step and "schedule" in entry:
+            return entry["schedule"]
+    return None
+
+
+def _candidate_specs(candidates: Any) -> tuple[tuple[str, tuple], ...]:
+    """``(kind, options)`` of each candidate, options as sorted ``(key, value)`` pairs."""
+    if candidates is None:
+        return tuple((kind, ()) for kind in DEFAULT_CANDIDATES)
+    if isinstance(candidates, (str, Mapping)) or not isinstance(candidates, Sequence):
+        raise ConfigError(f"policy.candidates: expected a list of policy kinds or tables "
+                          f"with a kind, got {candidates!r}")
+    if len(candidates) < 2:
+        raise ConfigError(f"policy.candidates: expected at least two candidates to choose "
+                          f"from, got {len(candidates)}")
+    specs = []
+    for i, entry in enumerate(candidates):
+        if isinstance(entry, str):
+            specs.append((entry, ()))
+        elif isinstance(entry, Mapping):
+            if "kind" not in entry:
+                raise ConfigError(f"policy.candidates[{i}].kind: required field is missing")
+            options = {k: v for k, v in entry.items() if k != "kind"}
+            specs.append((entry["kind"], tuple(sorted(options.items()))))
+        else:
+            raise ConfigError(f"policy.candidates[{i}]: expected a policy kind or a table "
+                              f"with a kind, got {entry!r}")
+    return tuple(specs)
+
+
+def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
+                     slots_predictive: int, delta: float) -> ShapedPolicy:
+    from .base import policy_kinds
+    field = f"policy.candidates[{index}]"
+    kinds = tuple(k for k in policy_kinds() if k != "adaptive")
+    if kind == "adaptive":
+        raise ConfigError(f"{field}.kind: an adaptive policy cannot be a candidate of "
+                          f"another; expected one of {', '.join(kinds)}")
+    check_choice(f"{field}.kind", kind, kinds)
+    policy = make_policy(kind, slots_periodic=slots_periodic,
+                         slots_predictive=slots_predictive, delta=delta,
+                         field_name=f"{field}.kind", **dict(options))
+    if not isinstance(policy, ShapedPolicy):
+        raise ConfigError(f"{field}.kind: a {kind!r} policy has no shape the adaptive "
+                          f"policy can switch to (it is not a ShapedPolicy)")
+    return policy
 
 
 @register_policy("adaptive")
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
                    **options: Any) -> Adaptive:
-    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions"}
+    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
+               "candidates"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "

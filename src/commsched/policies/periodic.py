@@ -35,7 +35,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -764,6 +764,7 @@ class OptimisedPeriodic(SlottedPolicy):
 def _make_optimised_periodic(*, slots_periodic: int, slots_predictive: int, delta: float,
                              name: str = "optimised-periodic", slots: int | None = None,
                              cycle: int | None = None,
-                             objective: str = "mean") -> OptimisedPeriodic:
+                             objective: Literal["mean", "worst"] = "mean"
+                             ) -> OptimisedPeriodic:
     return OptimisedPeriodic(slots_periodic if slots is None else slots, delta, name=name,
                              cycle=cycle, objective=objective)

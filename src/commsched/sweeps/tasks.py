@@ -52,15 +52,18 @@ CRITERIA_COLUMNS = (
 def _settings(policy: Adaptive) -> tuple:
     """What an adaptive policy's decision depends on besides the model and the seed."""
     if policy.criterion == "bound":
-        return ("bound", policy.variant)
-    return ("simulation", policy.horizon, policy.criterion_runs, policy.objective)
+        return ("bound", policy.variant, policy.candidate_specs)
+    return ("simulation", policy.horizon, policy.criterion_runs, policy.objective,
+            policy.candidate_specs)
 
 
 def _simulation_reference(scenario: Scenario, policies: Sequence[Policy]) -> Adaptive:
     """The simulation criterion recorded per point: that of the scenario's first adaptive
-    policy with the simulation criterion, else the defaults of :class:`Adaptive`."""
+    policy with the simulation criterion between the paper's two schemes, else the
+    defaults of :class:`Adaptive`."""
     for policy in policies:
-        if isinstance(policy, Adaptive) and policy.criterion == "simulation":
+        if isinstance(policy, Adaptive) and policy.criterion == "simulation" and \
+                policy.default_candidates:
             return policy
     network = scenario.network
     return Adaptive(network.slots_periodic, network.slots_predictive, scenario.scenario.delta,
