@@ -172,7 +172,10 @@ def test_round_robin_in_the_engine_visits_every_system_once_per_period():
 # -- conformance over the registry ---------------------------------------------------------
 
 _OPTIONS = {"adaptive": [{"criterion": "bound"},
-                         {"criterion": "simulation", "horizon": 40, "runs": 8}]}
+                         {"criterion": "simulation", "horizon": 40, "runs": 8},
+                         {"criterion": "simulation", "horizon": 40, "runs": 8, "candidates": [
+                             "round-robin", "optimised-periodic", "max-age", "aloha"]}],
+            "optimised-periodic": [{}, {"objective": "worst", "cycle": 6}]}
 _CONFORMANCE = [pytest.param(kind, options, id=f"{kind}-{i}")
                 for kind in policy_kinds() for i, options in enumerate(_OPTIONS.get(kind, [{}]))]
 

@@ -246,6 +246,10 @@ def advise_command(file, as_json, no_simulation) -> None:
     timeline = channel_timeline(options.get("channel"))
     orders = [p.options.get("order", "blocks") for p in scenario.policy
               if p.kind == "round-robin"]
+    # The optimised periodic schedule of the scenario's first such policy (else defaults).
+    periodic = next(({**({"slots": p.slots} if p.slots is not None else {}),
+                      **{k: v for k, v in p.options.items() if k in ("cycle", "objective")}}
+                     for p in scenario.policy if p.kind == "optimised-periodic"), {})
     starts = (0, *plant.change_steps)
     phases = []
     for j, start in enumerate(starts):
@@ -256,7 +260,8 @@ def advise_command(file, as_json, no_simulation) -> None:
                                  simulate_schemes=not no_simulation,
                                  channel=None if channel.kind == "ideal" else channel,
                                  reset=options.get("reset", "noise"),
-                                 order=orders[0] if orders else "blocks")
+                                 order=orders[0] if orders else "blocks",
+                                 periodic=periodic)
         phases.append({"start": start, **analysis})
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
@@ -276,13 +281,14 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
         lines.append("")
         lines.append(f"from step {phase['start']}:")
         lines.append(f"  {'system':>6} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
-                     f"{'E_per before slot':>18} {'RR mean':>10}")
+                     f"{'E_per before slot':>18} {'RR mean':>10} {'OP mean':>10}")
         for row in phase["systems"]:
             lines.append(f"  {row['system']:>6} {row['gain']:>10.4g} "
                          f"{'yes' if row['assumption1'] else 'no':>5} "
                          f"{row['periodic_bound']:>13.4g} "
                          f"{row['periodic_expectation_delta0']:>18.4g} "
-                         f"{row['periodic_mean_delta0']:>10.4g}")
+                         f"{row['periodic_mean_delta0']:>10.4g} "
+                         f"{_number(row['optimised_periodic_mean_delta0']):>10}")
         lines.append("  (E_per before slot: exact E||e||^2 just before a round-robin slot at "
                      "delta = 0, ideal channel;")
         mean = phase["periodic_mean"]
@@ -290,6 +296,14 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
                      f"{mean['channel']} channel, {mean['order']} order, {mean['reset']} "
                      f"reset" + (f": {mean['note']})" if "note" in mean else
                                  f"; fleet mean {mean['fleet_delta0']:.4g})"))
+        optimised = phase["optimised_periodic"]
+        lines.append(f"  (OP mean: exact long-run mean at delta = 0 of the optimised periodic "
+                     f"schedule over the {optimised['channel']} channel, {optimised['slots']} "
+                     f"slots, cycle {optimised['cycle']}, {optimised['objective']} objective"
+                     + (f", {optimised['note']}" if optimised.get("note") else "") + ";")
+        lines.append(f"   optimised periodic: fleet mean {_number(optimised['mean'])}, worst "
+                     f"system {_number(optimised['worst'])}; round-robin (blocks) "
+                     f"{optimised['objective']}: {_number(optimised['round_robin_cost'])})")
         bounds = phase["predictive_bound"]
         lines.append(f"  worst Prop. 1 bound: {phase['periodic_worst']:.4g}" if
                      phase["periodic_worst"] is not None else "  worst Prop. 1 bound: n/a")

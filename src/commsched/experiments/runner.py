@@ -134,14 +134,17 @@ _MEAN_SYSTEMS = 2000
 def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: int,
                   slots_predictive: int, *, seed: np.random.SeedSequence | int = 0,
                   simulate_schemes: bool = True, channel: Any = None, reset: str = "noise",
-                  order: str = "blocks") -> dict[str, Any]:
+                  order: str = "blocks", periodic: Mapping[str, Any] | None = None
+                  ) -> dict[str, Any]:
     """Everything ``commsched advise`` reports about one model, JSON-ready.
 
     Per system the gain, the Assumption 1 check, the Prop. 1 bound, the exact periodic
-    expectation at ``delta = 0`` just before a slot (ideal channel) and the exact long-run
+    expectation at ``delta = 0`` just before a slot (ideal channel), the exact long-run
     mean of round-robin at ``delta = 0`` over the channel (where a closed form exists: the
-    ideal and the Bernoulli channel); Lemma 1 in each variant; the simulated mean error of
-    each scheme with its CI (over the channel); the verdict of each criterion.
+    ideal and the Bernoulli channel) and that of the optimised periodic schedule
+    (:func:`commsched.policies.optimise_schedule`); Lemma 1 in each variant; the
+    simulated mean error of each scheme with its CI (over the channel); the verdict of
+    each criterion.
 
     Parameters
     ----------
@@ -161,8 +164,12 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         The reset convention.
     order : {"blocks", "circular"}
         Round-robin's order, for its exact mean.
+    periodic : mapping, optional
+        Options of the optimised periodic schedule (``slots``, ``cycle``, ``objective``;
+        default: ``K_per`` slots and the defaults).
     """
     from ..channels import IndependentLoss
+    from ..policies.periodic import OptimisedPeriodic
     from ..policies.schedulers import RoundRobin
     A, covariance = parameters.A, parameters.covariance
     bound_values = phase_bounds(parameters, delta, slots_periodic, slots_predictive)
@@ -170,11 +177,11 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     gains = bounds.gain(A, covariance, delta)
     holds = bounds.assumption1_holds(A, covariance)
     if bound_values.get("periodic_worst") is not None:
-        periodic = bounds.periodic_bound(A, covariance, delta, slots_periodic)
+        periodic_values = bounds.periodic_bound(A, covariance, delta, slots_periodic)
         exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean,
                                             reset=reset)
     else:
-        periodic = exact = np.full(parameters.systems, np.nan)
+        periodic_values = exact = np.full(parameters.systems, np.nan)
     shape = None if channel is None else channel.lower(parameters.systems)
     mean_note = None
     if shape is not None and not isinstance(shape, IndependentLoss):
@@ -189,12 +196,16 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         long_run = bounds.schedule_expectation(A, covariance, table, loss=loss, reset=reset)
     else:
         long_run = np.full(parameters.systems, np.nan)
+    options = dict(periodic or {})
+    optimiser = OptimisedPeriodic(options.pop("slots", slots_periodic), 0.0, **options)
+    schedule = optimiser.schedule(parameters, channel, reset)
     for i in range(parameters.systems):
         systems.append({"system": i, "gain": float(gains[i]),
                         "assumption1": bool(holds[i]),
-                        "periodic_bound": float(periodic[i]),
+                        "periodic_bound": float(periodic_values[i]),
                         "periodic_expectation_delta0": float(exact[i]),
-                        "periodic_mean_delta0": float(long_run[i])})
+                        "periodic_mean_delta0": float(long_run[i]),
+                        "optimised_periodic_mean_delta0": float(schedule.system_costs[i])})
     bound_choice, _ = bounds.bound_criterion(A, covariance, delta, slots_periodic,
                                              slots_predictive)
     verdict = {"bound": bound_choice}
@@ -212,6 +223,7 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
                               "order": order, "reset": reset,
                               "channel": "ideal" if channel is None else channel.kind,
                               **({"note": mean_note} if mean_note else {})},
+            "optimised_periodic": {"slots": optimiser.slots, **schedule.describe()},
             "simulated": simulated, "verdict": verdict}
 
 
