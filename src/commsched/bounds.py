@@ -537,7 +537,7 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
     classes = first.shape[0]
     # Age costs per model class up to the longest distance the series reaches, a block of
     # classes at a time so that memory stays bounded for many distinct models.
-    for attempt in range(2):
+    for _ in range(2):
         block = max(1, _SLOT_CHUNK // (terms * cycle + 1))
         costs = np.zeros(systems)
         converged = np.ones(systems, dtype=bool)
