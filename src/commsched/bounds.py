@@ -248,6 +248,28 @@ def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray
     return costs
 
 
+def _age_table(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
+    """:func:`age_costs` for long horizons: the sums stop where every one has settled (its
+    last increment below 1e-18 of it, a stable system) or overflowed, and the rest is filled
+    with the settled value (``inf`` after an overflow)."""
+    covariance = np.asarray(covariance, dtype=float)
+    A = _per_system(A, covariance)
+    costs = np.empty((covariance.shape[0], horizon + 1))
+    costs[:, 0] = 0.0
+    power = np.broadcast_to(np.eye(A.shape[-1]), A.shape).copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        for h in range(horizon):
+            increment = np.einsum("nij,njk,nik->n", power, covariance, power)
+            costs[:, h + 1] = costs[:, h] + increment
+            power = power @ A
+            if h % 64 == 63 and h + 2 <= horizon:
+                value = costs[:, h + 1]
+                if np.all((increment <= 1e-18 * value) | ~np.isfinite(value)):
+                    costs[:, h + 2:] = np.where(np.isfinite(value), value, np.inf)[:, None]
+                    break
+    return costs
+
+
 def _distinct_models(A: np.ndarray, covariance: np.ndarray,
                     *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Group systems with identical models: alike systems are computed once.
@@ -545,8 +567,8 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
             hi = min(classes, lo + block)
             inside = (model[slot_system] >= lo) & (model[slot_system] < hi)
             A_block = A_model if A.ndim == 2 else A_model[lo:hi]
-            cumulative = _cumulative_costs(age_costs(A_block, covariance_model[lo:hi],
-                                                    terms * cycle), reset)
+            cumulative = _cumulative_costs(_age_table(A_block, covariance_model[lo:hi],
+                                                      terms * cycle), reset)
             part, ok = _slot_costs(cumulative, model - lo, loss, slot_system[inside],
                                   slot_step[inside], cycle, systems, terms)
             mine = (model >= lo) & (model < hi)

@@ -40,12 +40,12 @@ from typing import Any, Literal
 import numpy as np
 
 from ..bounds import (
+    _age_table,
     _cumulative_costs,
     _distinct_models,
     _loss_terms,
     _slot_costs,
     _table_slots,
-    age_costs,
     schedule_expectation,
     stationary_costs,
 )
@@ -69,8 +69,6 @@ _EXACT_LENGTHS = 3
 #: The local search runs when systems x slots per cycle is at most this.
 _SEARCH_BUDGET = 50_000
 _SEARCH_PASSES = 8
-#: Elements of one block of the cost-curve computation.
-_CURVE_BLOCK = 1 << 21
 #: Largest table (slot entries) listed in summaries.
 REPORT_ENTRIES = 10_000
 #: Schedules a policy keeps for models it has seen (the criterion asks again).
@@ -167,7 +165,12 @@ def _objective_value(costs: np.ndarray, objective: str) -> float:
 # -- the problem, by classes of alike systems ------------------------------------------------
 
 class _Classes:
-    """Systems with the same model and loss, with what the optimiser needs of each class."""
+    """Systems with the same model and loss, with what the optimiser needs of each class.
+
+    The loss series keeps :func:`_loss_terms` previous slots; where that is not enough (a
+    lossy unstable system converges slowly) the costs are recomputed with four times as
+    many, as :func:`commsched.bounds.schedule_expectation` does.
+    """
 
     def __init__(self, A: np.ndarray, covariance: np.ndarray, loss: np.ndarray,
                  reset: str, cycle: int) -> None:
@@ -177,51 +180,39 @@ class _Classes:
         self.multiplicity = np.bincount(self.of, minlength=self.count)
         self.members = np.argsort(self.of, kind="stable")          # by class, then index
         self.member_start = np.cumsum(self.multiplicity) - self.multiplicity
-        A_class = A if A.ndim == 2 else A[first]
+        self._A = A if A.ndim == 2 else A[first]
+        self._covariance = covariance[first]
+        self._reset, self._cycle = reset, cycle
         self.loss = loss[first]
-        self.stationary = stationary_costs(A_class, covariance[first])
+        self.stationary = stationary_costs(self._A, self._covariance)
         self.served = self.loss < 1.0
         lossy = self.loss[self.served]
-        # Four times the terms of the loss alone: a lossy unstable system's series
-        # converges more slowly (as in schedule_expectation's second attempt).
         self.terms = _loss_terms(float(lossy.max()) if lossy.size else 0.0)
-        self.terms = 1 if self.terms == 1 else 4 * self.terms
-        self.cumulative = _cumulative_costs(
-            age_costs(A_class, covariance[first], self.terms * cycle + 1), reset)
+        self.cumulative = self._table(self.terms)
+        self._wide: np.ndarray | None = None
+
+    def _table(self, terms: int) -> np.ndarray:
+        return _cumulative_costs(_age_table(self._A, self._covariance,
+                                            terms * self._cycle + 1), self._reset)
+
+    @property
+    def wide(self) -> np.ndarray:
+        """:attr:`cumulative` for four times the terms (computed when first needed)."""
+        if self._wide is None:
+            self._wide = self._table(4 * self.terms)
+        return self._wide
 
     def curves(self, cycle: int) -> np.ndarray:
         """``C(n)``, ``n = 0 .. L``, per class (shape (C, L + 1)): the long-run mean with
-        ``n`` evenly spread slots per cycle of ``L``.
-
-        For a balanced gap sequence every sum of ``m`` consecutive gaps is
-        ``floor(m L / n)`` or one more, ``(m L) mod n`` of them the larger, so the cycle's
-        sum ``sum_t sum_m (1 - p) p^(m-1) (F(E_{t,m}) - F(E_{t-1,m-1}))`` needs no gaps.
-        """
-        n = np.arange(1, cycle + 1)
-        m = np.arange(self.terms + 1)
-        total = m * cycle
-        low = total[None, :] // n[:, None]                        # (L, terms + 1)
-        larger = total[None, :] - low * n[:, None]
-        p = self.loss[:, None]
-        with np.errstate(invalid="ignore", over="ignore"):
-            weights = (1.0 - p) * p ** (m[None, 1:] - 1)         # (C, terms)
+        ``n`` evenly spread slots per cycle of ``L``."""
         out = np.empty((self.count, cycle + 1))
         out[:, 0] = self.stationary
-        block = max(1, _CURVE_BLOCK // (cycle * (self.terms + 1)))
-        with np.errstate(invalid="ignore", over="ignore"):
-            for lo in range(0, self.count, block):
-                rows = slice(lo, min(self.count, lo + block))
-                F = self.cumulative[rows]
-                sums = (n[:, None] - larger)[None] * F[:, low] + np.where(
-                    larger[None] > 0, larger[None] * F[:, low + 1], 0.0)
-                step = np.diff(sums, axis=-1)
-                step = np.where(np.isnan(step), np.inf, step)
-                w = weights[rows, None, :]
-                contribution = np.where(w > 0, w * step, 0.0)
-                value = contribution.sum(axis=-1)
-                tail = contribution[..., -1]
-                ok = (self.terms == 1) | (tail <= 1e-9 * value)
-                out[rows, 1:] = np.where(ok & ~np.isnan(value), value / cycle, np.inf)
+        value, converged = _even_costs(self.cumulative, self.loss, cycle, self.terms)
+        slow = np.flatnonzero(np.any(~converged & np.isfinite(value), axis=1))
+        if slow.size:
+            value[slow], converged[slow] = _even_costs(self.wide[slow], self.loss[slow],
+                                                       cycle, 4 * self.terms)
+        out[:, 1:] = np.where(converged, value, np.inf)
         out[~self.served] = self.stationary[~self.served, None]
         return out
 
@@ -235,8 +226,51 @@ class _Classes:
         loss = self.loss[of]
         value, converged = _slot_costs(self.cumulative, of, loss, systems, steps, cycle,
                                        count, self.terms)
+        if self.terms > 1 and np.any(~converged & np.isfinite(value)):
+            value, converged = _slot_costs(self.wide, of, loss, systems, steps, cycle,
+                                           count, 4 * self.terms)
         served = (np.bincount(systems, minlength=count) > 0) & (loss < 1.0)
         return np.where(served, np.where(converged, value, np.inf), self.stationary[of])
+
+
+#: Elements of one block of the cost-curve computation.
+_CURVE_BLOCK = 1 << 21
+
+
+def _even_costs(cumulative: np.ndarray, loss: np.ndarray, cycle: int, terms: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The long-run mean with ``n = 1 .. L`` evenly spread slots per cycle, per class:
+    ``(values, converged)``, shape (C, L) each.
+
+    For a balanced gap sequence every sum of ``m`` consecutive gaps is ``floor(m L / n)``
+    or one more, ``(m L) mod n`` of them the larger, so the cycle's sum
+    ``sum_t sum_m (1 - p) p^(m-1) (F(E_{t,m}) - F(E_{t-1,m-1}))`` needs no gaps.
+    """
+    classes = cumulative.shape[0]
+    n = np.arange(1, cycle + 1)
+    m = np.arange(terms + 1)
+    low = (m * cycle)[None, :] // n[:, None]                     # (L, terms + 1)
+    larger = (m * cycle)[None, :] - low * n[:, None]
+    p = loss[:, None]
+    values = np.empty((classes, cycle))
+    converged = np.ones((classes, cycle), dtype=bool)
+    block = max(1, _CURVE_BLOCK // (cycle * (terms + 1)))
+    with np.errstate(invalid="ignore", over="ignore"):
+        weights = (1.0 - p) * p ** (m[None, 1:] - 1)             # (C, terms)
+        for lo in range(0, classes, block):
+            rows = slice(lo, min(classes, lo + block))
+            F = cumulative[rows]
+            sums = (n[:, None] - larger)[None] * F[:, low] + np.where(
+                larger[None] > 0, larger[None] * F[:, low + 1], 0.0)
+            step = np.diff(sums, axis=-1)
+            step = np.where(np.isnan(step), np.inf, step)
+            w = weights[rows, None, :]
+            contribution = np.where(w > 0, w * step, 0.0)
+            value = contribution.sum(axis=-1)
+            values[rows] = np.where(np.isnan(value), np.inf, value) / cycle
+            if terms > 1:
+                converged[rows] = contribution[..., -1] <= 1e-9 * value
+    return values, converged
 
 
 # -- allocation ------------------------------------------------------------------------------
@@ -327,7 +361,7 @@ def _place(classes: _Classes, levels: np.ndarray, extra: np.ndarray, cycle: int,
     return systems[order], steps[order]
 
 
-#: Rotations of a group's pattern tried when placing it.
+#: Every rotation of a group's pattern is tried for cycles up to this long.
 _SHIFTS = 256
 
 
@@ -345,13 +379,17 @@ def _per_step(demand: np.ndarray, size: np.ndarray, cycle: int, slots: int) -> n
     placed = np.zeros((groups, cycle), dtype=np.int64)
     load = np.zeros(cycle, dtype=np.int64)
     steps = np.arange(cycle)
-    if cycle <= _SHIFTS:
-        shifts = np.arange(cycle)
-    else:
-        shifts = np.unique(np.linspace(0, cycle - 1, _SHIFTS).round().astype(np.int64))
     for g in np.lexsort((np.arange(groups), -demand)):
         base = np.diff(k * int(demand[g]) // cycle)
-        if groups > 1:
+        if load.any():
+            if cycle <= _SHIFTS:
+                shifts = steps
+            else:
+                # Long cycles: the rotations with the least overlap with the load so far
+                # (sum of squares, by FFT correlation), then the exact criteria on those.
+                overlap = np.fft.irfft(np.fft.rfft(load) * np.conj(np.fft.rfft(base)),
+                                       n=cycle)
+                shifts = np.sort(np.argsort(np.round(overlap), kind="stable")[:16])
             trial = load[None, :] + base[(steps[None, :] - shifts[:, None]) % cycle]
             top = trial.max(axis=1)
             spread = (trial.astype(np.float64) ** 2).sum(axis=1)
