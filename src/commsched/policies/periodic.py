@@ -20,14 +20,17 @@ length ``L``:
    allocation on these curves (``"mean"``), or the smallest worst cost the budget can pay
    for, the rest then spent greedily (``"worst"``); systems with the same model are one
    class, served alike (classes, not systems, are what is computed);
-3. **placement**: at each step the slots go to the groups of systems (same model, same
-   count) furthest behind their share, at most ``K`` per step and one per system, and a
-   group's slots go to its members in turn, so each system's slots are evenly spread;
-4. **exact cost** of the resulting table.
+3. **placement**: systems of one class with one count form a group, whose slots follow a
+   balanced pattern rotated in time; groups are placed busiest first at the rotation that
+   leaves the steps' loads lowest (at most ``K`` per step, one per system), and a group's
+   slots go to its members in turn, so each system's slots are evenly spread;
+4. **exact cost** of the resulting table (for large fleets only for the few lengths whose
+   curves promise most).
 
 The best table over the tried lengths, round-robin's own tables included (so it is never
 worse than round-robin in exact cost), then goes through a local search on the exact cost
-(move one slot of a row to another system) when the fleet is small.
+(move one slot of a row to another system; exchange holders between two rows) when the
+fleet is small.
 """
 
 from __future__ import annotations
