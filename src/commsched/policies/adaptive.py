@@ -145,6 +145,11 @@ class Adaptive(ShapedPolicy):
             for i, choice in enumerate(decisions))
 
     @property
+    def candidate_key(self) -> tuple:
+        """The candidates' kinds and options as a hashable value (lists as tuples)."""
+        return _hashable(self.candidate_specs)
+
+    @property
     def default_candidates(self) -> bool:
         """Whether the candidates are the paper's two schemes with their defaults."""
         return self.candidate_specs == tuple((kind, ()) for kind in DEFAULT_CANDIDATES)
@@ -273,6 +278,15 @@ def _candidate_specs(candidates: Any) -> tuple[tuple[str, tuple], ...]:
             raise ConfigError(f"policy.candidates[{i}]: expected a policy kind or a table "
                               f"with a kind, got {entry!r}")
     return tuple(specs)
+
+
+def _hashable(value: Any) -> Any:
+    """Lists as tuples and tables as sorted pairs, so that candidates can be compared."""
+    if isinstance(value, Mapping):
+        return tuple(sorted((k, _hashable(v)) for k, v in value.items()))
+    if isinstance(value, (list, tuple)):
+        return tuple(_hashable(v) for v in value)
+    return value
 
 
 def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,

@@ -52,9 +52,9 @@ CRITERIA_COLUMNS = (
 def _settings(policy: Adaptive) -> tuple:
     """What an adaptive policy's decision depends on besides the model and the seed."""
     if policy.criterion == "bound":
-        return ("bound", policy.variant, policy.candidate_specs)
+        return ("bound", policy.variant, policy.candidate_key)
     return ("simulation", policy.horizon, policy.criterion_runs, policy.objective,
-            policy.candidate_specs)
+            policy.candidate_key)
 
 
 def _simulation_reference(scenario: Scenario, policies: Sequence[Policy]) -> Adaptive:
