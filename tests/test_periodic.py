@@ -418,3 +418,29 @@ def test_candidates_in_a_scenario_file(tmp_path, capsys):
     assert main(["run", "--config", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert "the bound criterion compares round-robin and predictive" in \
         capsys.readouterr().err
+
+
+def test_sweep_tasks_decide_among_candidates_once_per_point():
+    from commsched.sweeps.tasks import compute_criteria, compute_runs
+    scenario = cs.Scenario.from_dict({
+        "scenario": {"systems": 12, "state_dim": 2, "steps": 80, "runs": 10, "seed": 2,
+                     "delta": 0.05},
+        "dynamics": {"kind": "matrices", "A": [[0.9, 0.0], [0.0, 0.9]]},
+        "noise": {"variance": [0.01, 0.01, 1.0] * 4},
+        "change": [{"step": 40, "systems": [2], "variance": 0.01}],
+        "network": {"slots_periodic": 4, "slots_predictive": 1},
+        "policy": [{"kind": "round-robin"}, {"kind": "predictive"},
+                   {"kind": "optimised-periodic"},
+                   {"kind": "adaptive", "name": "pick", "horizon": 40, "runs": 8,
+                    "candidates": ["round-robin", "predictive", "optimised-periodic"]}]})
+    seeds = np.random.SeedSequence(5).spawn(2)
+    records = compute_criteria(scenario, 0, seeds)
+    decisions = [json.loads(r["decisions"])["pick"] for r in records]
+    assert decisions == ["optimised-periodic"] * 2
+    # The paper's criterion is still recorded between the paper's two schemes.
+    assert {r["simulation_choice"] for r in records} <= {"round-robin", "predictive"}
+    columns = compute_runs(scenario, 0, 0, 0, 10, np.random.SeedSequence(6), records)
+    policy = np.asarray(columns["policy"])
+    error = np.asarray(columns["mean_squared_error"])
+    np.testing.assert_array_equal(error[policy == "pick"],
+                                  error[policy == "optimised-periodic"])
