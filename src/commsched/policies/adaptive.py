@@ -131,7 +131,8 @@ class Adaptive(ShapedPolicy):
         # The paper's pair, for the bound criterion (and code that asks for them).
         self.round_robin = by_kind.get("round-robin")
         self.predictive = by_kind.get("predictive")
-        self.delta = self.candidates[0].delta
+        # A candidate's table may set its own threshold; none transmits below the lowest.
+        self.delta = min(c.delta for c in self.candidates)
         self.network_slots = (slots_periodic, slots_predictive)
         self.slots = max(c.slots for c in self.candidates)
         self.name = name or f"adaptive-{criterion}"
