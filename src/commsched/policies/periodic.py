@@ -69,8 +69,10 @@ _SAMPLED_LENGTHS = 24
 #: this; beyond, only the few best by their cost curves.
 _EXACT_BUDGET = 20_000
 _EXACT_LENGTHS = 3
-#: The local search runs when systems x slots per cycle is at most this.
+#: The local search runs when systems x slots per cycle, and the batches of moves and
+#: exchanges evaluated per pass, are at most these.
 _SEARCH_BUDGET = 50_000
+_SEARCH_BATCHES = 1_200
 _SEARCH_PASSES = 8
 #: Largest table (slot entries) listed in summaries.
 REPORT_ENTRIES = 10_000
@@ -351,7 +353,9 @@ def _place(classes: _Classes, levels: np.ndarray, extra: np.ndarray, cycle: int,
     size = np.bincount(group_of, minlength=group_key.size)
     first_member = np.cumsum(size) - size
     demand = size * (group_key % (cycle + 1))
-    placed = _per_step(demand, size, cycle, slots)                # (G, L)
+    # What a lone system's gaps cost (the lossless sums F), to place it where a step is full.
+    gap_cost = classes.cumulative[group_key // (cycle + 1), :cycle + 1]
+    placed = _per_step(demand, size, cycle, slots, gap_cost)       # (G, L)
     # A group's slots, in step order, go to its members in turn: each member's slots are
     # then spread like the group's.
     per_group = placed.sum(axis=1)
@@ -368,14 +372,17 @@ def _place(classes: _Classes, levels: np.ndarray, extra: np.ndarray, cycle: int,
 _SHIFTS = 256
 
 
-def _per_step(demand: np.ndarray, size: np.ndarray, cycle: int, slots: int) -> np.ndarray:
+def _per_step(demand: np.ndarray, size: np.ndarray, cycle: int, slots: int,
+              gap_cost: np.ndarray) -> np.ndarray:
     """Slots of each group at each step, shape (G, L), at most ``slots`` per step and
     ``size`` per group.
 
     Each group's slots follow a balanced pattern, ``floor((k + 1) D / L) - floor(k D / L)``
     at step ``k`` for a demand ``D``, rotated in time. Groups are placed busiest first,
     each at the rotation that leaves the steps' loads lowest (the largest, then their
-    spread); what a step cannot take moves to the steps with room, evenly.
+    spread). Where no rotation fits, a lone system's slots go to the steps with room
+    nearest to evenly spaced positions, at the phase whose gaps cost least
+    (``gap_cost[g, gap]``); a larger group's excess moves to the steps with room, evenly.
     """
     groups = demand.shape[0]
     k = np.arange(cycle + 1)
@@ -401,7 +408,9 @@ def _per_step(demand: np.ndarray, size: np.ndarray, cycle: int, slots: int) -> n
         else:
             row = base
         excess = np.maximum(load + row - slots, 0)
-        if excess.any():
+        if excess.any() and size[g] == 1 and cycle <= _SHIFTS:
+            row = _snap(int(demand[g]), slots - load, gap_cost[g], cycle)
+        elif excess.any():
             row = row - excess
             room = np.maximum(np.minimum(slots - load - row, size[g] - row), 0)
             spare = np.repeat(steps, room)
@@ -414,10 +423,40 @@ def _per_step(demand: np.ndarray, size: np.ndarray, cycle: int, slots: int) -> n
     return placed
 
 
+def _snap(count: int, room: np.ndarray, gap_cost: np.ndarray, cycle: int) -> np.ndarray:
+    """``count`` distinct steps with ``room``, near evenly spaced positions, as a 0/1 row:
+    of the phases tried (each step with room as the first), the one whose gaps cost
+    least."""
+    free = np.flatnonzero(room > 0)
+    count = min(count, free.size)
+    steps = np.arange(cycle)
+    anchors = free if free.size <= 64 else free[np.linspace(0, free.size - 1, 64).round()
+                                                 .astype(np.int64)]
+    best, best_cost = None, np.inf
+    for anchor in anchors:
+        open_ = room > 0
+        chosen = []
+        for position in anchor + np.arange(count) * cycle / count:
+            distance = np.abs((steps - position + cycle / 2) % cycle - cycle / 2)
+            k = int(np.argmin(np.where(open_, distance, np.inf)))
+            open_[k] = False
+            chosen.append(k)
+        chosen.sort()
+        gaps = np.diff(np.append(chosen, chosen[0] + cycle))
+        with np.errstate(invalid="ignore", over="ignore"):
+            cost = float(gap_cost[gaps].sum())
+        if best is None or cost < best_cost:
+            best, best_cost = chosen, cost
+    return np.bincount(np.asarray(best, dtype=np.int64), minlength=cycle)
+
+
 def _table(systems: np.ndarray, steps: np.ndarray, cycle: int, count: int) -> CyclicTable:
     """A :class:`CyclicTable` from its slots, as runs of consecutive systems per row."""
     order = np.lexsort((systems, steps))
     s, i = steps[order], systems[order]
+    if np.any((s[1:] == s[:-1]) & (i[1:] == i[:-1])):
+        raise CommschedError("optimised-periodic: a system holds two slots of one step "
+                             "(an internal error; please report it)")
     starts = np.ones(s.size, dtype=bool)
     starts[1:] = (s[1:] != s[:-1]) | (i[1:] != i[:-1] + 1)
     first = np.flatnonzero(starts)
@@ -668,7 +707,10 @@ def optimise_schedule(A: np.ndarray, covariance: np.ndarray, slots: int, *,
         if _better(key, best_key):
             best, best_key = (systems, steps, table.cycle), key
     systems, steps, length = best
-    if count * slots * length <= _SEARCH_BUDGET:
+    # A pass evaluates L batches of moves (about N K columns each) and L (L - 1) / 2 of
+    # exchanges (up to K^2 pairs each).
+    if count * slots * length <= _SEARCH_BUDGET and \
+            length * (length + 1) // 2 <= _SEARCH_BATCHES:
         systems, steps = _search(classes, systems, steps, length, slots, objective)
     table = _table(systems, steps, length, count)
     blocks = CyclicTable.blocks(count, slots)
