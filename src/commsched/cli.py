@@ -29,6 +29,20 @@ def _format_value(entry: dict[str, Any]) -> str:
     return f"{mean:.4g} [{low:.4g}, {high:.4g}]"
 
 
+def _number(value: Any) -> str:
+    return "inf" if value is None else f"{value:.4g}"
+
+
+def _schedule_at(summary: dict[str, Any], name: str, start: int) -> dict[str, Any] | None:
+    """The optimised table a policy (or the candidate an adaptive policy follows) used in
+    the phase from ``start``, from ``policy_details``."""
+    details = (summary.get("policy_details") or {}).get(name) or {}
+    for entry in [*details.get("phases", ()), *details.get("decisions", ())]:
+        if entry.get("step") == start and entry.get("schedule"):
+            return entry["schedule"]
+    return None
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     """A readable console table of a run's ``summary.json``."""
     lines = []
@@ -54,7 +68,17 @@ def format_summary(summary: dict[str, Any]) -> str:
             collisions = (phase.get("collisions_per_step") or {}).get(name)
             if collisions:  # contention: messages lost because two shared a channel
                 line += f"   collisions/step {collisions:.2f}"
+            choice = (phase.get("adaptive") or {}).get(name)
+            if choice:    # an adaptive policy: the candidate it follows in this phase
+                line += f"   -> {choice}"
             lines.append(line)
+            schedule = _schedule_at(summary, name, phase["start"])
+            if schedule:
+                lines.append(f"    {'':<{width}} optimised table: cycle {schedule['cycle']}, "
+                             f"exact {schedule['objective']} at delta = 0 "
+                             f"{_number(schedule['cost'])} (round-robin "
+                             f"{_number(schedule['round_robin_cost'])}, "
+                             f"{schedule['channel']} channel)")
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
@@ -226,6 +250,10 @@ def advise_command(file, as_json, no_simulation) -> None:
     timeline = channel_timeline(options.get("channel"))
     orders = [p.options.get("order", "blocks") for p in scenario.policy
               if p.kind == "round-robin"]
+    # The optimised periodic schedule of the scenario's first such policy (else defaults).
+    periodic = next(({**({"slots": p.slots} if p.slots is not None else {}),
+                      **{k: v for k, v in p.options.items() if k in ("cycle", "objective")}}
+                     for p in scenario.policy if p.kind == "optimised-periodic"), {})
     starts = (0, *plant.change_steps)
     phases = []
     for j, start in enumerate(starts):
@@ -236,7 +264,8 @@ def advise_command(file, as_json, no_simulation) -> None:
                                  simulate_schemes=not no_simulation,
                                  channel=None if channel.kind == "ideal" else channel,
                                  reset=options.get("reset", "noise"),
-                                 order=orders[0] if orders else "blocks")
+                                 order=orders[0] if orders else "blocks",
+                                 periodic=periodic)
         phases.append({"start": start, **analysis})
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
@@ -256,13 +285,14 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
         lines.append("")
         lines.append(f"from step {phase['start']}:")
         lines.append(f"  {'system':>6} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
-                     f"{'E_per before slot':>18} {'RR mean':>10}")
+                     f"{'E_per before slot':>18} {'RR mean':>10} {'OP mean':>10}")
         for row in phase["systems"]:
             lines.append(f"  {row['system']:>6} {row['gain']:>10.4g} "
                          f"{'yes' if row['assumption1'] else 'no':>5} "
                          f"{row['periodic_bound']:>13.4g} "
                          f"{row['periodic_expectation_delta0']:>18.4g} "
-                         f"{row['periodic_mean_delta0']:>10.4g}")
+                         f"{row['periodic_mean_delta0']:>10.4g} "
+                         f"{_number(row['optimised_periodic_mean_delta0']):>10}")
         lines.append("  (E_per before slot: exact E||e||^2 just before a round-robin slot at "
                      "delta = 0, ideal channel;")
         mean = phase["periodic_mean"]
@@ -270,6 +300,14 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
                      f"{mean['channel']} channel, {mean['order']} order, {mean['reset']} "
                      f"reset" + (f": {mean['note']})" if "note" in mean else
                                  f"; fleet mean {mean['fleet_delta0']:.4g})"))
+        optimised = phase["optimised_periodic"]
+        lines.append(f"  (OP mean: exact long-run mean at delta = 0 of the optimised periodic "
+                     f"schedule over the {optimised['channel']} channel, {optimised['slots']} "
+                     f"slots, cycle {optimised['cycle']}, {optimised['objective']} objective"
+                     + (f", {optimised['note']}" if optimised.get("note") else "") + ";")
+        lines.append(f"   optimised periodic: fleet mean {_number(optimised['mean'])}, worst "
+                     f"system {_number(optimised['worst'])}; round-robin (blocks) "
+                     f"{optimised['objective']}: {_number(optimised['round_robin_cost'])})")
         bounds = phase["predictive_bound"]
         lines.append(f"  worst Prop. 1 bound: {phase['periodic_worst']:.4g}" if
                      phase["periodic_worst"] is not None else "  worst Prop. 1 bound: n/a")
