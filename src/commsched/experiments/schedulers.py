@@ -19,10 +19,13 @@ from .scenario import Scenario
 POLICIES = (
     {"kind": "round-robin"},
     {"kind": "predictive"},
+    {"kind": "optimised-periodic"},
     {"kind": "max-age"},
     {"kind": "whittle"},
     {"kind": "aloha", "access_probability": 0.2},
-    {"kind": "adaptive", "criterion": "simulation"},
+    {"kind": "adaptive", "criterion": "simulation",
+     "candidates": ["round-robin", "predictive", "optimised-periodic", "whittle"],
+     "name": "adaptive-any"},
 )
 
 

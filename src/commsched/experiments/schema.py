@@ -197,7 +197,9 @@ def scenario_schema() -> dict[str, Any]:
         "channel": _tagged("channel", channel_kinds(), "ideal",
                            "[channel]: whether a transmitted message is delivered"),
         "policy": _tagged("policy", policy_kinds(), None, "[[policy]]: one policy"),
-        "expect": ExpectSection.schema(),
+        # An empty [expect] table is the same as none (what a scenario without one writes).
+        "expect": {"anyOf": [{"type": "object", "maxProperties": 0},
+                             ExpectSection.schema()]},
         "sweep": SweepSection.schema(),
         "sweep.plot": PlotSettings.schema(),
     }
