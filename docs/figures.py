@@ -41,6 +41,7 @@ IMAGES = ROOT / "docs" / "images"
 NUMBERS = IMAGES / "numbers.json"
 README = ROOT / "README.md"
 SWEEP_FILE = "examples/sweep-heterogeneity.toml"
+SCHEDULERS_SWEEP_FILE = "examples/sweep-schedulers.toml"
 
 __all__ = ["CAPTIONS", "FIGURES", "compute", "render_captions", "sweep_cells"]
 
@@ -112,6 +113,17 @@ def cartpole_sine(directory: Path | None) -> dict[str, Any]:
                         identify_with_sine=True)
 
 
+def schedulers(directory: Path | None) -> dict[str, Any]:
+    """Every scheduler on one fleet; the optimised tables' exact costs beside the means."""
+    result = _run("schedulers", 200, 1, directory, "schedulers.png")
+    numbers = _run_numbers(result, experiment="schedulers", seed=1)
+    details = result.summary()["policy_details"]["optimised-periodic"]
+    numbers["optimised_cost"] = [
+        {"cycle": p["schedule"]["cycle"], "cost": p["schedule"]["cost"],
+         "round_robin_cost": p["schedule"]["round_robin_cost"]} for p in details["phases"]]
+    return numbers
+
+
 # -- the sweep -------------------------------------------------------------------------------
 
 def _cell_rows(sweep, summary) -> list[dict[str, Any]]:
@@ -180,13 +192,14 @@ def sweep_heterogeneity(directory: Path | None, workers: int | None = None) -> d
     return {"settings": settings, **_counts(cells), "cell_table": cells}
 
 
-def sweep_cells(points: list[int]) -> list[dict[str, Any]]:
-    """The cells of some grid points of the sweep, computed afresh in this process with the
-    sweep's own seeds (what the sweep gives for them, whatever else it runs)."""
+def sweep_cells(points: list[int], file: str = SWEEP_FILE) -> list[dict[str, Any]]:
+    """The cells of some grid points of a sweep (the heterogeneity one by default),
+    computed afresh in this process with the sweep's own seeds (what the sweep gives for
+    them, whatever else it runs)."""
     import pandas as pd
 
     from commsched.sweeps import compute_criteria, compute_runs, load_sweep, summarise
-    sweep = load_sweep(ROOT / SWEEP_FILE)
+    sweep = load_sweep(ROOT / file)
     runs, criteria = [], []
     for task in sweep.tasks():
         if task.point not in points:
@@ -201,7 +214,46 @@ def sweep_cells(points: list[int]) -> list[dict[str, Any]]:
                 scenario, task.point, task.chunk, task.first_run, task.runs,
                 sweep.runs_seed(task.point, task.chunk))))
     summary = summarise(sweep, pd.concat(runs, ignore_index=True), pd.DataFrame(criteria))
-    return _cell_rows(sweep, summary)
+    return (_best_rows if sweep.plot.show == "best" else _cell_rows)(sweep, summary)
+
+
+def _best_rows(sweep, summary) -> list[dict[str, Any]]:
+    """The categorical diagram's cells: axes, the best policy, its margin, all means."""
+    selected = summary[summary["phase"] == sweep.plot.phase]
+    names = [c[len("mean_squared_error["):-1] for c in summary.columns
+             if c.startswith("mean_squared_error[")]
+    return [{"point": int(row["point"]),
+             **{axis.path: _plain(row[axis.path]) for axis in sweep.axes},
+             "best": row["best"], "runner_up": row["runner_up"],
+             "best_significant": bool(row["best_significant"]),
+             "mean_squared_error": {n: float(row[f"mean_squared_error[{n}]"]) for n in names}}
+            for _, row in selected.sort_values("point").iterrows()]
+
+
+def _best_counts(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """Cells won per policy (and significantly won), in the order of most cells."""
+    won: dict[str, int] = {}
+    for c in cells:
+        won[c["best"]] = won.get(c["best"], 0) + 1
+    clear = {name: sum(1 for c in cells if c["best"] == name and c["best_significant"])
+             for name in won}
+    order = sorted(won, key=lambda name: (-won[name], name))
+    return {"cells": len(cells), "best": {n: won[n] for n in order},
+            "significant": {n: clear[n] for n in order}}
+
+
+def sweep_schedulers(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
+    from commsched.sweeps import load_sweep, run_sweep
+    sweep = load_sweep(ROOT / SCHEDULERS_SWEEP_FILE)
+    with tempfile.TemporaryDirectory() as scratch:  # never a stale, resumed sweep
+        out = Path(scratch) / "sweep"
+        outcome = run_sweep(sweep, out, workers=workers, progress=sys.stderr.isatty(),
+                            plot=directory is not None)
+        if directory is not None:
+            shutil.copyfile(out / "phase_diagram.png", IMAGES / "schedulers_map.png")
+    cells = _best_rows(sweep, outcome.summary)
+    return {"settings": {"file": SCHEDULERS_SWEEP_FILE, "phase": sweep.plot.phase},
+            **_best_counts(cells), "cell_table": cells}
 
 
 # -- captions --------------------------------------------------------------------------------
@@ -331,6 +383,35 @@ def caption_phase_diagram(n: dict) -> str:
            s["homogeneous_winner"].values() else "") + ".*")
 
 
+def _ranking(numbers: dict, j: int) -> str:
+    means = numbers["phases"][j]["mean_squared_error"]
+    plain = [name for name in means if name not in numbers["decisions"]]
+    order = sorted(plain, key=lambda name: means[name])
+    return ", ".join(f"{name} {_f(means[name])}" for name in order)
+
+
+def caption_schedulers(n: dict) -> str:
+    s, m = n["schedulers"], n["sweep-schedulers"]
+    phases = s["phases"]
+    choices = s["decisions"]["adaptive-any"]
+    costs = s["optimised_cost"]
+    won = ", ".join(f"{name} in {count} (significantly in {m['significant'][name]})"
+                    for name, count in m["best"].items())
+    return (
+        f"*Left: `commsched run schedulers --runs {s['settings']['runs']}`: twenty systems,"
+        " each with its own stable A, five of them disturbed; 10% message loss; systems 0..9"
+        f" ten times noisier from step {phases[1]['start']}. Mean squared error, lowest first,"
+        f" steps {phases[0]['start']}-{phases[0]['stop'] - 1}: {_ranking(s, 0)}; after the"
+        f" change: {_ranking(s, 1)}. The optimised table's exact long-run mean at delta = 0"
+        f" is {_f(costs[0]['cost'])} then {_f(costs[1]['cost'])} (round-robin's"
+        f" {_f(costs[0]['round_robin_cost'])} and {_f(costs[1]['round_robin_cost'])}). The"
+        " adaptive policy over four candidates (simulation criterion) picks "
+        + ", then ".join(choices) + "."
+        f" Right: `commsched sweep {m['settings']['file']}`, the policy with the lowest error"
+        f" per cell ({m['cells']} cells; hatched: not significantly better than the"
+        f" runner-up): {won}.*")
+
+
 @dataclass(frozen=True)
 class Figure:
     """One computation of the script: its numbers, and the image it writes (if any)."""
@@ -346,6 +427,8 @@ FIGURES: dict[str, Figure] = {f.key: f for f in [
     Figure("mager-disturbance", "mager_disturbance.png", mager_disturbance),
     Figure("cartpole-sine", None, cartpole_sine),
     Figure("sweep-heterogeneity", "phase_diagram.png", sweep_heterogeneity),
+    Figure("schedulers", "schedulers.png", schedulers),
+    Figure("sweep-schedulers", "schedulers_map.png", sweep_schedulers),
 ]}
 
 #: README caption blocks: name -> (the computations it quotes, its template).
@@ -354,6 +437,7 @@ CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "paper-cartpole": (("paper-cartpole", "mager-disturbance", "cartpole-sine"),
                        caption_paper_cartpole),
     "phase-diagram": (("sweep-heterogeneity",), caption_phase_diagram),
+    "schedulers": (("schedulers", "sweep-schedulers"), caption_schedulers),
 }
 
 _BLOCK = re.compile(r"<!-- figures:(?P<name>[\w-]+) -->\n(?P<body>.*?)\n"
@@ -430,7 +514,7 @@ def compute(keys: list[str], directory: Path | None, workers: int | None = None,
     for key in keys:
         started = time.perf_counter()
         figure = FIGURES[key]
-        options = {"workers": workers} if key == "sweep-heterogeneity" else {}
+        options = {"workers": workers} if key.startswith("sweep-") else {}
         numbers[key] = figure.compute(directory, **options)
         log(f"{key}: {time.perf_counter() - started:.1f} s"
             + (f", wrote docs/images/{figure.image}" if directory and figure.image else ""))

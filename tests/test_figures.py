@@ -122,6 +122,25 @@ def test_sweep_cells_match_a_fresh_computation(stored):
     assert not problems, f"{problems[:5]}: {HINT}"
 
 
+def test_schedulers_numbers_match_a_fresh_run(stored):
+    fresh = figures.compute(["schedulers"], None, log=lambda message: None)
+    problems = figures.differences(stored["schedulers"], fresh["schedulers"])
+    assert not problems, f"{problems[:5]}: {HINT}"
+
+
+def test_scheduler_map_counts_follow_from_the_stored_cells_and_cells_recompute(stored):
+    sweep = stored["sweep-schedulers"]
+    counts = figures._best_counts(sweep["cell_table"])
+    assert {k: sweep[k] for k in counts} == counts
+    cells = sweep["cell_table"]
+    # The first cell of each of the two most frequent winners, simulated again.
+    leaders = list(sweep["best"])[:2]
+    points = sorted({next(c["point"] for c in cells if c["best"] == name) for name in leaders})
+    fresh = figures.sweep_cells(points, figures.SCHEDULERS_SWEEP_FILE)
+    problems = figures.differences([c for c in cells if c["point"] in points], fresh)
+    assert not problems, f"{problems[:5]}: {HINT}"
+
+
 def test_differences_name_what_changed():
     assert figures.differences({"a": [1.0, "x"]}, {"a": [1.0 + 1e-12, "x"]}) == []
     assert figures.differences({"a": [1.0]}, {"a": [1.1]}) == [
