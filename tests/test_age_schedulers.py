@@ -72,3 +72,61 @@ def test_age_kinds_are_registered_with_their_options():
     for kind, cls in (("max-age", MaxAge), ("whittle", Whittle)):
         policy = cs.make_policy(kind, slots_periodic=3, slots_predictive=2, delta=0.1)
         assert isinstance(policy, cls) and policy.slots == 3 and policy.name == kind
+
+
+@pytest.mark.parametrize("p", [0.1, 0.4, 0.7])
+def test_lossy_index_is_kadotas_for_the_linear_age_cost(p):
+    """f(h) = h on a channel losing each message with probability p: W(h) = (s h / 2)
+    (h + 2/s - 1), s = 1 - p (Kadota et al. 2018); p = 0 gives the reliable index."""
+    ages = np.arange(400, dtype=float)        # f(0..399); the series needs the long tail
+    s = 1 - p
+    W = whittle_index(ages, p)
+    h = np.arange(1, 40)
+    np.testing.assert_allclose(W[h], s * h / 2 * (h + 2 / s - 1), rtol=1e-9)
+    np.testing.assert_array_equal(whittle_index(ages, 0.0), whittle_index(ages))
+
+
+def test_lossy_index_is_the_charge_of_indifference_by_monte_carlo():
+    """At the charge C = W(h), transmitting from age h on and from age h + 1 on have the
+    same long-run cost per step (cost of the age plus C per attempt): a renewal argument
+    checked against a direct simulation of the single source over lossy attempts."""
+    a, variance, p, h = 0.95, 1.0, 0.3, 3
+    f = age_costs(np.array([[a]]), np.array([[[variance]]]), 600)[0]
+    charge = whittle_index(f, p)[h]
+    rng = np.random.default_rng(8)
+    lost = rng.random(400_000) < p
+
+    def average_cost(threshold: int) -> float:
+        age, total = 1, 0.0
+        for loss in lost:
+            total += f[age]
+            if age >= threshold:
+                total += charge
+                age = age + 1 if loss else 1
+            else:
+                age += 1
+        return total / lost.size
+
+    first, second = average_cost(h), average_cost(h + 1)
+    assert first == pytest.approx(second, rel=3e-3)
+    # Away from the indifference charge the two thresholds differ clearly.
+    assert abs(average_cost(h + 3) - first) > 10 * abs(first - second)
+
+
+def test_whittle_uses_the_channel_in_force_and_engines_agree():
+    """Under Bernoulli loss the index is the lossy one (it differs from the reliable one),
+    and both engines still agree bit for bit."""
+    variances = np.linspace(0.01, 0.5, 8)
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=variances)
+    channel = cs.Bernoulli(0.4)
+    policies = [Whittle(2, 0.0)]
+    lossy = policies[0].segments(cs.PolicyContext(fleet, 1, 50, channel=((0, channel),)))
+    reliable = policies[0].segments(cs.PolicyContext(fleet, 1, 50))
+    assert not np.allclose(lossy[0].shape.lookup[:, 1:20], reliable[0].shape.lookup[:, 1:20])
+    numpy = cs.simulate(fleet, policies, runs=50, steps=60, seed=2, backend="numpy",
+                        channel=channel)
+    numba = cs.simulate(fleet, policies, runs=50, steps=60, seed=2, backend="numba",
+                        channel=channel)
+    assert numba.engine == "numba"
+    np.testing.assert_array_equal(numpy.transmissions, numba.transmissions)
+    np.testing.assert_allclose(numpy.phase_run_mean, numba.phase_run_mean, rtol=1e-12)
