@@ -55,9 +55,14 @@ def test_to_frame_columns_and_values(result):
 
 def test_to_frame_per_system(result):
     frame = result.to_frame(per_system=True)
-    assert list(frame.columns) == ["policy", "step", "system", "mean_squared_error"]
+    # One meaning per column name: mean_squared_error is the fleet's in every frame and
+    # file; the system's own value has a column of its own.
+    assert list(frame.columns) == ["policy", "step", "system", "mean_squared_error",
+                                   "ci_low", "ci_high", "transmissions",
+                                   "system_mean_squared_error"]
     row = frame[(frame.policy == "predictive") & (frame.step == 20) & (frame.system == 3)]
-    assert row["mean_squared_error"].item() == result.system_mean[1, 20, 3]
+    assert row["system_mean_squared_error"].item() == result.system_mean[1, 20, 3]
+    assert row["mean_squared_error"].item() == result.mean[1, 20]
     fleet_only = simulate(LinearFleet(np.eye(1), covariance=1.0, systems=2),
                           [RoundRobin(1, 0.1)], runs=2, steps=3)
     with pytest.raises(ValueError, match="per_system=True"):

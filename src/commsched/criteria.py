@@ -9,19 +9,40 @@ and the adaptive policy.
     beyond the paper: simulate both schemes on the model in force for a short horizon
     (common random numbers) and take the one with the lower mean (or worst-system) squared
     error; this is the "average performance measure" the paper's discussion asks for.
+
+Cost of the simulation criterion. It simulates about ``_CRITERION_BUDGET`` = 2e5
+system-replicates per step (``runs = min(100, max(4, 2e5 // N))``) for ``horizon`` steps
+and both schemes. A large fleet of *alike* systems (one shared ``A``, one covariance, one
+noise mean, a channel with one set of parameters) is simulated as a smaller fleet of the
+same make-up: ``N / s`` systems with ``K_per / s`` and ``K_pred / s`` slots, for the
+largest integer ``s`` that divides ``N``, ``K_per`` and ``K_pred`` and leaves at least
+``_REDUCED_SYSTEMS`` systems. The bandwidth fractions ``K / N``, the periods ``T_per`` and
+``T_pred`` and (for round-robin) every system's slot pattern are those of the full fleet:
+system ``i`` of the full fleet has exactly the schedule of system ``i // s`` of the reduced
+one, so round-robin's expected fleet mean is the full fleet's exactly. Predictive
+triggering couples the systems only through the ranking of their errors; with exchangeable
+systems its per-system mean depends on the fleet size only through fluctuations of the
+ranking threshold, which are of relative order ``1 / sqrt(K_pred / s)`` and average out
+(the tests compare reduced and full fleets within their confidence intervals). The
+reduced fleet keeps the criterion's sample size (system-replicates per step) and so the
+width of its confidence interval at the budget, while the cost stops growing with ``N``;
+``details`` report ``systems`` and the slots simulated.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import math
+
 import numpy as np
 
 from . import bounds
-from .errors import check_choice
+from .errors import check_choice, is_uniform
 from .systems.base import SystemParameters
 
-__all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "phase_bounds", "simulation_criterion"]
+__all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "criterion_fleet", "criterion_runs",
+           "phase_bounds", "simulation_criterion"]
 
 CRITERIA = ("bound", "simulation")
 OBJECTIVES = ("mean", "worst")
@@ -29,6 +50,8 @@ OBJECTIVES = ("mean", "worst")
 _BOUND_BUDGET = 5_000_000
 #: System-replicates simulated per step by the simulation criterion when runs are automatic.
 _CRITERION_BUDGET = 200_000
+#: Fewest systems of the smaller fleet that stands in for a large fleet of alike systems.
+_REDUCED_SYSTEMS = 20_000
 
 
 def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int,
@@ -85,6 +108,68 @@ def bound_verdict(values: dict[str, Any], variant: str = "precise") -> str:
     return "predictive" if worst is not None and values[key] < worst else "round-robin"
 
 
+def _alike(parameters: SystemParameters, channel: Any) -> bool:
+    """Whether all systems are alike: one A, one covariance, one mean, and a channel with
+    one set of parameters (the ideal channel, or one whose shape has width 1)."""
+    if not (parameters.shared and is_uniform(parameters.covariance)
+            and is_uniform(parameters.mean)):
+        return False
+    if channel is None:
+        return True
+    from .channels import IndependentLoss, MarkovLoss
+    try:
+        shape = channel.lower(1)
+    except Exception:  # noqa: BLE001 -- per-system parameters: a width check refuses 1
+        return False
+    if shape is None:
+        return True
+    if isinstance(shape, IndependentLoss):
+        return shape.loss.shape == (1,)
+    if isinstance(shape, MarkovLoss):
+        return all(getattr(shape, name).shape == (1,) for name in (
+            "good_to_bad", "bad_to_good", "loss_good", "loss_bad"))
+    return False
+
+
+def criterion_fleet(parameters: SystemParameters, slots_periodic: int, slots_predictive: int,
+                    channel: Any = None) -> tuple[int, int, int]:
+    """``(systems, K_per, K_pred)`` the simulation criterion simulates for a model.
+
+    The fleet itself, or for a large fleet of alike systems the smaller fleet of the same
+    make-up described in the module docstring (``N / s`` systems, ``K / s`` slots).
+
+    Parameters
+    ----------
+    parameters : SystemParameters
+        The model in force.
+    slots_periodic, slots_predictive : int
+        ``K_per`` and ``K_pred`` of the full fleet.
+    channel : Channel, optional
+        The channel in force (default: ideal).
+    """
+    systems = parameters.systems
+    # Only where the fewest runs (4) of the whole fleet exceed the budget.
+    if systems * 4 <= _CRITERION_BUDGET or not _alike(parameters, channel):
+        return systems, slots_periodic, slots_predictive
+    common = math.gcd(systems, slots_periodic, slots_predictive)
+    best = 1
+    for divisor in range(1, math.isqrt(common) + 1):
+        if common % divisor:
+            continue
+        for s in (divisor, common // divisor):
+            if systems // s >= _REDUCED_SYSTEMS and s > best:
+                best = s
+    return systems // best, slots_periodic // best, slots_predictive // best
+
+
+def criterion_runs(systems: int, runs: int | None = None) -> int:
+    """Replicates of the simulation criterion for a fleet of ``systems`` (simulated):
+    ``runs`` when given, else ``min(100, max(4, 2e5 // systems))``."""
+    if runs is not None:
+        return runs
+    return int(min(100, max(4, _CRITERION_BUDGET // systems)))
+
+
 def simulation_criterion(parameters: SystemParameters, delta: float, slots_periodic: int,
                          slots_predictive: int, *, horizon: int = 200,
                          runs: int | None = None, objective: str = "mean",
@@ -95,7 +180,9 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     Both schemes are simulated (common random numbers) on ``parameters`` from zero error
     for ``horizon`` steps; the first ``min(horizon // 2, 2 T_pred)`` steps are a burn-in.
     ``objective="mean"`` compares the mean over steps, systems and runs; ``"worst"`` the
-    largest per-system mean. Ties go to round-robin.
+    largest per-system mean. Ties go to round-robin. A large fleet of alike systems is
+    simulated as a smaller fleet of the same make-up (:func:`criterion_fleet`; the module
+    docstring says why that is sound).
 
     Parameters
     ----------
@@ -105,7 +192,8 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     slots_periodic, slots_predictive : int
     horizon : int
     runs : int, optional
-        Replicates; by default ``min(100, max(4, 200000 // N))`` so large fleets stay cheap.
+        Replicates; by default ``min(100, max(4, 200000 // N))`` (``N`` of the fleet
+        simulated) so large fleets stay cheap.
     objective : {"mean", "worst"}
     seed : int or SeedSequence
     channel : Channel, optional
@@ -118,22 +206,28 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     choice : str
         ``"round-robin"`` or ``"predictive"``.
     details : dict
-        The compared values with 95% confidence intervals, the horizon and the runs.
+        The compared values with 95% confidence intervals, the horizon and the runs (and,
+        for a reduced fleet, the ``systems`` and slots simulated).
     """
     from .engine import simulate
     from .policies.schedulers import Predictive, RoundRobin
     from .systems.linear import Change, LinearFleet
 
     check_choice("objective", objective, OBJECTIVES)
-    systems = parameters.systems
-    if runs is None:
-        runs = int(min(100, max(4, _CRITERION_BUDGET // systems)))
-    burn_in = max(1, min(horizon // 2, 2 * bounds.predictive_period(systems,
-                                                                    slots_predictive)))
+    systems, periodic, predictive = criterion_fleet(parameters, slots_periodic,
+                                                    slots_predictive, channel)
+    runs = criterion_runs(systems, runs)
+    burn_in = max(1, min(horizon // 2, 2 * bounds.predictive_period(systems, predictive)))
     # A change that changes nothing marks the start of the measuring window.
-    fleet = LinearFleet(parameters.A, covariance=parameters.covariance, mean=parameters.mean,
-                        systems=systems, changes=[Change(step=burn_in)])
-    schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
+    if systems == parameters.systems:
+        fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
+                            mean=parameters.mean, systems=systems,
+                            changes=[Change(step=burn_in)])
+    else:
+        fleet = LinearFleet(parameters.A, covariance=parameters.covariance[0],
+                            mean=parameters.mean[0], systems=systems,
+                            changes=[Change(step=burn_in)])
+    schemes = [RoundRobin(periodic, delta), Predictive(predictive, delta)]
     result = simulate(fleet, schemes, runs=runs, steps=horizon, seed=seed, channel=channel,
                       reset=reset)
     window = result.phase_statistics()[1]
@@ -146,5 +240,7 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
     key = "mean" if objective == "mean" else "worst_system_mean"
     choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
               else "round-robin")
+    reduced = {} if systems == parameters.systems else {
+        "systems": systems, "slots_periodic": periodic, "slots_predictive": predictive}
     return choice, {**values, "objective": objective, "horizon": horizon, "runs": runs,
-                    "burn_in": burn_in}
+                    "burn_in": burn_in, **reduced}

@@ -35,11 +35,12 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import progress
 from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .policies.base import Policy, PolicyContext
@@ -109,9 +110,10 @@ def lower_channels(timeline: tuple[tuple[int, Channel], ...],
 def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, runs: int,
                     steps: int, rng: np.random.Generator, per_system: bool, traces: bool,
                     phase_starts: tuple[int, ...], channels: tuple[ChannelPhase, ...],
-                    channel_context: ChannelContext, reset: str):
+                    channel_context: ChannelContext, reset: str,
+                    advance: Callable[[int], None] | None = None):
     """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums and
-    the traces (or None)."""
+    the traces (or None). ``advance(1)`` is called after each step."""
     P, N, n = len(policies), plant.systems, plant.state_dim
     phase_of_step = np.searchsorted(phase_starts, np.arange(steps), side="right") - 1
     channel_starts = {phase.start: phase for phase in channels}
@@ -192,6 +194,8 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             if reset == "zero":
                 np.copyto(advanced, 0.0, where=delivered)
             error, advanced = advanced, error
+            if advance is not None:
+                advance(1)
 
     statistics = Statistics(step_sum=step_sum, step_sum_sq=step_sum_sq,
                             transmit_count=transmit_count, delivered_count=delivered_count,
@@ -314,16 +318,20 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     phase_lengths = np.diff([*phase_starts, steps])
 
     trace_error = trace_transmit = trace_delivered = None
-    if engine == "numba":
-        from ._fast.driver import simulate_compiled
-        statistics = simulate_compiled(plant, policies, states, context, channels,
-                                       channel_context, runs=runs, steps=steps, rng=rng,
-                                       per_system=per_system, reset=reset)
-    else:
-        statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
-            plant, policies, states, runs=runs, steps=steps, rng=rng, per_system=per_system,
-            traces=traces, phase_starts=phase_starts, channels=channels,
-            channel_context=channel_context, reset=reset)
+    with progress.task("simulation", steps) as advance:
+        reported = advance if progress.active() else None
+        if engine == "numba":
+            from ._fast.driver import simulate_compiled
+            statistics = simulate_compiled(plant, policies, states, context, channels,
+                                           channel_context, runs=runs, steps=steps, rng=rng,
+                                           per_system=per_system, reset=reset,
+                                           advance=reported)
+        else:
+            statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
+                plant, policies, states, runs=runs, steps=steps, rng=rng,
+                per_system=per_system, traces=traces, phase_starts=phase_starts,
+                channels=channels, channel_context=channel_context, reset=reset,
+                advance=reported)
 
     diverged_step = statistics.diverged_step
     for p in np.flatnonzero(diverged_step >= 0):

@@ -21,6 +21,7 @@ __all__ = [
     "check_int",
     "check_mean",
     "check_real",
+    "is_uniform",
 ]
 
 
@@ -110,11 +111,22 @@ def as_matrix_stack(field: str, value: Any, *, systems: int | None = None,
     return array
 
 
+def is_uniform(array: np.ndarray) -> bool:
+    """Whether every entry along the first axis of ``array`` is the same (e.g. all systems
+    share one covariance). A broadcast view (stride 0) answers at once, without a pass."""
+    array = np.asarray(array)
+    if array.ndim == 0 or array.shape[0] <= 1 or array.strides[0] == 0:
+        return True
+    return bool(np.all(array == array[:1]))
+
+
 def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) -> np.ndarray:
     """Return a ``(N, n, n)`` stack of symmetric positive semi-definite covariances.
 
     Accepts a variance (scalar, ``Sigma = v I``), a list of ``N`` variances, one ``(n, n)``
-    matrix (shared) or a stack of ``N`` matrices.
+    matrix (shared) or a stack of ``N`` matrices. A covariance shared by all systems (a
+    scalar variance, one matrix) is checked once and returned as a read-only broadcast view,
+    so its memory and cost do not grow with ``N``.
     """
     array = _as_float_array(field, value)
     eye = np.eye(state_dim)
@@ -131,15 +143,16 @@ def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) ->
             raise ConfigError(
                 f"{field}: expected a positive semi-definite covariance (a variance >= 0), "
                 f"got smallest eigenvalue {float(variances[system]):.3g} for system {system}")
+        if array.ndim == 0:
+            return np.broadcast_to(float(array) * eye, (systems, state_dim, state_dim))
         return variances[:, None, None] * eye
-    else:
-        array = as_matrix_stack(field, array, systems=systems, state_dim=state_dim)
-        array = np.broadcast_to(array, (systems, state_dim, state_dim))
-    array = np.array(array, dtype=float)
-    if not np.allclose(array, np.swapaxes(array, -1, -2), rtol=1e-10, atol=1e-12):
+    array = as_matrix_stack(field, array, systems=systems, state_dim=state_dim)
+    shared = array.ndim == 2
+    stack = np.array(array[None] if shared else array, dtype=float)
+    if not np.allclose(stack, np.swapaxes(stack, -1, -2), rtol=1e-10, atol=1e-12):
         raise ConfigError(f"{field}: expected a symmetric covariance matrix, got a "
                           "non-symmetric one")
-    eigenvalues = np.linalg.eigvalsh(array)
+    eigenvalues = np.linalg.eigvalsh(stack)
     scale = np.maximum(1.0, np.abs(eigenvalues).max(axis=-1))
     bad = eigenvalues.min(axis=-1) < -1e-10 * scale
     if np.any(bad):
@@ -147,16 +160,21 @@ def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) ->
         raise ConfigError(
             f"{field}: expected a positive semi-definite covariance (a variance >= 0), "
             f"got smallest eigenvalue {eigenvalues[system].min():.3g} for system {system}")
-    return array
+    if shared:
+        return np.broadcast_to(stack[0], (systems, state_dim, state_dim))
+    return stack
 
 
 def check_mean(field: str, value: Any, *, systems: int, state_dim: int) -> np.ndarray:
-    """Return a ``(N, n)`` noise mean from a scalar, an ``n``-vector or an ``(N, n)`` array."""
+    """Return a ``(N, n)`` noise mean from a scalar, an ``n``-vector or an ``(N, n)`` array.
+
+    A mean shared by all systems (a scalar, an ``n``-vector) is a read-only broadcast view.
+    """
     array = _as_float_array(field, value)
     if array.ndim == 0:
-        return np.full((systems, state_dim), float(array))
+        return np.broadcast_to(np.full(state_dim, float(array)), (systems, state_dim))
     if array.ndim == 1 and array.shape[0] == state_dim:
-        return np.broadcast_to(array, (systems, state_dim)).copy()
+        return np.broadcast_to(array.copy(), (systems, state_dim))
     if array.shape == (systems, state_dim):
         return array.copy()
     raise ConfigError(f"{field}: expected a vector of length {state_dim} or an array of shape "

@@ -19,6 +19,8 @@ __all__ = ["SimulationResult", "confidence_interval", "load"]
 SUMMARY_FILE = "summary.json"
 TIMESERIES_FILE = "timeseries.parquet"
 ARRAYS_FILE = "statistics.npz"
+#: Largest total size of the arrays that ``save`` compresses.
+_COMPRESS_BYTES = 8 << 20
 
 
 def _t_quantile(runs: int) -> float:
@@ -234,25 +236,16 @@ class SimulationResult:
         """Tidy :class:`pandas.DataFrame`, one row per policy and step (and system).
 
         Columns: ``policy``, ``step``, ``mean_squared_error`` (mean over systems and
-        runs), ``ci_low``, ``ci_high``, ``transmissions`` (mean per step). With
-        ``per_system=True`` one row per policy, step and system, with ``system`` and the
-        system's ``mean_squared_error`` (mean over runs).
+        runs), ``ci_low``, ``ci_high``, ``transmissions`` (mean per step), and
+        ``delivered`` (mean per step) where a channel can lose messages. With
+        ``per_system=True`` one row per policy, step and system: the same columns, with
+        the same meaning (the fleet's, repeated on each system's row), plus ``system`` and
+        ``system_mean_squared_error`` (that system's mean over runs).
         """
         import pandas as pd
         P, T = self.mean.shape
-        if per_system:
-            if self.system_mean is None:
-                raise ValueError("per-system statistics were not recorded; simulate with "
-                                 "per_system=True (CLI: --per-system)")
-            N = self.system_mean.shape[2]
-            return pd.DataFrame({
-                "policy": np.repeat(np.array(self.policies, dtype=object), T * N),
-                "step": np.tile(np.repeat(np.arange(T), N), P),
-                "system": np.tile(np.arange(N), P * T),
-                "mean_squared_error": self.system_mean.reshape(-1),
-            })
         low, high = confidence_interval(self.mean, self.std, self.runs)
-        return pd.DataFrame({
+        columns = {
             "policy": np.repeat(np.array(self.policies, dtype=object), T),
             "step": np.tile(np.arange(T), P),
             "mean_squared_error": self.mean.reshape(-1),
@@ -260,34 +253,49 @@ class SimulationResult:
             "ci_high": high.reshape(-1),
             "transmissions": self.transmissions.reshape(-1),
             **({} if self.delivered is None else {"delivered": self.delivered.reshape(-1)}),
-        })
+        }
+        if not per_system:
+            return pd.DataFrame(columns)
+        if self.system_mean is None:
+            raise ValueError("per-system statistics were not recorded; simulate with "
+                             "per_system=True (CLI: --per-system)")
+        N = self.system_mean.shape[2]
+        wide = {name: np.repeat(values, N) for name, values in columns.items()}
+        return pd.DataFrame({"policy": wide.pop("policy"), "step": wide.pop("step"),
+                             "system": np.tile(np.arange(N), P * T), **wide,
+                             "system_mean_squared_error": self.system_mean.reshape(-1)})
 
     # -- files ----------------------------------------------------------------------------
     def save(self, directory: str | Path, *, figure: bool = True) -> Path:
         """Write ``summary.json``, ``timeseries.parquet``, ``statistics.npz`` and, with
         ``figure``, ``figure.png`` and ``figure.pdf`` into ``directory``.
 
-        The time series has one row per policy and step; when per-system statistics were
-        recorded it has one row per policy, step and system instead, with ``system``, the
-        system's ``mean_squared_error`` and the fleet's as ``mean_squared_error_fleet``.
+        The time series is :meth:`to_frame`: one row per policy and step, or, when
+        per-system statistics were recorded, one row per policy, step and system (with
+        ``system`` and ``system_mean_squared_error``). The arrays are compressed while
+        they are small (large per-system arrays of floats compress poorly and slowly).
         """
+        from . import progress
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        frame = self.to_frame()
-        if self.system_mean is not None:
-            # One row per system; the fleet-level columns keep a ``_fleet`` suffix.
-            frame = frame.merge(self.to_frame(per_system=True), on=["policy", "step"],
-                                suffixes=("_fleet", ""))
-        frame.to_parquet(directory / TIMESERIES_FILE, index=False)
-        arrays = {name: getattr(self, name) for name in (
-            "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
-            "phase_system_mean", "system_mean", "diverged_step")
-            if getattr(self, name) is not None}
-        np.savez_compressed(directory / ARRAYS_FILE, **arrays)
-        (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
-        if figure:
-            from .plotting import save_figure
-            save_figure(self, directory)
+        with progress.task("saving", 4 if figure else 3, unit="file") as advance:
+            frame = self.to_frame(per_system=self.system_mean is not None)
+            frame.to_parquet(directory / TIMESERIES_FILE, index=False)
+            del frame
+            advance(1)
+            arrays = {name: getattr(self, name) for name in (
+                "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
+                "phase_system_mean", "system_mean", "diverged_step")
+                if getattr(self, name) is not None}
+            small = sum(a.nbytes for a in arrays.values()) <= _COMPRESS_BYTES
+            (np.savez_compressed if small else np.savez)(directory / ARRAYS_FILE, **arrays)
+            advance(1)
+            (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
+            advance(1)
+            if figure:
+                from .plotting import save_figure
+                save_figure(self, directory)
+                advance(1)
         return directory
 
     def plot(self, ax=None, **kwargs):

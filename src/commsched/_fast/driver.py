@@ -7,7 +7,8 @@ simulation takes the fast path, so ``import commsched`` and the CLI stay quick.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,8 @@ _GROUP_BYTES = 256 << 20
 _MAX_GROUPS = 64
 #: Memory allowed for the radix histograms of one group of runs (large fleets).
 _HISTOGRAM_BYTES = 32 << 20
+#: Slices of a phase's steps when progress is reported.
+_PROGRESS_SLICES = 50
 
 _kernels: Any = None
 _import_error: BaseException | None = None
@@ -210,19 +213,70 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
         scale = np.ascontiguousarray(scale, dtype=np.float64)
         if np.all(scale == scale[0]):
             scale = scale[:1].copy()      # one variance for all: one stream less to read
-    return A, factor, scale, np.ascontiguousarray(mean, dtype=np.float64), options
+    # The kernels read the mean only when there is one: no (N, n) copy of zeros.
+    mean = np.ascontiguousarray(mean, dtype=np.float64) if options[1] else np.zeros((1, n))
+    return A, factor, scale, mean, options
+
+
+def _cached(kernel: Any, signature: tuple) -> bool | None:
+    """Whether numba's disk cache holds ``kernel`` for ``signature`` (None: cannot tell).
+
+    Reads the cache index the way numba's own loader does; numba keeps this API private,
+    so any failure means "cannot tell".
+    """
+    try:
+        cache = kernel._cache
+        key = cache._index_key(signature, kernel.targetctx.codegen())
+        return cache._cache_file._load_index().get(key) is not None
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def _prepare(kernel: Any, arguments: tuple) -> None:
+    """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
+    and tell the user, once, when that means compiling and how long it took."""
+    if kernel.signatures:
+        return
+    from .. import progress
+    signature = tuple(kernel.typeof_pyval(a) for a in arguments)
+    cached = _cached(kernel, signature)
+    if cached is False:
+        progress.note("compiling the simulation kernels (first use; once, then cached) ...")
+    started = time.perf_counter()
+    misses = sum(kernel.stats.cache_misses.values())
+    kernel.compile(signature)
+    if sum(kernel.stats.cache_misses.values()) > misses:
+        progress.note(f"compiled the simulation kernels in {time.perf_counter() - started:.1f} s"
+                      f" (cached for later runs in {kernel.stats.cache_path})")
+
+
+def _call(kernel: Any, first: int, stop: int, rest: tuple,
+          advance: Callable[[int], None] | None) -> None:
+    """``kernel(first, stop, *rest)``; with ``advance``, in slices of steps, reporting each
+    (the kernels keep all their state in the arrays, so the slices give the same bits)."""
+    _prepare(kernel, (first, stop, *rest))
+    if advance is None:
+        kernel(first, stop, *rest)
+        return
+    step = max(1, -(-(stop - first) // _PROGRESS_SLICES))
+    for a in range(first, stop, step):
+        b = min(a + step, stop)
+        kernel(a, b, *rest)
+        advance(b - a)
 
 
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
                       context: PolicyContext, channels: Sequence[ChannelPhase],
                       channel_context: Any, *, runs: int, steps: int,
                       rng: np.random.Generator, per_system: bool,
-                      reset: str = "noise") -> Statistics:
+                      reset: str = "noise",
+                      advance: Callable[[int], None] | None = None) -> Statistics:
     """Run the kernels; ``rng`` is the generator the numpy engine hands to ``residuals``.
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws
     them, and the channel outcomes from the same keys as the numpy channel shapes, so both
-    engines see the same noise and the same losses.
+    engines see the same noise and the same losses. ``advance(steps)`` is called as steps
+    finish (the kernels then run in slices of steps; the numbers are the same).
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -305,21 +359,21 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                             plan.ranks_age], dtype=np.int64)
         channel = (channel_params, medium, keys)
         if layout.replicate_parallel:
-            kernels.advance_replicates(
-                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
+            _call(kernels.advance_replicates, start, stop, (
+                j, A, factor, scale, mean, options, schedule, channel, memory,
                 layout.run_edges, group_edges, rng_state, error, squared, step_sum,
                 step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum, channels_max)
+                first_nonfinite, phase_run, phase_system, system_sum, channels_max), advance)
         else:
-            kernels.advance_blocks(
-                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
+            _call(kernels.advance_blocks, start, stop, (
+                j, A, factor, scale, mean, options, schedule, channel, memory,
                 layout.system_edges, run_groups.astype(np.int64), rng_state, error, squared,
                 squared.view(np.uint64), work["mode"], work["threshold"], work["quota"],
                 work["hist"], work["candidates"], work["candidate_count"], work["bucket"],
                 work["rank"], work["above"], work["block_sum"], work["block_sent"],
                 work["block_got"], work["block_hit"], work["block_counts"], work["counts"],
                 step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum)
+                first_nonfinite, phase_run, phase_system, system_sum), advance)
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
     first = first_nonfinite.min(axis=0)

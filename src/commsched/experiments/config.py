@@ -662,8 +662,9 @@ class GaussianNoise(Record):
     variance : float or ndarray, optional
         ``Sigma = variance I``: one variance, a list of ``N``, an (n, n) matrix or ``N`` of
         them (as given; 1.0 when neither this nor ``covariance`` is given).
-    covariance : ndarray, shape (N, n, n), optional
-        Resolved covariances (exclusive with ``variance``).
+    covariance : ndarray, shape (n, n) or (N, n, n), optional
+        One covariance shared by all systems or ``N`` of them, as given (exclusive with
+        ``variance``).
     mean : float or ndarray, optional
         A scalar, an ``n``-vector or an (N, n) array (as given).
     """
@@ -695,9 +696,10 @@ class GaussianNoise(Record):
             raise ConfigError(f"{field}: expected one of {field}.variance or "
                               f"{field}.covariance, got both")
         if "covariance" in values:
-            values["covariance"] = freeze(check_covariance(
-                f"{field}.covariance", values["covariance"], systems=systems,
-                state_dim=state_dim))
+            check_covariance(f"{field}.covariance", values["covariance"], systems=systems,
+                             state_dim=state_dim)
+            # Kept as given (one shared matrix stays one): the fleet resolves it.
+            values["covariance"] = freeze(np.asarray(values["covariance"], dtype=float))
         else:
             values.setdefault("variance", 1.0)
             check_covariance(f"{field}.variance", values["variance"], systems=systems,

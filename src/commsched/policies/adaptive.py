@@ -15,11 +15,13 @@ criteria:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from .. import progress
 from ..bounds import LEMMA_VARIANTS, bound_criterion
 from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
 from ..errors import ConfigError, check_choice, check_int
@@ -132,13 +134,17 @@ class Adaptive(ShapedPolicy):
             details = tuple({"given": True} for _ in decision_steps)
         else:
             choices, found = [], []
-            for j, step in enumerate(decision_steps):
-                # Derived, not spawned: init must give the same decisions every time.
-                seed = child_seed(context.seed, j)
-                choice, info = self.decide(context.plant.parameters(step), seed,
-                                           context.channel_at(step), context.reset)
-                choices.append(choice)
-                found.append(info)
+            # The criterion's simulations report into one stage, in their steps.
+            stage = (progress.task("criterion", len(decision_steps) * self.horizon)
+                     if self.criterion == "simulation" else nullcontext())
+            with stage:
+                for j, step in enumerate(decision_steps):
+                    # Derived, not spawned: init must give the same decisions every time.
+                    seed = child_seed(context.seed, j)
+                    choice, info = self.decide(context.plant.parameters(step), seed,
+                                               context.channel_at(step), context.reset)
+                    choices.append(choice)
+                    found.append(info)
             choices, details = tuple(choices), tuple(found)
         schemes = {"round-robin": self.round_robin, "predictive": self.predictive}
         segments = tuple(Segment(step, schemes[choice].shape(context), self.delta)

@@ -24,6 +24,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import is_uniform
+
 __all__ = ["Plant", "SystemParameters", "noise_factor"]
 
 
@@ -36,9 +38,11 @@ class SystemParameters:
     A : ndarray, shape (n, n) or (N, n, n)
         State transition matrix, shared by all systems when 2-D.
     covariance : ndarray, shape (N, n, n)
-        Covariance ``Sigma_i`` of the residual (process noise) of each system.
+        Covariance ``Sigma_i`` of the residual (process noise) of each system; a read-only
+        broadcast view when all systems share one.
     mean : ndarray, shape (N, n)
-        Mean ``mu_i`` of the residual; non-zero models a load disturbance.
+        Mean ``mu_i`` of the residual; non-zero models a load disturbance. A read-only
+        broadcast view when all systems share one.
     """
 
     A: np.ndarray
@@ -78,22 +82,27 @@ def noise_factor(covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]
     -------
     factor : ndarray, shape (N, n, n)
         Cholesky factors where ``Sigma`` is positive definite, symmetric square roots
-        where it is singular.
+        where it is singular. A read-only broadcast view of one factor when all systems
+        share one covariance.
     scale : ndarray, shape (N,) or None
         Standard deviations when every ``Sigma_i`` is a multiple of the identity (the
         common case ``Sigma_i = sigma_i I``), which lets the engine skip the product.
     """
     covariance = np.asarray(covariance, dtype=float)
-    n = covariance.shape[-1]
+    systems, n = covariance.shape[0], covariance.shape[-1]
+    if is_uniform(covariance):
+        # One covariance for all systems: factorise it once, and keep one copy.
+        sigma = covariance[0]
+        isotropic = bool(np.array_equal(sigma, sigma[0, 0] * np.eye(n)))
+        scale = np.broadcast_to(np.sqrt(sigma[0, 0]), (systems,)) if isotropic else None
+        factor = np.sqrt(sigma[0, 0]) * np.eye(n) if isotropic else _factor(sigma)
+        return np.broadcast_to(factor, (systems, n, n)), scale
     diagonal = np.diagonal(covariance, axis1=-2, axis2=-1)
     isotropic = bool(np.array_equal(covariance, diagonal[:, :1, None] * np.eye(n)))
     scale = np.sqrt(diagonal[:, 0]) if isotropic else None
     if isotropic:
         # The Cholesky factor of v I is sqrt(v) I, exactly: no factorisation per system.
         return scale[:, None, None] * np.eye(n), scale
-    if np.all(covariance == covariance[:1]):
-        # One covariance for all systems: factorise it once.
-        return np.repeat(_factor(covariance[0])[None], covariance.shape[0], axis=0), scale
     try:
         return np.linalg.cholesky(covariance), scale      # one batched LAPACK call
     except np.linalg.LinAlgError:                         # some are singular

@@ -112,7 +112,7 @@ class LinearFleet:
         systems = check_int("systems", systems, minimum=1)
         covariance = check_covariance("covariance", self.covariance, systems=systems,
                                       state_dim=n)
-        mean = (np.zeros((systems, n)) if self.mean is None
+        mean = (np.broadcast_to(np.zeros(n), (systems, n)) if self.mean is None
                 else check_mean("mean", self.mean, systems=systems, state_dim=n))
         given = tuple(self.changes)
         for index, change in enumerate(given):
