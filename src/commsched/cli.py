@@ -29,12 +29,17 @@ def _format_value(entry: dict[str, Any]) -> str:
     return f"{mean:.4g} [{low:.4g}, {high:.4g}]"
 
 
-def format_summary(summary: dict[str, Any]) -> str:
-    """A readable console table of a run's ``summary.json``."""
+def _header(name: str | None, runs: int, steps: int, seed: Any) -> str:
+    return f"{name or 'scenario'}: {runs} runs x {steps} steps, seed {seed}"
+
+
+def format_summary(summary: dict[str, Any], header: bool = True) -> str:
+    """A readable console table of a run's ``summary.json`` (``header``: with its first
+    line, the experiment, runs, steps and seed)."""
     lines = []
-    title = summary.get("experiment") or "scenario"
-    lines.append(f"{title}: {summary['runs']} runs x {summary['steps']} steps, seed "
-                 f"{summary.get('seed')}")
+    if header:
+        lines.append(_header(summary.get("experiment"), summary["runs"], summary["steps"],
+                             summary.get("seed")))
     policies = summary["policies"]
     width = max(len(p) for p in policies) + 2
     for phase in summary["phases"]:
@@ -80,18 +85,57 @@ def _load(name: str | None, config: str | None):
     return load_scenario(config) if config else get_experiment(name)
 
 
-def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet):
+def _estimate(scenario, per_system: bool, dry_run: bool, quiet: bool, **options):
+    """The run's resource estimate: printed for ``dry_run`` (or a long run), refused when
+    it cannot fit in memory (exit 2, before anything is allocated or written)."""
+    from . import resources
+    estimate = resources.estimate(scenario, per_system=per_system or None, **options)
+    if dry_run:
+        click.echo("  " + estimate.describe())
+        click.echo("\n".join(estimate.details()))
+        try:
+            resources.check(estimate, what="the run")
+        except resources.ResourceError as exc:
+            click.echo(f"  would be refused: {exc}")
+        else:
+            click.echo("  fits in the memory available")
+        return estimate
+    resources.check(estimate, what=f"the run of {scenario.name}")
+    if not quiet and estimate.seconds >= LONG_RUN_SECONDS:
+        click.echo("  " + estimate.describe())
+    return estimate
+
+
+def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
+                  estimate=None):
+    from . import progress, resources
     from .experiments import run
-    with warnings.catch_warnings():
+    from .experiments.runner import resolve
+    scenario = resolve(scenario, runs, seed)
+    settings = scenario.scenario
+    if estimate is None:
+        if not quiet:
+            click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
+        estimate = _estimate(scenario, per_system, False, quiet)
+    reporter = progress.Reporter(enabled=not quiet)
+    with progress.reporting(reporter), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # divergence is reported in the summary instead
-        result = run(scenario, runs=runs, seed=seed, per_system=per_system or None)
-    result.save(out, figure=figure)
+        result = run(scenario, per_system=per_system or None)
+        result.save(out, figure=figure)
+    seconds = reporter.seconds.get("simulation")
+    if seconds is not None and result.engine is not None:
+        size = len(result.policies) * result.runs * result.steps * settings.systems
+        resources.record_rate(result.engine, size, seconds)
     summary = result.summary()
     if not quiet:
-        click.echo(format_summary(summary))
+        click.echo(format_summary(summary, header=False))
         click.echo(f"  wrote {out}/summary.json, timeseries.parquet, statistics.npz"
                    + (", figure.png, figure.pdf" if figure else ""))
     return summary
+
+
+#: Runs estimated to take at least this long (seconds) print the estimate with the header.
+LONG_RUN_SECONDS = 10.0
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -139,20 +183,32 @@ def _apply(options):
 @_apply(_run_options)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder [default: results/NAME].")
-@click.option("--per-system", is_flag=True, help="Add per-system rows to the time series.")
+@click.option("--per-system", is_flag=True,
+              help="Add one row per system to the time series (columns system and "
+                   "system_mean_squared_error).")
 @click.option("--no-figure", is_flag=True, help="Skip figure.png and figure.pdf.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
-def run_command(name, config, runs, seed, out, per_system, no_figure, quiet) -> None:
+@click.option("--dry-run", is_flag=True,
+              help="Print the estimated memory and time, and exit without running.")
+def run_command(name, config, runs, seed, out, per_system, no_figure, quiet,
+                dry_run) -> None:
     """Run experiment NAME (or --config FILE) and write summary.json,
     timeseries.parquet, statistics.npz (the arrays commsched.load reads back), figure.png
-    and figure.pdf."""
+    and figure.pdf. Progress goes to stderr (a bar on a terminal); a run that cannot fit
+    in memory is refused before it starts."""
     scenario = _load(name, config)
     if runs is not None or seed is not None:
         from .experiments.runner import resolve
         scenario = resolve(scenario, runs, seed)  # validate before anything is written
+    settings = scenario.scenario
+    if not quiet or dry_run:
+        click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
+    estimate = _estimate(scenario, per_system, dry_run, quiet)
+    if dry_run:
+        return
     out_dir = Path(out) if out else Path("results") / scenario.name
     _run_and_save(scenario, out_dir, runs=None, seed=None, per_system=per_system,
-                  figure=not no_figure, quiet=quiet)
+                  figure=not no_figure, quiet=quiet, estimate=estimate)
 
 
 @cli.command("reproduce")
@@ -160,16 +216,29 @@ def run_command(name, config, runs, seed, out, per_system, no_figure, quiet) -> 
               show_default=True, help="Output folder; one subfolder per experiment.")
 @_apply(_run_options)
 @click.option("--only", multiple=True, help="Run only these experiments (repeatable).")
-def reproduce_command(out, runs, seed, only) -> None:
+@click.option("--dry-run", is_flag=True,
+              help="Print each experiment's estimated memory and time, and exit.")
+def reproduce_command(out, runs, seed, only, dry_run) -> None:
     """Run every paper experiment and write their outputs and a summary table
     (reproduction.md, reproduction.csv)."""
     from .experiments import experiment_names, get_experiment
+    from .experiments.runner import resolve
     names = list(only) or list(experiment_names(paper_only=True))
-    scenarios = [get_experiment(name) for name in names]  # unknown names fail first
+    scenarios = [resolve(get_experiment(name), runs, seed)  # unknown names fail first
+                 for name in names]
+    if dry_run:
+        for scenario in scenarios:
+            settings = scenario.scenario
+            click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
+            _estimate(scenario, False, True, False)
+        return
+    from . import resources
+    for scenario in scenarios:  # refuse before the first experiment runs
+        resources.check(resources.estimate(scenario), what=f"the run of {scenario.name}")
     out_dir = Path(out)
     rows = []
     for scenario in scenarios:
-        summary = _run_and_save(scenario, out_dir / scenario.name, runs=runs, seed=seed,
+        summary = _run_and_save(scenario, out_dir / scenario.name, runs=None, seed=None,
                                 per_system=False, figure=True, quiet=False)
         for phase in summary["phases"]:
             for policy in summary["policies"]:
@@ -215,7 +284,11 @@ def advise_command(file, as_json, no_simulation) -> None:
     from .channels import channel_timeline
     from .experiments import analyse_model, build_plant, load_scenario
     from .experiments.scenario import engine_options, scenario_seed
+    from . import progress, resources
     scenario = load_scenario(file)
+    estimate = resources.estimate(scenario, simulation=False, files=False,
+                                  criterion=not no_simulation, report=True)
+    resources.check(estimate, what=f"the advice for {scenario.name}")
     plant = build_plant(scenario)
     delta, network = scenario.scenario.delta, scenario.network
     options = engine_options(scenario)
@@ -224,16 +297,19 @@ def advise_command(file, as_json, no_simulation) -> None:
               if p.kind == "round-robin"]
     starts = (0, *plant.change_steps)
     phases = []
-    for j, start in enumerate(starts):
-        seed = scenario_seed(scenario, 2).spawn(len(starts))[j]
-        channel = [c for s, c in timeline if s <= start][-1]
-        analysis = analyse_model(plant.parameters(start), delta, network.slots_periodic,
-                                 network.slots_predictive, seed=seed,
-                                 simulate_schemes=not no_simulation,
-                                 channel=None if channel.kind == "ideal" else channel,
-                                 reset=options.get("reset", "noise"),
-                                 order=orders[0] if orders else "blocks")
-        phases.append({"start": start, **analysis})
+    reporter = progress.Reporter()
+    with progress.reporting(reporter), progress.task(
+            "criterion", 0 if no_simulation else len(starts) * CRITERION_HORIZON):
+        for j, start in enumerate(starts):
+            seed = scenario_seed(scenario, 2).spawn(len(starts))[j]
+            channel = [c for s, c in timeline if s <= start][-1]
+            analysis = analyse_model(plant.parameters(start), delta,
+                                     network.slots_periodic, network.slots_predictive,
+                                     seed=seed, simulate_schemes=not no_simulation,
+                                     channel=None if channel.kind == "ideal" else channel,
+                                     reset=options.get("reset", "noise"),
+                                     order=orders[0] if orders else "blocks")
+            phases.append({"start": start, **analysis})
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
     if len(phases) > 1:
@@ -243,6 +319,10 @@ def advise_command(file, as_json, no_simulation) -> None:
         click.echo(json.dumps(_clean(report), indent=2))
         return
     click.echo(_format_advice(report, phases))
+
+
+#: Horizon of the simulation criterion that ``advise`` runs (its default).
+CRITERION_HORIZON = 200
 
 
 def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
@@ -295,12 +375,21 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
 @click.option("--force", is_flag=True,
               help="Discard the results of a different sweep found in --out.")
 @click.option("--quiet", is_flag=True, help="No progress bar; print only errors.")
-def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
+@click.option("--dry-run", is_flag=True,
+              help="Print the estimated memory of the largest task and the sweep's time, "
+                   "and exit.")
+def sweep_command(file, out, workers, scheduler, force, quiet, dry_run) -> None:
     """Run the parameter sweep in FILE (a scenario plus a [sweep] table) and write
     runs/ and criteria/ (Parquet), sweep.json, summary.csv/.parquet and
     phase_diagram.png/.pdf. Interrupted sweeps resume where they stopped."""
     from .sweeps import load_sweep, run_sweep
+    from .sweeps.execute import size_sweep
     sweep = load_sweep(file)  # every grid point is validated before anything runs
+    if dry_run:
+        size = size_sweep(sweep)
+        click.echo(f"{file}: {len(sweep.points)} grid points, {len(sweep.tasks())} tasks")
+        click.echo("  " + size.describe())
+        return
     out_dir = Path(out) if out else Path("results") / Path(file).stem
     say = (lambda message: None) if quiet else (lambda message: click.echo(message, err=True))
     outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, force=force,

@@ -42,7 +42,7 @@ from .errors import check_choice, is_uniform
 from .systems.base import SystemParameters
 
 __all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "criterion_fleet", "criterion_runs",
-           "phase_bounds", "simulation_criterion"]
+           "phase_bounds", "reduced_fleet", "simulation_criterion"]
 
 CRITERIA = ("bound", "simulation")
 OBJECTIVES = ("mean", "worst")
@@ -147,9 +147,24 @@ def criterion_fleet(parameters: SystemParameters, slots_periodic: int, slots_pre
     channel : Channel, optional
         The channel in force (default: ideal).
     """
-    systems = parameters.systems
-    # Only where the fewest runs (4) of the whole fleet exceed the budget.
-    if systems * 4 <= _CRITERION_BUDGET or not _alike(parameters, channel):
+    if not _alike(parameters, channel):
+        return parameters.systems, slots_periodic, slots_predictive
+    return reduced_fleet(parameters.systems, slots_periodic, slots_predictive)
+
+
+def reduced_fleet(systems: int, slots_periodic: int, slots_predictive: int
+                  ) -> tuple[int, int, int]:
+    """``(N / s, K_per / s, K_pred / s)`` for the largest integer ``s`` that divides all
+    three and leaves at least ``_REDUCED_SYSTEMS`` systems, where the fewest runs (4) of
+    the whole fleet exceed the criterion's budget; else ``(N, K_per, K_pred)``. For alike
+    systems only (:func:`criterion_fleet`).
+
+    Parameters
+    ----------
+    systems, slots_periodic, slots_predictive : int
+        ``N``, ``K_per`` and ``K_pred`` of the full fleet.
+    """
+    if systems * 4 <= _CRITERION_BUDGET:
         return systems, slots_periodic, slots_predictive
     common = math.gcd(systems, slots_periodic, slots_predictive)
     best = 1

@@ -138,7 +138,7 @@ def check_covariance(field: str, value: Any, *, systems: int, state_dim: int) ->
             raise ConfigError(f"{field}: expected a variance or a list of {systems} variances, "
                               f"got a list of {array.shape[0]}")
         variances = np.broadcast_to(array, (systems,))
-        if np.any(variances < 0):
+        if np.any(array < 0):
             system = int(np.flatnonzero(variances < 0)[0])
             raise ConfigError(
                 f"{field}: expected a positive semi-definite covariance (a variance >= 0), "

@@ -16,6 +16,7 @@ Without a current reporter :func:`task` yields a no-op and costs nothing.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -36,6 +37,17 @@ def _noop(count: int = 1) -> None:
     return None
 
 
+def _size(stream: IO[str]) -> dict[str, int]:
+    """The terminal's width and height for tqdm; 80 x 24 where it reports none (a new
+    pseudo-terminal says 0 x 0, and tqdm would then hide its bar)."""
+    try:
+        size = os.get_terminal_size(stream.fileno())
+        columns, lines = size.columns, size.lines
+    except (AttributeError, OSError, ValueError):
+        columns = lines = 0
+    return {"ncols": columns if columns > 0 else 80, "nrows": lines if lines > 0 else 24}
+
+
 class _Stage:
     """One stage being reported: a bar, or the 10% lines."""
 
@@ -52,8 +64,8 @@ class _Stage:
             from tqdm.auto import tqdm
             wait = max(0.0, reporter.delay - (self.started - reporter.started))
             self.bar = tqdm(total=self.total, desc=name, unit=unit, file=reporter.stream,
-                            delay=wait, leave=True, dynamic_ncols=True, mininterval=0.2,
-                            unit_scale=self.total >= 10_000)
+                            delay=wait, leave=True, mininterval=0.2,
+                            unit_scale=self.total >= 10_000, **_size(reporter.stream))
 
     def advance(self, count: int = 1) -> None:
         count = min(int(count), self.total - self.done)
@@ -72,7 +84,7 @@ class _Stage:
             return
         elapsed = now - self.started
         left = elapsed * (self.total - self.done) / self.done
-        self.reporter.write(f"{self.name}: {10 * tenth}% ({self.done}/{self.total} "
+        self.reporter.write(f"{self.name}: {100 * self.done // self.total}% ({self.done}/{self.total} "
                             f"{self.unit}s, {elapsed:.0f} s, about {left:.0f} s left)")
 
     def close(self) -> float:

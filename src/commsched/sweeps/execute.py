@@ -10,6 +10,7 @@ whatever the executor, the number of workers or the order in which tasks finish.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import time
@@ -27,7 +28,7 @@ from .spec import Sweep, Task
 from .store import SweepStore
 from .tasks import compute_criteria, compute_runs
 
-__all__ = ["SweepOutcome", "run_sweep"]
+__all__ = ["SweepOutcome", "SweepSize", "check_sweep_size", "run_sweep", "size_sweep"]
 
 #: System-steps per second assumed when sizing the embedded executor (a cautious rate:
 #: the numpy engine's; the compiled engine is faster).
@@ -94,6 +95,72 @@ def _task_cost(sweep: Sweep, task: Task) -> float:
     # The simulation criterion: 2 schemes, 200 steps, about min(100, 2e5 / N) runs.
     runs = min(100, max(4, 200_000 // settings.systems))
     return (1 + len(point.change_steps)) * 2 * 200 * runs * settings.systems
+
+
+@dataclass(frozen=True)
+class SweepSize:
+    """A sweep's resources, estimated before anything runs (:func:`size_sweep`).
+
+    Attributes
+    ----------
+    largest : Estimate
+        The task with the largest peak memory.
+    point : int
+        Its grid point.
+    system_steps : int
+        Of every task together.
+    """
+
+    largest: Any
+    point: int
+    system_steps: int
+
+    @property
+    def seconds(self) -> float:
+        """Serial time of the whole sweep at the largest task's rate."""
+        return self.system_steps / self.largest.rate
+
+    def describe(self) -> str:
+        """Two lines: the largest task's memory, the whole sweep's serial time."""
+        from ..resources import _format_seconds, format_bytes
+        task = self.largest
+        return (f"largest task (grid point {self.point}): peak memory about "
+                f"{format_bytes(task.memory)}\n  whole sweep: about "
+                f"{_format_seconds(self.seconds)} serially ({self.system_steps:.3g} "
+                f"system-steps at {task.rate:.2g}/s with the {task.engine} engine)")
+
+
+def size_sweep(sweep: Sweep) -> SweepSize:
+    """Estimate every task of ``sweep`` (memory and system-steps), allocating nothing.
+
+    Parameters
+    ----------
+    sweep : Sweep
+    """
+    from .. import resources
+    largest, where, steps = None, 0, 0
+    for point, scenario in enumerate(sweep.points):
+        chunk = resources.estimate(scenario, runs=min(sweep.runs_per_task,
+                                                      scenario.scenario.runs),
+                                   files=False, criterion=False)
+        criteria = resources.estimate(scenario, simulation=False, files=False)
+        chunks = math.ceil(scenario.scenario.runs / sweep.runs_per_task)
+        steps += chunks * chunk.system_steps + criteria.system_steps  # and its criteria
+        for estimate in (chunk, criteria):
+            if largest is None or estimate.memory > largest.memory:
+                largest, where = estimate, point
+    return SweepSize(largest, where, steps)
+
+
+def check_sweep_size(sweep: Sweep) -> SweepSize:
+    """Refuse a sweep with a task that cannot fit in this machine's memory, naming the grid
+    point (before any folder is created or Dask started); return the sizes."""
+    from .. import resources
+    size = size_sweep(sweep)
+    values = ", ".join(f"{path} = {value!r}" for path, value in sweep.values(size.point).items())
+    resources.check(size.largest, what=f"sweep grid point {size.point}"
+                    + (f" ({values})" if values else "") + ": one of its tasks")
+    return size
 
 
 class _InProcess:
@@ -187,7 +254,7 @@ def _check_workers(client, address: str, log: Callable[[str], None]) -> int:
 
 @contextmanager
 def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler: str | None,
-              log: Callable[[str], None]):
+              log: Callable[[str], None], size: SweepSize | None = None):
     if scheduler is not None:
         from distributed import Client
         try:
@@ -206,6 +273,13 @@ def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler:
     if workers is None:
         seconds = sum(_task_cost(sweep, t) for t in pending) / ENGINE_RATE
         workers = 1 if seconds < IN_PROCESS_SECONDS or cores < 2 else min(cores, len(pending))
+        if workers > 1 and size is not None:
+            # As many worker processes as the largest task fits into memory side by side.
+            from ..resources import USABLE_FRACTION, available_memory
+            room = available_memory()
+            if room is not None:
+                fits = int(USABLE_FRACTION * room // max(size.largest.memory, 1))
+                workers = max(1, min(workers, fits))
     if workers == 1:
         yield _InProcess()
         return
@@ -278,6 +352,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
                           "--scheduler (existing cluster), got both")
     if workers is not None:
         workers = check_int("--workers", workers, minimum=1)
+    # Every grid point's size first: a task that cannot fit in memory is refused before
+    # any folder is created or Dask started.
+    size = check_sweep_size(sweep)
     store = SweepStore(out)
     # Refuse a different sweep before starting anything, and write nothing until the
     # executor is up (a bad --scheduler must not leave a folder behind).
@@ -295,7 +372,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
 
     try:
         if pending:
-            with _executor(sweep, pending, workers, scheduler, log) as executor:
+            with _executor(sweep, pending, workers, scheduler, log, size) as executor:
                 description = executor.description
                 finished = store.open(sweep, force=force)
                 pending = [t for t in tasks if t.id not in finished]
