@@ -12,7 +12,10 @@ included), for the workloads of :mod:`benchmarks.workloads` under the compiled a
 numpy engine. Each workload also gets its two references, measured in the same run: a
 plain Python loop (on a reduced size, reported as a rate) and the rate of drawing its
 standard normals alone (the hardware floor); every row shows its ratio to both. Then the
-peak memory of workload (c) at two horizons, and the command line end to end.
+peak memory of workload (c) at two horizons, and the command line end to end: ``commsched
+--help``, ``commsched run paper-synthetic``, and the large-fleet scenarios
+``benchmarks/fleet-1e5.toml`` and ``fleet-1e6.toml`` against in-process ``simulate``
+(:mod:`benchmarks.fleet`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 if not __package__:                       # run as a script: make the package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.fleet import fleet_acceptance, fleet_rows, format_fleet  # noqa: E402
 from benchmarks.reference import normals_per_second, plain_loop_rate  # noqa: E402
 from benchmarks.workloads import Workload, large_fleet, suite  # noqa: E402
 
@@ -272,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated: compiled, numpy [compiled,numpy]")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory table")
     parser.add_argument("--no-cli", action="store_true", help="skip the CLI timings")
+    parser.add_argument("--no-fleet", action="store_true",
+                        help="skip the large fleets end to end (benchmarks/fleet-1e*.toml)")
+    parser.add_argument("--only-fleet", action="store_true",
+                        help="only the large fleets end to end")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 5)
@@ -286,12 +294,25 @@ def main(argv: list[str] | None = None) -> int:
 
     warm = _warm_up(["numba" if e == "compiled" else e for e in engines])
     machine = _machine()
+    if args.only_fleet:
+        fleet = fleet_rows(args.quick, args.repeats, log=log)
+        print(f"# commsched end to end at large fleets{' (quick)' if args.quick else ''}")
+        print(", ".join(f"{k}: {v}" for k, v in machine.items()) + "\n")
+        print(format_fleet(fleet))
+        print("\nTargets:")
+        for line in fleet_acceptance(fleet):
+            print(f"- {line}")
+        if args.json is not None:
+            args.json.write_text(json.dumps({"machine": machine, "fleet": fleet}, indent=2)
+                                 + "\n")
+        return 0
     normals, how = normals_per_second(count=1 << 22 if args.quick else 1 << 25)
     log(f"warm-up (compile or load the kernels): {warm:.1f} s; normals: {normals:.3g}/s "
         f"({how})")
     rows = benchmark_rows(args.quick, repeats, engines, normals, log=log)
     memory = [] if args.no_memory else memory_rows(args.quick, log=log)
     cli = None if args.no_cli else cli_timings(args.quick, log=log)
+    fleet = [] if args.no_cli or args.no_fleet else fleet_rows(args.quick, log=log)
 
     print(f"# commsched benchmarks{' (quick)' if args.quick else ''}")
     print(", ".join(f"{k}: {v}" for k, v in machine.items()))
@@ -307,14 +328,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\ncommsched --help: {np.median(cli['help']):.2f} s; commsched run "
               f"paper-synthetic --runs {cli['runs']}: {np.median(cli['run']):.2f} s "
               f"(median of {len(cli['run'])}, figure and files included)")
+    if fleet:
+        print("\nLarge fleets end to end (benchmarks/fleet-1e5.toml, fleet-1e6.toml: shared "
+              "4 x 4 A, variance 0.01, T = 300, one run, round-robin + predictive + "
+              "adaptive-simulation; fresh process each, best of the repeats)\n")
+        print(format_fleet(fleet))
     if not args.quick:
         print("\nTargets:")
-        for line in acceptance(rows, cli):
+        for line in acceptance(rows, cli) + fleet_acceptance(fleet):
             print(f"- {line}")
     if args.json is not None:
         args.json.write_text(json.dumps({"machine": machine, "normals_per_second": normals,
                                          "normals": how, "repeats": repeats, "rows": rows,
-                                         "memory": memory, "cli": cli}, indent=2) + "\n")
+                                         "memory": memory, "cli": cli, "fleet": fleet},
+                                        indent=2) + "\n")
     return 0
 
 

@@ -44,6 +44,15 @@ def _per_system(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.asarray(A, dtype=float), covariance.shape)
 
 
+def _traces(covariance: np.ndarray) -> np.ndarray:
+    """``Tr Sigma_i`` per system, shape (N,); one trace for a covariance shared by all
+    systems (a broadcast view)."""
+    covariance = np.asarray(covariance, dtype=float)
+    if covariance.shape[0] > 1 and covariance.strides[0] == 0:
+        return np.broadcast_to(np.trace(covariance[0]), covariance.shape[:1])
+    return np.trace(covariance, axis1=-2, axis2=-1)
+
+
 def _spectral_norm(matrices: np.ndarray) -> np.ndarray:
     return np.linalg.norm(matrices, ord=2, axis=(-2, -1))
 
@@ -108,8 +117,7 @@ def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
     delta : float
         Trigger threshold.
     """
-    return _norms_per_system(A, covariance) ** 2 * delta + np.trace(covariance, axis1=-2,
-                                                                     axis2=-1)
+    return _norms_per_system(A, covariance) ** 2 * delta + _traces(covariance)
 
 
 def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
@@ -130,7 +138,7 @@ def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     -------
     ndarray of bool, shape (N,)
     """
-    trace = np.trace(covariance, axis1=-2, axis2=-1)
+    trace = _traces(covariance)
     return (trace > 0) & (_norms_per_system(A, covariance) >= 1.0 - 1e-12)
 
 
@@ -162,7 +170,7 @@ def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
     period = periodic_period(covariance.shape[0], slots_periodic)
     with np.errstate(over="ignore", invalid="ignore"):
         norms = _power_norms(A, period + 1)        # (T + 1,) or (T + 1, N)
-        trace = np.trace(covariance, axis1=-2, axis2=-1)
+        trace = _traces(covariance)
         return norms[period] * delta + norms[:period].sum(axis=0) * trace
 
 
@@ -359,7 +367,7 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
     period = predictive_period(systems, slots_predictive)
     order = np.argsort(gain(A, covariance, delta), kind="stable")
     norms = _norms_per_system(A, covariance)[order] ** 2
-    traces = np.trace(covariance, axis1=-2, axis2=-1)[order]
+    traces = _traces(covariance)[order]
     groups = np.arange(1, period + 1)
     if variant == "group-max":
         representatives = np.minimum(groups * slots_predictive, systems) - 1

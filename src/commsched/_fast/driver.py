@@ -35,6 +35,8 @@ _PROGRESS_SLICES = 50
 
 _kernels: Any = None
 _import_error: BaseException | None = None
+#: Whether this process has said that it compiles the kernels.
+_announced = False
 
 
 def available() -> bool:
@@ -239,8 +241,10 @@ def _prepare(kernel: Any, arguments: tuple) -> None:
         return
     from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
+    global _announced
     cached = _cached(kernel, signature)
-    if cached is False:
+    if cached is False and not _announced:
+        _announced = True
         progress.note("compiling the simulation kernels (first use; once, then cached) ...")
     started = time.perf_counter()
     misses = sum(kernel.stats.cache_misses.values())
