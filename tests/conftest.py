@@ -144,3 +144,9 @@ def helpers() -> SimpleNamespace:
         squared_error_moments=squared_error_moments, ScriptedPlant=ScriptedPlant,
         assert_within=assert_within, assert_at_most=assert_at_most,
         assert_at_least=assert_at_least, K_SIGMA=K_SIGMA)
+
+
+@pytest.fixture(autouse=True)
+def _private_rate_cache(tmp_path_factory, monkeypatch):
+    """Runs remember their measured rate in the user's cache folder: not the tests'."""
+    monkeypatch.setenv("COMMSCHED_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "cache"))

@@ -281,10 +281,10 @@ def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None
 def advise_command(file, as_json, no_simulation) -> None:
     """Which scheme to deploy for the fleet in scenario FILE: bounds, exact periodic
     expectations, simulated means and the verdict of each criterion, per phase."""
+    from . import progress, resources
     from .channels import channel_timeline
     from .experiments import analyse_model, build_plant, load_scenario
     from .experiments.scenario import engine_options, scenario_seed
-    from . import progress, resources
     scenario = load_scenario(file)
     estimate = resources.estimate(scenario, simulation=False, files=False,
                                   criterion=not no_simulation, report=True)

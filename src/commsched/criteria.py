@@ -26,14 +26,15 @@ ranking threshold, which are of relative order ``1 / sqrt(K_pred / s)`` and aver
 (the tests compare reduced and full fleets within their confidence intervals). The
 reduced fleet keeps the criterion's sample size (system-replicates per step) and so the
 width of its confidence interval at the budget, while the cost stops growing with ``N``;
-``details`` report ``systems`` and the slots simulated.
+``details`` report ``systems`` and the slots simulated. With ``objective="worst"`` the
+largest per-system mean is taken over the reduced fleet's systems, each of which stands for
+``s`` alike systems of the full fleet.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import math
+from typing import Any
 
 import numpy as np
 

@@ -29,6 +29,8 @@ __all__ = ["Reporter", "active", "current", "note", "reporting", "task"]
 
 #: Seconds a run has taken before its progress is shown.
 DELAY = 2.0
+#: Environment variable that sets another delay (seconds; 0 shows progress at once).
+DELAY_VARIABLE = "COMMSCHED_PROGRESS_DELAY"
 
 _current: ContextVar[Reporter | None] = ContextVar("commsched_progress", default=None)
 
@@ -84,8 +86,9 @@ class _Stage:
             return
         elapsed = now - self.started
         left = elapsed * (self.total - self.done) / self.done
-        self.reporter.write(f"{self.name}: {100 * self.done // self.total}% ({self.done}/{self.total} "
-                            f"{self.unit}s, {elapsed:.0f} s, about {left:.0f} s left)")
+        percent = 100 * self.done // self.total
+        self.reporter.write(f"{self.name}: {percent}% ({self.done}/{self.total} {self.unit}s, "
+                            f"{elapsed:.0f} s, about {left:.0f} s left)")
 
     def close(self) -> float:
         if self.bar is not None:
@@ -102,8 +105,9 @@ class Reporter:
         Where to write (default: ``sys.stderr`` at the time of writing).
     bar : bool, optional
         tqdm bars (default: when ``stream`` is a terminal) or lines per 10%.
-    delay : float
-        Seconds from the reporter's creation before anything is shown.
+    delay : float, optional
+        Seconds from the reporter's creation before anything is shown (default: the
+        environment variable ``COMMSCHED_PROGRESS_DELAY``, else 2).
     enabled : bool
         False shows nothing (stages are still timed).
 
@@ -114,7 +118,7 @@ class Reporter:
     """
 
     def __init__(self, stream: IO[str] | None = None, *, bar: bool | None = None,
-                 delay: float = DELAY, enabled: bool = True) -> None:
+                 delay: float | None = None, enabled: bool = True) -> None:
         self._stream = stream
         self.enabled = enabled
         stream = self.stream
@@ -122,6 +126,11 @@ class Reporter:
             isatty = getattr(stream, "isatty", None)
             bar = bool(isatty()) if callable(isatty) else False
         self.bar = bar and enabled
+        if delay is None:
+            try:
+                delay = float(os.environ.get(DELAY_VARIABLE, DELAY))
+            except ValueError:
+                delay = DELAY
         self.delay = delay
         self.started = time.perf_counter()
         self.seconds: dict[str, float] = {}

@@ -20,7 +20,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -199,6 +199,8 @@ class Estimate:
         What to reduce, largest contribution first (``scenario.systems = 1000000000``).
     plant_estimated : bool
         Whether the plant's own memory is included.
+    criterion_steps : int
+        The share of ``system_steps`` that the simulation criterion simulates.
     """
 
     parts: dict[str, int]
@@ -210,7 +212,6 @@ class Estimate:
     reduce: tuple[str, ...] = ()
     plant_estimated: bool = True
     criterion_steps: int = 0
-    notes: tuple[str, ...] = field(default_factory=tuple)
 
     @property
     def seconds(self) -> float:
@@ -231,7 +232,7 @@ class Estimate:
                  if size > 0]
         if not self.plant_estimated:
             lines.append("  (the plant's own memory is not included)")
-        return lines + [f"  {note}" for note in self.notes]
+        return lines
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -241,11 +242,17 @@ class Estimate:
                 "rate": self.rate, "rate_measured": self.rate_measured}
 
 
+def _linear(scenario: Any) -> bool:
+    """Whether the scenario's plant is a linear fleet (the built-in dynamics kinds)."""
+    from .experiments.config import MatricesDynamics, RandomUniformDynamics
+    return isinstance(scenario.dynamics, (RandomUniformDynamics, MatricesDynamics))
+
+
 def _engine(scenario: Any, traces: bool) -> str:
     import importlib.util
+
     from .engine import BACKEND_VARIABLE
-    linear = scenario.dynamics.kind in ("random-uniform", "matrices")
-    if traces or not linear or importlib.util.find_spec("numba") is None:
+    if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
     if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
         return "numpy"
@@ -363,7 +370,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     policies = build_policies(scenario)
     P = len(policies)
     engine = _engine(scenario, traces)
-    linear = scenario.dynamics.kind in ("random-uniform", "matrices")
+    linear = _linear(scenario)
     phases = 1 + len(scenario.change_steps)
     ranks_age = any(p.kind in ("max-age", "whittle") for p in scenario.policy)
 
@@ -414,7 +421,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
         if per_system:
             saved += PER_SYSTEM_ROW_BYTES * P * T * N
     # The bounds: a few per-system vectors, and powers of per-system matrices.
-    bounds_bytes = 16 * 8 * N + (3 * matrix if makeup and not makeup[0]["shared"] else 0)
+    bounds_bytes = 5 * 8 * N + (3 * matrix if makeup and not makeup[0]["shared"] else 0)
     report_bytes = REPORT_ROW_BYTES * N * phases if report else 0
     base = max(BASE_BYTES, _resident())
     parts = {"interpreter": base, "plant": plant, "simulation": main_state,

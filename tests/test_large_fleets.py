@@ -1,0 +1,327 @@
+"""Large fleets end to end: alike systems stay one copy, the simulation criterion's smaller
+fleet, progress (on a pseudo-terminal and off it) and the resource guard."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pty
+import select
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import commsched as cs
+from commsched import criteria, progress, resources
+from commsched.cli import main
+from commsched.criteria import criterion_fleet, reduced_fleet, simulation_criterion
+
+SMALL = """\
+[scenario]
+name = "small"
+systems = 6
+state_dim = 2
+steps = 60
+runs = 20
+delta = 0.1
+
+[dynamics]
+kind = "matrices"
+A = [[0.9, 0.1], [0.0, 0.8]]
+
+[noise]
+variance = 0.1
+
+[network]
+slots_periodic = 2
+slots_predictive = 1
+"""
+
+HUGE = """\
+[scenario]
+systems = 1000000000
+state_dim = 4
+steps = 300
+runs = 4
+delta = 0.1
+
+[dynamics]
+kind = "random-uniform"
+stable = true
+
+[noise]
+variance = 0.01
+
+[network]
+slots_periodic = 250000000
+slots_predictive = 100000000
+
+[[policy]]
+kind = "round-robin"
+[[policy]]
+kind = "predictive"
+[[policy]]
+kind = "adaptive"
+criterion = "simulation"
+"""
+
+
+def _stable(seed: int = 5) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    while True:
+        A = rng.uniform(-1, 1, (4, 4))
+        if np.abs(np.linalg.eigvals(A)).max() < 0.95:
+            return A
+
+
+# -- alike systems ------------------------------------------------------------------------
+
+def test_a_shared_covariance_and_mean_are_one_copy_whatever_the_fleet_size():
+    fleet = cs.LinearFleet(_stable(), covariance=0.01, systems=10**7,
+                           mean=[0.0, 0.1, 0.0, 0.0])
+    model = fleet.parameters(0)
+    assert model.covariance.shape == (10**7, 4, 4) and model.covariance.strides[0] == 0
+    assert model.mean.strides[0] == 0
+    factor, scale = fleet._factors[0]
+    assert factor.strides[0] == 0 and scale.strides[0] == 0
+    np.testing.assert_array_equal(factor[123], 0.1 * np.eye(4))
+    # A change of a few systems makes them distinct (a full copy), the rest stay as they were.
+    changed = cs.LinearFleet(_stable(), covariance=0.01, systems=50,
+                             changes=[cs.Change(step=5, systems=[3], variance=0.5)])
+    later = changed.parameters(5).covariance
+    assert later[3, 0, 0] == 0.5 and later[4, 0, 0] == 0.01
+
+
+# -- the simulation criterion's smaller fleet --------------------------------------------
+
+def test_reduced_fleet_keeps_the_fractions_and_the_budget():
+    assert reduced_fleet(1_000_000, 250_000, 100_000) == (20_000, 5_000, 2_000)
+    assert reduced_fleet(100_000, 25_000, 10_000) == (20_000, 5_000, 2_000)
+    assert reduced_fleet(50_000, 12_500, 5_000) == (50_000, 12_500, 5_000)  # within budget
+    assert reduced_fleet(999_983, 3, 2) == (999_983, 3, 2)                   # no divisor
+    N, periodic, predictive = reduced_fleet(123_456, 30_864, 7_716)
+    assert N >= criteria._REDUCED_SYSTEMS and 123_456 % N == 0
+    assert periodic * 123_456 == 30_864 * N and predictive * 123_456 == 7_716 * N
+
+
+def test_only_alike_systems_are_reduced():
+    A = _stable()
+    alike = cs.LinearFleet(A, covariance=0.01, systems=60_000).parameters(0)
+    assert criterion_fleet(alike, 15_000, 6_000) == (20_000, 5_000, 2_000)
+    assert criterion_fleet(alike, 15_000, 6_000, cs.channels.Bernoulli(0.1))[0] == 20_000
+    lossy = cs.channels.Bernoulli(np.full(60_000, 0.1))
+    assert criterion_fleet(alike, 15_000, 6_000, lossy)[0] == 60_000
+    variances = np.full(60_000, 0.01)
+    variances[7] = 0.5
+    distinct = cs.LinearFleet(A, covariance=variances).parameters(0)
+    assert criterion_fleet(distinct, 15_000, 6_000)[0] == 60_000
+
+
+def test_the_smaller_fleet_estimates_what_the_whole_fleet_gives():
+    """Round-robin exactly in expectation, predictive up to a finite-size effect far below
+    the criterion's confidence intervals (docs of commsched.criteria)."""
+    parameters = cs.LinearFleet(_stable(), covariance=0.01, systems=60_000).parameters(0)
+    _, reduced = simulation_criterion(parameters, 0.1, 15_000, 6_000, horizon=80, seed=3)
+    saved = criteria._REDUCED_SYSTEMS
+    try:
+        criteria._REDUCED_SYSTEMS = 60_000         # the whole fleet, as before
+        _, whole = simulation_criterion(parameters, 0.1, 15_000, 6_000, horizon=80, seed=3)
+    finally:
+        criteria._REDUCED_SYSTEMS = saved
+    assert reduced["systems"] == 20_000 and reduced["runs"] == 10 and "systems" not in whole
+    for scheme in ("round-robin", "predictive"):
+        a, b = reduced[scheme], whole[scheme]
+        half = [(e["ci95"][1] - e["ci95"][0]) / 2 for e in (a, b)]
+        tolerance = 2.0 * float(np.hypot(*half))   # 4 standard errors of the difference
+        assert abs(a["mean"] - b["mean"]) < tolerance, (scheme, a, b)
+
+
+# -- progress --------------------------------------------------------------------------
+
+def test_progress_lines_without_a_terminal():
+    stream = io.StringIO()
+    reporter = progress.Reporter(stream, delay=0.0)
+    assert not reporter.bar
+    with progress.reporting(reporter):
+        with progress.task("simulation", 50) as advance:
+            for _ in range(50):
+                advance(1)
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 10 and lines[-1].startswith("simulation: 100% (50/50 steps")
+    assert "\r" not in stream.getvalue()
+    quiet = io.StringIO()
+    with progress.reporting(progress.Reporter(quiet, delay=60.0)):
+        with progress.task("simulation", 10) as advance:
+            advance(10)
+    assert quiet.getvalue() == ""                  # shorter than the delay: nothing
+
+
+def test_progress_slices_give_the_same_numbers():
+    """With a reporter the kernels run in slices of steps: the same bits."""
+    A = _stable()
+    for systems, runs in ((20, 40), (6000, 2)):
+        fleet = cs.LinearFleet(A, covariance=0.01, systems=systems,
+                               changes=[cs.Change(step=17, variance=0.02)])
+        policies = [cs.RoundRobin(systems // 4, 0.1), cs.Predictive(systems // 10, 0.1)]
+        plain = cs.simulate(fleet, policies, runs=runs, steps=40, seed=9)
+        with progress.reporting(progress.Reporter(io.StringIO(), delay=0.0)):
+            sliced = cs.simulate(fleet, policies, runs=runs, steps=40, seed=9)
+        assert plain.engine == sliced.engine
+        for name in ("mean", "std", "transmissions", "phase_run_mean", "phase_system_mean"):
+            np.testing.assert_array_equal(getattr(plain, name), getattr(sliced, name))
+
+
+def _read_pty(arguments: list[str], env: dict[str, str], timeout: float = 120.0) -> bytes:
+    pid, fd = pty.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os.execve(arguments[0], arguments, env)
+    output, deadline = b"", time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([fd], [], [], 0.5)
+            if ready:
+                try:
+                    chunk = os.read(fd, 4096)
+                except OSError:           # the child closed the terminal
+                    break
+                if not chunk:
+                    break
+                output += chunk
+    finally:
+        os.close(fd)
+        os.waitpid(pid, 0)
+    return output
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, COMMSCHED_PROGRESS_DELAY="0", MPLBACKEND="Agg")
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(cs.__file__).parents[1]),
+                                         env.get("PYTHONPATH", "")])
+    return env
+
+
+def test_run_on_a_terminal_shows_the_header_at_once_and_a_progress_bar(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    output = _read_pty([sys.executable, "-m", "commsched.cli", "run", "--config", str(path),
+                        "--out", str(tmp_path / "out"), "--no-figure"], _env())
+    text = output.decode("utf-8", "replace")
+    header = text.index("small: 20 runs x 60 steps, seed 1")
+    bar = text.index("simulation:")
+    assert "%|" in text[bar:] and "\r" in text[bar:]          # a tqdm bar, updated in place
+    assert header < text.index("criterion:") < bar < text.index("mean squared error")
+    assert (tmp_path / "out" / "summary.json").exists()
+
+
+def test_run_without_a_terminal_prints_lines_not_carriage_returns(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    done = subprocess.run([sys.executable, "-m", "commsched.cli", "run", "--config",
+                           str(path), "--out", str(tmp_path / "out"), "--no-figure"],
+                          env=_env(), capture_output=True, text=True, check=True)
+    assert "simulation: 100% (60/60 steps" in done.stderr
+    assert "\r" not in done.stderr + done.stdout
+    assert done.stdout.startswith("small: 20 runs x 60 steps, seed 1\n")
+
+
+# -- the resource guard ------------------------------------------------------------------
+
+@pytest.mark.parametrize("command", ["run", "advise", "sweep"])
+def test_a_fleet_that_cannot_fit_is_refused_before_anything_is_allocated(
+        tmp_path, capsys, command):
+    path = tmp_path / "huge.toml"
+    text = HUGE + ('\n[sweep.axes]\n"network.slots_predictive" = [100000000, 200000000]\n'
+                   if command == "sweep" else "")
+    path.write_text(text)
+    out = tmp_path / "out"
+    arguments = {"run": ["run", "--config", str(path), "--out", str(out)],
+                 "advise": ["advise", str(path)],
+                 "sweep": ["sweep", str(path), "--out", str(out)]}[command]
+    assert main(arguments) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "of memory, but" in err, err
+    assert "estimated before allocating anything" in err
+    assert "reduce" in err and "scenario.systems (1000000000)" in err
+    assert not out.exists()
+
+
+def test_dry_run_prints_the_estimate_and_runs_nothing(tmp_path, capsys):
+    path = tmp_path / "huge.toml"
+    path.write_text(HUGE)
+    out = tmp_path / "out"
+    assert main(["run", "--config", str(path), "--out", str(out), "--dry-run"]) == 0
+    console = capsys.readouterr().out
+    assert "estimated peak memory" in console and "time about" in console
+    assert "would be refused" in console and not out.exists()
+    small = tmp_path / "small.toml"
+    small.write_text(SMALL)
+    assert main(["run", "--config", str(small), "--out", str(out), "--dry-run"]) == 0
+    assert "fits in the memory available" in capsys.readouterr().out
+    assert not out.exists()
+
+
+def test_too_many_runs_are_refused_naming_the_runs(tmp_path, capsys):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    assert main(["run", "--config", str(path), "--runs", "1000000000", "--out",
+                 str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "reduce scenario.runs (1000000000)" in err and "time about" in err
+
+
+def test_the_estimate_covers_what_the_simulation_allocates():
+    from commsched.experiments import Scenario
+    scenario = Scenario.from_dict({
+        "scenario": {"systems": 50_000, "state_dim": 4, "steps": 20, "runs": 1,
+                     "delta": 0.1},
+        "dynamics": {"kind": "random-uniform", "stable": True},
+        "noise": {"variance": 0.01},
+        "network": {"slots_periodic": 12_500, "slots_predictive": 5_000},
+        "policy": [{"kind": "round-robin"}, {"kind": "predictive"}]})
+    estimate = resources.estimate(scenario, files=False)
+    from commsched.experiments.scenario import build_plant, build_policies
+    plant, policies = build_plant(scenario), build_policies(scenario)
+    cs.simulate(plant, policies, runs=1, steps=3, seed=1)      # kernels loaded first
+    tracemalloc.start()
+    cs.simulate(plant, policies, runs=1, steps=20, seed=1)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert 0.5 * peak <= estimate.parts["simulation"] <= 3 * peak
+    assert estimate.system_steps == 2 * 50_000 * 20
+
+
+def test_rates_are_remembered_for_the_next_estimate(tmp_path, monkeypatch):
+    monkeypatch.setenv("COMMSCHED_CACHE_DIR", str(tmp_path))
+    assert resources.measured_rate("numba") is None
+    resources.record_rate("numba", 10**8, 0.5)           # too short to count
+    assert resources.measured_rate("numba") is None
+    resources.record_rate("numba", 10**8, 2.0)
+    rate, when = resources.measured_rate("numba")
+    assert rate == 5e7 and when
+    assert json.loads((tmp_path / "rates.json").read_text())["numba"]["system_steps"] == 10**8
+
+
+# -- files ---------------------------------------------------------------------------------
+
+def test_per_system_rows_keep_the_fleet_columns_meaning(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    fleet, per_system = tmp_path / "fleet", tmp_path / "per-system"
+    assert main(["run", "--config", str(path), "--out", str(fleet), "--no-figure",
+                 "--quiet"]) == 0
+    assert main(["run", "--config", str(path), "--out", str(per_system), "--no-figure",
+                 "--quiet", "--per-system"]) == 0
+    rows = pd.read_parquet(fleet / "timeseries.parquet")
+    wide = pd.read_parquet(per_system / "timeseries.parquet")
+    assert "mean_squared_error_fleet" not in wide.columns
+    first = wide[wide.system == 0].reset_index(drop=True)
+    pd.testing.assert_frame_equal(first[rows.columns], rows)
+    means = wide.groupby(["policy", "step"], sort=False)["system_mean_squared_error"].mean()
+    np.testing.assert_allclose(means.to_numpy(), rows["mean_squared_error"], rtol=1e-12)
