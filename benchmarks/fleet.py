@@ -108,8 +108,9 @@ def _commsched() -> list[str]:
 
 
 def fleet_rows(quick: bool = False, repeats: int | None = None, log=print) -> list[dict]:
-    """Measure every workload: CLI and in-process simulate in alternation (``repeats``
-    times; default 1, 3 with ``quick``), and the adaptive / predictive pair."""
+    """Measure every workload: CLI and in-process simulate in alternation, and the
+    adaptive / predictive pair in alternation (``repeats`` times each; default 1, 3 with
+    ``quick``)."""
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         configs = list(CONFIGS)
@@ -127,7 +128,8 @@ def fleet_rows(quick: bool = False, repeats: int | None = None, log=print) -> li
             row: dict = {"config": config.name, "systems": systems, "cli": [],
                          "cli_peak_rss_bytes": [], "simulate": [],
                          "simulate_peak_rss_bytes": []}
-            for _ in range(repeats or (3 if quick else 1)):
+            count = repeats or (3 if quick else 1)
+            for _ in range(count):
                 wall, rss, out = _run_child([sys.executable, __file__, "--config",
                                              str(config), "--mode", "simulate"])
                 row["simulate"].append(json.loads(out.strip().splitlines()[-1])["seconds"])
@@ -137,7 +139,7 @@ def fleet_rows(quick: bool = False, repeats: int | None = None, log=print) -> li
                 row["cli"].append(wall)
                 row["cli_peak_rss_bytes"].append(rss)
             _, _, out = _run_child([sys.executable, __file__, "--config", str(config),
-                                    "--mode", "pair", "--repeats", "1"])
+                                    "--mode", "pair", "--repeats", str(count)])
             row.update(json.loads(out.strip().splitlines()[-1]))
             log(f"  {config.name}: commsched run {min(row['cli']):.1f} s "
                 f"(peak {max(row['cli_peak_rss_bytes']) / 1e6:.0f} MB), in-process simulate "

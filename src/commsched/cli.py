@@ -331,14 +331,24 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
     for phase in phases:
         lines.append("")
         lines.append(f"from step {phase['start']}:")
-        lines.append(f"  {'system':>6} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
-                     f"{'E_per before slot':>18} {'RR mean':>10}")
+        # Consecutive systems that print alike share one row ("0-999999"): a large fleet
+        # of alike systems is one line, not a million.
+        groups: list[list[Any]] = []
         for row in phase["systems"]:
-            lines.append(f"  {row['system']:>6} {row['gain']:>10.4g} "
-                         f"{'yes' if row['assumption1'] else 'no':>5} "
-                         f"{row['periodic_bound']:>13.4g} "
-                         f"{row['periodic_expectation_delta0']:>18.4g} "
-                         f"{row['periodic_mean_delta0']:>10.4g}")
+            values = (f"{row['gain']:>10.4g} {'yes' if row['assumption1'] else 'no':>5} "
+                      f"{row['periodic_bound']:>13.4g} "
+                      f"{row['periodic_expectation_delta0']:>18.4g} "
+                      f"{row['periodic_mean_delta0']:>10.4g}")
+            if groups and groups[-1][2] == values:
+                groups[-1][1] = row["system"]
+            else:
+                groups.append([row["system"], row["system"], values])
+        labels = [str(a) if a == b else f"{a}-{b}" for a, b, _ in groups]
+        width = max([6, *map(len, labels)])
+        lines.append(f"  {'system':>{width}} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
+                     f"{'E_per before slot':>18} {'RR mean':>10}")
+        for label, (_, _, values) in zip(labels, groups):
+            lines.append(f"  {label:>{width}} {values}")
         lines.append("  (E_per before slot: exact E||e||^2 just before a round-robin slot at "
                      "delta = 0, ideal channel;")
         mean = phase["periodic_mean"]

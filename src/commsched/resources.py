@@ -38,8 +38,9 @@ BASE_BYTES = 300 << 20
 DEFAULT_RATES = {"numba": 3e7, "numpy": 4e6}
 #: Bytes per row of a per-system time series in pandas and while Parquet writes it.
 PER_SYSTEM_ROW_BYTES = 160
-#: Bytes per system and phase of ``advise``'s report (Python records, then JSON or text).
-REPORT_ROW_BYTES = 1200
+#: Bytes per system and phase of ``advise``'s report (Python records, their JSON-ready copy
+#: and the JSON text: measured 2.3 GB for 1e6 systems).
+REPORT_ROW_BYTES = 2500
 #: Fraction of the available memory a run may plan to use.
 USABLE_FRACTION = 0.9
 #: Runs whose simulation took less than this (seconds) do not update the measured rate.

@@ -92,9 +92,9 @@ def _task_cost(sweep: Sweep, task: Task) -> float:
     settings = point.scenario
     if task.kind == "runs":
         return task.runs * settings.steps * settings.systems * len(point.policy)
-    # The simulation criterion: 2 schemes, 200 steps, about min(100, 2e5 / N) runs.
-    runs = min(100, max(4, 200_000 // settings.systems))
-    return (1 + len(point.change_steps)) * 2 * 200 * runs * settings.systems
+    # The simulation criterion: 2 schemes, 200 steps, its runs on its (maybe smaller) fleet.
+    from ..resources import estimate
+    return estimate(point, simulation=False, files=False).system_steps
 
 
 @dataclass(frozen=True)
