@@ -20,7 +20,18 @@ from pathlib import Path
 if not __package__:                       # run as a script: make the package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import numpy as np  # noqa: E402
+
 from benchmarks.workloads import large_fleet  # noqa: E402
+
+
+def _stored(array) -> int:
+    """Bytes an array holds: a broadcast view (stride 0, one copy shared by all systems)
+    holds one copy, whatever its shape."""
+    if array is None:
+        return 0
+    held = [size for size, stride in zip(array.shape, array.strides) if stride != 0]
+    return int(np.prod(held, dtype=np.int64)) * array.itemsize
 
 
 def measure(systems: int, steps: int, policy: str, backend: str = "auto") -> dict:
@@ -28,8 +39,8 @@ def measure(systems: int, steps: int, policy: str, backend: str = "auto") -> dic
     workload = large_fleet(systems, steps, policy, shared=True, label="(c)")
     large_fleet(8192, 2, policy, shared=True, label="warm-up").simulate(backend)
     plant = workload.plant
-    plant_bytes = sum(a.nbytes for a in (plant.A, plant.covariance, plant.mean))
-    plant_bytes += sum(f.nbytes + (0 if s is None else s.nbytes) for f, s in plant._factors)
+    plant_bytes = sum(_stored(a) for a in (plant.A, plant.covariance, plant.mean))
+    plant_bytes += sum(_stored(f) + _stored(s) for f, s in plant._factors)
     tracemalloc.start()
     start = time.perf_counter()
     workload.simulate(backend)

@@ -125,7 +125,7 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
     seconds = reporter.seconds.get("simulation")
     if seconds is not None and result.engine is not None:
         size = len(result.policies) * result.runs * result.steps * settings.systems
-        resources.record_rate(result.engine, size, seconds)
+        resources.record_rate(resources.rate_key(scenario, result.engine), size, seconds)
     summary = result.summary()
     if not quiet:
         click.echo(format_summary(summary, header=False))

@@ -29,7 +29,7 @@ import numpy as np
 from .errors import ConfigError
 
 __all__ = ["Estimate", "ResourceError", "available_memory", "check", "estimate",
-           "format_bytes", "measured_rate", "record_rate"]
+           "format_bytes", "measured_rate", "rate_key", "record_rate"]
 
 #: The interpreter with numpy, numba, pandas and matplotlib loaded (peak RSS, measured).
 BASE_BYTES = 300 << 20
@@ -143,7 +143,7 @@ def _rates_file() -> Path:
 
 def measured_rate(engine: str) -> tuple[float, str] | None:
     """``(system-steps per second, date)`` of the last run measured on this machine with
-    ``engine`` (``"numba"`` or ``"numpy"``), or None."""
+    ``engine`` (``"numba"``, ``"numpy"``, or a :func:`rate_key`), or None."""
     try:
         entry = json.loads(_rates_file().read_text())[engine]
         return float(entry["rate"]), str(entry["measured"])
@@ -241,6 +241,21 @@ class Estimate:
                 "system_steps": self.system_steps, "criterion_system_steps":
                 self.criterion_steps, "seconds": self.seconds, "engine": self.engine,
                 "rate": self.rate, "rate_measured": self.rate_measured}
+
+
+def rate_key(scenario: Any, engine: str) -> str:
+    """Under which name the rate of ``engine`` on the scenario's kind of plant is kept: the
+    engine's name for linear fleets, ``"numpy:<dynamics kind>"`` for other plants (whose
+    own simulation, e.g. MuJoCo physics, sets the pace).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    engine : {"numba", "numpy"}
+    """
+    if _linear(scenario):
+        return engine
+    return f"{engine}:{scenario.dynamics['kind']}"
 
 
 def _linear(scenario: Any) -> bool:
@@ -431,8 +446,10 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     memory = base + plant + max(criterion_peak, main_state + per_system_bytes + saved,
                                 bounds_bytes + report_bytes)
     steps = (P * R * N * T if simulation else 0) + criterion_steps
-    measured = measured_rate(engine)
+    measured = measured_rate(rate_key(scenario, engine))
     rate, when = measured if measured is not None else (DEFAULT_RATES[engine], None)
+    if measured is None and not linear:
+        rate = DEFAULT_RATES["numpy"] / 20      # physics simulated step by step
 
     # What to reduce: the factors of the largest part, the largest factor first.
     reduce: list[str] = []

@@ -243,6 +243,10 @@ class SimulationResult:
         ``system_mean_squared_error`` (that system's mean over runs).
         """
         import pandas as pd
+        return pd.DataFrame(self._columns(per_system))
+
+    def _columns(self, per_system: bool) -> dict[str, np.ndarray]:
+        """The columns of :meth:`to_frame`, as arrays."""
         P, T = self.mean.shape
         low, high = confidence_interval(self.mean, self.std, self.runs)
         columns = {
@@ -255,15 +259,15 @@ class SimulationResult:
             **({} if self.delivered is None else {"delivered": self.delivered.reshape(-1)}),
         }
         if not per_system:
-            return pd.DataFrame(columns)
+            return columns
         if self.system_mean is None:
             raise ValueError("per-system statistics were not recorded; simulate with "
                              "per_system=True (CLI: --per-system)")
         N = self.system_mean.shape[2]
         wide = {name: np.repeat(values, N) for name, values in columns.items()}
-        return pd.DataFrame({"policy": wide.pop("policy"), "step": wide.pop("step"),
-                             "system": np.tile(np.arange(N), P * T), **wide,
-                             "system_mean_squared_error": self.system_mean.reshape(-1)})
+        return {"policy": wide.pop("policy"), "step": wide.pop("step"),
+                "system": np.tile(np.arange(N), P * T), **wide,
+                "system_mean_squared_error": self.system_mean.reshape(-1)}
 
     # -- files ----------------------------------------------------------------------------
     def save(self, directory: str | Path, *, figure: bool = True) -> Path:
@@ -279,9 +283,15 @@ class SimulationResult:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         with progress.task("saving", 4 if figure else 3, unit="file") as advance:
-            frame = self.to_frame(per_system=self.system_mean is not None)
-            frame.to_parquet(directory / TIMESERIES_FILE, index=False)
-            del frame
+            # Written with pyarrow from the arrays: what to_frame().to_parquet() writes,
+            # without building the frame (or importing pandas) first.
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+            columns = self._columns(per_system=self.system_mean is not None)
+            table = pa.table({name: pa.array(values) for name, values in columns.items()})
+            del columns
+            pq.write_table(table, directory / TIMESERIES_FILE)
+            del table
             advance(1)
             arrays = {name: getattr(self, name) for name in (
                 "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
