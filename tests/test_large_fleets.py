@@ -7,6 +7,7 @@ import io
 import json
 import os
 import pty
+import re
 import select
 import subprocess
 import sys
@@ -258,7 +259,8 @@ def test_dry_run_prints_the_estimate_and_runs_nothing(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", "--config", str(path), "--out", str(out), "--dry-run"]) == 0
     console = capsys.readouterr().out
-    assert "estimated peak memory" in console and "time about" in console
+    assert "estimated peak memory" in console
+    assert re.search(r"time about [\d.]+ (min|h|days) \([\d.e+]+ system-steps", console)
     assert "would be refused" in console and not out.exists()
     small = tmp_path / "small.toml"
     small.write_text(SMALL)
@@ -273,7 +275,8 @@ def test_too_many_runs_are_refused_naming_the_runs(tmp_path, capsys):
     assert main(["run", "--config", str(path), "--runs", "1000000000", "--out",
                  str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "reduce scenario.runs (1000000000)" in err and "time about" in err
+    assert "reduce scenario.runs (1000000000)" in err
+    assert re.search(r"time [\d.]+ (h|days) at [\d.e+]+ system-steps/s", err), err
 
 
 def test_the_estimate_covers_what_the_simulation_allocates():

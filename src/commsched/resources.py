@@ -223,8 +223,10 @@ class Estimate:
         """One line: memory and time with where the rate comes from."""
         source = (f"measured here on {self.rate_measured}" if self.rate_measured
                   else "a cautious default until a run measures this machine")
-        return (f"estimated peak memory {format_bytes(self.memory)}, time about "
-                f"{_format_seconds(self.seconds)} ({self.system_steps:.3g} system-steps at "
+        time_ = _format_seconds(self.seconds)
+        time_ = time_ if time_.startswith("under") else f"about {time_}"
+        return (f"estimated peak memory {format_bytes(self.memory)}, time {time_} "
+                f"({self.system_steps:.3g} system-steps at "
                 f"{self.rate:.2g}/s with the {self.engine} engine, {source})")
 
     def details(self) -> list[str]:
@@ -498,5 +500,5 @@ def check(estimate: Estimate, *, available: int | None = None, what: str = "the 
     raise ResourceError(
         f"{what} needs about {format_bytes(estimate.memory)} of memory, but "
         f"{format_bytes(available)} are available (estimated before allocating anything; "
-        f"time about {_format_seconds(estimate.seconds)} at {estimate.rate:.2g} "
-        f"system-steps/s); reduce {listed}")
+        f"time {_format_seconds(estimate.seconds)} at {estimate.rate:.2g} system-steps/s); "
+        f"reduce {listed}")
