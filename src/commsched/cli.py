@@ -44,7 +44,8 @@ def _schedule_at(summary: dict[str, Any], name: str, start: int) -> dict[str, An
 
 
 def _header(name: str | None, runs: int, steps: int, seed: Any) -> str:
-    return f"{name or 'scenario'}: {runs} runs x {steps} steps, seed {seed}"
+    return (f"{name or 'scenario'}: {runs} run{'' if runs == 1 else 's'} x {steps} steps, "
+            f"seed {seed}")
 
 
 def format_summary(summary: dict[str, Any], header: bool = True) -> str:
