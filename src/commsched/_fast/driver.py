@@ -15,7 +15,7 @@ import numpy as np
 from ..channels import IndependentLoss, MarkovLoss
 from ..engine import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys
-from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
+from ..policies.shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
 from .layout import chunk_states, noise_layout
@@ -32,6 +32,10 @@ _HISTOGRAM_BYTES = 32 << 20
 
 _kernels: Any = None
 _import_error: BaseException | None = None
+#: Of the last large-fleet simulation: top-K selections taken from the look-ahead counts,
+#: selections by a pass of their own, random-access steps counted ahead (for the tests
+#: and the benchmarks; the results never depend on them).
+last_tally: np.ndarray | None = None
 
 
 def available() -> bool:
@@ -102,7 +106,8 @@ class Plan:
         self.contention = False
         tables: list[CyclicTable] = []
         lookups: list[np.ndarray] = []
-        self.ranks_age = False
+        self.ranks_age = False      # some segment ranks by a score other than the error
+        self.tracks_age = False     # ... by one that follows the ages
         for p, (policy, state) in enumerate(zip(policies, states, strict=True)):
             segments: tuple[Segment, ...] = policy.lower(context, state)
             starts = [s.start for s in segments]
@@ -126,9 +131,11 @@ class Plan:
                 else:
                     rows[:, 0] = 1
                     rows[:, 1] = shape.slots
-                    rows[:, 3] = ("squared_error", "age", "age_lookup").index(shape.score)
+                    rows[:, 3] = SCORES.index(shape.score)
                     if shape.score != "squared_error":
                         self.ranks_age = True
+                    if shape.score in ("age", "age_lookup"):
+                        self.tracks_age = True
                     if shape.score == "age_lookup":
                         rows[:, 2] = len(lookups)
                         lookups.append(shape.lookup)
@@ -237,10 +244,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     stops = [*starts[1:], steps]
     channel_at = {phase.start: phase for phase in channels}
     keys = np.ascontiguousarray(channel_context.keys, dtype=np.uint64)
-    if plan.ranks_age:
-        memory = (np.zeros((P, runs, N), dtype=np.int64), plan.initial_score(runs, N))
-    else:
-        memory = (np.zeros((1, 1, 1), dtype=np.int64), np.zeros((1, 1, 1)))
+    memory = (np.zeros((P, runs, N) if plan.tracks_age else (1, 1, 1), dtype=np.int64),
+              plan.initial_score(runs, N) if plan.ranks_age else np.zeros((1, 1, 1)))
 
     error = np.zeros((P, runs, N, n))
     squared = np.zeros((P, runs, N))
@@ -282,11 +287,21 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             "block_sent": np.zeros((blocks, P, runs), dtype=np.int64),
             "block_got": np.zeros((blocks, P, runs), dtype=np.int64),
             "block_hit": np.zeros((blocks, P, runs), dtype=np.int64),
+            # Messages per channel saturate at 2 (one message, or a collision): bytes.
             "block_counts": np.zeros((blocks, P, runs, channels_max) if plan.contention
-                                     else (1, 1, 1, 1), dtype=np.int64),
+                                     else (1, 1, 1, 1), dtype=np.uint8),
             "counts": np.zeros((P, runs, channels_max) if plan.contention else (1, 1, 1),
-                               dtype=np.int64),
+                               dtype=np.uint8),
         }
+        # What each step's pass prepares for the next (kept across the phases' calls).
+        window = np.zeros((P, runs, 5))
+        window[:, :, 3] = kernels.SPREAD_START
+        window[:, :, 4] = np.nan
+        look_ahead = (window, np.zeros((P, runs), dtype=np.int64),
+                      np.full((P, runs), -1, dtype=np.int64),
+                      np.zeros((blocks, P, runs, kernels.FUSED_WIDTH), dtype=np.int64),
+                      np.zeros(N), np.zeros(blocks, dtype=np.int64),
+                      np.full(P, -1, dtype=np.int64), np.zeros(3, dtype=np.int64))
 
     channel_kind, channel_params = 0, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
@@ -302,7 +317,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             if channel_kind == 2 and previous != 2:
                 medium = phase.shape.init(channel_context).astype(np.uint8)
         options = np.array([*options[:2], per_system, reset == "zero", channel_kind,
-                            plan.ranks_age], dtype=np.int64)
+                            plan.tracks_age], dtype=np.int64)
         channel = (channel_params, medium, keys)
         if layout.replicate_parallel:
             kernels.advance_replicates(
@@ -319,7 +334,10 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                 work["rank"], work["above"], work["block_sum"], work["block_sent"],
                 work["block_got"], work["block_hit"], work["block_counts"], work["counts"],
                 step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum)
+                first_nonfinite, phase_run, phase_system, system_sum, look_ahead)
+    if not layout.replicate_parallel:
+        global last_tally
+        last_tally = look_ahead[-1].copy()
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
     first = first_nonfinite.min(axis=0)

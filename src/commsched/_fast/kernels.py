@@ -44,6 +44,7 @@ from numba.np.random._constants import (
 )
 
 from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
+from ..policies.shapes import _LG, _LN2, _SQRT_HALF  # -ln(1 - u) of the numpy form
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
 # suite checks the resulting stream against numpy's own generator, bit for bit.
@@ -76,6 +77,23 @@ _FINE_BUCKETS = 2048
 _REFINE_AT = 256
 #: Largest slot count selected by insertion into a sorted buffer (else quickselect).
 _INSERTION_SLOTS = 16
+#: The look-ahead selection of large fleets: per block, policy and run the counts of NaN,
+#: of values above the window and inside it, then ``WINDOW_BUCKETS`` sub-buckets of the
+#: window (see :func:`_fused_select`).
+FUSED_FIELDS = 3
+WINDOW_BUCKETS = 64
+FUSED_WIDTH = FUSED_FIELDS + WINDOW_BUCKETS
+#: The window's half-width relative to the last threshold is ``_SPREAD_MARGIN`` times the
+#: spread of the threshold (see :func:`_set_window`): its first, least and largest value,
+#: and its decay per step.
+SPREAD_START = 1.0 / 32.0
+_SPREAD_MIN = 1.0 / 1024.0
+_SPREAD_MAX = 4.0
+_SPREAD_DECAY = 0.99
+_SPREAD_MARGIN = 1.25
+
+# -ln(1 - u) for the random-priority draws, with the numpy form's constants.
+_LG1, _LG2, _LG3, _LG4, _LG5, _LG6, _LG7 = _LG
 
 # Decision modes of one policy in one run at one step.
 _WINDOW = 0      # round-robin: systems low .. high - 1 hold the slots
@@ -419,7 +437,7 @@ def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean,
 CYCLIC = 0
 TOP_K = 1
 RANDOM_ACCESS = 2
-SCORE_SQUARED, SCORE_AGE, SCORE_LOOKUP = 0, 1, 2
+SCORE_SQUARED, SCORE_AGE, SCORE_LOOKUP, SCORE_RANDOM = 0, 1, 2, 3
 CHANNEL_IDEAL, CHANNEL_INDEPENDENT, CHANNEL_MARKOV = 0, 1, 2
 
 _U27 = np.uint64(27)
@@ -469,6 +487,73 @@ def _move_medium(k, r, lo, hi, params, medium, keys, runs, systems):
 
 
 @njit(inline="always")
+def _exponential(u):
+    """``-ln(1 - u)`` in the arithmetic of :func:`commsched.policies.shapes.exponentials`
+    (an exact frexp and fdlibm's polynomial: the same bits as the numpy form)."""
+    mantissa, exponent = math.frexp(1.0 - u)
+    if mantissa < _SQRT_HALF:
+        mantissa *= 2.0
+        exponent -= 1
+    t = mantissa - 1.0
+    s = t / (2.0 + t)
+    z = s * s
+    r = z * (_LG1 + z * (_LG2 + z * (_LG3 + z * (_LG4 + z * (_LG5 + z * (_LG6
+                                                                        + z * _LG7))))))
+    half = 0.5 * t * t
+    return float(-exponent) * _LN2 - (t - (half - s * (half + r)))
+
+
+@njit(inline="always")
+def _priority_key(w, key, k, r, i, runs, systems):
+    """The random-priority key of system ``i`` of run ``r`` at step ``k``: ``w / E`` with
+    ``E`` exponential from the uniform of ``(k, r, i)`` in stream ``key``, 0 for ``w = 0``
+    (as :func:`commsched.policies.shapes.priority_keys`)."""
+    if w == 0.0:
+        return 0.0
+    e = _exponential(_channel_uniform(key, k, r, i, runs, systems))
+    if e == 0.0:
+        return w * np.inf          # w / 0 in IEEE arithmetic (numba would raise)
+    return w / e
+
+
+@njit(inline="always")
+def _window_bucket(v, low, scale):
+    """Sub-bucket of a value ``low <= v <= high`` of the look-ahead window: monotone in
+    ``v``, so a higher sub-bucket holds only larger values."""
+    return min(np.int64((v - low) * scale), WINDOW_BUCKETS - 1)
+
+
+@njit(inline="always")
+def _look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, next_counts,
+                lo, nan, above, inside):
+    """What step ``k + 1`` needs of system ``i``, done while its new squared error ``s`` is
+    in hand: its random-priority key; its place relative to the look-ahead window of the
+    top-K selection (NaN, above the window, or inside it: counted in its sub-bucket and
+    kept as a candidate); its random-access message, counted on its channel (saturating at
+    2: one message or a collision)."""
+    (next_score, _, fuse, window_low, window_high, window_scale, b, next_delta, next_q,
+     next_channels, count_access) = ahead
+    runs, systems = squared.shape[1], squared.shape[2]
+    if next_score == SCORE_RANDOM:
+        score[p, r, i] = _priority_key(s, keys[2], k + 1, r, i, runs, systems)
+    if fuse:
+        v = s if next_score == SCORE_SQUARED else score[p, r, i]
+        nan += v != v
+        above += v > window_high
+        if v >= window_low and v <= window_high:
+            fused[b, p, r, FUSED_FIELDS + _window_bucket(v, window_low, window_scale)] += 1
+            candidates[p, r, lo + inside] = v
+            inside += 1
+    if count_access and s >= next_delta:
+        sends, where = _access(k + 1, r, i, runs, systems, keys, next_q, next_channels)
+        if sends:
+            c = next_counts[where]
+            if c < 2:
+                next_counts[where] = c + 1
+    return nan, above, inside
+
+
+@njit(inline="always")
 def _remember(p, r, i, delivered, age, score, next_score, next_index, lookup):
     """Age after the step's delivery, and the score the next step ranks by."""
     a = 1 if delivered else age[p, r, i] + 1
@@ -511,13 +596,15 @@ def _access(k, r, i, runs, systems, keys, access_q, channels):
 @njit(inline="always")
 def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
     """Count the messages of systems ``lo .. hi - 1`` per channel (random access) into
-    ``counts`` (not cleared here)."""
+    ``counts`` (not cleared here), saturating at 2."""
     runs, systems = squared.shape[1], squared.shape[2]
     for i in range(lo, hi):
         if squared[p, r, i] >= delta:
             sends, where = _access(k, r, i, runs, systems, keys, access_q, channels)
             if sends:
-                counts[where] += 1
+                c = counts[where]
+                if c < 2:               # one message or a collision: all that matters
+                    counts[where] = c + 1
 
 
 @njit(inline="always")
@@ -555,15 +642,19 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
 
 
 @njit(inline="always")
-def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, next_score,
-           next_index, schedule, channel, age, score, flags, phase_system, g, phase,
-           system_sum, x, access_q, counts):
+def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, ahead,
+           schedule, channel, age, score, flags, phase_system, g, phase, system_sum, x,
+           access_q, counts, fused, candidates, next_counts):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
-    (trigger), ask the channel (:func:`_stages`), then reset and propagate. Returns the sum
-    of the recorded costs (left to right), the transmissions, the deliveries and the
-    collisions. ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``flags``
+    (trigger), ask the channel (:func:`_stages`), then reset and propagate, and with the
+    new squared error in hand prepare step ``k + 1`` (:func:`_look_ahead`). Returns the
+    sum of the recorded costs (left to right), the transmissions, the deliveries, the
+    collisions, and the look-ahead counts (NaN, above the window, inside it).
+    ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``ahead`` what step
+    ``k + 1`` ranks and counts: ``(score, score index, fuse, window low, window high,
+    window scale, block, delta, access probability, channels, count access)``; ``flags``
     the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
     ages.
     """
@@ -574,11 +665,16 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     # numba cannot inline.)
     mode, low, high, cursor, threshold, quota = decision
     per_system, reset_zero, channel_kind, track_age = flags
+    next_score, next_index = ahead[0], ahead[1]
+    keys = schedule[8]
     shared = A.shape[0] == 1
     total = 0.0
     sent = 0
     got = 0
     hit = 0
+    nan = 0
+    above = 0
+    inside = 0
     if error.shape[3] == 4:
         M = _matrix4(A, 0)
         for i in range(lo, hi):
@@ -592,8 +688,11 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             hit += collided
             if not shared:
                 M = _matrix4(A, i)
-            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, delivered,
-                                         reset_zero)
+            s = _advance4(error, p, r, i, M, buffer, i - lo, delivered, reset_zero)
+            squared[p, r, i] = s
+            nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
+                                             fused, candidates, next_counts, lo, nan, above,
+                                             inside)
     else:
         for i in range(lo, hi):
             s, transmit, delivered, cursor, collided = _stages(
@@ -604,9 +703,13 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             sent += transmit
             got += delivered
             hit += collided
-            squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
-                                        i - lo, delivered, reset_zero, x)
-    return total, sent, got, hit
+            s = _advance(error, p, r, i, A, 0 if shared else i, buffer, i - lo, delivered,
+                         reset_zero, x)
+            squared[p, r, i] = s
+            nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
+                                             fused, candidates, next_counts, lo, nan, above,
+                                             inside)
+    return total, sent, got, hit, nan, above, inside
 
 
 @njit(inline="always")
@@ -661,7 +764,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     channel : tuple
         ``(channel_params, medium, keys)``.
     memory : tuple
-        ``(age, score)``, shape (P, R, N) each when ``options[5]``.
+        ``(age, score)``, shape (P, R, N): the ages when ``options[5]``, the scores when
+        a policy ranks by one other than the squared error (else dummies).
     run_edges : ndarray, shape (chunks + 1,)
         Runs of each chunk; ``rng_state`` (chunks, 4) holds their SFC64 states.
     group_edges : ndarray, shape (groups + 1,)
@@ -701,6 +805,10 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         table_high = np.zeros(policies, np.int64)
         table_cursor = np.zeros(policies, np.int64)
         channel_count = np.zeros(channels_max, np.int64)
+        # The look-ahead counts serve the large-fleet kernel only: dummies here.
+        no_fused = np.zeros((1, 1, 1, 1), np.int64)
+        no_candidates = np.zeros((1, 1, 1))
+        no_counts = np.zeros(1, np.uint8)
         for c in range(group_edges[g], group_edges[g + 1]):
             sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
             for k in range(first, stop):
@@ -733,13 +841,15 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                             values = ranked_score[p, r] if ranking else squared[p, r]
                             mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1],
                                                                   top, scratch)
-                        total, sent, got, hit = _sweep(
+                        ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2],
+                                 False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False)
+                        total, sent, got, hit, _nan, _above, _inside = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared,
                             (mode, low, high, cursor, threshold, quota), policy_delta[p, k],
-                            ranking, policy_plan[p, following, 3],
-                            policy_plan[p, following, 2], schedule, channel, ranked_age,
-                            ranked_score, invariants, phase_system, g, phase, system_sum, x,
-                            access_probability[p, k], channel_count)
+                            ranking, ahead, schedule, channel, ranked_age, ranked_score,
+                            invariants, phase_system, g, phase, system_sum, x,
+                            access_probability[p, k], channel_count, no_fused,
+                            no_candidates, no_counts)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -900,9 +1010,10 @@ def _thresholds(k, runs, system_edges, plan, squared, squared_bits, score, score
 
 
 @njit(parallel=True, cache=True)
-def _contention_blocks(k, system_edges, schedule, squared, block_counts, counts):
+def _contention_blocks(k, system_edges, schedule, squared, block_counts):
     """Random access at step ``k``: messages per channel of every random-access policy and
-    run, counted per block in parallel, then summed in block order into ``counts``."""
+    run, counted per block in parallel (:func:`_sum_counts` adds the blocks up). Used
+    where the previous step's pass has not counted them (:func:`_look_ahead`)."""
     policy_plan, policy_delta = schedule[0], schedule[1]    # names: see advance_replicates
     access_probability, access_keys = schedule[7], schedule[8]
     policies, runs, _ = squared.shape
@@ -917,22 +1028,47 @@ def _contention_blocks(k, system_edges, schedule, squared, block_counts, counts)
                 _contend(p, r, system_edges[b], system_edges[b + 1], k, squared,
                          policy_delta[p, k], access_probability[p, k], channels, access_keys,
                          block_counts[b, p, r])
-    for p in range(policies):
-        if policy_plan[p, k, 0] != RANDOM_ACCESS:
+
+
+#: Channels added up by one task of :func:`_sum_counts`.
+_COUNT_STRETCH = 8192
+
+
+@njit(parallel=True, cache=True)
+def _sum_counts(which, channels, block_counts, counts):
+    """``counts[p, r, c]``: the blocks' counts of channel ``c`` added up, saturating at 2,
+    for the policies ``p`` with ``which[p]`` and their ``channels[p]`` channels; in
+    parallel over stretches of channels."""
+    blocks, policies, runs, width = block_counts.shape
+    pieces = -(-width // _COUNT_STRETCH)
+    for job in prange(policies * runs * pieces):
+        p = job // (runs * pieces)
+        r = (job // pieces) % runs
+        c0 = (job % pieces) * _COUNT_STRETCH
+        c1 = min(c0 + _COUNT_STRETCH, channels[p])
+        if which[p] == 0 or c0 >= c1:
             continue
-        channels = policy_plan[p, k, 1]
-        for r in range(runs):
-            counts[p, r, :channels] = 0
-            for b in range(blocks):
-                counts[p, r, :channels] += block_counts[b, p, r, :channels]
+        for c in range(c0, c1):
+            counts[p, r, c] = block_counts[0, p, r, c]
+        for b in range(1, blocks):
+            for c in range(c0, c1):
+                v = counts[p, r, c] + block_counts[b, p, r, c]
+                counts[p, r, c] = v if v < 2 else 2
 
 
 @njit(parallel=True, cache=True)
 def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                   system_sum):
-    """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
+                   system_sum, window, fuse, fused, candidates, count_next, block_counts):
+    """The fused pass of step ``k`` over every block of every run (parallel over blocks).
+
+    Besides the step itself it prepares step ``k + 1`` (:func:`_look_ahead`): for the
+    pairs ``(p, r)`` with ``fuse[p, r]`` the look-ahead counts ``fused[b, p, r]`` of the
+    window ``window[p, r] = (low, high, scale, rho)`` and the candidates inside it (each
+    block from its first system's index on); for the policies with ``count_next[p]`` the
+    random-access messages per channel, ``block_counts[b, p, r]``.
+    """
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
     access_probability = schedule[7]
@@ -967,20 +1103,154 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                 else:
                     decision = mode[p, r]
                     ranking = policy_plan[p, k, 3] != SCORE_SQUARED
-                total, sent, got, hit = _sweep(
+                fusing = fuse[p, r] != 0
+                if fusing:
+                    for j in range(FUSED_WIDTH):
+                        fused[b, p, r, j] = 0
+                counting = count_next[p] != 0
+                next_channels = policy_plan[p, following, 1]
+                if counting:
+                    block_counts[b, p, r, :next_channels] = 0
+                ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2], fusing,
+                         window[p, r, 0], window[p, r, 1], window[p, r, 2], b,
+                         policy_delta[p, following], access_probability[p, following],
+                         next_channels, counting)
+                total, sent, got, hit, nan, above, inside = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared,
                     (decision, low, high, cursor, threshold[p, r], quota[b, p, r]),
-                    policy_delta[p, k], ranking, policy_plan[p, following, 3],
-                    policy_plan[p, following, 2], schedule, channel, ranked_age,
+                    policy_delta[p, k], ranking, ahead, schedule, channel, ranked_age,
                     ranked_score, invariants, phase_system, 0, phase, system_sum, x,
-                    access_probability[p, k], counts[p, r])
+                    access_probability[p, k], counts[p, r], fused, candidates,
+                    block_counts[b, p, r])
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
                 block_hit[b, p, r] = hit
+                if fusing:
+                    fused[b, p, r, 0] = nan
+                    fused[b, p, r, 1] = above
+                    fused[b, p, r, 2] = inside
             if markov:
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
+
+
+@njit(cache=True)
+def _fused_select(p, r, slots, system_edges, fused, candidates, window, scratch, ends, mode,
+                  threshold, quota):
+    """The top-K threshold of ``(p, r)`` from the look-ahead counts, if the window held it.
+
+    The pass before this step counted, per block, the values that are NaN, above the
+    window and inside it, by sub-bucket, and kept those inside as candidates (in index
+    order within each block). When the threshold (the ``slots - NaN``-th largest finite
+    value, as in :func:`_thresholds`) lies inside the window, it is found among the
+    candidates of its sub-bucket alone, and the ties at it are counted per block for the
+    quotas: the very result of :func:`_thresholds`. Returns whether it found it; if not,
+    nothing is written.
+    """
+    blocks = system_edges.shape[0] - 1
+    systems = system_edges[blocks]
+    nan = 0
+    higher = 0
+    count = 0
+    for b in range(blocks):
+        nan += fused[b, p, r, 0]
+        higher += fused[b, p, r, 1]
+        count += fused[b, p, r, 2]
+    if nan >= slots:
+        mode[p, r] = _NOBODY
+        return True
+    wanted = slots - nan                  # the threshold's rank among the finite values
+    if higher >= wanted or higher + count < wanted:
+        return False
+    j = WINDOW_BUCKETS - 1
+    while True:
+        inside = 0
+        for b in range(blocks):
+            inside += fused[b, p, r, FUSED_FIELDS + j]
+        if higher + inside >= wanted:
+            break
+        higher += inside
+        j -= 1
+    low, scale = window[p, r, 0], window[p, r, 2]
+    kept = 0
+    for b in range(blocks):
+        # In place: block b's candidates start at its first system, and the values kept
+        # so far are fewer than the systems before it.
+        s0 = system_edges[b]
+        for m in range(fused[b, p, r, 2]):
+            v = candidates[p, r, s0 + m]
+            candidates[p, r, kept] = v
+            kept += _window_bucket(v, low, scale) == j
+        ends[b] = kept
+    for m in range(kept):
+        scratch[m] = candidates[p, r, m]
+    t = _select(scratch, kept, kept - (wanted - higher))
+    ties = 0
+    for m in range(kept):
+        v = candidates[p, r, m]
+        higher += v > t
+        ties += v == t
+    mode[p, r] = _THRESHOLD
+    threshold[p, r] = t
+    free = slots - higher
+    if ties <= free:
+        for b in range(blocks):
+            quota[b, p, r] = systems
+    else:
+        start = 0
+        for b in range(blocks):
+            inside = 0
+            for m in range(start, ends[b]):
+                inside += candidates[p, r, m] == t
+            start = ends[b]
+            quota[b, p, r] = min(inside, free)
+            free -= quota[b, p, r]
+    return True
+
+
+@njit(cache=True)
+def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, systems):
+    """The look-ahead window of ``(p, r)`` for step ``k + 1``, around the threshold of step
+    ``k``, and whether the pass of step ``k`` fills it (``fuse``).
+
+    ``window[p, r] = (low, high, scale, spread, last threshold)``: the half-width is
+    ``_SPREAD_MARGIN`` times the spread, the largest recent step-to-step change of the
+    threshold relative to it (decaying by ``_SPREAD_DECAY`` a step; at least the last
+    half-width after a miss, ``outcome`` 2). The decisions never depend on the window,
+    only the speed does.
+    """
+    steps = plan.shape[1]
+    fuse[p, r] = 0
+    if plan[p, k, 0] != TOP_K or mode[p, r] != _THRESHOLD:
+        window[p, r, 4] = np.nan
+        return
+    t = threshold[p, r]
+    last = window[p, r, 4]
+    spread = window[p, r, 3] * _SPREAD_DECAY
+    if t > 0.0 and np.isfinite(t) and np.isfinite(last):
+        spread = max(spread, abs(t - last) / t)
+    if outcome == 2:
+        spread = max(spread, window[p, r, 3] * 2.0)
+    spread = min(max(spread, _SPREAD_MIN), _SPREAD_MAX)
+    window[p, r, 3] = spread
+    window[p, r, 4] = t
+    if k + 1 >= steps or plan[p, k + 1, 0] != TOP_K or plan[p, k + 1, 1] >= systems \
+            or plan[p, k, 3] != plan[p, k + 1, 3] or plan[p, k, 2] != plan[p, k + 1, 2]:
+        return
+    if not np.isfinite(t):
+        return
+    rho = _SPREAD_MARGIN * spread
+    low = max(t - rho * t, 0.0)
+    high = t + rho * t
+    width = high - low
+    scale = WINDOW_BUCKETS / width if width > 0.0 else 0.0
+    if not np.isfinite(scale) or not np.isfinite(high):
+        return
+    window[p, r, 0] = low
+    window[p, r, 1] = high
+    window[p, r, 2] = scale
+    fuse[p, r] = 1
 
 
 @njit(cache=True)
@@ -1017,7 +1287,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                    mode, threshold, quota, hist, candidates, candidate_count, bucket, rank,
                    above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                   first_nonfinite, phase_run, phase_system, system_sum):
+                   first_nonfinite, phase_run, phase_system, system_sum, look_ahead):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -1025,32 +1295,94 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     (blocks, P * runs per group, BUCKETS), ``candidates`` like ``squared``, and per run
     ``mode``, ``threshold``, ``bucket``, ``rank``, ``above`` (P, R), ``quota`` (blocks, P, R).
     ``run_groups`` (groups + 1,) cuts the runs so that ``hist`` stays small.
+    ``block_counts`` (blocks, P, R, channels) and ``counts`` (P, R, channels) are uint8.
+
+    ``look_ahead`` is ``(window, fuse, ready, fused, scratch, ends, access_ready,
+    tally)``, kept by the caller across phases: each step's pass counts what the next step
+    needs (:func:`_look_ahead`), so that a top-K step usually costs no pass of its own
+    (:func:`_fused_select`; :func:`_thresholds` where the window missed) and a
+    random-access step no counting pass (:func:`_contention_blocks` where it was not
+    counted). ``window`` (P, R, 4) float, ``fuse`` and ``ready`` (P, R) int64 (the step
+    whose counts ``fused`` (blocks, P, R, FUSED_WIDTH) holds), ``scratch`` (N,),
+    ``ends`` (blocks,), ``access_ready`` (P,) int64 (the step ``counts`` is for, per
+    policy), ``tally`` (3,) int64: top-K selections from the look-ahead, by
+    :func:`_thresholds`, and random-access counts from the look-ahead.
     """
     policies, runs, systems, n = error.shape
     plan = schedule[0]
+    steps = plan.shape[1]
     score = memory[1]
     score_bits = score.view(np.uint64)
-    window = np.empty(2, np.int64)
+    window, fuse, ready, fused, scratch, ends, access_ready, tally = look_ahead
+    outcome = np.zeros((policies, runs), np.int64)
+    count_next = np.zeros(policies, np.int64)
+    stale = np.zeros(policies, np.int64)
+    channels = np.zeros(policies, np.int64)
+    bounds = np.empty(2, np.int64)
     for k in range(first, stop):
-        need = False
         contention = False
         for p in range(policies):
-            if plan[p, k, 0] == TOP_K:
-                need = True
+            stale[p] = 0
             if plan[p, k, 0] == RANDOM_ACCESS:
-                contention = True
+                channels[p] = plan[p, k, 1]
+                if access_ready[p] == k:
+                    tally[2] += 1
+                else:
+                    stale[p] = 1
+                    contention = True
         if contention:
-            _contention_blocks(k, system_edges, schedule, squared, block_counts, counts)
-        if need:
+            _contention_blocks(k, system_edges, schedule, squared, block_counts)
+            _sum_counts(stale, channels, block_counts, counts)
+        missed = False
+        for p in range(policies):
+            for r in range(runs):
+                outcome[p, r] = 0
+                if plan[p, k, 0] != TOP_K:
+                    continue
+                if plan[p, k, 1] >= systems:
+                    mode[p, r] = _EVERYONE
+                    continue
+                if ready[p, r] == k:
+                    found = _fused_select(
+                        p, r, plan[p, k, 1], system_edges, fused, candidates, window, scratch,
+                        ends, mode, threshold, quota)
+                    if found:
+                        outcome[p, r] = 1
+                        tally[0] += 1
+                        continue
+                    outcome[p, r] = 2
+                missed = True
+        if missed:
+            # Every pair again (the found ones come out the same): one pass per group.
             for g in range(run_groups.shape[0] - 1):
-                window[0], window[1] = run_groups[g], run_groups[g + 1]
-                _thresholds(k, window, system_edges, plan, squared, squared_bits, score,
+                bounds[0], bounds[1] = run_groups[g], run_groups[g + 1]
+                _thresholds(k, bounds, system_edges, plan, squared, squared_bits, score,
                             score_bits, mode, threshold, quota, hist, candidates,
                             candidates.view(np.uint64), candidate_count, bucket, rank, above)
+            for p in range(policies):
+                for r in range(runs):
+                    if plan[p, k, 0] == TOP_K and plan[p, k, 1] < systems \
+                            and outcome[p, r] != 1:
+                        tally[1] += 1
+        for p in range(policies):
+            for r in range(runs):
+                _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome[p, r],
+                            systems)
+            count_next[p] = k + 1 < steps and plan[p, k + 1, 0] == RANDOM_ACCESS
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                       system_sum)
+                       system_sum, window, fuse, fused, candidates, count_next, block_counts)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, systems)
+        for p in range(policies):
+            for r in range(runs):
+                ready[p, r] = k + 1 if fuse[p, r] != 0 else -1
+            if count_next[p] != 0:
+                channels[p] = plan[p, k + 1, 1]
+                access_ready[p] = k + 1
+            else:
+                access_ready[p] = -1
+        if count_next.any():
+            _sum_counts(count_next, channels, block_counts, counts)

@@ -20,8 +20,18 @@ from .base import (
     register_policy,
 )
 from .contention import Aloha
+from .priority import RandomPriority
 from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
-from .shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK, top_k_mask
+from .shapes import (
+    SCORES,
+    CyclicTable,
+    RandomAccess,
+    Segment,
+    TopK,
+    exponentials,
+    priority_keys,
+    top_k_mask,
+)
 
 __all__ = [
     "ORDERS",
@@ -36,6 +46,7 @@ __all__ = [
     "PolicyContext",
     "Predictive",
     "RandomAccess",
+    "RandomPriority",
     "RoundRobin",
     "Segment",
     "ShapedPolicy",
@@ -44,9 +55,11 @@ __all__ = [
     "age_costs",
     "check_policy",
     "check_slots",
+    "exponentials",
     "make_policy",
     "policy_kinds",
     "policy_options",
+    "priority_keys",
     "register_policy",
     "round_robin_block",
     "simulation_criterion",

@@ -124,21 +124,27 @@ class Policy(ABC):
         return f"{type(self).__name__}(name={self.name!r}, slots={self.slots}, delta={self.delta})"
 
 
-#: Spawn key, below the policies' seed, of the random-access draws (common to all
-#: policies of a simulation).
+#: Spawn keys, below the policies' seed, of the random-access draws and of the
+#: random-priority draws (each common to all policies of a simulation).
 ACCESS_STREAM = 0x41434345
+PRIORITY_STREAM = 0x5052494F
 
 
 def access_keys(context: PolicyContext) -> np.ndarray:
-    """The two hash keys (transmit or not, which channel) of random-access draws."""
+    """The three hash keys of the shapes' own draws, shape (3,): transmit or not and which
+    channel (random access), and the random-priority draws (:func:`.shapes.priority_keys`).
+    """
     from ..seeding import child_seed
-    return child_seed(context.seed, ACCESS_STREAM).generate_state(2, np.uint64)
+    access = child_seed(context.seed, ACCESS_STREAM).generate_state(2, np.uint64)
+    priority = child_seed(context.seed, PRIORITY_STREAM).generate_state(1, np.uint64)
+    return np.concatenate([access, priority])
 
 
 @dataclass(frozen=True, eq=False)
 class ShapedState:
     """State of a :class:`ShapedPolicy`: its segments; when a segment ranks by age, the
-    ages ``a_i(k)`` of shape (R, N) (else None); the random-access keys."""
+    ages ``a_i(k)`` of shape (R, N) (else None); the hash keys of the shapes' draws
+    (:func:`access_keys`)."""
 
     segments: tuple[Segment, ...]
     age: np.ndarray | None
@@ -154,7 +160,8 @@ class ShapedState:
 
 def initial_age(segments: tuple[Segment, ...], context: PolicyContext) -> np.ndarray | None:
     """Ages ``a_i(0) = 0`` of shape (R, N) when a segment ranks by age, else None."""
-    if any(isinstance(s.shape, TopK) and s.shape.score != "squared_error" for s in segments):
+    if any(isinstance(s.shape, TopK) and s.shape.score in ("age", "age_lookup")
+           for s in segments):
         return np.zeros((context.runs, context.plant.systems), dtype=np.int64)
     return None
 
@@ -196,14 +203,14 @@ class ShapedPolicy(Policy):
         segment = state.segment_at(step)
         shape = segment.shape
         if isinstance(shape, RandomAccess):
-            keys = state.keys if state.keys is not None else np.zeros(2, np.uint64)
+            keys = state.keys if state.keys is not None else np.zeros(3, np.uint64)
             return shape.attempts(step, squared_error, segment.delta, keys), state
         if isinstance(shape, CyclicTable):
             holders = shape.holders(step)[None, :]
         else:
             age = state.age if state.age is not None else np.zeros(squared_error.shape,
                                                                       dtype=np.int64)
-            holders = shape.holders(squared_error, age)
+            holders = shape.holders(squared_error, age, step, state.keys)
         return holders & (squared_error >= segment.delta), state
 
     def contend(self, step: int, transmit: np.ndarray, state: ShapedState) -> np.ndarray:

@@ -12,7 +12,9 @@ of these shapes therefore runs in both engines without touching either:
 :class:`TopK`
     the ``K`` systems with the largest per-system score, ties to the lowest index; the
     score is the squared error (predictive triggering), the age (steps since the last
-    delivered message) or a value looked up from the age in a per-system table.
+    delivered message), a value looked up from the age in a per-system table, or a random
+    key that turns the top ``K`` into a draw without replacement with probabilities
+    proportional to the squared errors (:func:`priority_keys`).
 :class:`RandomAccess`
     contention without a scheduler: every triggered system transmits with a probability on
     one of ``K`` channels chosen uniformly; a channel that carries exactly one message
@@ -30,10 +32,83 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["SCORES", "CyclicTable", "RandomAccess", "Segment", "TopK", "top_k_mask"]
+__all__ = ["SCORES", "CyclicTable", "RandomAccess", "Segment", "TopK", "exponentials",
+           "priority_keys", "top_k_mask"]
 
 #: Scores a :class:`TopK` shape can rank by.
-SCORES = ("squared_error", "age", "age_lookup")
+SCORES = ("squared_error", "age", "age_lookup", "random_priority")
+
+# -ln(1 - u) in basic arithmetic only (+, -, *, / and an exact frexp), which numpy and the
+# compiled kernels round identically; the libraries' own log may differ in the last bit.
+# The polynomial is fdlibm's for ln on [sqrt(1/2), sqrt(2)) (error below one ulp).
+_LN2 = 0.6931471805599453
+_SQRT_HALF = 0.7071067811865476
+_LG = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01,
+       2.222219843214978396e-01, 1.818357216161805012e-01, 1.531383769920937332e-01,
+       1.479819860511658591e-01)
+
+
+def exponentials(uniform: np.ndarray) -> np.ndarray:
+    """``-ln(1 - u)``: standard exponential draws from uniforms ``u`` in [0, 1).
+
+    Computed with the very operations of the compiled kernels (an exact ``frexp``, then
+    fdlibm's polynomial for the logarithm of the mantissa), so both engines get the same
+    bits; ``u`` must be a multiple of 2^-53 (as :func:`commsched.channels.channel_uniforms`
+    gives), so that ``1 - u`` is exact. ``u = 0`` gives 0.
+
+    Parameters
+    ----------
+    uniform : ndarray of float64
+
+    Returns
+    -------
+    ndarray of float64, same shape, in [0, 53 ln 2].
+    """
+    mantissa, exponent = np.frexp(1.0 - np.asarray(uniform, dtype=np.float64))
+    low = mantissa < _SQRT_HALF
+    mantissa = np.where(low, mantissa * 2.0, mantissa)
+    exponent = np.where(low, exponent - 1, exponent)
+    t = mantissa - 1.0
+    s = t / (2.0 + t)
+    z = s * s
+    poly = _LG[6]
+    for c in _LG[5::-1]:
+        poly = c + z * poly
+    r = z * poly
+    half = 0.5 * t * t
+    log_mantissa = t - (half - s * (half + r))
+    return (-exponent).astype(np.float64) * _LN2 - log_mantissa
+
+
+def priority_keys(squared_error: np.ndarray, step: int, key: np.uint64) -> np.ndarray:
+    """Keys of a draw without replacement with probabilities proportional to the weights.
+
+    ``key_i = w_i / E_i`` with ``w_i = ||e_i(k)||^2`` and ``E_i = -ln(1 - u_i)`` standard
+    exponential, ``u_i`` the uniform of ``(k, r, i)`` in the SplitMix64 stream ``key``
+    (:func:`commsched.channels.channel_uniforms`). The ``K`` largest keys are a sample of
+    ``K`` systems drawn one after the other with probabilities proportional to the weights
+    of those not yet drawn (Efraimidis and Spirakis, 2006: ``E_i / w_i`` are exponential
+    clocks of rates ``w_i``, and the first to ring is ``i`` with probability
+    ``w_i / sum w``). A zero weight has key 0: such systems are drawn only when fewer than
+    ``K`` weights are positive, lowest index first.
+
+    Parameters
+    ----------
+    squared_error : ndarray, shape (R, N)
+    step : int
+    key : numpy.uint64
+
+    Returns
+    -------
+    ndarray, shape (R, N)
+    """
+    from ..channels import channel_uniforms
+    runs, systems = squared_error.shape
+    run, system = np.indices((runs, systems)).reshape(2, -1)
+    u = channel_uniforms(key, step, runs, systems, run, system).reshape(runs, systems)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        keys = squared_error / exponentials(u)
+    return np.where(squared_error == 0.0, 0.0, keys)
 
 
 def top_k_mask(values: np.ndarray, k: int) -> np.ndarray:
@@ -182,16 +257,17 @@ class TopK:
     ----------
     slots : int
         ``K``.
-    score : {"squared_error", "age", "age_lookup"}
-        What is ranked: ``||e_i(k)||^2``, the age ``a_i(k)``, or ``lookup[i, min(a_i(k),
-        H - 1)]``.
+    score : {"squared_error", "age", "age_lookup", "random_priority"}
+        What is ranked: ``||e_i(k)||^2``, the age ``a_i(k)``, ``lookup[i, min(a_i(k),
+        H - 1)]``, or the random key of :func:`priority_keys` (a draw without replacement
+        with probabilities proportional to ``||e_i(k)||^2``).
     lookup : ndarray, shape (1 or N, H), optional
         Non-negative scores by age (row 0 for every system when it has one row); only
         for ``"age_lookup"``.
     """
 
     slots: int
-    score: Literal["squared_error", "age", "age_lookup"] = "squared_error"
+    score: Literal["squared_error", "age", "age_lookup", "random_priority"] = "squared_error"
     lookup: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -207,10 +283,16 @@ class TopK:
                 raise ValueError("lookup scores must be finite and non-negative")
             object.__setattr__(self, "lookup", lookup)
 
-    def scores(self, squared_error: np.ndarray, age: np.ndarray) -> np.ndarray:
-        """The ranked values, shape (R, N), from the squared errors and the ages."""
+    def scores(self, squared_error: np.ndarray, age: np.ndarray, step: int = 0,
+               keys: np.ndarray | None = None) -> np.ndarray:
+        """The ranked values, shape (R, N), from the squared errors and the ages (and, for
+        ``"random_priority"``, the step and the shapes' hash keys: ``keys[2]`` is its
+        stream)."""
         if self.score == "squared_error":
             return squared_error
+        if self.score == "random_priority":
+            key = np.uint64(0) if keys is None else keys[2]
+            return priority_keys(squared_error, step, key)
         if self.score == "age":
             return age.astype(np.float64)
         lookup = self.lookup
@@ -218,9 +300,10 @@ class TopK:
         return lookup[0][column] if lookup.shape[0] == 1 else np.take_along_axis(
             lookup, column.T, axis=1).T
 
-    def holders(self, squared_error: np.ndarray, age: np.ndarray) -> np.ndarray:
-        """Boolean mask of shape (R, N) of the slot holders."""
-        return top_k_mask(self.scores(squared_error, age), self.slots)
+    def holders(self, squared_error: np.ndarray, age: np.ndarray, step: int = 0,
+                keys: np.ndarray | None = None) -> np.ndarray:
+        """Boolean mask of shape (R, N) of the slot holders (arguments as :meth:`scores`)."""
+        return top_k_mask(self.scores(squared_error, age, step, keys), self.slots)
 
 
 @dataclass(frozen=True, eq=False)
