@@ -269,6 +269,33 @@ def test_large_fleet_predictive_awards_its_slots_to_the_largest_errors():
     assert result.mean[0, 20:].mean() < 0.9 * result.mean[1, 20:].mean()
 
 
+@needs_numba
+def test_look_ahead_selection_makes_the_decisions_of_the_full_selection():
+    """The large-fleet kernel takes a top-K step's threshold from what the previous step's
+    pass counted inside a window around the last threshold, and runs the full radix
+    selection where the window missed it (here at the jump of every error at the change);
+    random-access messages are counted ahead in the same way. Ties at a zero threshold
+    (half the fleet silent, more slots than errors) take the quota path. Every decision
+    equals the numpy engine's."""
+    from commsched.policies import Aloha, MaxAge, RandomPriority, Whittle
+    N = 5000
+    variance = np.where(np.arange(N) % 2 == 0, 0.0, np.linspace(0.01, 0.1, N))
+    fleet = LinearFleet(0.9 * np.eye(2), covariance=variance,
+                        changes=[Change(step=30, variance=100 * variance)])
+    policies = [Predictive(600, 0.0), Predictive(3000, 0.0, name="ties"),
+                MaxAge(1250, 0.01), Whittle(1250, 0.01), RandomPriority(500, 0.01),
+                Aloha(1250, 0.01, 0.5)]
+    fast = simulate(fleet, policies, runs=2, steps=50, seed=3, per_system=True,
+                    backend="numba")
+    ahead, full, counted = driver.last_tally
+    assert ahead > 0 and full > 0 and counted > 0
+    reference = simulate(fleet, policies, runs=2, steps=50, seed=3, per_system=True,
+                         backend="numpy")
+    assert_same_statistics(fast, reference)
+    np.testing.assert_array_equal(fast.collisions, reference.collisions)
+    np.testing.assert_array_equal(fast.transmissions[1, 1:], 3000)
+
+
 # -- divergence ------------------------------------------------------------------------------
 
 @needs_numba
