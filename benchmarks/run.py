@@ -10,9 +10,12 @@ Prints one table of system-steps per second (one system advanced one step under 
 policy), the median of ``--repeats`` runs of :func:`commsched.simulate` (policy set-up
 included), for the workloads of :mod:`benchmarks.workloads` under the compiled and the
 numpy engine. Each workload also gets its two references, measured in the same run: a
-plain Python loop (on a reduced size, reported as a rate) and the rate of drawing its
-standard normals alone (the hardware floor); every row shows its ratio to both. Then the
-peak memory of workload (c) at two horizons, and the command line end to end.
+plain Python loop (on a reduced size, reported as a rate; for the schedulers the reference
+loop implements: round-robin and predictive triggering) and the rate of drawing its
+standard normals alone (the hardware floor); every row shows its ratio to both. A row with
+a twin (the same workload without its channel, or round-robin on the same fleet) is timed
+in alternation with it, and a second table gives their ratio. Then the peak memory of
+workload (c) at two horizons, and the command line end to end.
 """
 
 from __future__ import annotations
@@ -37,9 +40,13 @@ from benchmarks.reference import normals_per_second, plain_loop_rate  # noqa: E4
 from benchmarks.workloads import Workload, large_fleet, suite  # noqa: E402
 
 #: Targets (system-steps per second on the 2-core development machine).
-TARGETS = {"round-robin": 5e7, "predictive": 3e7}
+TARGETS = {"round-robin": 5e7, "predictive": 3e7, "max-age": 3e7, "whittle": 3e7,
+           "aloha": 3e7, "random-priority": 3e7}
 #: A lossy channel's rate must stay at least this fraction of the same lossless workload's.
 LOSSY_FRACTION = 0.8
+#: Predictive triggering's rate must stay at least this fraction of round-robin's on the
+#: same large fleet.
+PREDICTIVE_FRACTION = 0.75
 PLAIN_LOOP_FACTOR = 200
 CLI_SECONDS = 5.0
 HELP_SECONDS = 1.0
@@ -77,16 +84,26 @@ def _time(workload: Workload, backend: str, repeats: int) -> list[float]:
 
 def _time_paired(workload: Workload, backend: str, repeats: int) -> tuple[list[float],
                                                                           list[float]]:
-    """Times of ``workload`` and of the same workload without its channel, alternated."""
-    from dataclasses import replace
-    twin = replace(workload, channel=None)
+    """Times of ``workload`` and of its twin, alternated (the twin first every other
+    time), so that the machine's drift cancels in their ratio."""
+    twin = workload.twin
     times, twin_times = [], []
-    for _ in range(repeats):
-        for target, out in ((workload, times), (twin, twin_times)):
+    for repeat in range(repeats):
+        pairs = [(workload, times), (twin, twin_times)]
+        for target, out in (pairs if repeat % 2 == 0 else pairs[::-1]):
             start = time.perf_counter()
             target.simulate(backend)
             out.append(time.perf_counter() - start)
     return times, twin_times
+
+
+def _plain_loop_applies(workload: Workload) -> bool:
+    """Whether the reference loop implements the workload's schedulers (round-robin in
+    blocks, predictive triggering)."""
+    from commsched import Adaptive, Predictive, RoundRobin
+    return all(type(p) in (Predictive, Adaptive) or (type(p) is RoundRobin
+                                                     and p.order == "blocks")
+               for p in workload.policies)
 
 
 def _warm_up(engines: list[str]) -> float:
@@ -113,7 +130,7 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
         n, P = workload.plant.state_dim, len(workload.policies)
         floor = normals * P / n
         size = _plain_size(workload, quick)
-        plain = plain_loop_rate(workload, **size)
+        plain = plain_loop_rate(workload, **size) if _plain_loop_applies(workload) else None
         label = f"{workload.label}, R={workload.runs}, T={workload.steps}"
         policies = [p.name for p in workload.policies]
         entry = {"workload": label, "policies": policies, "system_steps":
@@ -121,17 +138,18 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
                  "normals_floor": floor, "engines": {}}
         if workload.channel is not None:
             entry["channel"] = repr(workload.channel)
-            entry["lossless"] = label.replace(f", {workload.channel!r}", "")
+        if workload.twin is not None:
+            entry["twin"] = f"{workload.twin.label}, R={workload.runs}, T={workload.steps}"
+            entry["twin_policies"] = [p.name for p in workload.twin.policies]
         for backend in engines:
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
             engine = "numba" if backend == "compiled" else backend
-            if workload.channel is None:
+            if workload.twin is None or (backend == "numpy" and workload.channel is None):
                 times = _time(workload, engine, reps)
             else:
-                # The channel's cost is a ratio: time the same workload without the
-                # channel in alternation, so that the machine's drift cancels.
+                # A cost relative to the twin is a ratio: the two are timed in alternation.
                 times, twin = _time_paired(workload, engine, reps)
-                entry.setdefault("paired_lossless", {})[backend] = twin
+                entry.setdefault("paired", {})[backend] = twin
             rate = workload.system_steps / float(np.median(times))
             entry["engines"][backend] = {"rate": rate, "seconds": times}
             log(f"  {label}: {backend} {rate:.3g} system-steps/s "
@@ -140,11 +158,17 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
     return rows
 
 
-def lossy_ratio(row: dict, backend: str = "compiled") -> float:
-    """A lossy row's rate over that of the same workload without the channel, from the
-    median times of the two, measured in alternation."""
-    lossy = float(np.median(row["engines"][backend]["seconds"]))
-    return float(np.median(row["paired_lossless"][backend])) / lossy
+def paired_ratio(row: dict, backend: str = "compiled") -> float:
+    """A row's rate over its twin's (the same workload without the channel, or round-robin
+    on the same fleet), from the median times of the two, measured in alternation."""
+    rate = row["system_steps"] / float(np.median(row["engines"][backend]["seconds"]))
+    twin = row["system_steps"] / float(np.median(row["paired"][backend]))
+    return rate / twin
+
+
+def _twin_name(row: dict) -> str:
+    return ("the rate without the channel" if row.get("channel")
+            else f"{row['twin_policies'][0]}'s rate")
 
 
 def format_table(rows: list[dict]) -> str:
@@ -156,18 +180,35 @@ def format_table(rows: list[dict]) -> str:
         plain, floor = row["plain_loop"], row["normals_floor"]
         cells = [(names[b], e["rate"]) for b, e in row["engines"].items()]
         size = row["plain_loop_size"]
-        cells.append((f"plain Python loop (N={size['systems']}, R={size['runs']}, "
-                      f"T={size['steps']})", plain))
+        if plain is not None:
+            cells.append((f"plain Python loop (N={size['systems']}, R={size['runs']}, "
+                          f"T={size['steps']})", plain))
         cells.append(("normals only (floor)", floor))
         for engine, rate in cells:
-            lines.append(f"| {row['workload']} | {engine} | {rate:.3g} | {rate / plain:.3g} "
+            times_plain = "n/a" if plain is None else f"{rate / plain:.3g}"
+            lines.append(f"| {row['workload']} | {engine} | {rate:.3g} | {times_plain} "
                          f"| {rate / floor:.2f} |")
     notes = [f"{row['workload'].split(',')[0]}: policies {', '.join(row['policies'])}"
              for row in rows if len(row["policies"]) > 1]
-    notes += [f"{row['workload']}: {lossy_ratio(row, backend):.2f} of the rate without the "
-              f"channel ({backend}, timed in alternation)"
-              for row in rows if row.get("channel") for backend in row["engines"]]
     return "\n".join(lines + [""] + notes)
+
+
+def format_ratios(rows: list[dict]) -> str:
+    """The rows with a twin: their rate as a fraction of the twin's, timed in alternation,
+    and both as fractions of the normals floor."""
+    lines = ["| workload | engine | compared with | ratio | x floor | twin x floor |",
+             "|---|---|---|---:|---:|---:|"]
+    names = {"compiled": "compiled (numba)", "numpy": "numpy"}
+    for row in rows:
+        if "paired" not in row:
+            continue
+        for backend in row["paired"]:
+            ratio = paired_ratio(row, backend)
+            rate = row["engines"][backend]["rate"]
+            floor = row["normals_floor"]
+            lines.append(f"| {row['workload']} | {names[backend]} | {_twin_name(row)} | "
+                         f"{ratio:.2f} | {rate / floor:.2f} | {rate / ratio / floor:.2f} |")
+    return "\n".join(lines)
 
 
 def memory_rows(quick: bool, log=print) -> list[dict]:
@@ -246,11 +287,17 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             target = TARGETS[row["policies"][0]]
             lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
                          f"{rate:.3g} (target {target:.0e})")
+            if "paired" not in row or "compiled" not in row["paired"]:
+                continue
+            ratio = paired_ratio(row)
             if row.get("channel"):
-                ratio = lossy_ratio(row)
                 lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
                              f"{row['workload']}: {ratio:.2f} of the lossless rate, timed "
                              f"in alternation (target {LOSSY_FRACTION})")
+            elif row["policies"][0] == "predictive":
+                lines.append(f"{'meets' if ratio >= PREDICTIVE_FRACTION else 'BELOW'}: "
+                             f"{row['workload']}: {ratio:.2f} of round-robin's rate, timed "
+                             f"in alternation (target {PREDICTIVE_FRACTION})")
     if cli is not None and cli["runs"] == 1000:
         run, help_ = float(np.median(cli["run"])), float(np.median(cli["help"]))
         lines.append(f"{'meets' if run < CLI_SECONDS else 'BELOW'}: commsched run "
@@ -299,6 +346,9 @@ def main(argv: list[str] | None = None) -> int:
           f"included); floor: standard normals at {normals:.3g}/s ({how}), n per "
           "system-step, shared by the policies of a run\n")
     print(format_table(rows))
+    print("\nRates relative to a twin timed in alternation (the same workload without its "
+          "channel, or round-robin on the same fleet), and to the normals floor\n")
+    print(format_ratios(rows))
     if memory:
         print("\nPeak memory of workload (c), fresh process per row (statistics stream: "
               "the engine's peak does not grow with T)\n")

@@ -8,7 +8,13 @@
 (b) and (c) scale the paper's network: ``K_per = N / 4`` and ``K_pred = N / 10`` slots,
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
 (b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
-the channel stage's cost against the same workload without it.
+the channel stage's cost against the same workload without it; and, with shared A, under
+the schedulers beyond the paper (max-age, whittle and aloha with ``K_per``,
+random-priority with ``K_pred``).
+
+A workload may name a *twin*, timed in alternation with it so that the machine's drift
+cancels in their ratio: a lossy row's twin is the same workload without the channel, and
+every other large-fleet row's twin is round-robin on the same fleet.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 import commsched
 from commsched import Channel, LinearFleet, Policy, Predictive, RoundRobin
 from commsched.channels import Bernoulli, GilbertElliott
+from commsched.policies import Aloha, MaxAge, RandomPriority, Whittle
 
 STATE_DIM = 4
 DELTA = 0.1
@@ -38,6 +45,7 @@ class Workload:
     seed: int = 1
     notes: dict = field(default_factory=dict)
     channel: Channel | None = None
+    twin: Workload | None = None
 
     @property
     def system_steps(self) -> int:
@@ -81,33 +89,62 @@ def paper_synthetic(runs: int = 1000) -> Workload:
                     notes={"policies": [p.name for p in policies]})
 
 
-def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
-                label: str, channel: Channel | None = None) -> Workload:
-    """Workloads (b) and (c): one policy on a large fleet, one replicate."""
+#: The schedulers of the large-fleet rows, by kind, from ``N``: ``K_per = N / 4`` slots,
+#: ``K_pred = N / 10`` for the kinds that pay for a priority exchange.
+SCHEDULERS = {
+    "round-robin": lambda N: RoundRobin(max(1, N // 4), DELTA),
+    "predictive": lambda N: Predictive(max(1, N // 10), DELTA),
+    "max-age": lambda N: MaxAge(max(1, N // 4), DELTA),
+    "whittle": lambda N: Whittle(max(1, N // 4), DELTA),
+    "aloha": lambda N: Aloha(max(1, N // 4), DELTA),
+    "random-priority": lambda N: RandomPriority(max(1, N // 10), DELTA),
+}
+
+
+def fleet(systems: int, *, shared: bool) -> LinearFleet:
+    """The fleet of workloads (b) and (c)."""
     rng = np.random.default_rng(2023)
     A = stable_matrix(rng) if shared else stable_matrices(rng, systems)
-    plant = LinearFleet(A, covariance=VARIANCE, systems=systems)
-    scheme = (RoundRobin(max(1, systems // 4), DELTA) if policy == "round-robin"
-              else Predictive(max(1, systems // 10), DELTA))
+    return LinearFleet(A, covariance=VARIANCE, systems=systems)
+
+
+def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
+                label: str, channel: Channel | None = None,
+                plant: LinearFleet | None = None,
+                twin: Workload | None = None) -> Workload:
+    """Workloads (b) and (c): one policy (a kind of :data:`SCHEDULERS`) on a large fleet,
+    one replicate; ``plant`` reuses a fleet built by :func:`fleet`."""
+    plant = fleet(systems, shared=shared) if plant is None else plant
     lossy = "" if channel is None else f", {channel!r}"
     return Workload(f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, "
-                    f"{policy}{lossy}", plant, [scheme], runs=1, steps=steps,
-                    channel=channel)
+                    f"{policy}{lossy}", plant, [SCHEDULERS[policy](systems)], runs=1,
+                    steps=steps, channel=channel, twin=twin)
 
 
 def suite(quick: bool = False) -> list[Workload]:
     """The workloads of the table, full size or (``quick``) small enough for CI."""
+    from dataclasses import replace
     runs_a = 20 if quick else 1000
     size_b, steps_b = (10_000, 30) if quick else (100_000, 300)
     size_c, steps_c = (50_000, 10) if quick else (1_000_000, 100)
     rows = [paper_synthetic(runs_a)]
     for shared in (True, False):
-        for policy in ("round-robin", "predictive"):
-            rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)"))
+        plant = fleet(size_b, shared=shared)
+        rr = large_fleet(size_b, steps_b, "round-robin", shared=shared, label="(b)",
+                         plant=plant)
+        rows += [rr, large_fleet(size_b, steps_b, "predictive", shared=shared, label="(b)",
+                                 plant=plant, twin=rr)]
+    plant = rows[1].plant
     for channel in (Bernoulli(0.1), GilbertElliott(0.05, 0.3)):
         for policy in ("round-robin", "predictive"):
-            rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
-                                    channel=channel))
-    for policy in ("round-robin", "predictive"):
-        rows.append(large_fleet(size_c, steps_c, policy, shared=True, label="(c)"))
+            lossy = large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
+                                channel=channel, plant=plant)
+            rows.append(replace(lossy, twin=replace(lossy, channel=None)))
+    for policy in ("max-age", "whittle", "aloha", "random-priority"):
+        rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
+                                plant=plant, twin=rows[1]))
+    plant = fleet(size_c, shared=True)
+    rr = large_fleet(size_c, steps_c, "round-robin", shared=True, label="(c)", plant=plant)
+    rows += [rr, large_fleet(size_c, steps_c, "predictive", shared=True, label="(c)",
+                             plant=plant, twin=rr)]
     return rows

@@ -34,7 +34,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.extending import intrinsic
 from numba.np.random._constants import (
     fi_double,
     ki_double,
@@ -64,6 +66,7 @@ _U40 = np.uint64(40)
 _U52 = np.uint64(52)
 _LOW8 = np.uint64(0xFF)
 _MANTISSA = np.uint64(0x000FFFFFFFFFFFFF)
+_ONE_BITS = np.uint64(0x3FF0000000000000)      # the bits of 1.0
 _TO_DOUBLE = 1.0 / 9007199254740992.0
 
 #: Buckets of the first radix level: the biased exponent (0..2047, 2047 = inf), then NaN.
@@ -486,14 +489,40 @@ def _move_medium(k, r, lo, hi, params, medium, keys, runs, systems):
             medium[r, i] = 1
 
 
+@intrinsic
+def _float_bits(typingctx, x):
+    """The bits of a float64 as a uint64 (numba's ``math.frexp`` is an out-of-line call)."""
+    if not isinstance(x, types.Float):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+    return types.uint64(types.float64), codegen
+
+
+@intrinsic
+def _bits_float(typingctx, x):
+    """The float64 of the bits in a uint64."""
+    if not isinstance(x, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return types.float64(types.uint64), codegen
+
+
 @njit(inline="always")
 def _exponential(u):
     """``-ln(1 - u)`` in the arithmetic of :func:`commsched.policies.shapes.exponentials`
     (an exact frexp and fdlibm's polynomial: the same bits as the numpy form)."""
-    mantissa, exponent = math.frexp(1.0 - u)
-    if mantissa < _SQRT_HALF:
-        mantissa *= 2.0
-        exponent -= 1
+    # 1 - u is a normal number in (0, 1]: its mantissa in [1, 2) from the bits, then into
+    # [sqrt(1/2), sqrt(2)) as the numpy form does from frexp's [1/2, 1).
+    bits = _float_bits(1.0 - u)
+    exponent = np.int64(bits >> _U52) - 1023
+    mantissa = _bits_float((bits & _MANTISSA) | _ONE_BITS)
+    if 0.5 * mantissa >= _SQRT_HALF:
+        mantissa *= 0.5
+        exponent += 1
     t = mantissa - 1.0
     s = t / (2.0 + t)
     z = s * s
@@ -547,9 +576,7 @@ def _look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, n
     if count_access and s >= next_delta:
         sends, where = _access(k + 1, r, i, runs, systems, keys, next_q, next_channels)
         if sends:
-            c = next_counts[where]
-            if c < 2:
-                next_counts[where] = c + 1
+            next_counts[where] = min(next_counts[where] + 1, 2)
     return nan, above, inside
 
 
@@ -587,7 +614,8 @@ def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, rang
 @njit(inline="always")
 def _access(k, r, i, runs, systems, keys, access_q, channels):
     """Random access for a triggered system: whether it sends, and on which channel."""
-    if not (_channel_uniform(keys[0], k, r, i, runs, systems) < access_q):
+    # Every uniform is below 1: with q = 1 the draw need not be made.
+    if access_q < 1.0 and not (_channel_uniform(keys[0], k, r, i, runs, systems) < access_q):
         return False, 0
     u = _channel_uniform(keys[1], k, r, i, runs, systems)
     return True, min(np.int64(u * channels), channels - 1)
@@ -602,9 +630,8 @@ def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
         if squared[p, r, i] >= delta:
             sends, where = _access(k, r, i, runs, systems, keys, access_q, channels)
             if sends:
-                c = counts[where]
-                if c < 2:               # one message or a collision: all that matters
-                    counts[where] = c + 1
+                # One message or a collision is all that matters (and fits a byte).
+                counts[where] = min(counts[where] + 1, 2)
 
 
 @njit(inline="always")
@@ -1145,8 +1172,8 @@ def _fused_select(p, r, slots, system_edges, fused, candidates, window, scratch,
     order within each block). When the threshold (the ``slots - NaN``-th largest finite
     value, as in :func:`_thresholds`) lies inside the window, it is found among the
     candidates of its sub-bucket alone, and the ties at it are counted per block for the
-    quotas: the very result of :func:`_thresholds`. Returns whether it found it; if not,
-    nothing is written.
+    quotas: the very result of :func:`_thresholds`. Returns whether it found it (if not,
+    nothing is written), the candidates and those in the threshold's sub-bucket.
     """
     blocks = system_edges.shape[0] - 1
     systems = system_edges[blocks]
@@ -1159,10 +1186,10 @@ def _fused_select(p, r, slots, system_edges, fused, candidates, window, scratch,
         count += fused[b, p, r, 2]
     if nan >= slots:
         mode[p, r] = _NOBODY
-        return True
+        return True, count, count
     wanted = slots - nan                  # the threshold's rank among the finite values
     if higher >= wanted or higher + count < wanted:
-        return False
+        return False, count, count
     j = WINDOW_BUCKETS - 1
     while True:
         inside = 0
@@ -1206,19 +1233,22 @@ def _fused_select(p, r, slots, system_edges, fused, candidates, window, scratch,
             start = ends[b]
             quota[b, p, r] = min(inside, free)
             free -= quota[b, p, r]
-    return True
+    return True, count, kept
 
 
 @njit(cache=True)
-def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, systems):
+def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, count, bucket_count,
+                systems):
     """The look-ahead window of ``(p, r)`` for step ``k + 1``, around the threshold of step
     ``k``, and whether the pass of step ``k`` fills it (``fuse``).
 
     ``window[p, r] = (low, high, scale, spread, last threshold)``: the half-width is
     ``_SPREAD_MARGIN`` times the spread, the largest recent step-to-step change of the
     threshold relative to it (decaying by ``_SPREAD_DECAY`` a step; at least the last
-    half-width after a miss, ``outcome`` 2). The decisions never depend on the window,
-    only the speed does.
+    half-width after a miss, ``outcome`` 2; halved when the window held more than a
+    sixteenth of the fleet, ``count``, of which the threshold's sub-bucket less than a
+    quarter, ``bucket_count``). The decisions never depend on the window, only the speed
+    does.
     """
     steps = plan.shape[1]
     fuse[p, r] = 0
@@ -1232,6 +1262,9 @@ def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, systems):
         spread = max(spread, abs(t - last) / t)
     if outcome == 2:
         spread = max(spread, window[p, r, 3] * 2.0)
+    elif outcome == 1 and 16 * count > systems and 4 * bucket_count < count:
+        # A wide window of finely spread values (the start of a run): narrow it at once.
+        spread = 0.5 * window[p, r, 3]
     spread = min(max(spread, _SPREAD_MIN), _SPREAD_MAX)
     window[p, r, 3] = spread
     window[p, r, 4] = t
@@ -1315,6 +1348,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     score_bits = score.view(np.uint64)
     window, fuse, ready, fused, scratch, ends, access_ready, tally = look_ahead
     outcome = np.zeros((policies, runs), np.int64)
+    inside = np.zeros((policies, runs), np.int64)
+    in_bucket = np.zeros((policies, runs), np.int64)
     count_next = np.zeros(policies, np.int64)
     stale = np.zeros(policies, np.int64)
     channels = np.zeros(policies, np.int64)
@@ -1343,7 +1378,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                     mode[p, r] = _EVERYONE
                     continue
                 if ready[p, r] == k:
-                    found = _fused_select(
+                    found, inside[p, r], in_bucket[p, r] = _fused_select(
                         p, r, plan[p, k, 1], system_edges, fused, candidates, window, scratch,
                         ends, mode, threshold, quota)
                     if found:
@@ -1367,7 +1402,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
         for p in range(policies):
             for r in range(runs):
                 _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome[p, r],
-                            systems)
+                            inside[p, r], in_bucket[p, r], systems)
             count_next[p] = k + 1 < steps and plan[p, k + 1, 0] == RANDOM_ACCESS
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
