@@ -394,7 +394,9 @@ def test_importing_commsched_and_its_cli_does_not_import_numba():
 
 def test_benchmark_quick_mode_runs():
     """``python -m benchmarks --quick`` (the CI smoke test) prints its tables."""
-    environment = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # The package of this checkout (src/) before any installed one, and the benchmarks.
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"),
+                                                                str(ROOT)])}
     with warnings.catch_warnings():
         completed = subprocess.run(
             [sys.executable, "-m", "benchmarks", "--quick", "--no-cli"], cwd=ROOT,
@@ -403,4 +405,5 @@ def test_benchmark_quick_mode_runs():
     out = completed.stdout
     assert "| workload |" in out and "plain Python loop" in out and "normals only" in out
     assert "(a) paper-synthetic" in out and "(b) N=" in out and "(c) N=" in out
+    assert "random-priority" in out and "round-robin's rate" in out
     assert "| N | T | policy | engine peak" in out

@@ -20,13 +20,17 @@ Two kernels, after the two cuts of :mod:`commsched._fast.layout`:
     small fleets: threads take groups of chunks of whole runs and run each chunk through
     all steps of a phase, without any synchronisation;
 :func:`advance_blocks`
-    large fleets: one run is split into blocks of systems; every step is a few parallel
-    passes over the blocks, because predictive triggering ranks all systems of a run.
+    large fleets: one run is split into blocks of systems; every step is one parallel pass
+    over the blocks. A top-K policy ranks all systems of a run, so each pass also counts
+    what the next step's selection needs (its values around the last threshold, in a
+    window; random-access messages per channel), and a step only needs a selection pass of
+    its own where the window missed the threshold.
 
 A policy reaches the kernels lowered to its shapes (a plan over steps, see the
-step-pipeline section below): a cyclic slot table, or the top K of a score (squared error,
-age, or an age-indexed table). An adaptive policy, whose decisions are made before the
-first step, is one such plan. The kernels know policies and channels only by these shapes.
+step-pipeline section below): a cyclic slot table, the top K of a score (squared error,
+age, an age-indexed table, or the random key of random priority), or random access. An
+adaptive policy, whose decisions are made before the first step, is one such plan. The
+kernels know policies and channels only by these shapes.
 """
 
 from __future__ import annotations
@@ -433,7 +437,9 @@ def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean,
 # ``plan[p, k] = (shape, slots, index, score)`` and ``delta[p, k]``. ``shape`` is
 # ``CYCLIC`` (``index`` a cyclic table: ``tables[index] = (first row, cycle)`` into the rows
 # ``row_start`` of ranges ``range_low .. range_high``) or ``TOP_K`` (``slots`` largest of
-# the score ``score``: the squared error, the age, or ``lookup[index]`` by age). The channel
+# the score ``score``: the squared error, the age, ``lookup[index]`` by age, or the random
+# key of random priority, computed with the squared error it weighs) or ``RANDOM_ACCESS``
+# (``slots`` channels, access probability ``access[p, k]``). The channel
 # is ``options[4]`` (0 ideal, 1 independent loss, 2 Markov medium) with ``channel_params``
 # (5, 1 or N), the medium's state ``medium`` (R, N) and the hash keys ``keys`` (3,).
 
@@ -914,7 +920,9 @@ def _thresholds(k, runs, system_edges, plan, squared, squared_bits, score, score
     on the next 11 mantissa bits and an exact quickselect among the few values left. Ties
     at the threshold go to the lowest indices: when they outnumber the free slots, each
     block gets its quota in block order. The values ranked are the squared errors or, for
-    a policy that ranks by another score, ``score``.
+    a policy that ranks by another score, ``score``. The selection of a step whose
+    look-ahead window missed (:func:`_fused_select` finds the same threshold and quotas
+    where it did not).
     """
     policies, _, systems = squared.shape
     blocks = system_edges.shape[0] - 1
