@@ -294,14 +294,16 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                                dtype=np.uint8),
         }
         # What each step's pass prepares for the next (kept across the phases' calls).
-        window = np.zeros((P, runs, 5))
+        window = np.zeros((P, runs, 6))
         window[:, :, 3] = kernels.SPREAD_START
         window[:, :, 4] = np.nan
         look_ahead = (window, np.zeros((P, runs), dtype=np.int64),
                       np.full((P, runs), -1, dtype=np.int64),
                       np.zeros((blocks, P, runs, kernels.FUSED_WIDTH), dtype=np.int64),
                       np.zeros(N), np.zeros(blocks, dtype=np.int64),
-                      np.full(P, -1, dtype=np.int64), np.zeros(3, dtype=np.int64))
+                      np.full(P, -1, dtype=np.int64),
+                      np.zeros((P, runs, N) if plan.contention else (1, 1, 1), dtype=np.int32),
+                      np.zeros(3, dtype=np.int64))
 
     channel_kind, channel_params = 0, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)

@@ -89,7 +89,11 @@ _INSERTION_SLOTS = 16
 #: window (see :func:`_fused_select`).
 FUSED_FIELDS = 3
 WINDOW_BUCKETS = 64
-FUSED_WIDTH = FUSED_FIELDS + WINDOW_BUCKETS
+#: A dense window (one that holds many values, such as ages tied at the threshold) is
+#: counted without branches: the values outside it go to these spare slots, spread out so
+#: that consecutive increments do not wait for each other.
+_SPARE_SLOTS = 8
+FUSED_WIDTH = FUSED_FIELDS + WINDOW_BUCKETS + _SPARE_SLOTS
 #: The window's half-width relative to the last threshold is ``_SPREAD_MARGIN`` times the
 #: spread of the threshold (see :func:`_set_window`): its first, least and largest value,
 #: and its decay per step.
@@ -532,8 +536,8 @@ def _exponential(u):
     t = mantissa - 1.0
     s = t / (2.0 + t)
     z = s * s
-    r = z * (_LG1 + z * (_LG2 + z * (_LG3 + z * (_LG4 + z * (_LG5 + z * (_LG6
-                                                                        + z * _LG7))))))
+    w = z * z
+    r = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7))) + w * (_LG2 + w * (_LG4 + w * _LG6))
     half = 0.5 * t * t
     return float(-exponent) * _LN2 - (t - (half - s * (half + r)))
 
@@ -560,14 +564,14 @@ def _window_bucket(v, low, scale):
 
 @njit(inline="always")
 def _look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, next_counts,
-                lo, nan, above, inside):
+                choice, lo, nan, above, inside):
     """What step ``k + 1`` needs of system ``i``, done while its new squared error ``s`` is
     in hand: its random-priority key; its place relative to the look-ahead window of the
     top-K selection (NaN, above the window, or inside it: counted in its sub-bucket and
     kept as a candidate); its random-access message, counted on its channel (saturating at
-    2: one message or a collision)."""
+    2: one message or a collision), and its channel (-1: none) in ``choice``."""
     (next_score, _, fuse, window_low, window_high, window_scale, b, next_delta, next_q,
-     next_channels, count_access) = ahead
+     next_channels, count_access, dense) = ahead
     runs, systems = squared.shape[1], squared.shape[2]
     if next_score == SCORE_RANDOM:
         score[p, r, i] = _priority_key(s, keys[2], k + 1, r, i, runs, systems)
@@ -575,14 +579,26 @@ def _look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, n
         v = s if next_score == SCORE_SQUARED else score[p, r, i]
         nan += v != v
         above += v > window_high
-        if v >= window_low and v <= window_high:
+        if dense:
+            within = (v >= window_low) & (v <= window_high)
+            place = min(np.int64((v - window_low) * window_scale if within else 0.0),
+                        WINDOW_BUCKETS - 1)
+            fused[b, p, r, FUSED_FIELDS + (place if within
+                                           else WINDOW_BUCKETS + (i & (_SPARE_SLOTS - 1)))] += 1
+            candidates[p, r, lo + inside] = v       # kept only if inside moves on
+            inside += within
+        elif v >= window_low and v <= window_high:
             fused[b, p, r, FUSED_FIELDS + _window_bucket(v, window_low, window_scale)] += 1
             candidates[p, r, lo + inside] = v
             inside += 1
-    if count_access and s >= next_delta:
-        sends, where = _access(k + 1, r, i, runs, systems, keys, next_q, next_channels)
-        if sends:
-            next_counts[where] = min(next_counts[where] + 1, 2)
+    if count_access:
+        where = -1
+        if s >= next_delta:
+            sends, picked = _access(k + 1, r, i, runs, systems, keys, next_q, next_channels)
+            if sends:
+                where = picked
+                next_counts[picked] = min(next_counts[picked] + 1, 2)
+        choice[p, r, i] = where
     return nan, above, inside
 
 
@@ -609,11 +625,9 @@ def _holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, rang
             cursor += 1
         return cursor < high and i >= range_low[cursor], cursor
     if mode == _THRESHOLD:
-        if v > threshold:
-            return True, cursor
-        if v == threshold and cursor < quota:
-            return True, cursor + 1
-        return False, cursor
+        # Without branches: with many ties at the threshold (ages) they mispredict.
+        tie = (v == threshold) & (cursor < quota)
+        return (v > threshold) | tie, cursor + tie
     return mode == _EVERYONE, cursor
 
 
@@ -643,11 +657,13 @@ def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
 @njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
             schedule, channel_kind, channel, track_age, age, score, next_score, next_index,
-            per_system, phase_system, g, phase, system_sum, access_q, counts):
+            per_system, phase_system, g, phase, system_sum, access, counts, choice):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
     the trigger, the channel (contention, then loss); then the age and next score.
     Returns ``(cost, transmitted, delivered, cursor, collided)``. Loop invariants come in
-    as scalars (hoisted by the caller)."""
+    as scalars (hoisted by the caller); ``access`` is ``(probability, stored)``: with
+    ``stored``, the previous step's pass has drawn the random access into ``choice`` (the
+    channel, or -1 for no message)."""
     range_low, range_high, lookup, keys = schedule[4], schedule[5], schedule[6], schedule[8]
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
@@ -655,15 +671,20 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
         system_sum[g, p, k, i] += s
     collided = False
     if mode == _CONTEND:
+        access_q, stored = access
         transmit = False
-        if s >= delta:
+        if stored:
+            where = choice[p, r, i]
+            transmit = where >= 0
+            collided = transmit and counts[where] != 1
+        elif s >= delta:
             transmit, where = _access(k, r, i, squared.shape[1], squared.shape[2], keys,
                                       access_q, high)
             collided = transmit and counts[where] != 1
     else:
         slot, cursor = _holds_slot(mode, i, low, high, score[p, r, i] if ranking else s,
                                    threshold, quota, cursor, range_low, range_high)
-        transmit = slot and s >= delta
+        transmit = slot & (s >= delta)
     delivered = transmit and not collided
     if channel_kind != CHANNEL_IDEAL:
         channel_params, medium, channel_keys = channel
@@ -677,7 +698,7 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
 @njit(inline="always")
 def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, ahead,
            schedule, channel, age, score, flags, phase_system, g, phase, system_sum, x,
-           access_q, counts, fused, candidates, next_counts):
+           access, counts, fused, candidates, next_counts, choice):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
@@ -685,9 +706,11 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     new squared error in hand prepare step ``k + 1`` (:func:`_look_ahead`). Returns the
     sum of the recorded costs (left to right), the transmissions, the deliveries, the
     collisions, and the look-ahead counts (NaN, above the window, inside it).
-    ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``ahead`` what step
+    ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``access`` the
+    random access's ``(probability, stored)`` (:func:`_stages`); ``ahead`` what step
     ``k + 1`` ranks and counts: ``(score, score index, fuse, window low, window high,
-    window scale, block, delta, access probability, channels, count access)``; ``flags``
+    window scale, block, delta, access probability, channels, count access, dense
+    window)``; ``flags``
     the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
     ages.
     """
@@ -714,7 +737,8 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             s, transmit, delivered, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
                 ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+                next_index, per_system, phase_system, g, phase, system_sum, access, counts,
+                choice)
             total += s
             sent += transmit
             got += delivered
@@ -724,14 +748,15 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             s = _advance4(error, p, r, i, M, buffer, i - lo, delivered, reset_zero)
             squared[p, r, i] = s
             nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
-                                             fused, candidates, next_counts, lo, nan, above,
-                                             inside)
+                                             fused, candidates, next_counts, choice, lo, nan,
+                                             above, inside)
     else:
         for i in range(lo, hi):
             s, transmit, delivered, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
                 ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+                next_index, per_system, phase_system, g, phase, system_sum, access, counts,
+                choice)
             total += s
             sent += transmit
             got += delivered
@@ -740,8 +765,8 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
                          reset_zero, x)
             squared[p, r, i] = s
             nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
-                                             fused, candidates, next_counts, lo, nan, above,
-                                             inside)
+                                             fused, candidates, next_counts, choice, lo, nan,
+                                             above, inside)
     return total, sent, got, hit, nan, above, inside
 
 
@@ -842,6 +867,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         no_fused = np.zeros((1, 1, 1, 1), np.int64)
         no_candidates = np.zeros((1, 1, 1))
         no_counts = np.zeros(1, np.uint8)
+        no_choice = np.zeros((1, 1, 1), np.int32)
         for c in range(group_edges[g], group_edges[g + 1]):
             sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
             for k in range(first, stop):
@@ -875,14 +901,14 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                             mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1],
                                                                   top, scratch)
                         ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2],
-                                 False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False)
+                                 False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False, False)
                         total, sent, got, hit, _nan, _above, _inside = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared,
                             (mode, low, high, cursor, threshold, quota), policy_delta[p, k],
                             ranking, ahead, schedule, channel, ranked_age, ranked_score,
                             invariants, phase_system, g, phase, system_sum, x,
-                            access_probability[p, k], channel_count, no_fused,
-                            no_candidates, no_counts)
+                            (access_probability[p, k], False), channel_count, no_fused,
+                            no_candidates, no_counts, no_choice)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -1065,44 +1091,45 @@ def _contention_blocks(k, system_edges, schedule, squared, block_counts):
                          block_counts[b, p, r])
 
 
-#: Channels added up by one task of :func:`_sum_counts`.
-_COUNT_STRETCH = 8192
+@njit(cache=True)
+def _add_counts(total, block_counts, p, r, channels):
+    """``total[c]``: the blocks' counts of channel ``c`` of ``(p, r)``, saturating at 2."""
+    for c in range(channels):
+        total[c] = block_counts[0, p, r, c]
+    for b in range(1, block_counts.shape[0]):
+        for c in range(channels):
+            total[c] = min(total[c] + block_counts[b, p, r, c], np.uint8(2))
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _sum_counts(which, channels, block_counts, counts):
-    """``counts[p, r, c]``: the blocks' counts of channel ``c`` added up, saturating at 2,
-    for the policies ``p`` with ``which[p]`` and their ``channels[p]`` channels; in
-    parallel over stretches of channels."""
-    blocks, policies, runs, width = block_counts.shape
-    pieces = -(-width // _COUNT_STRETCH)
-    for job in prange(policies * runs * pieces):
-        p = job // (runs * pieces)
-        r = (job // pieces) % runs
-        c0 = (job % pieces) * _COUNT_STRETCH
-        c1 = min(c0 + _COUNT_STRETCH, channels[p])
-        if which[p] == 0 or c0 >= c1:
+    """``counts[p, r]``: the blocks' counts added up (saturating at 2) for the policies
+    ``p`` with ``which[p]`` and their ``channels[p]`` channels. Serial: a byte per channel
+    and block, vectorised; a parallel region of its own cost more on the shared machine
+    (it waits for a thread that another process holds)."""
+    policies, runs = counts.shape[0], counts.shape[1]
+    for p in range(policies):
+        if which[p] == 0:
             continue
-        for c in range(c0, c1):
-            counts[p, r, c] = block_counts[0, p, r, c]
-        for b in range(1, blocks):
-            for c in range(c0, c1):
-                v = counts[p, r, c] + block_counts[b, p, r, c]
-                counts[p, r, c] = v if v < 2 else 2
+        for r in range(runs):
+            _add_counts(counts[p, r], block_counts, p, r, channels[p])
 
 
 @njit(parallel=True, cache=True)
 def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                   system_sum, window, fuse, fused, candidates, count_next, block_counts):
+                   system_sum, window, fuse, fused, candidates, count_next, block_counts,
+                   stale, choice):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks).
 
     Besides the step itself it prepares step ``k + 1`` (:func:`_look_ahead`): for the
     pairs ``(p, r)`` with ``fuse[p, r]`` the look-ahead counts ``fused[b, p, r]`` of the
     window ``window[p, r] = (low, high, scale, rho)`` and the candidates inside it (each
     block from its first system's index on); for the policies with ``count_next[p]`` the
-    random-access messages per channel, ``block_counts[b, p, r]``.
+    random-access messages per channel, ``block_counts[b, p, r]``, and each system's
+    channel, ``choice`` (P, R, N); a random-access policy whose step was counted by
+    :func:`_contention_blocks` instead (``stale[p]``) draws its access again.
     """
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
@@ -1149,14 +1176,14 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                 ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2], fusing,
                          window[p, r, 0], window[p, r, 1], window[p, r, 2], b,
                          policy_delta[p, following], access_probability[p, following],
-                         next_channels, counting)
+                         next_channels, counting, window[p, r, 5] != 0.0)
                 total, sent, got, hit, nan, above, inside = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared,
                     (decision, low, high, cursor, threshold[p, r], quota[b, p, r]),
                     policy_delta[p, k], ranking, ahead, schedule, channel, ranked_age,
                     ranked_score, invariants, phase_system, 0, phase, system_sum, x,
-                    access_probability[p, k], counts[p, r], fused, candidates,
-                    block_counts[b, p, r])
+                    (access_probability[p, k], stale[p] == 0), counts[p, r], fused,
+                    candidates, block_counts[b, p, r], choice)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
@@ -1250,13 +1277,13 @@ def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, count, bu
     """The look-ahead window of ``(p, r)`` for step ``k + 1``, around the threshold of step
     ``k``, and whether the pass of step ``k`` fills it (``fuse``).
 
-    ``window[p, r] = (low, high, scale, spread, last threshold)``: the half-width is
+    ``window[p, r] = (low, high, scale, spread, last threshold, dense)``: the half-width is
     ``_SPREAD_MARGIN`` times the spread, the largest recent step-to-step change of the
     threshold relative to it (decaying by ``_SPREAD_DECAY`` a step; at least the last
     half-width after a miss, ``outcome`` 2; halved when the window held more than a
     sixteenth of the fleet, ``count``, of which the threshold's sub-bucket less than a
-    quarter, ``bucket_count``). The decisions never depend on the window, only the speed
-    does.
+    quarter, ``bucket_count``); ``dense`` when it held more than a sixteenth. The
+    decisions never depend on the window, only the speed does.
     """
     steps = plan.shape[1]
     fuse[p, r] = 0
@@ -1291,6 +1318,8 @@ def _set_window(p, r, k, plan, mode, threshold, window, fuse, outcome, count, bu
     window[p, r, 0] = low
     window[p, r, 1] = high
     window[p, r, 2] = scale
+    # Many values inside (a sixteenth of the fleet): counted without branches.
+    window[p, r, 5] = 1.0 if 16 * count > systems else 0.0
     fuse[p, r] = 1
 
 
@@ -1338,7 +1367,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     ``run_groups`` (groups + 1,) cuts the runs so that ``hist`` stays small.
     ``block_counts`` (blocks, P, R, channels) and ``counts`` (P, R, channels) are uint8.
 
-    ``look_ahead`` is ``(window, fuse, ready, fused, scratch, ends, access_ready,
+    ``look_ahead`` is ``(window, fuse, ready, fused, scratch, ends, access_ready, choice,
     tally)``, kept by the caller across phases: each step's pass counts what the next step
     needs (:func:`_look_ahead`), so that a top-K step usually costs no pass of its own
     (:func:`_fused_select`; :func:`_thresholds` where the window missed) and a
@@ -1346,7 +1375,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     counted). ``window`` (P, R, 4) float, ``fuse`` and ``ready`` (P, R) int64 (the step
     whose counts ``fused`` (blocks, P, R, FUSED_WIDTH) holds), ``scratch`` (N,),
     ``ends`` (blocks,), ``access_ready`` (P,) int64 (the step ``counts`` is for, per
-    policy), ``tally`` (3,) int64: top-K selections from the look-ahead, by
+    policy), ``choice`` (P, R, N) int32 (each system's channel then), ``tally`` (3,) int64: top-K selections from the look-ahead, by
     :func:`_thresholds`, and random-access counts from the look-ahead.
     """
     policies, runs, systems, n = error.shape
@@ -1354,7 +1383,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     steps = plan.shape[1]
     score = memory[1]
     score_bits = score.view(np.uint64)
-    window, fuse, ready, fused, scratch, ends, access_ready, tally = look_ahead
+    window, fuse, ready, fused, scratch, ends, access_ready, choice, tally = look_ahead
     outcome = np.zeros((policies, runs), np.int64)
     inside = np.zeros((policies, runs), np.int64)
     in_bucket = np.zeros((policies, runs), np.int64)
@@ -1380,6 +1409,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
         for p in range(policies):
             for r in range(runs):
                 outcome[p, r] = 0
+                inside[p, r] = 0
+                in_bucket[p, r] = 0
                 if plan[p, k, 0] != TOP_K:
                     continue
                 if plan[p, k, 1] >= systems:
@@ -1415,7 +1446,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                       system_sum, window, fuse, fused, candidates, count_next, block_counts)
+                       system_sum, window, fuse, fused, candidates, count_next, block_counts,
+                       stale, choice)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, systems)

@@ -71,10 +71,10 @@ def exponentials(uniform: np.ndarray) -> np.ndarray:
     t = mantissa - 1.0
     s = t / (2.0 + t)
     z = s * s
-    poly = _LG[6]
-    for c in _LG[5::-1]:
-        poly = c + z * poly
-    r = z * poly
+    w = z * z
+    # fdlibm's split into even and odd terms (two short chains instead of one long one).
+    r = z * (_LG[0] + w * (_LG[2] + w * (_LG[4] + w * _LG[6]))) \
+        + w * (_LG[1] + w * (_LG[3] + w * _LG[5]))
     half = 0.5 * t * t
     log_mantissa = t - (half - s * (half + r))
     return (-exponent).astype(np.float64) * _LN2 - log_mantissa
