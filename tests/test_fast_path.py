@@ -287,7 +287,7 @@ def test_look_ahead_selection_makes_the_decisions_of_the_full_selection():
                 Aloha(1250, 0.01, 0.5)]
     fast = simulate(fleet, policies, runs=2, steps=50, seed=3, per_system=True,
                     backend="numba")
-    ahead, full, counted = driver.last_tally
+    ahead, full, counted = driver.last_tally()
     assert ahead > 0 and full > 0 and counted > 0
     reference = simulate(fleet, policies, runs=2, steps=50, seed=3, per_system=True,
                          backend="numpy")

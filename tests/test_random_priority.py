@@ -108,7 +108,7 @@ def test_draws_are_common_to_every_policy_and_the_engines_agree(systems):
                        per_system=True)
         fast = cs.simulate(fleet, policies, backend="numba", **options)
         if systems > 100:
-            assert driver.last_tally[0] > 0          # the look-ahead selection did run
+            assert driver.last_tally()[0] > 0          # the look-ahead selection did run
         reference = cs.simulate(fleet, policies, backend="numpy", **options)
         np.testing.assert_array_equal(fast.transmissions, reference.transmissions)
         np.testing.assert_allclose(fast.phase_run_mean, reference.phase_run_mean, rtol=1e-12)

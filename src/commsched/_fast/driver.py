@@ -20,8 +20,8 @@ from ..systems.base import Plant
 from ..systems.linear import LinearFleet
 from .layout import chunk_states, noise_layout
 
-__all__ = ["Plan", "available", "import_error", "lower_policies", "not_applicable",
-           "simulate_compiled"]
+__all__ = ["Plan", "available", "import_error", "last_tally", "lower_policies",
+           "not_applicable", "simulate_compiled"]
 
 #: Memory allowed for the per-group copies of the accumulators (small fleets), and the
 #: most groups worth having (threads take groups; a few per thread balance them).
@@ -32,10 +32,15 @@ _HISTOGRAM_BYTES = 32 << 20
 
 _kernels: Any = None
 _import_error: BaseException | None = None
-#: Of the last large-fleet simulation: top-K selections taken from the look-ahead counts,
-#: selections by a pass of their own, random-access steps counted ahead (for the tests
-#: and the benchmarks; the results never depend on them).
-last_tally: np.ndarray | None = None
+_last_tally: list[np.ndarray | None] = [None]
+
+
+def last_tally() -> np.ndarray | None:
+    """Of the last large-fleet simulation in this process, ``(ahead, full, counted)``: the
+    top-K selections taken from the previous step's look-ahead counts, those that needed a
+    selection pass of their own, and the random-access steps whose messages the previous
+    step's pass counted. For tests and benchmarks: the results never depend on them."""
+    return _last_tally[0]
 
 
 def available() -> bool:
@@ -338,8 +343,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                 step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
                 first_nonfinite, phase_run, phase_system, system_sum, look_ahead)
     if not layout.replicate_parallel:
-        global last_tally
-        last_tally = look_ahead[-1].copy()
+        _last_tally[0] = look_ahead[-1].copy()
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
     first = first_nonfinite.min(axis=0)
