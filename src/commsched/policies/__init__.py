@@ -21,8 +21,18 @@ from .base import (
 )
 from .contention import Aloha
 from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
+from .priority import RandomPriority
 from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
-from .shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK, top_k_mask
+from .shapes import (
+    SCORES,
+    CyclicTable,
+    RandomAccess,
+    Segment,
+    TopK,
+    exponentials,
+    priority_keys,
+    top_k_mask,
+)
 
 __all__ = [
     "ORDERS",
@@ -39,6 +49,7 @@ __all__ = [
     "PolicyContext",
     "Predictive",
     "RandomAccess",
+    "RandomPriority",
     "RoundRobin",
     "Segment",
     "ShapedPolicy",
@@ -47,10 +58,12 @@ __all__ = [
     "age_costs",
     "check_policy",
     "check_slots",
+    "exponentials",
     "make_policy",
     "optimise_schedule",
     "policy_kinds",
     "policy_options",
+    "priority_keys",
     "register_policy",
     "round_robin_block",
     "simulation_criterion",
