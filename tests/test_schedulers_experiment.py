@@ -20,8 +20,8 @@ def result():
 
 def test_every_scheduler_runs_compiled_on_the_same_fleet(result):
     kinds = {p.kind for p in get_experiment("schedulers").policy}
-    assert {"round-robin", "predictive", "optimised-periodic", "max-age", "whittle", "aloha",
-            "adaptive"} <= kinds
+    assert {"round-robin", "predictive", "random-priority", "optimised-periodic", "max-age",
+            "whittle", "aloha", "adaptive"} <= kinds
     assert result.engine == "numba" or result.engine_note  # a fallback always says why
     summary = result.summary()
     for phase in summary["phases"]:

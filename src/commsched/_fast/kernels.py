@@ -1375,8 +1375,9 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     counted). ``window`` (P, R, 4) float, ``fuse`` and ``ready`` (P, R) int64 (the step
     whose counts ``fused`` (blocks, P, R, FUSED_WIDTH) holds), ``scratch`` (N,),
     ``ends`` (blocks,), ``access_ready`` (P,) int64 (the step ``counts`` is for, per
-    policy), ``choice`` (P, R, N) int32 (each system's channel then), ``tally`` (3,) int64: top-K selections from the look-ahead, by
-    :func:`_thresholds`, and random-access counts from the look-ahead.
+    policy), ``choice`` (P, R, N) int32 (each system's channel then), ``tally`` (3,)
+    int64: top-K selections from the look-ahead, by :func:`_thresholds`, and random-access
+    counts from the look-ahead.
     """
     policies, runs, systems, n = error.shape
     plan = schedule[0]

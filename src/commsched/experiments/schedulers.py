@@ -19,6 +19,7 @@ from .scenario import Scenario
 POLICIES = (
     {"kind": "round-robin"},
     {"kind": "predictive"},
+    {"kind": "random-priority"},
     {"kind": "optimised-periodic"},
     {"kind": "max-age"},
     {"kind": "whittle"},
