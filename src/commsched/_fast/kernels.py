@@ -386,8 +386,24 @@ def _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic, has_mean):
 
 
 @njit(inline="always")
-def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero):
-    if delivered:
+def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero, blend):
+    if blend:
+        # Without a branch, for deliveries scattered at random (a top-K): the prediction
+        # is computed for every system and the delivered ones take the reset instead.
+        e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
+            error[p, r, i, 3]
+        b0, b1, b2, b3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        y0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + b0
+        y1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + b1
+        y2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + b2
+        y3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + b3
+        if reset_zero:
+            b0 = b1 = b2 = b3 = 0.0
+        x0 = b0 if delivered else y0
+        x1 = b1 if delivered else y1
+        x2 = b2 if delivered else y2
+        x3 = b3 if delivered else y3
+    elif delivered:
         if reset_zero:
             x0 = x1 = x2 = x3 = 0.0
         else:
@@ -733,6 +749,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     inside = 0
     if error.shape[3] == 4:
         M = _matrix4(A, 0)
+        blend = mode == _THRESHOLD
         for i in range(lo, hi):
             s, transmit, delivered, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
@@ -745,7 +762,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             hit += collided
             if not shared:
                 M = _matrix4(A, i)
-            s = _advance4(error, p, r, i, M, buffer, i - lo, delivered, reset_zero)
+            s = _advance4(error, p, r, i, M, buffer, i - lo, delivered, reset_zero, blend)
             squared[p, r, i] = s
             nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
                                              fused, candidates, next_counts, choice, lo, nan,
