@@ -21,7 +21,8 @@ from . import bounds
 from .errors import check_choice
 from .systems.base import SystemParameters
 
-__all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "phase_bounds", "simulation_criterion"]
+__all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "phase_bounds", "simulation_criterion",
+           "simulation_criterion_batch"]
 
 CRITERIA = ("bound", "simulation")
 OBJECTIVES = ("mean", "worst")
@@ -148,3 +149,105 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
               else "round-robin")
     return choice, {**values, "objective": objective, "horizon": horizon, "runs": runs,
                     "burn_in": burn_in}
+
+
+class _ModelBatch:
+    """Several models of one fleet simulated side by side: run ``r`` of the simulation is
+    replicate ``r % replicates`` of model ``r // replicates``. ``A`` is (runs, N, n, n),
+    which the numpy engine broadcasts per run; each model draws its noise from its own
+    seed, so its numbers do not depend on the other models of the batch."""
+
+    def __init__(self, models: list[SystemParameters], replicates: int, burn_in: int,
+                 seeds: list[np.random.SeedSequence]) -> None:
+        from .systems.base import noise_factor
+        self.models, self.replicates, self.seeds = models, replicates, seeds
+        self.systems, self.state_dim = models[0].systems, models[0].state_dim
+        self.change_steps = (burn_in,)
+        A = np.repeat(np.stack([np.array(m.A_per_system) for m in models]), replicates,
+                      axis=0)
+        # Stored (n, n, runs, N) so that every entry A[..., i, j] the engine reads is one
+        # contiguous (runs, N) slab.
+        self._A = np.ascontiguousarray(A.transpose(2, 3, 0, 1)).transpose(2, 3, 0, 1)
+        self._factors = [noise_factor(m.covariance) for m in models]
+
+    def parameters(self, step: int) -> SystemParameters:
+        return SystemParameters(self._A, self.models[0].covariance, self.models[0].mean)
+
+    def residuals(self, runs: int, steps: int, rng: np.random.Generator):
+        from .seeding import make_rng
+        shape = (steps, self.replicates, self.systems, self.state_dim)
+        noise = np.empty((steps, runs, self.systems, self.state_dim))
+        for m, (model, (factor, scale), seed) in enumerate(zip(
+                self.models, self._factors, self.seeds, strict=True)):
+            z = make_rng(seed).standard_normal(shape)
+            rows = slice(m * self.replicates, (m + 1) * self.replicates)
+            if scale is not None:                     # Sigma = v I: no product needed
+                noise[:, rows] = z * scale[:, None] + model.mean
+            else:
+                noise[:, rows] = np.einsum("nij,trnj->trni", factor, z) + model.mean
+        yield from noise
+
+
+def simulation_criterion_batch(models: list[SystemParameters], delta: float,
+                               slots_periodic: int, slots_predictive: int, *,
+                               seeds: list[np.random.SeedSequence], horizon: int = 200,
+                               runs: int | None = None, objective: str = "mean",
+                               channel: Any = None, reset: str = "noise"
+                               ) -> list[tuple[str, dict[str, Any]]]:
+    """:func:`simulation_criterion` for several models of one fleet in one simulation.
+
+    The models are simulated side by side on the numpy engine (which takes a model per
+    run), each with its own noise from its seed: a model's verdict does not depend on the
+    others in the batch. Used by the adaptive policy with detected changes, which
+    re-evaluates the criterion for many runs at once.
+
+    Parameters
+    ----------
+    models : list of SystemParameters
+        Models of ``N`` systems each.
+    seeds : list of SeedSequence
+        One per model.
+    delta, slots_periodic, slots_predictive, horizon, runs, objective, channel, reset
+        As for :func:`simulation_criterion`.
+
+    Returns
+    -------
+    list of (choice, details)
+    """
+    from .engine import simulate
+    from .policies.schedulers import Predictive, RoundRobin
+
+    check_choice("objective", objective, OBJECTIVES)
+    if not models:
+        return []
+    systems = models[0].systems
+    if runs is None:
+        runs = int(min(100, max(4, _CRITERION_BUDGET // systems)))
+    burn_in = max(1, min(horizon // 2, 2 * bounds.predictive_period(systems,
+                                                                    slots_predictive)))
+    batch = _ModelBatch(models, runs, burn_in, seeds)
+    schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
+    result = simulate(batch, schemes, runs=runs * len(models), steps=horizon,
+                      backend="numpy", channel=channel, reset=reset,
+                      traces=objective == "worst")
+    from .results import confidence_interval
+    per_run = result.phase_run_mean[:, :, 1].reshape(2, len(models), runs)
+    out = []
+    for m in range(len(models)):
+        values: dict[str, Any] = {}
+        for p, name in enumerate(result.policies):
+            sample = per_run[p, m]
+            mean = float(sample.mean())
+            std = float(sample.std(ddof=1)) if runs > 1 else float("nan")
+            low, high = confidence_interval(mean, std, runs)
+            entry = {"mean": mean, "ci95": [float(low), float(high)]}
+            if objective == "worst":
+                rows = result.squared_error[p, m * runs:(m + 1) * runs, burn_in:]
+                entry["worst_system_mean"] = float(rows.mean(axis=(0, 1)).max())
+            values[name] = entry
+        key = "mean" if objective == "mean" else "worst_system_mean"
+        choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
+                  else "round-robin")
+        out.append((choice, {**values, "objective": objective, "horizon": horizon,
+                             "runs": runs, "burn_in": burn_in}))
+    return out

@@ -13,7 +13,12 @@ The step pipeline, the same in both engines, for every policy ``p`` side by side
    numbers); with ``reset="zero"``, ``e(k+1) = (1 - d(k)) (A_model(k) e(k) + w(k))``.
 
 Stages 2 and 3 are the policy's :meth:`~commsched.Policy.transmit`, stage 4 the channel's
-shape; a policy learns the deliveries through :meth:`~commsched.Policy.feedback`.
+shape; a policy learns the deliveries through :meth:`~commsched.Policy.feedback`. A policy
+whose estimators learn changes by detection (``changes = "detected"``,
+:mod:`commsched.detection`) adds a stage after the channel: a delivered message that
+carries part of a new model resets nothing, and its errors propagate with its own model,
+whose residual is ``w(k) + (A(k) - A_model) x(k)``; after the step the sensors' detectors
+test the residuals of their models.
 
 Two engines compute this. The numpy engine holds the errors as one array of shape
 (n, P, R, N) (state component first, so that every operation runs over contiguous
@@ -37,6 +42,7 @@ import os
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -109,9 +115,10 @@ def lower_channels(timeline: tuple[tuple[int, Channel], ...],
 def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, runs: int,
                     steps: int, rng: np.random.Generator, per_system: bool, traces: bool,
                     phase_starts: tuple[int, ...], channels: tuple[ChannelPhase, ...],
-                    channel_context: ChannelContext, reset: str):
+                    channel_context: ChannelContext, reset: str, detection=None):
     """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums and
-    the traces (or None)."""
+    the traces (or None). ``detection`` is the :class:`~commsched.detection.DetectionRun`
+    of the detecting policies (None: there are none)."""
     P, N, n = len(policies), plant.systems, plant.state_dim
     phase_of_step = np.searchsorted(phase_starts, np.arange(steps), side="right") - 1
     channel_starts = {phase.start: phase for phase in channels}
@@ -133,7 +140,13 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     trace_delivered = np.zeros((P, runs, steps, N), dtype=bool) if traces else None
     diverged_step = np.full(P, -1)
 
-    residuals = plant.residuals(runs, steps, rng)
+    if detection is None:
+        residuals = plant.residuals(runs, steps, rng)
+    else:
+        from .detection import state_trajectory
+        trajectory = state_trajectory(plant, runs, steps, rng)
+        listeners = [p for p, policy in enumerate(policies)
+                     if type(policy).reidentified is not Policy.reidentified]
     A = plant.parameters(0).A
     channel, medium = None, None
     with np.errstate(over="ignore", invalid="ignore"):
@@ -141,6 +154,8 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             phase = phase_of_step[k]
             if k == phase_starts[phase]:
                 A = plant.parameters(k).A
+            if detection is not None:
+                detection.start_step(k)
             if k in channel_starts:
                 previous, channel = channel, channel_starts[k].shape
                 # A Markov medium keeps its state across a change of its parameters.
@@ -175,8 +190,10 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                 delivered = survived
             else:
                 delivered, medium = channel.deliver(k, survived, medium, channel_context)
+            # Messages that carry part of an announced model deliver no state.
+            state = delivered if detection is None else detection.consume(delivered)
             for p, policy in enumerate(policies):
-                states[p] = policy.feedback(k, delivered[p], states[p])
+                states[p] = policy.feedback(k, state[p], states[p])
             transmit_count[:, k] = mask.sum(axis=(1, 2))
             delivered_count[:, k] = delivered.sum(axis=(1, 2))
             if traces:
@@ -185,12 +202,26 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                 trace_delivered[:, :, k] = delivered
             # 5. Reset and propagate. A delivery resets the error before the prediction
             # (A 0 + w = w), or, with the zero reset, after it.
+            if detection is not None:
+                saved = detection.save_errors(error)
             if reset == "noise":
-                np.copyto(error, 0.0, where=delivered)
+                np.copyto(error, 0.0, where=state)
             _propagate(A, error, advanced, term)
-            advanced += np.moveaxis(next(residuals), -1, 0)[:, None]
+            if detection is None:
+                residual = next(residuals)
+            else:
+                detection.x[...], residual, following = next(trajectory)
+            advanced += np.moveaxis(residual, -1, 0)[:, None]
             if reset == "zero":
-                np.copyto(advanced, 0.0, where=delivered)
+                np.copyto(advanced, 0.0, where=state)
+            if detection is not None:
+                detection.correct(advanced, saved, state, reset)
+                detection.detect(k, residual, following)
+                for p, runs_changed in detection.finish_step(k).items():
+                    if p in listeners:
+                        states[p] = policies[p].reidentified(
+                            k + 1, runs_changed,
+                            lambda run, p=p: detection.estimator_models(p, run), states[p])
             error, advanced = advanced, error
 
     statistics = Statistics(step_sum=step_sum, step_sum_sq=step_sum_sq,
@@ -233,7 +264,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
              seed: int | np.random.SeedSequence = 0, per_system: bool = False,
              traces: bool = False, backend: str = "auto",
              channel: Channel | Sequence[tuple[int, Channel]] | None = None,
-             reset: str = "noise") -> SimulationResult:
+             reset: str = "noise", detection: Any = None) -> SimulationResult:
     """Simulate ``policies`` on ``plant`` with common random numbers.
 
     Parameters
@@ -270,6 +301,10 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         What a delivered message does: ``"noise"`` (paper eq. 2) resets the error to the
         step's noise, ``e(k+1) = w(k)``; ``"zero"`` makes it zero, ``e(k+1) = 0`` (the
         message carries the state at reception, the convention of other codes).
+    detection : DetectionSettings, optional
+        How the sensors of policies with ``changes = "detected"`` detect changes and
+        re-identify (:mod:`commsched.detection`); default settings when omitted. Ignored
+        when no policy detects.
 
     Returns
     -------
@@ -308,6 +343,15 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     context = PolicyContext(plant=plant, runs=runs, steps=steps, seed=policy_seed,
                             channel=timeline, reset=reset)
     states = [policy.init(context) for policy in policies]
+    run_detection = None
+    if any(getattr(policy, "changes", "known") == "detected" for policy in policies):
+        from .detection import DetectionRun, DetectionSettings
+        if detection is None:
+            detection = DetectionSettings()
+        elif not isinstance(detection, DetectionSettings):
+            raise ConfigError(f"detection: expected a DetectionSettings, got "
+                              f"{type(detection).__name__}")
+        run_detection = DetectionRun(plant, detection, policies, runs=runs, steps=steps)
     engine, engine_note = _choose_backend(backend, plant, policies, states, context,
                                           channels, traces)
     phase_starts = (0, *change_steps)
@@ -318,12 +362,15 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         from ._fast.driver import simulate_compiled
         statistics = simulate_compiled(plant, policies, states, context, channels,
                                        channel_context, runs=runs, steps=steps, rng=rng,
-                                       per_system=per_system, reset=reset)
+                                       per_system=per_system, reset=reset,
+                                       detection=run_detection)
     else:
         statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
             plant, policies, states, runs=runs, steps=steps, rng=rng, per_system=per_system,
             traces=traces, phase_starts=phase_starts, channels=channels,
-            channel_context=channel_context, reset=reset)
+            channel_context=channel_context, reset=reset, detection=run_detection)
+    if run_detection is not None:
+        run_detection.finish()
 
     diverged_step = statistics.diverged_step
     for p in np.flatnonzero(diverged_step >= 0):
@@ -362,4 +409,5 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         policy_details=tuple(details),
         engine=engine,
         engine_note=engine_note,
+        detection=None if run_detection is None else run_detection.report(names),
     )

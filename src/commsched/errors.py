@@ -14,6 +14,7 @@ import numpy as np
 __all__ = [
     "CommschedError",
     "ConfigError",
+    "DetectionWarning",
     "DivergenceWarning",
     "as_matrix_stack",
     "check_choice",
@@ -37,6 +38,11 @@ class ConfigError(CommschedError, ValueError):
 
 class DivergenceWarning(RuntimeWarning):
     """A policy's estimation errors overflowed or became NaN during a simulation."""
+
+
+class DetectionWarning(RuntimeWarning):
+    """A sensor postponed a re-identification: its window of data was too short or too
+    poor for a well-posed least-squares fit (see :mod:`commsched.detection`)."""
 
 
 def check_int(field: str, value: Any, *, minimum: int | None = None,

@@ -31,8 +31,12 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["LinearFit", "fit_transition", "one_step_residuals", "residual_statistics",
-           "spectral_radius"]
+__all__ = ["LinearFit", "WindowFit", "fit_transition", "fit_windows", "one_step_residuals",
+           "residual_statistics", "spectral_radius"]
+
+#: Largest condition number of a window's regressors for a well-posed fit: beyond it, half
+#: of the float64 digits of the solution are noise.
+WINDOW_CONDITION_LIMIT = 1e8
 
 
 def _as_log(field: str, value: Any, *, lag: int) -> np.ndarray:
@@ -267,3 +271,111 @@ def fit_transition(states: Any, inputs: Any = None) -> LinearFit:
         A=A, B=B, residual_mean=mean, residual_covariance=covariance, samples=samples,
         rank=rank, residual_rms=np.sqrt(squared / samples),
         relative_residual=np.sqrt(squared / np.maximum(target_squared, np.finfo(float).tiny)))
+
+
+@dataclass(frozen=True, eq=False)
+class WindowFit:
+    """Least-squares fits ``x(j+1) ~ A x(j)`` of ``M`` short logs, one system each.
+
+    What a sensor re-identifies its model from after a detected change
+    (:mod:`commsched.detection`): each log is one system's states over a window of ``L``
+    transitions.
+
+    Attributes
+    ----------
+    A : ndarray, shape (M, n, n)
+        Identified transition matrices (meaningless where ``well_posed`` is False).
+    residual_mean : ndarray, shape (M, n)
+    residual_covariance : ndarray, shape (M, n, n)
+        Sample covariance of the fit's residuals about their mean (``ddof = 1``).
+    residual_sscp : ndarray, shape (M, n, n)
+        ``sum_j u_j u_j'`` of the residuals ``u_j`` (not centred): the error matrix of the
+        regression, for tests of ``A``.
+    rank : ndarray of int, shape (M,)
+        Numerical rank of each log's regressor matrix (full rank: ``n``).
+    condition : ndarray, shape (M,)
+        Condition number of each regressor matrix (inf where rank-deficient).
+    well_posed : ndarray of bool, shape (M,)
+        Full rank, condition number below :data:`WINDOW_CONDITION_LIMIT`, and at least
+        ``2 n`` transitions, so that the residual covariance of a fitted ``A`` has at
+        least ``n`` degrees of freedom and is positive definite.
+    """
+
+    A: np.ndarray
+    residual_mean: np.ndarray
+    residual_covariance: np.ndarray
+    residual_sscp: np.ndarray
+    rank: np.ndarray
+    condition: np.ndarray
+    well_posed: np.ndarray
+
+
+def fit_windows(states: Any) -> WindowFit:
+    """Identify ``x(j+1) ~ A x(j)`` by least squares on each of ``M`` logs at once.
+
+    The batched counterpart of :func:`fit_transition` for many short logs (one system
+    each, no inputs): the regression is solved through the singular value decomposition
+    of each regressor matrix (the minimum-norm least-squares solution, as
+    :func:`numpy.linalg.lstsq`), so that a rank-deficient log gives a finite answer that
+    ``well_posed`` marks as unusable instead of an error.
+
+    Parameters
+    ----------
+    states : array_like, shape (M, L + 1, n)
+        ``M`` logs of ``L + 1`` consecutive states.
+
+    Returns
+    -------
+    WindowFit
+
+    Raises
+    ------
+    ConfigError
+        When the logs have the wrong shape or non-finite entries.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> A = np.array([[0.9, 0.2], [0.0, 0.7]])
+    >>> rng = np.random.default_rng(0)
+    >>> x = np.zeros((1, 201, 2))
+    >>> for k in range(200):
+    ...     x[0, k + 1] = A @ x[0, k] + 0.1 * rng.standard_normal(2)
+    >>> fit = fit_windows(x)
+    >>> bool(fit.well_posed[0]), bool(np.allclose(fit.A[0], A, atol=0.1))
+    (True, True)
+    """
+    try:
+        states = np.asarray(states, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"states: expected numbers, got {states!r} ({exc})") from None
+    if states.ndim != 3 or states.shape[1] < 2:
+        raise ConfigError(f"states: expected shape (logs, steps + 1, n) with at least 2 "
+                          f"steps, got shape {states.shape}")
+    if not np.all(np.isfinite(states)):
+        raise ConfigError("states: expected finite numbers, got non-finite entries (did a "
+                          "simulation diverge?)")
+    M, L1, n = states.shape
+    L = L1 - 1
+    X, Y = states[:, :-1], states[:, 1:]
+    U, singular, Vt = np.linalg.svd(X, full_matrices=False)      # (M, L, r), (M, r), (M, r, n)
+    largest = singular[:, :1]
+    cutoff = largest * max(L, n) * np.finfo(float).eps
+    kept = singular > cutoff
+    rank = kept.sum(axis=1)
+    inverse = np.where(kept, 1.0 / np.where(kept, singular, 1.0), 0.0)
+    # theta = V diag(1/s) U' Y, shape (M, n, n); A = theta'.
+    theta = np.einsum("mrn,mr,mlr,mlj->mnj", Vt, inverse, U, Y)
+    A = np.swapaxes(theta, -1, -2)
+    residuals = Y - np.einsum("mij,mlj->mli", A, X)
+    mean = residuals.mean(axis=1)
+    centred = residuals - mean[:, None]
+    covariance = np.einsum("mli,mlj->mij", centred, centred) / max(L - 1, 1)
+    covariance = (covariance + np.swapaxes(covariance, -1, -2)) / 2
+    sscp = np.einsum("mli,mlj->mij", residuals, residuals)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.where(rank == n, largest[:, 0] / singular[:, -1], np.inf)
+    well_posed = (rank == n) & (condition < WINDOW_CONDITION_LIMIT) & (L >= 2 * n)
+    return WindowFit(A=A, residual_mean=mean, residual_covariance=covariance,
+                     residual_sscp=sscp, rank=rank, condition=condition,
+                     well_posed=well_posed)

@@ -95,6 +95,11 @@ class SimulationResult:
         The engine that ran the simulation.
     engine_note : str, optional
         Why the compiled engine did not run it, when it did not.
+    detection : dict, optional
+        Per policy that detects changes (``changes = "detected"``), the detection of each
+        change, false alarms, re-identifications and announcements
+        (:func:`commsched.detection.detection_statistics`): the ``detection`` block of
+        ``summary.json``.
     """
 
     policies: tuple[str, ...]
@@ -117,6 +122,7 @@ class SimulationResult:
     metadata: dict = field(default_factory=dict)
     engine: str | None = None
     engine_note: str | None = None
+    detection: dict | None = None
 
     # -- derived statistics -------------------------------------------------------------
     @property
@@ -227,6 +233,8 @@ class SimulationResult:
             "policy_details": {name: d for name, d in zip(self.policies, self.policy_details)
                                if d},
         }
+        if self.detection:
+            summary["detection"] = self.detection
         return _clean(summary)
 
     # -- tables ---------------------------------------------------------------------------
@@ -316,7 +324,7 @@ def load(directory: str | Path) -> SimulationResult:
     metadata = {k: v for k, v in summary.items() if k not in {
         "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step", "diverged",
-        "diverged_step", "policy_details"}}
+        "diverged_step", "policy_details", "detection"}}
     metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
         "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step"}}
@@ -329,7 +337,7 @@ def load(directory: str | Path) -> SimulationResult:
         phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
         system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
         policy_details=tuple(details.get(name, {}) for name in summary["policies"]),
-        metadata=metadata)
+        metadata=metadata, detection=summary.get("detection"))
 
 
 def with_metadata(result: SimulationResult, **metadata: Any) -> SimulationResult:

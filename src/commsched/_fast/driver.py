@@ -72,6 +72,8 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
         return "full traces (traces=True) are kept by the numpy engine only"
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
+    if any(getattr(policy, "changes", "known") == "detected" for policy in policies):
+        return "detection is not compiled yet"
     for policy, state in zip(policies, states, strict=True):
         lowered = policy.lower(context, state)
         if isinstance(lowered, str):
@@ -217,7 +219,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                       context: PolicyContext, channels: Sequence[ChannelPhase],
                       channel_context: Any, *, runs: int, steps: int,
                       rng: np.random.Generator, per_system: bool,
-                      reset: str = "noise") -> Statistics:
+                      reset: str = "noise", detection: Any = None) -> Statistics:
     """Run the kernels; ``rng`` is the generator the numpy engine hands to ``residuals``.
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws

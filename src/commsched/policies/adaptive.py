@@ -80,12 +80,30 @@ class Adaptive(ShapedPolicy):
         Choices already made, one per decision step (step 0 and each change step): the
         criterion is not evaluated. A sweep decides once per grid point and hands the
         decisions to every chunk of runs, so all chunks follow the same schedule.
+    changes : {"known", "detected"}
+        How the policy learns of a change: ``"known"`` (the paper's oracle: the change
+        steps and the new model are given) or ``"detected"`` (the sensors detect and
+        re-identify, :mod:`commsched.detection`; the criterion is re-evaluated per run
+        whenever a model is re-identified, see
+        :class:`~commsched.policies.detected.DetectedAdaptive`). Default name with
+        ``"detected"``: ``"adaptive-detected"`` (simulation criterion) or
+        ``"adaptive-bound-detected"``.
     """
+
+    def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
+        # Detection makes another policy of the same options (decisions per run).
+        if cls is Adaptive and changes == "detected":
+            from .detected import DetectedAdaptive
+            return super().__new__(DetectedAdaptive)
+        return super().__new__(cls)
 
     def __init__(self, slots_periodic: int, slots_predictive: int, delta: float,
                  criterion: str = "simulation", name: str | None = None,
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
-                 objective: str = "mean", decisions: Sequence[str] | None = None) -> None:
+                 objective: str = "mean", decisions: Sequence[str] | None = None,
+                 changes: str = "known") -> None:
+        from ..detection import CHANGES
+        self.changes = check_choice("policy.changes", changes, CHANGES)
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
@@ -97,6 +115,13 @@ class Adaptive(ShapedPolicy):
         self.delta = self.round_robin.delta
         self.slots = max(self.round_robin.slots, self.predictive.slots)
         self.name = name or f"adaptive-{criterion}"
+        if changes == "detected":
+            self.name = name or ("adaptive-detected" if criterion == "simulation"
+                                 else f"adaptive-{criterion}-detected")
+            if decisions is not None:
+                raise ConfigError("policy.decisions: not with changes = 'detected' (the "
+                                  "policy decides per run, whenever a model is "
+                                  "re-identified)")
         if decisions is not None and (isinstance(decisions, str)
                                       or not isinstance(decisions, Sequence)):
             raise ConfigError(f"policy.decisions: expected a list of 'round-robin' or "
@@ -161,7 +186,8 @@ class Adaptive(ShapedPolicy):
 @register_policy("adaptive")
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
                    **options: Any) -> Adaptive:
-    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions"}
+    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
+               "changes"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "

@@ -87,6 +87,10 @@ class Policy(ABC):
     name: str
     slots: int
     delta: float
+    #: How the policy's remote estimators learn of a change of the dynamics: ``"known"``
+    #: (the plant's model at every step, the paper's assumption) or ``"detected"`` (the
+    #: sensors detect and re-identify, :mod:`commsched.detection`).
+    changes: str = "known"
 
     def init(self, context: PolicyContext) -> Any:
         """Return the initial state (``None`` for stateless policies)."""
@@ -109,6 +113,14 @@ class Policy(ABC):
     def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
         """Return the state after the channel stage: ``delivered`` (R, N) holds the
         messages of ``step`` that arrived (acknowledged delivery). The default ignores it."""
+        return state
+
+    def reidentified(self, step: int, runs: np.ndarray, models: Callable[[int], Any],
+                     state: Any) -> Any:
+        """Return the state after the estimators of ``runs`` took new models (for a
+        policy with ``changes = "detected"``): in force from ``step`` on; ``models(run)``
+        gives a run's models as :class:`~commsched.SystemParameters`. The default ignores
+        it (the schedule does not depend on the models)."""
         return state
 
     def lower(self, context: PolicyContext, state: Any) -> tuple[Segment, ...] | str:

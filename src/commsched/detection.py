@@ -1,0 +1,1278 @@
+"""Change detection at the sensors and re-identification: adaptation without an oracle.
+
+The paper assumes that a change of the dynamics is known and the new model given. Here each
+sensor finds out by itself (``docs/semantics.md``, Sec. 8):
+
+**Detector.** The sensor sees its state every step, so it sees the one-step residual of its
+current model ``(A_d, Sigma_d, mu_d)``,
+
+.. math::
+
+    r_i(k) = x_i(k+1) - A_{d,i} x_i(k), \\qquad
+    s_i(k) = (r_i(k) - \\mu_{d,i})' \\Sigma_{d,i}^{-1} (r_i(k) - \\mu_{d,i}),
+
+which is chi-square with ``n`` degrees of freedom while the model holds. A two-sided CUSUM
+on ``s`` (the log-likelihood ratio of a covariance scaled by ``shift`` up or down) raises an
+alarm when either side crosses its threshold; a change of ``A`` or of the noise mean shows
+as larger residuals, so the upper side sees it too. The thresholds are calibrated by that
+known distribution (a Markov-chain evaluation of the average run length, Brook and Evans
+1972), each side to twice the average run length ``1 / false_alarm_rate``.
+
+**Re-identification.** An alarm opens a window: the next ``window`` transitions of that
+system, during which its detector waits. When it is complete, least squares (:func:`commsched.identification.fit_windows`)
+and three tests at ``test_level`` decide: if the window rejects the current ``A`` (Wilks'
+test), the model is refitted (``A``, ``Sigma``, ``mu``); else if it rejects the noise scale
+or mean, the covariance is rescaled (and the mean replaced); else the alarm is dismissed
+and nothing changes. A window too short or too poor for a well-posed fit is extended by
+another ``window`` steps, with a :class:`~commsched.errors.DetectionWarning`.
+
+**Announcement.** The sensor's detector uses a new model at once; the remote estimator
+only when the model has arrived: it takes the place of the state in that system's next
+``m`` delivered messages (``m = ceil(numbers / n)`` for ``announcement = "auto"``), which
+do not reset the error. Until then sensor and estimator predict with the old model.
+
+The detector and the re-identification see only the plant's states, so they are the same
+for every policy of a simulation (common random numbers); only the announcements depend on
+the policy. Both engines run this module's stages with the same floating-point operations
+in the same order (the compiled one in :mod:`commsched._fast.detection`).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, DetectionWarning, check_choice, check_int, check_real
+from .identification import fit_windows
+from .systems.base import Plant, SystemParameters, noise_factor
+
+__all__ = ["CHANGES", "DETECTION_METHODS", "CusumDesign", "DetectionRun", "DetectionSettings",
+           "cusum_design", "cusum_run_length", "declared_changes", "detected",
+           "run_detectors", "select_models", "state_trajectory"]
+
+#: Values of a policy's ``changes`` option: how its estimators learn of a change.
+CHANGES = ("known", "detected")
+#: Values of ``[detection] method``.
+DETECTION_METHODS = ("cusum",)
+#: Range of ``false_alarm_rate`` (per system per step) that the calibration covers.
+RATE_RANGE = (1e-7, 0.1)
+#: States of the Markov chain that evaluates a CUSUM's average run length.
+_ARL_STATES = 200
+#: Outcomes of a window (``kind``): extended, alarm dismissed, rescaled, refitted.
+POSTPONED, DISMISSED, RESCALED, REFITTED = -1, 0, 1, 2
+#: A refinement of a re-identified model from the longer window (the log's kind).
+REFINED = 3
+_OUTCOMES = {POSTPONED: "postponed", DISMISSED: "dismissed", RESCALED: "rescaled",
+             REFITTED: "refitted", REFINED: "refined"}
+
+
+# -- settings ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DetectionSettings:
+    """The ``[detection]`` table: how the sensors detect changes and re-identify.
+
+    Parameters
+    ----------
+    method : {"cusum"}
+        The detector: a two-sided CUSUM on the normalised squared residual.
+    false_alarm_rate : float
+        Alarms per system per step while the model holds (the inverse of the average
+        run length to a false alarm), in ``[1e-7, 0.1]``.
+    window : int
+        Transitions of data after an alarm from which the model is re-identified.
+    shift : float
+        The covariance ratio the CUSUM is tuned to (up and down), > 1.
+    test_level : float
+        Level of each test that decides, from the window, whether the model changed.
+    announcement : int or "auto"
+        Messages a new model takes in place of states: ``"auto"``, as many as its numbers
+        need (``n`` numbers a message, like a state), except a new scale of the covariance
+        (one number), which rides on the system's next delivered state message; or a
+        fixed count for every model (0: announced for free, at once).
+    refine_window : int
+        0 (default), or the steps since the alarm after which a re-identified model is
+        re-identified once more, of the same kind, from all of them (> ``window``): a
+        short ``window`` reacts fast, the longer one makes the model, and the detector's
+        calibration on it, more accurate.
+    """
+
+    method: str = "cusum"
+    false_alarm_rate: float = 1e-3
+    window: int = 50
+    shift: float = 2.0
+    test_level: float = 0.01
+    announcement: int | str = "auto"
+    refine_window: int = 0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "method", check_choice("detection.method", self.method,
+                                          DETECTION_METHODS))
+        rate = check_real("detection.false_alarm_rate", self.false_alarm_rate, minimum=0.0,
+                          strict=True)
+        if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
+            raise ConfigError(f"detection.false_alarm_rate: expected a rate per system per "
+                              f"step in [{RATE_RANGE[0]:g}, {RATE_RANGE[1]:g}], got {rate:g}")
+        set_(self, "false_alarm_rate", rate)
+        set_(self, "window", check_int("detection.window", self.window, minimum=1))
+        set_(self, "shift", check_real("detection.shift", self.shift, minimum=1.0,
+                                       strict=True))
+        level = check_real("detection.test_level", self.test_level, minimum=0.0, strict=True)
+        if level >= 0.5:
+            raise ConfigError(f"detection.test_level: expected a level in (0, 0.5), got "
+                              f"{level:g}")
+        set_(self, "test_level", level)
+        if self.announcement != "auto":
+            set_(self, "announcement", check_int(
+                "detection.announcement", self.announcement, minimum=0)
+                if not isinstance(self.announcement, str) else check_choice(
+                "detection.announcement", self.announcement, ("auto",)))
+        refine = check_int("detection.refine_window", self.refine_window, minimum=0)
+        if 0 < refine <= self.window:
+            raise ConfigError(f"detection.refine_window: expected 0 (no refinement) or more "
+                              f"steps than detection.window = {self.window}, got {refine}")
+        set_(self, "refine_window", refine)
+
+    def messages(self, numbers: int, state_dim: int) -> int:
+        """Messages that announcing ``numbers`` numbers takes in place of states (``n``
+        numbers a message); -1: it rides on the next delivered state message (``"auto"``
+        and a single number, the new scale of a rescaled covariance)."""
+        if self.announcement == "auto":
+            return -1 if numbers <= 1 else -(-numbers // state_dim)
+        return int(self.announcement)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as plain data (the resolved ``[detection]`` table)."""
+        return {"method": self.method, "false_alarm_rate": self.false_alarm_rate,
+                "window": self.window, "shift": self.shift, "test_level": self.test_level,
+                "announcement": self.announcement, "refine_window": self.refine_window}
+
+
+# -- calibration ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CusumDesign:
+    """Reference values and thresholds of the two-sided CUSUM for ``n`` dimensions.
+
+    The upper side accumulates ``s - reference_up`` and the lower one
+    ``reference_low - s``, each kept at or above zero; an alarm is raised when a side
+    exceeds its threshold. With ``c`` the shift, the references are the points where the
+    log-likelihood ratio of ``c Sigma`` (upper) or ``Sigma / c`` (lower) against ``Sigma``
+    changes sign: ``n log c / (1 - 1 / c)`` and ``n log c / (c - 1)``.
+    """
+
+    state_dim: int
+    shift: float
+    false_alarm_rate: float
+    reference_up: float
+    threshold_up: float
+    reference_low: float
+    threshold_low: float
+
+    @property
+    def array(self) -> np.ndarray:
+        """``[reference_up, threshold_up, reference_low, threshold_low]``."""
+        return np.array([self.reference_up, self.threshold_up, self.reference_low,
+                         self.threshold_low])
+
+
+def _chi2_cdf(dof: float, x: np.ndarray) -> np.ndarray:
+    from scipy.special import chdtr
+    return chdtr(dof, np.maximum(x, 0.0))
+
+
+def cusum_run_length(threshold: float, reference: float, state_dim: int, *,
+                     side: str = "upper", scale: float = 1.0,
+                     states: int = _ARL_STATES) -> float:
+    """Average run length of a one-sided CUSUM on ``s ~ scale * chi2(n)``, from zero.
+
+    The CUSUM is ``g <- max(0, g + s - reference)`` (upper) or
+    ``g <- max(0, g + reference - s)`` (lower), alarming when ``g > threshold``. The run
+    length is that of the Markov chain on ``states`` cells of ``[0, threshold]`` (Brook and
+    Evans 1972), with the exact transition probabilities of the chi-square increments.
+
+    Parameters
+    ----------
+    threshold, reference : float
+    state_dim : int
+        ``n``, the degrees of freedom.
+    side : {"upper", "lower"}
+    scale : float
+        The true covariance over the model's: 1 while the model holds.
+    states : int
+        Cells of the chain (200 give about 4 significant digits).
+
+    Returns
+    -------
+    float
+        Expected steps until the first alarm, the alarm step included.
+    """
+    check_choice("side", side, ("upper", "lower"))
+    width = threshold / (states - 0.5)
+    # From cell i (centre i w) to below the upper edge of cell j ((j + 1/2) w) takes an
+    # increment of at most (j - i + 1/2) w: the chain is a Toeplitz one.
+    offsets = (np.arange(-states + 1, states) + 0.5) * width
+    if side == "upper":
+        cdf = _chi2_cdf(state_dim, (offsets + reference) / scale)
+    else:                                             # P(reference - s <= offset)
+        cdf = 1.0 - _chi2_cdf(state_dim, (reference - offsets) / scale)
+    index = np.arange(states)
+    below = cdf[index[None, :] - index[:, None] + states - 1]
+    transition = np.diff(below, axis=1, prepend=0.0)
+    return float(_solve_dominant(np.eye(states) - transition, np.ones(states))[0])
+
+
+def _solve_dominant(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve a strictly row-diagonally dominant system by Gaussian elimination without
+    pivoting (stable for such matrices), in numpy: a multithreaded LAPACK solve of a
+    matrix this small is slower than this on a machine whose cores are busy."""
+    a = matrix.copy()
+    b = rhs.astype(float)
+    size = b.shape[0]
+    for i in range(size - 1):
+        factor = a[i + 1:, i] / a[i, i]
+        a[i + 1:, i + 1:] -= factor[:, None] * a[i, i + 1:]
+        b[i + 1:] -= factor * b[i]
+    x = np.empty(size)
+    for i in range(size - 1, -1, -1):
+        x[i] = (b[i] - a[i, i + 1:] @ x[i + 1:]) / a[i, i]
+    return x
+
+
+def _calibrate(target: float, reference: float, state_dim: int, side: str) -> float:
+    """The threshold whose average run length is ``target``: bracket by doubling, then
+    regula falsi (Illinois) on the logarithm of the run length, which is increasing and
+    nearly linear in the threshold."""
+    def excess(threshold: float) -> float:
+        return math.log(cusum_run_length(threshold, reference, state_dim, side=side)) \
+            - math.log(target)
+
+    low, high = 1e-6, 1.0
+    f_low = excess(low)
+    if f_low > 0:
+        raise ConfigError(f"detection.false_alarm_rate: {2 / target:g} is too large for a "
+                          f"CUSUM on {state_dim} dimensions (a single step alarms less often)")
+    f_high = excess(high)
+    while f_high < 0:
+        low, f_low = high, f_high
+        high *= 2.0
+        f_high = excess(high)
+    side_kept = 0
+    for _ in range(60):
+        middle = high - f_high * (high - low) / (f_high - f_low)
+        f_middle = excess(middle)
+        if abs(f_middle) < 1e-10 or high - low < 1e-10 * high:
+            return float(middle)
+        if f_middle > 0:
+            high, f_high = middle, f_middle
+            if side_kept == -1:
+                f_low /= 2.0
+            side_kept = -1
+        else:
+            low, f_low = middle, f_middle
+            if side_kept == 1:
+                f_high /= 2.0
+            side_kept = 1
+    return float(middle)
+
+
+@functools.lru_cache(maxsize=64)
+def cusum_design(state_dim: int, shift: float, false_alarm_rate: float) -> CusumDesign:
+    """The CUSUM of ``n`` dimensions calibrated to ``false_alarm_rate``.
+
+    Calibrated by the residual's known distribution under the model (chi-square with
+    ``n`` degrees of freedom): each side's threshold gives it an average run length of
+    ``2 / false_alarm_rate``, so that the two together alarm at about
+    ``false_alarm_rate`` per step (their alarms are rare and nearly exclusive; the tests
+    measure the rate by simulation).
+
+    Parameters
+    ----------
+    state_dim : int
+    shift : float
+        The covariance ratio each side is tuned to.
+    false_alarm_rate : float
+        Per system per step.
+    """
+    log_shift = math.log(shift)
+    reference_up = state_dim * log_shift / (1.0 - 1.0 / shift)
+    reference_low = state_dim * log_shift / (shift - 1.0)
+    target = 2.0 / false_alarm_rate
+    return CusumDesign(
+        state_dim=state_dim, shift=shift, false_alarm_rate=false_alarm_rate,
+        reference_up=reference_up,
+        threshold_up=_calibrate(target, reference_up, state_dim, "upper"),
+        reference_low=reference_low,
+        threshold_low=_calibrate(target, reference_low, state_dim, "lower"))
+
+
+# -- the window tests ----------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class WindowOutcome:
+    """What the windows of :func:`select_models` decided, one entry per window.
+
+    ``kind`` is ``POSTPONED`` (-1), ``DISMISSED`` (0), ``RESCALED`` (1) or ``REFITTED``
+    (2); for the last two ``A``, ``covariance``, ``mean`` and ``whitening`` (the inverse
+    Cholesky factor of the covariance) are the new model and ``numbers`` the count of
+    numbers to announce; ``moved`` says whether a rescaled model's mean was replaced and
+    ``transition_changed`` whether the window rejected ``A``. The p-values are those of
+    the three tests (NaN where given decisions skipped them).
+    """
+
+    kind: np.ndarray
+    A: np.ndarray
+    covariance: np.ndarray
+    mean: np.ndarray
+    whitening: np.ndarray
+    numbers: np.ndarray
+    moved: np.ndarray
+    transition_changed: np.ndarray
+    p_transition: np.ndarray
+    p_scale: np.ndarray
+    p_mean: np.ndarray
+
+
+def _two_sided(dof: float, statistic: np.ndarray) -> np.ndarray:
+    from scipy.special import chdtr, chdtrc
+    return np.minimum(1.0, 2.0 * np.minimum(chdtr(dof, statistic), chdtrc(dof, statistic)))
+
+
+def _whiten(whitening: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``T v`` for lower-triangular ``T`` (M, n, n) and vectors (M, ..., n)."""
+    return np.einsum("mij,m...j->m...i", whitening, vectors)
+
+
+def _wilks_p_value(log_ratio: np.ndarray, responses: int, regressors: int,
+                   error_dof: int) -> np.ndarray:
+    """Upper tail of Wilks' ``Lambda(p, nu, q)`` at ``ln Lambda = log_ratio`` by Rao's F
+    approximation (exact for ``p`` or ``q`` at most 2; measured sizes 1.2-1.4% at a
+    nominal 1% on autoregressive windows of 10 to 50 steps)."""
+    from scipy.special import fdtrc
+    p, q, nu = responses, regressors, error_dof
+    product = p * q
+    t = math.sqrt((product * product - 4) / (p * p + q * q - 5)) if p * p + q * q > 5 \
+        else 1.0
+    w = nu + q - (p + q + 1) / 2
+    dof = w * t - product / 2 + 1
+    if dof <= 0:
+        return np.ones_like(log_ratio)
+    root = np.exp(np.minimum(log_ratio, 0.0) / t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        statistic = (1.0 - root) / root * dof / product
+    return np.where(np.isfinite(statistic), fdtrc(product, dof, np.maximum(statistic, 0.0)),
+                    0.0)
+
+
+def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
+                  mean: np.ndarray, whitening: np.ndarray, level: float, *,
+                  decided: np.ndarray | None = None, moved: np.ndarray | None = None,
+                  refit: bool = True) -> WindowOutcome:
+    """Decide from each window whether (and how) the model changed.
+
+    Three tests of the model in force ``(A, Sigma, mu)`` on the window's residuals
+    ``r_j = x(j+1) - A x(j)``, each at ``level``:
+
+    * the transition: Wilks' test of ``A`` against the least-squares fit (``Lambda =
+      det E / det E_0`` with ``E`` the fit's and ``E_0`` the model's residual matrix,
+      ``Lambda(n, L - n, n)`` under the model; Rao's F approximation);
+    * the scale: ``sum_j (r_j - mu)' Sigma^-1 (r_j - mu)``, chi-square with ``n L``,
+      two-sided;
+    * the mean: ``L (rbar - mu)' Sigma^-1 (rbar - mu) / (n c)`` with ``c`` the window's
+      own scale about ``rbar`` (so that a change of the scale alone does not reject the
+      mean), ``F(n, n (L - 1))``.
+
+    A rejected ``A`` gives the refitted model (the fit's ``A`` and the mean and covariance
+    of its residuals; ``n^2 + n (n + 1) / 2 + n`` numbers). Else a rejected scale or mean
+    gives the rescaled one: ``A`` kept, the mean replaced by ``rbar`` if it was rejected,
+    ``Sigma`` times the mean normalised squared residual over ``n`` (1 number, plus ``n``
+    for a new mean). Else the alarm is dismissed. A window whose fit is not well-posed
+    (:attr:`~commsched.identification.WindowFit.well_posed`) is postponed.
+
+    Parameters
+    ----------
+    states : ndarray, shape (M, L + 1, n)
+        The windows' states.
+    A, covariance : ndarray, shape (M, n, n)
+    mean : ndarray, shape (M, n)
+    whitening : ndarray, shape (M, n, n)
+        Inverse Cholesky factors of ``covariance``.
+    level : float
+    decided, moved : ndarray, optional
+        Kinds (``RESCALED`` or ``REFITTED``) and mean replacements decided before (the
+        refinement of a re-identified model): the tests are skipped and the model of that
+        kind is estimated from the window.
+    refit : bool
+        False: a rejected ``A`` gives the rescaled model too (an interim model, whose
+        covariance takes in the part of the residual the old ``A`` no longer predicts),
+        for a refit from a longer window later.
+
+    Returns
+    -------
+    WindowOutcome
+    """
+    M, L1, n = states.shape
+    L = L1 - 1
+    fit = fit_windows(states)
+    residual = states[:, 1:] - np.einsum("mij,mlj->mli", A, states[:, :-1])
+    average = residual.mean(axis=1)
+    if decided is None:
+        model_sscp = np.einsum("mli,mlj->mij", residual, residual)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sign_fit, log_fit = np.linalg.slogdet(fit.residual_sscp)
+            sign_model, log_model = np.linalg.slogdet(model_sscp)
+        usable = (sign_fit > 0) & (sign_model > 0)
+        p_transition = np.where(usable, _wilks_p_value(
+            np.where(usable, log_fit - log_model, 0.0), n, n, L - n), 1.0)
+        z = _whiten(whitening, residual - mean[:, None])
+        p_scale = _two_sided(n * L, np.einsum("mli,mli->m", z, z))
+        # The mean against the window's own scale (which may have changed too):
+        # F(n, n (L - 1)) under the model's mean.
+        from scipy.special import fdtrc
+        z_mean = _whiten(whitening, average - mean)
+        spread = _whiten(whitening, residual - average[:, None])
+        scale = np.einsum("mli,mli->m", spread, spread) / (n * (L - 1)) if L > 1 \
+            else np.full(M, np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (n * scale)
+        p_mean = np.where(np.isfinite(ratio), fdtrc(n, n * max(L - 1, 1),
+                                                    np.nan_to_num(ratio)), 1.0)
+        changed = p_transition < level
+        refit = changed if refit else np.zeros(M, dtype=bool)
+        noise = ~refit & (changed | (p_scale < level) | (p_mean < level))
+        moved = noise & (p_mean < level)
+    else:
+        p_transition = p_scale = p_mean = np.full(M, np.nan)
+        changed = decided == REFITTED
+        refit = changed
+        noise = decided == RESCALED
+        moved = noise & np.asarray(moved, dtype=bool)
+    kind = np.full(M, DISMISSED)
+    kind[refit] = REFITTED
+    kind[noise] = RESCALED
+    new_A = A.copy()
+    new_covariance = covariance.copy()
+    new_mean = mean.copy()
+    new_whitening = whitening.copy()
+    numbers = np.zeros(M, dtype=np.int64)
+    # Rescaled: A kept; the mean replaced where it was rejected; Sigma times the mean
+    # normalised squared residual about that mean, over n.
+    new_mean[moved] = average[moved]
+    z = _whiten(whitening, residual - new_mean[:, None])
+    factor = np.einsum("mli,mli->m", z, z) / (n * L)
+    scaled = noise & (factor > 0) & np.isfinite(factor)
+    new_covariance[scaled] = covariance[scaled] * factor[scaled, None, None]
+    new_whitening[scaled] = whitening[scaled] / np.sqrt(factor[scaled])[:, None, None]
+    numbers[noise] = 1 + n * moved[noise]
+    kind[noise & ~scaled] = POSTPONED
+    # Refitted: the fit's A and its residuals' statistics.
+    rows = np.flatnonzero(refit & fit.well_posed)
+    if rows.size:
+        try:
+            factors = np.linalg.cholesky(fit.residual_covariance[rows])
+        except np.linalg.LinAlgError:
+            kind[rows] = POSTPONED
+        else:
+            new_A[rows] = fit.A[rows]
+            new_mean[rows] = fit.residual_mean[rows]
+            new_covariance[rows] = fit.residual_covariance[rows]
+            new_whitening[rows] = np.linalg.inv(factors)
+            numbers[rows] = n * n + n * (n + 1) // 2 + n
+    kind[~fit.well_posed] = POSTPONED
+    return WindowOutcome(kind=kind, A=new_A, covariance=new_covariance, mean=new_mean,
+                         whitening=np.tril(new_whitening), numbers=numbers, moved=moved,
+                         transition_changed=changed, p_transition=p_transition,
+                         p_scale=p_scale, p_mean=p_mean)
+
+
+# -- what the plant gives the detectors ------------------------------------------------------
+
+def _propagate_states(A: np.ndarray, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``A x + w`` for states (R, N, n) and ``A`` (1 or N, n, n), summed left to right
+    and the residual added last: the operations of the compiled stage."""
+    n = x.shape[-1]
+    out = np.empty_like(x)
+    for j in range(n):
+        acc = A[:, j, 0] * x[..., 0]
+        for m in range(1, n):
+            acc += A[:, j, m] * x[..., m]
+        out[..., j] = acc + w[..., j]
+    return out
+
+
+def _as_stack(A: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(A[None] if A.ndim == 2 else A, dtype=np.float64)
+
+
+def state_trajectory(plant: Plant, runs: int, steps: int,
+                     rng: np.random.Generator) -> Iterator[tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray]]:
+    """Yield ``(x(k), w(k), x(k+1))``, each of shape (runs, N, n), for ``k < steps``.
+
+    ``w(k)`` is what :meth:`Plant.residuals` yields for the same generator (so a policy
+    that knows the changes sees the very same numbers). A plant with a ``trajectory``
+    method (the cart-poles) gives its true states; for any other the states follow the
+    model, ``x(k+1) = A(k) x(k) + w(k)`` from ``x(0) = 0``, which is exact for a
+    :class:`~commsched.LinearFleet` (its model is its dynamics) started at rest.
+    """
+    own = getattr(plant, "trajectory", None)
+    if callable(own):
+        yield from own(runs, steps, rng)
+        return
+    x = np.zeros((runs, plant.systems, plant.state_dim))
+    starts = (0, *plant.change_steps)
+    A = _as_stack(plant.parameters(0).A)
+    for k, w in enumerate(plant.residuals(runs, steps, rng)):
+        if k in starts:
+            A = _as_stack(plant.parameters(k).A)
+        following = _propagate_states(A, x, w)
+        yield x, w, following
+        x = following
+
+
+def declared_changes(plant: Plant) -> list[tuple[int, tuple[int, ...]]]:
+    """The plant's changes of dynamics as ``(step, systems)``, one entry per step.
+
+    A :class:`~commsched.LinearFleet` lists its :class:`~commsched.Change` s (a change of
+    nothing, which only marks a phase of the channel, is left out); the cart-pole fleet
+    its mass changes and holds; any other plant every system whose model differs between
+    consecutive phases.
+    """
+    found: dict[int, set[int]] = {}
+    systems = plant.systems
+    changes = getattr(plant, "changes", None)
+    masses = getattr(plant, "mass_changes", None)
+    if changes is not None and masses is None:
+        for change in changes:
+            if all(getattr(change, key) is None for key in ("A", "variance", "covariance",
+                                                              "mean")):
+                continue
+            members = range(systems) if change.systems is None else change.systems
+            found.setdefault(change.step, set()).update(int(i) for i in members)
+    elif masses is not None:
+        for change in masses:
+            found.setdefault(change.step, set()).update(change.systems)
+        for hold in getattr(plant, "holds", ()):
+            if hold.step > 0:
+                found.setdefault(hold.step, set()).add(hold.system)
+    else:
+        for step in plant.change_steps:
+            before, after = plant.parameters(step - 1), plant.parameters(step)
+            differs = (np.any(before.A_per_system != after.A_per_system, axis=(1, 2))
+                       | np.any(before.covariance != after.covariance, axis=(1, 2))
+                       | np.any(before.mean != after.mean, axis=1))
+            if differs.any():
+                found[step] = set(np.flatnonzero(differs).tolist())
+    return [(step, tuple(sorted(found[step]))) for step in sorted(found)]
+
+
+def detected(policy: Any, name: str | None = None) -> Any:
+    """A copy of ``policy`` whose estimators learn changes by detection.
+
+    Its schedule is unchanged; its remote estimators predict with the models the sensors
+    re-identify and announce (``changes = "detected"``), instead of the plant's model.
+
+    Parameters
+    ----------
+    policy : Policy
+    name : str, optional
+        Result name; ``"<name>-detected"`` by default.
+    """
+    out = copy.copy(policy)
+    out.changes = "detected"
+    out.name = name if name is not None else f"{policy.name}-detected"
+    return out
+
+
+# -- one simulation's detectors ----------------------------------------------------------------
+
+class _ModelPool:
+    """Re-identified models, in arrays that grow by doubling (the compiled stage reads
+    them): transition, whitening (inverse Cholesky factor), mean, covariance."""
+
+    def __init__(self, state_dim: int) -> None:
+        n = state_dim
+        self.size = 0
+        self.A = np.zeros((4, n, n))
+        self.whitening = np.zeros((4, n, n))
+        self.mean = np.zeros((4, n))
+        self.covariance = np.zeros((4, n, n))
+
+    def add(self, A: np.ndarray, whitening: np.ndarray, mean: np.ndarray,
+            covariance: np.ndarray) -> np.ndarray:
+        count = A.shape[0]
+        needed = self.size + count
+        if needed > self.A.shape[0]:
+            capacity = max(needed, 2 * self.A.shape[0])
+            for name in ("A", "whitening", "mean", "covariance"):
+                old = getattr(self, name)
+                new = np.zeros((capacity, *old.shape[1:]))
+                new[:self.size] = old[:self.size]
+                setattr(self, name, new)
+        ids = np.arange(self.size, needed)
+        self.A[ids] = A
+        self.whitening[ids] = whitening
+        self.mean[ids] = mean
+        self.covariance[ids] = covariance
+        self.size = needed
+        return ids
+
+
+class DetectionRun:
+    """The sensors' detectors, windows and models, and each detecting policy's estimator
+    models and announcements, over one simulation.
+
+    Both engines drive it step by step (:func:`commsched.simulate`): the numpy engine calls
+    :meth:`consume`, :meth:`save_errors`, :meth:`correct` and :meth:`detect`; the compiled
+    engine does the same inside its kernels on the arrays held here. After each step,
+    :meth:`finish_step` opens and closes windows, re-identifies and completes
+    announcements, in Python, for both.
+
+    Attributes (shapes with ``R`` runs, ``N`` systems, ``P`` policies)
+    -------------------------------------------------------------------
+    x : (R, N, n) the states ``x(k)``; g : (R, N, 2) the CUSUM sums (upper, lower);
+    alarm : (R, N) uint8, set by the stage; det_id, det_flag : (R, N) the detector's model
+    (-1: the model of step 0, else a pool row) and whether its ``A`` differs from the
+    plant's; est_id, est_flag, pending : (P, R, N) the same for each policy's estimator and
+    the messages its announcement still needs.
+    """
+
+    def __init__(self, plant: Plant, settings: DetectionSettings, policies: Sequence[Any],
+                 *, runs: int, steps: int) -> None:
+        self.settings = settings
+        self.runs, self.steps = runs, steps
+        N, n = plant.systems, plant.state_dim
+        self.systems, self.state_dim = N, n
+        self.plant = plant
+        self.detecting = np.array([getattr(p, "changes", "known") == "detected"
+                                   for p in policies], dtype=bool)
+        self.phase_starts = (0, *plant.change_steps)
+        initial = plant.parameters(0)
+        self.A0 = _as_stack(initial.A)
+        self.covariance0 = np.asarray(initial.covariance, dtype=float)
+        self.mean0 = np.ascontiguousarray(initial.mean, dtype=np.float64)
+        _, scale = noise_factor(self.covariance0)
+        if scale is not None:
+            if np.any(scale <= 0):
+                system = int(np.flatnonzero(scale <= 0)[0])
+                raise ConfigError(f"detection: the detectors need positive definite noise "
+                                  f"covariances; system {system} has variance 0")
+            inverse = 1.0 / scale
+            self.isotropic = True
+            self.inverse_std0 = np.ascontiguousarray(inverse[:1] if np.all(
+                inverse == inverse[0]) else inverse)
+            self.whitening0 = np.zeros((1, n, n))
+        else:
+            try:
+                factor = np.linalg.cholesky(self.covariance0)
+            except np.linalg.LinAlgError:
+                eigen = np.linalg.eigvalsh(self.covariance0).min(axis=1)
+                system = int(np.argmin(eigen))
+                raise ConfigError(f"detection: the detectors need positive definite noise "
+                                  f"covariances; system {system}'s is singular (smallest "
+                                  f"eigenvalue {eigen[system]:.3g})") from None
+            self.isotropic = False
+            self.inverse_std0 = np.zeros(1)
+            self.whitening0 = np.ascontiguousarray(np.tril(np.linalg.inv(factor)))
+        self.design = cusum_design(n, settings.shift, settings.false_alarm_rate)
+        self.thresholds = self.design.array
+        P = len(policies)
+        self.x = np.zeros((runs, N, n))
+        self.g = np.zeros((runs, N, 2))
+        self.alarm = np.zeros((runs, N), dtype=np.uint8)
+        self.det_id = np.full((runs, N), -1, dtype=np.int64)
+        self.det_flag = np.zeros((runs, N), dtype=np.bool_)
+        self.est_id = np.full((P, runs, N), -1, dtype=np.int64)
+        self.est_flag = np.zeros((P, runs, N), dtype=np.bool_)
+        self.pending = np.zeros((P, runs, N), dtype=np.int64)
+        self._pending_id = np.full((P, runs, N), -1, dtype=np.int64)
+        self._pending_since = np.zeros((P, runs, N), dtype=np.int64)
+        self._pending_messages = np.zeros((P, runs, N), dtype=np.int64)
+        self._pending_list = (np.zeros(0, np.int64),) * 3
+        self.pool = _ModelPool(n)
+        # Windows: slot per (run, system), or -1; data rows 0 .. length are x(start + j).
+        self.window_slot = np.full((runs, N), -1, dtype=np.int64)
+        self.window_start = np.zeros(8, dtype=np.int64)
+        self._window_length = np.zeros(8, dtype=np.int64)
+        self._window_owner = np.full((8, 2), -1, dtype=np.int64)
+        self._window_stage = np.zeros(8, dtype=np.int64)     # 1: first window, 2: refining
+        self._window_base = np.full(8, -1, dtype=np.int64)   # the model when it opened
+        self._window_decided = np.zeros(8, dtype=np.int64)
+        self._window_moved = np.zeros(8, dtype=bool)
+        self.window_data = np.zeros((8, settings.window + 1, n))
+        self._free_slots = list(range(7, -1, -1))
+        self.oracle_A = self.A0
+        self._differs0 = np.zeros(self.A0.shape[0], dtype=bool)
+        # Logs.
+        self._alarms: list[tuple[np.ndarray, np.ndarray, int]] = []
+        self._windows: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray]] = []
+        self._completions: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, int,
+                                      np.ndarray]] = []
+        self._postponed_first: tuple[int, int, int, int] | None = None
+        self._paused = np.zeros(runs)       # system-steps without a test (windows), per run
+        self.notify: dict[int, np.ndarray] = {}
+
+    # -- models ------------------------------------------------------------------------
+    def _model_A(self, ids: np.ndarray, systems: np.ndarray) -> np.ndarray:
+        """Transition matrices of models ``ids`` (-1: the initial one of ``systems``)."""
+        initial = self.A0[systems if self.A0.shape[0] > 1 else np.zeros_like(systems)]
+        return np.where((ids >= 0)[:, None, None], self.pool.A[np.maximum(ids, 0)], initial)
+
+    def _oracle_rows(self, systems: np.ndarray) -> np.ndarray:
+        return self.oracle_A[systems if self.oracle_A.shape[0] > 1
+                             else np.zeros_like(systems)]
+
+    def _flags(self, ids: np.ndarray, runs: np.ndarray, systems: np.ndarray) -> np.ndarray:
+        """Whether models ``ids`` of ``systems`` differ in ``A`` from the plant's now."""
+        del runs
+        out = self._differs0[systems if self._differs0.shape[0] > 1
+                             else np.zeros_like(systems)].copy()
+        pooled = ids >= 0
+        if pooled.any():
+            out[pooled] = np.any(self.pool.A[ids[pooled]]
+                                 != self._oracle_rows(systems[pooled]), axis=(1, 2))
+        return out
+
+    def start_step(self, step: int) -> None:
+        """At a change step the plant's ``A`` changes: recompute which models differ."""
+        if step == 0 or step not in self.phase_starts:
+            return
+        self.oracle_A = _as_stack(self.plant.parameters(step).A)
+        if self.oracle_A.shape[0] == self.A0.shape[0]:
+            self._differs0 = np.any(self.oracle_A != self.A0, axis=(1, 2))
+        else:
+            wide = np.broadcast_to(self.A0, self.oracle_A.shape) if self.A0.shape[0] == 1 \
+                else self.A0
+            self._differs0 = np.any(np.broadcast_to(self.oracle_A, wide.shape) != wide,
+                                    axis=(1, 2))
+        everyone = np.broadcast_to(self._differs0, (self.systems,)) \
+            if self._differs0.shape[0] == 1 else self._differs0
+        self.det_flag[:] = everyone[None, :]
+        rows, cols = np.nonzero(self.det_id >= 0)
+        if rows.size:
+            self.det_flag[rows, cols] = self._flags(self.det_id[rows, cols], rows, cols)
+        for p in np.flatnonzero(self.detecting):
+            self.est_flag[p] = everyone[None, :]
+            rows, cols = np.nonzero(self.est_id[p] >= 0)
+            if rows.size:
+                self.est_flag[p, rows, cols] = self._flags(self.est_id[p, rows, cols], rows,
+                                                           cols)
+
+    # -- the numpy engine's stages -------------------------------------------------------
+    def consume(self, delivered: np.ndarray) -> np.ndarray:
+        """Announcements: a delivered message of a system whose estimator still awaits
+        model parts carries one (and no state). Returns the deliveries of states."""
+        if not self._pending_list[0].size:
+            return delivered
+        part = delivered & (self.pending > 0)
+        self.pending -= part
+        # A pending -1 rides on the next delivered state message.
+        self.pending[delivered & (self.pending < 0)] = 0
+        return delivered & ~part
+
+    def save_errors(self, error: np.ndarray) -> dict[int, np.ndarray]:
+        """The errors ``e(k)`` (numpy layout (n, P, R, N)) of the estimators whose model
+        differs from the plant's, before the reset."""
+        saved = {}
+        for p in np.flatnonzero(self.detecting):
+            rows, cols = np.nonzero(self.est_flag[p])
+            if rows.size:
+                saved[int(p)] = (rows, cols, error[:, p, rows, cols].T.copy())
+        return saved
+
+    def correct(self, advanced: np.ndarray, saved: dict, state_delivered: np.ndarray,
+                reset: str) -> None:
+        """Add ``(A(k) - A_model) (x(k) - (1 - d) e(k))`` to the propagated errors of
+        estimators whose model differs from the plant's (zero reset: ``x(k) - e(k)``, none
+        after a delivery): the residual of their own model (``docs/semantics.md``, 8.4)."""
+        n = self.state_dim
+        for p, (rows, cols, before) in saved.items():
+            delivered = state_delivered[p, rows, cols]
+            D = self._oracle_rows(cols) - self._model_A(self.est_id[p, rows, cols], cols)
+            x = self.x[rows, cols]
+            if reset == "zero":
+                keep = ~delivered
+                rows, cols, D, x, before = rows[keep], cols[keep], D[keep], x[keep], \
+                    before[keep]
+                v = x - before
+            else:
+                v = np.where(delivered[:, None], x, x - before)
+            for j in range(n):
+                c = D[:, j, 0] * v[:, 0]
+                for m in range(1, n):
+                    c += D[:, j, m] * v[:, m]
+                advanced[j, p, rows, cols] = advanced[j, p, rows, cols] + c
+
+    def detect(self, step: int, w: np.ndarray, following: np.ndarray | None = None) -> None:
+        """The detectors' step on the residuals ``w(k)`` (R, N, n): the model's residual,
+        its normalised squared norm, the CUSUM, alarms; the states move to ``x(k+1)``
+        (``following``, or by the model) and open windows record them."""
+        x, n = self.x, self.state_dim
+        r = w.copy()
+        rows, cols = np.nonzero(self.det_flag)
+        if rows.size:
+            D = self._oracle_rows(cols) - self._model_A(self.det_id[rows, cols], cols)
+            xs = x[rows, cols]
+            c = D[:, :, 0] * xs[:, None, 0]
+            for m in range(1, n):
+                c += D[:, :, m] * xs[:, None, m]
+            r[rows, cols] = w[rows, cols] + c
+        u = r - self.mean0
+        if self.isotropic:
+            z = u * self.inverse_std0[:, None]
+        else:
+            z = np.empty_like(u)
+            T = self.whitening0
+            for j in range(n):
+                acc = T[:, j, 0] * u[..., 0]
+                for m in range(1, j + 1):
+                    acc += T[:, j, m] * u[..., m]
+                z[..., j] = acc
+        s = z[..., 0] * z[..., 0]
+        for j in range(1, n):
+            s += z[..., j] * z[..., j]
+        rows, cols = np.nonzero(self.det_id >= 0)
+        if rows.size:
+            ids = self.det_id[rows, cols]
+            u = r[rows, cols] - self.pool.mean[ids]
+            T = self.pool.whitening[ids]
+            zz = np.empty_like(u)
+            for j in range(n):
+                acc = T[:, j, 0] * u[:, 0]
+                for m in range(1, j + 1):
+                    acc += T[:, j, m] * u[:, m]
+                zz[:, j] = acc
+            ss = zz[:, 0] * zz[:, 0]
+            for j in range(1, n):
+                ss += zz[:, j] * zz[:, j]
+            s[rows, cols] = ss
+        # A sensor collecting a window waits: it tests again with the model that follows.
+        k_up, h_up, k_low, h_low = self.thresholds
+        testing = self.window_slot < 0
+        up = self.g[..., 0] + s - k_up
+        up = np.where(up > 0, up, 0.0)
+        low = self.g[..., 1] + k_low - s
+        low = np.where(low > 0, low, 0.0)
+        alarm = ((up > h_up) | (low > h_low)) & testing
+        self.g[..., 0] = np.where(testing & ~alarm, up, 0.0)
+        self.g[..., 1] = np.where(testing & ~alarm, low, 0.0)
+        self.alarm[alarm] = 1
+        if following is None:
+            following = _propagate_states(self.oracle_A, x, w)
+        self.x = np.ascontiguousarray(following, dtype=np.float64)
+        slots = self.window_slot
+        rows, cols = np.nonzero(slots >= 0)
+        if rows.size:
+            slot = slots[rows, cols]
+            position = step + 1 - self.window_start[slot]
+            inside = position < self.window_data.shape[1]
+            self.window_data[slot[inside], position[inside]] = self.x[rows[inside],
+                                                                      cols[inside]]
+
+    # -- after every step (both engines) -----------------------------------------------
+    def finish_step(self, step: int) -> dict[int, np.ndarray]:
+        """Record the step's alarms, open and close windows, re-identify, complete
+        announcements. Returns, per policy, the runs whose estimators took a new model
+        (in force from ``step + 1``)."""
+        notify: dict[int, list[np.ndarray]] = {}
+        # Announcements completed during this step.
+        pq, pr, pi = self._pending_list
+        if pq.size:
+            done = self.pending[pq, pr, pi] == 0
+            if done.any():
+                self._complete(step, pq[done], pr[done], pi[done], notify)
+                self._pending_list = (pq[~done], pr[~done], pi[~done])
+        # Alarms.
+        flat = np.flatnonzero(self.alarm.ravel())
+        if flat.size:
+            rows, cols = np.divmod(flat, self.systems)
+            self.alarm.ravel()[flat] = 0
+            self._alarms.append((rows, cols, step + 1))
+            opening = self.window_slot[rows, cols] < 0
+            if opening.any():
+                self._open(step + 1, rows[opening], cols[opening])
+        # Windows complete with this step's state.
+        length = self._window_length
+        active = self._window_owner[:, 0] >= 0
+        closing = np.flatnonzero(active & (self.window_start + length == step + 1))
+        if closing.size:
+            self._close(step, closing, notify)
+        return {p: np.unique(np.concatenate(runs)) for p, runs in notify.items()}
+
+    def _open(self, start: int, rows: np.ndarray, cols: np.ndarray) -> None:
+        count = rows.size
+        while len(self._free_slots) < count:
+            old = self.window_start.shape[0]
+            new = 2 * old
+            self.window_start = np.concatenate([self.window_start, np.zeros(old, np.int64)])
+            self._window_length = np.concatenate([self._window_length,
+                                                  np.zeros(old, np.int64)])
+            self._window_owner = np.concatenate([self._window_owner,
+                                                 np.full((old, 2), -1, np.int64)])
+            for name, fill in (("_window_stage", 0), ("_window_base", -1),
+                               ("_window_decided", 0)):
+                array = getattr(self, name)
+                setattr(self, name, np.concatenate([array, np.full(old, fill, np.int64)]))
+            self._window_moved = np.concatenate([self._window_moved, np.zeros(old, bool)])
+            data = np.zeros((new, *self.window_data.shape[1:]))
+            data[:old] = self.window_data
+            self.window_data = data
+            self._free_slots.extend(range(new - 1, old - 1, -1))
+        slots = np.array([self._free_slots.pop() for _ in range(count)], dtype=np.int64)
+        self.window_slot[rows, cols] = slots
+        self.window_start[slots] = start
+        self._window_length[slots] = self.settings.window
+        self._window_owner[slots, 0] = rows
+        self._window_owner[slots, 1] = cols
+        self._window_stage[slots] = 1
+        self._window_base[slots] = self.det_id[rows, cols]
+        self.window_data[slots, 0] = self.x[rows, cols]
+
+    def _models(self, ids: np.ndarray, systems: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``A``, covariance, mean and whitening of models ``ids`` (-1: the initial model
+        of ``systems``), each stacked (M, ...)."""
+        n = self.state_dim
+        A = self._model_A(ids, systems)
+        covariance = self.covariance0[systems].copy()
+        mean = self.mean0[systems].copy()
+        if self.isotropic:
+            scale = self.inverse_std0[systems if self.inverse_std0.shape[0] > 1
+                                      else np.zeros_like(systems)]
+            whitening = scale[:, None, None] * np.eye(n)
+        else:
+            whitening = self.whitening0[systems].copy()
+        pooled = ids >= 0
+        if pooled.any():
+            covariance[pooled] = self.pool.covariance[ids[pooled]]
+            mean[pooled] = self.pool.mean[ids[pooled]]
+            whitening[pooled] = self.pool.whitening[ids[pooled]]
+        return A, covariance, mean, whitening
+
+    def _close(self, step: int, slots: np.ndarray, notify: dict) -> None:
+        settings, n = self.settings, self.state_dim
+        rows, cols = self._window_owner[slots, 0], self._window_owner[slots, 1]
+        lengths = self._window_length[slots]
+        stages = self._window_stage[slots]
+        kinds = np.empty(slots.size, dtype=np.int64)
+        moved = np.zeros(slots.size, dtype=bool)
+        changed = np.zeros(slots.size, dtype=bool)
+        for stage, L in {(int(a), int(b)) for a, b in zip(stages, lengths)}:
+            members = np.flatnonzero((lengths == L) & (stages == stage))
+            r, i, s = rows[members], cols[members], slots[members]
+            # The model in force when the window opened: the one that is tested, and the
+            # base of a refinement (whose first model replaced it since).
+            base = self._window_base[s]
+            A, covariance, mean, whitening = self._models(base, i)
+            if stage == 1:
+                # With a refinement to come, a change of A is refitted from the long
+                # window only: a short one gives a rescaled interim model.
+                outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
+                                        whitening, settings.test_level,
+                                        refit=settings.refine_window <= L)
+            else:
+                outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
+                                        whitening, settings.test_level,
+                                        decided=self._window_decided[s],
+                                        moved=self._window_moved[s])
+            kinds[members] = outcome.kind
+            moved[members] = outcome.moved
+            changed[members] = outcome.transition_changed
+            new = np.flatnonzero(outcome.kind >= RESCALED)
+            if new.size:
+                model = self.pool.add(outcome.A[new], outcome.whitening[new],
+                                      outcome.mean[new], outcome.covariance[new])
+                self._adopt(step, r[new], i[new], model, outcome.numbers[new], notify)
+        first = stages == 1
+        postponed = first & (kinds == POSTPONED)
+        if postponed.any():
+            if self._postponed_first is None:
+                j = int(np.flatnonzero(postponed)[0])
+                self._postponed_first = (int(rows[j]), int(cols[j]), step + 1,
+                                         int(lengths[j]))
+            self._window_length[slots[postponed]] += settings.window
+        refine = first & (kinds >= RESCALED) & (settings.refine_window > lengths)
+        if refine.any():
+            grow = slots[refine]
+            self._window_stage[grow] = 2
+            self._window_length[grow] = settings.refine_window
+            self._window_decided[grow] = np.where(changed[refine], REFITTED, kinds[refine])
+            self._window_moved[grow] = moved[refine]
+        if postponed.any() or refine.any():
+            needed = int(self._window_length[slots].max()) + 1
+            if needed > self.window_data.shape[1]:
+                data = np.zeros((self.window_data.shape[0], needed, n))
+                data[:, :self.window_data.shape[1]] = self.window_data
+                self.window_data = data
+        done = ~(postponed | refine)
+        finished = slots[done]
+        np.add.at(self._paused, rows[done], step + 1 - self.window_start[finished])
+        self.window_slot[rows[done], cols[done]] = -1
+        self._window_owner[finished] = -1
+        self._free_slots.extend(int(s) for s in finished)
+        self._windows.append((rows, cols, np.where(first, kinds, np.where(kinds >= RESCALED, REFINED, DISMISSED)),
+                              step + 1, self.window_start[slots].copy()))
+
+    def _adopt(self, step: int, rows: np.ndarray, cols: np.ndarray, model: np.ndarray,
+               numbers: np.ndarray, notify: dict) -> None:
+        """The sensor takes its new model at once; each detecting policy's estimator
+        after the announcement."""
+        self.det_id[rows, cols] = model
+        self.det_flag[rows, cols] = self._flags(model, rows, cols)
+        messages = np.array([self.settings.messages(int(c), self.state_dim)
+                             for c in numbers], dtype=np.int64)
+        for p in np.flatnonzero(self.detecting):
+            self._pending_id[p, rows, cols] = model
+            self._pending_since[p, rows, cols] = step + 1
+            self._pending_messages[p, rows, cols] = messages
+            self.pending[p, rows, cols] = messages
+            free = messages == 0
+            if free.any():
+                self._complete(step, np.full(int(free.sum()), p), rows[free], cols[free],
+                               notify)
+            waiting = ~free
+            if waiting.any():
+                pq, pr, pi = self._pending_list
+                # A newer model replaces one still being announced.
+                keep = ~np.isin(pq * self.runs * self.systems + pr * self.systems + pi,
+                                p * self.runs * self.systems + rows[waiting] * self.systems
+                                + cols[waiting])
+                self._pending_list = (
+                    np.concatenate([pq[keep], np.full(int(waiting.sum()), p)]),
+                    np.concatenate([pr[keep], rows[waiting]]),
+                    np.concatenate([pi[keep], cols[waiting]]))
+
+    def _complete(self, step: int, pq: np.ndarray, pr: np.ndarray, pi: np.ndarray,
+                  notify: dict) -> None:
+        model = self._pending_id[pq, pr, pi]
+        self.est_id[pq, pr, pi] = model
+        self.est_flag[pq, pr, pi] = self._flags(model, pr, pi)
+        self._pending_id[pq, pr, pi] = -1
+        self.pending[pq, pr, pi] = 0
+        self._completions.append((step + 1, pq.copy(), pr.copy(), pi.copy(),
+                                  self._pending_since[pq, pr, pi].copy(),
+                                  self._pending_messages[pq, pr, pi].copy()))
+        for p in np.unique(pq):
+            notify.setdefault(int(p), []).append(pr[pq == p])
+
+    def estimator_models(self, policy: int, run: int) -> SystemParameters:
+        """The models policy ``policy``'s estimators of run ``run`` predict with now
+        (what its scheduler knows): ``A``, covariance and mean per system."""
+        N = self.systems
+        A = np.array(np.broadcast_to(self.A0, (N, self.state_dim, self.state_dim)))
+        covariance = self.covariance0.copy()
+        mean = self.mean0.copy()
+        ids = self.est_id[policy, run]
+        pooled = np.flatnonzero(ids >= 0)
+        if pooled.size:
+            A[pooled] = self.pool.A[ids[pooled]]
+            covariance[pooled] = self.pool.covariance[ids[pooled]]
+            mean[pooled] = self.pool.mean[ids[pooled]]
+        return SystemParameters(A, covariance, mean)
+
+    def finish(self) -> None:
+        """Warn once about postponed re-identifications."""
+        if self._postponed_first is None:
+            return
+        windows = [w for w in self._windows]
+        count = int(sum(int(np.sum(kinds == POSTPONED)) for _, _, kinds, _, _ in windows))
+        run, system, step, length = self._postponed_first
+        warnings.warn(
+            f"{count} re-identification(s) postponed: a window of data was too short or too "
+            f"poor for a well-posed least-squares fit (first: system {system} of run {run} "
+            f"at step {step}, {length} steps for n = {self.state_dim}; a fit needs at least "
+            f"{2 * self.state_dim} steps with regressors of full rank); each was extended "
+            f"by detection.window = {self.settings.window} steps", DetectionWarning,
+            stacklevel=3)
+
+    # -- the report ----------------------------------------------------------------------
+    def report(self, names: Sequence[str]) -> dict[str, Any]:
+        """The ``detection`` block of ``summary.json``: per detecting policy, the
+        detection of every declared change, false alarms, re-identifications and what
+        announcing the models cost."""
+        shared = detection_statistics(self, declared_changes(self.plant))
+        out = {}
+        for p in np.flatnonzero(self.detecting):
+            out[names[p]] = {**shared, "announcements": self._announcements(int(p))}
+        return out
+
+    def _announcements(self, policy: int) -> dict[str, Any]:
+        messages, delays = [], []
+        for step, pq, _, _, since, count in self._completions:
+            mine = pq == policy
+            messages.append(count[mine])
+            delays.append(step - since[mine])
+        messages = np.concatenate(messages) if messages else np.zeros(0)
+        delays = np.concatenate(delays) if delays else np.zeros(0)
+        waiting = int(np.sum(self._pending_list[0] == policy))
+        parts = np.maximum(messages, 0)
+        return {"models": int(messages.size), "messages": int(parts.sum()),
+                "on_state_messages": int(np.sum(messages < 0)),
+                "messages_per_step": float(parts.sum()) / (self.runs * self.steps),
+                "steps_to_model": _mean_ci(delays), "pending_at_end": waiting}
+
+
+def _mean_ci(values: np.ndarray) -> dict[str, Any]:
+    from .results import confidence_interval
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {"mean": None, "ci95": None}
+    mean = float(values.mean())
+    if values.size < 2:
+        return {"mean": mean, "ci95": None}
+    low, high = confidence_interval(mean, float(values.std(ddof=1)), values.size)
+    return {"mean": mean, "ci95": [float(low), float(high)]}
+
+
+def detection_statistics(run: DetectionRun,
+                         changes: Sequence[tuple[int, tuple[int, ...]]]) -> dict[str, Any]:
+    """Detection of each change, false alarms and re-identifications of one simulation.
+
+    An alarm at step ``t`` (raised on the residual of step ``t - 1``) is the *detection*
+    of a change of its system at step ``s`` if it is that system's first alarm after
+    ``s`` (and at or before its next change); the delay is ``t - s >= 1``. A system whose
+    window was collecting at ``s`` (its detector waiting) detects the change when that
+    window re-identifies its model, if no alarm came first. Alarms of a
+    system after its detection and before its sensor's next new model are *repeats* (the
+    old model still in force). Every other alarm is a *false alarm*: those of unchanged
+    systems, of changed ones before their change, and after their model was
+    re-identified. False alarms are counted per 1000 *tested* system-steps: a detector
+    waits while its window collects data.
+    """
+    R, N, T = run.runs, run.systems, run.steps
+    if run._alarms:
+        a_run = np.concatenate([rows for rows, _, _ in run._alarms])
+        a_sys = np.concatenate([cols for _, cols, _ in run._alarms])
+        a_time = np.concatenate([np.full(rows.size, t) for rows, _, t in run._alarms])
+    else:
+        a_run = a_sys = a_time = np.zeros(0, dtype=np.int64)
+    changed_at: dict[int, list[int]] = {}
+    for step, members in changes:
+        for i in members:
+            changed_at.setdefault(i, []).append(step)
+    kind = np.zeros(a_time.size, dtype=np.int64)           # 0 false, 1 detection, 2 repeat
+    detection_time: dict[tuple[int, int, int], int] = {}
+    if changed_at:
+        # New models of changed systems: (close step, window start) per (run, system).
+        model_times: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for rows, cols, kinds, t, starts in run._windows:
+            new = (kinds >= RESCALED) & np.isin(cols, list(changed_at))
+            for r, i, start in zip(rows[new].tolist(), cols[new].tolist(),
+                                   starts[new].tolist()):
+                model_times.setdefault((r, i), []).append((t, start))
+        # A window open at a change that re-identified the model detects it at its close
+        # (its detector was waiting, so no alarm could).
+        for (r, i), events in model_times.items():
+            for s in changed_at[i]:
+                later = [t for t, start in events if start <= s < t]
+                if later:
+                    detection_time[(r, i, s)] = min(later)
+        by_window = dict(detection_time)
+        candidates = np.flatnonzero(np.isin(a_sys, list(changed_at)))
+        order = candidates[np.lexsort((a_time[candidates], a_sys[candidates],
+                                       a_run[candidates]))]
+        for j in order.tolist():
+            r, i, t = int(a_run[j]), int(a_sys[j]), int(a_time[j])
+            before = [s for s in changed_at[i] if s < t]
+            if not before:
+                continue
+            s = before[-1]
+            key = (r, i, s)
+            found = detection_time.get(key)
+            if found is None or (key in by_window and t < found):
+                detection_time[key] = t
+                by_window.pop(key, None)
+                kind[j] = 1
+                continue
+            models = [m for m, _ in model_times.get((r, i), [])]
+            first = found if key not in by_window else found - 1
+            if t > found and not any(first < m <= t for m in models):
+                kind[j] = 2
+    false = kind == 0
+    # Steps at which a detector tested: all but those of windows (open ones to the end).
+    paused = run._paused.copy()
+    open_slots = np.flatnonzero(run._window_owner[:, 0] >= 0)
+    np.add.at(paused, run._window_owner[open_slots, 0], T - run.window_start[open_slots])
+    tested = N * T - paused
+    per_run = np.bincount(a_run[false], minlength=R) / np.maximum(tested, 1) * 1000.0
+    out_changes = []
+    for step, members in changes:
+        entries, delays_all, hits_all = [], [], []
+        for i in members:
+            delays = np.array([detection_time[(r, i, step)] - step for r in range(R)
+                               if (r, i, step) in detection_time], dtype=float)
+            entries.append({"system": int(i), "detected_fraction": delays.size / R,
+                            "delay": _mean_ci(delays)})
+            delays_all.append(delays)
+            hits_all.append(delays.size)
+        delays = np.concatenate(delays_all) if delays_all else np.zeros(0)
+        out_changes.append({
+            "step": int(step), "systems": [int(i) for i in members],
+            "detected_fraction": float(sum(hits_all)) / (R * len(members)),
+            "min_detected_fraction": float(min(hits_all) / R) if hits_all else None,
+            "delay": _mean_ci(delays), "per_system": entries})
+    kinds = np.concatenate([k for _, _, k, _, _ in run._windows]) if run._windows \
+        else np.zeros(0, dtype=np.int64)
+    counts = {name: int(np.sum(kinds == code)) for code, name in _OUTCOMES.items()}
+    # Refined models are re-identifications too (each is announced).
+    return {
+        "settings": run.settings.to_dict(),
+        "calibration": {"by": "chi-square distribution of the normalised squared residual "
+                              "under the model (Markov-chain average run length)",
+                        "reference_up": run.design.reference_up,
+                        "threshold_up": run.design.threshold_up,
+                        "reference_low": run.design.reference_low,
+                        "threshold_low": run.design.threshold_low},
+        "changes": out_changes,
+        "false_alarms_per_1000_system_steps": _mean_ci(per_run),
+        "alarms": int(a_time.size),
+        "false_alarms": int(false.sum()),
+        "tested_fraction": float(tested.sum() / (R * N * T)),
+        "repeated_alarms": int(np.sum(kind == 2)),
+        "reidentifications": counts["rescaled"] + counts["refitted"] + counts["refined"],
+        "windows": counts,
+    }
+
+
+# -- detectors without policies (the operating characteristic) ------------------------------
+
+def run_detectors(plant: Plant, settings: Sequence[DetectionSettings], *, runs: int,
+                  steps: int, seed: int | np.random.SeedSequence = 0) -> list[dict[str, Any]]:
+    """Run only the sensors' detectors and re-identification, for several settings.
+
+    The plant's trajectory is drawn once (as :func:`commsched.simulate` draws it for the
+    same seed, so the alarms are those of a simulation with a detecting policy) and every
+    setting runs on it. Returns :func:`detection_statistics` per setting.
+
+    Parameters
+    ----------
+    plant : Plant
+    settings : sequence of DetectionSettings
+    runs, steps : int
+    seed : int or SeedSequence
+    """
+    from .seeding import as_seed_sequence, child_seeds, make_rng
+    runs = check_int("runs", runs, minimum=1)
+    steps = check_int("steps", steps, minimum=1)
+    noise_seed = child_seeds(as_seed_sequence(seed), 3)[0]
+    trajectory = [(w, following) for _, w, following
+                  in state_trajectory(plant, runs, steps, make_rng(noise_seed))]
+    changes = declared_changes(plant)
+    out = []
+    for setting in settings:
+        run = DetectionRun(plant, setting, [], runs=runs, steps=steps)
+        for k, (w, following) in enumerate(trajectory):
+            run.start_step(k)
+            run.detect(k, w, following)
+            run.finish_step(k)
+        run.finish()
+        out.append(detection_statistics(run, changes))
+    return out
