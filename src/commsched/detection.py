@@ -53,14 +53,17 @@ from .errors import ConfigError, DetectionWarning, check_choice, check_int, chec
 from .identification import fit_windows
 from .systems.base import Plant, SystemParameters, noise_factor
 
-__all__ = ["CHANGES", "DETECTION_METHODS", "CusumDesign", "DetectionRun", "DetectionSettings",
-           "cusum_design", "cusum_run_length", "declared_changes", "detected",
+__all__ = ["CALIBRATIONS", "CHANGES", "DETECTION_METHODS", "CusumDesign", "DetectionRun", "DetectionSettings",
+           "calibrate_by_simulation", "cusum_design", "cusum_run_length",
+           "declared_changes", "detected",
            "run_detectors", "select_models", "state_trajectory"]
 
 #: Values of a policy's ``changes`` option: how its estimators learn of a change.
 CHANGES = ("known", "detected")
 #: Values of ``[detection] method``.
 DETECTION_METHODS = ("cusum",)
+#: Values of ``[detection] calibration``.
+CALIBRATIONS = ("chi-square", "simulation")
 #: Range of ``false_alarm_rate`` (per system per step) that the calibration covers.
 RATE_RANGE = (1e-7, 0.1)
 #: States of the Markov chain that evaluates a CUSUM's average run length.
@@ -102,6 +105,12 @@ class DetectionSettings:
         re-identified once more, of the same kind, from all of them (> ``window``): a
         short ``window`` reacts fast, the longer one makes the model, and the detector's
         calibration on it, more accurate.
+    calibration : {"chi-square", "simulation"}
+        How the CUSUM's thresholds and the window tests' distributions are found: from
+        the chi-square distribution of a white Gaussian residual under the model (the
+        default), or from simulated runs of the plant without its changes (for residuals
+        that are not white or not Gaussian, such as the cart-poles' identified models):
+        see :func:`calibrate_by_simulation`.
     """
 
     method: str = "cusum"
@@ -111,6 +120,7 @@ class DetectionSettings:
     test_level: float = 0.01
     announcement: int | str = "auto"
     refine_window: int = 0
+    calibration: str = "chi-square"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -140,6 +150,8 @@ class DetectionSettings:
             raise ConfigError(f"detection.refine_window: expected 0 (no refinement) or more "
                               f"steps than detection.window = {self.window}, got {refine}")
         set_(self, "refine_window", refine)
+        set_(self, "calibration", check_choice("detection.calibration", self.calibration,
+                                               CALIBRATIONS))
 
     def messages(self, numbers: int, state_dim: int) -> int:
         """Messages that announcing ``numbers`` numbers takes in place of states (``n``
@@ -153,7 +165,8 @@ class DetectionSettings:
         """The settings as plain data (the resolved ``[detection]`` table)."""
         return {"method": self.method, "false_alarm_rate": self.false_alarm_rate,
                 "window": self.window, "shift": self.shift, "test_level": self.test_level,
-                "announcement": self.announcement, "refine_window": self.refine_window}
+                "announcement": self.announcement, "refine_window": self.refine_window,
+                "calibration": self.calibration}
 
 
 # -- calibration ---------------------------------------------------------------------------
@@ -372,10 +385,79 @@ def _wilks_p_value(log_ratio: np.ndarray, responses: int, regressors: int,
                     0.0)
 
 
+@dataclass(frozen=True, eq=False)
+class _WindowStatistics:
+    """The three test statistics of windows under a model, and the least-squares fit."""
+
+    fit: Any
+    residual: np.ndarray          # (M, L, n) under the model's A
+    average: np.ndarray           # (M, n)
+    log_ratio: np.ndarray         # ln det E - ln det E_0 (Wilks), 0 where unusable
+    usable: np.ndarray            # both determinants positive
+    scale: np.ndarray             # sum_j (r_j - mu)' Sigma^-1 (r_j - mu)
+    mean_ratio: np.ndarray        # L (rbar - mu)' Sigma^-1 (rbar - mu) / (n c)
+
+
+def _window_statistics(states: np.ndarray, A: np.ndarray, mean: np.ndarray,
+                       whitening: np.ndarray) -> _WindowStatistics:
+    M, L1, n = states.shape
+    L = L1 - 1
+    fit = fit_windows(states)
+    residual = states[:, 1:] - np.einsum("mij,mlj->mli", A, states[:, :-1])
+    average = residual.mean(axis=1)
+    model_sscp = np.einsum("mli,mlj->mij", residual, residual)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sign_fit, log_fit = np.linalg.slogdet(fit.residual_sscp)
+        sign_model, log_model = np.linalg.slogdet(model_sscp)
+    usable = (sign_fit > 0) & (sign_model > 0)
+    z = _whiten(whitening, residual - mean[:, None])
+    scale = np.einsum("mli,mli->m", z, z)
+    # The mean against the window's own scale about its mean (which may have changed too).
+    z_mean = _whiten(whitening, average - mean)
+    spread = _whiten(whitening, residual - average[:, None])
+    own = np.einsum("mli,mli->m", spread, spread) / (n * (L - 1)) if L > 1 \
+        else np.full(M, np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (n * own)
+    return _WindowStatistics(fit=fit, residual=residual, average=average,
+                             log_ratio=np.where(usable, log_fit - log_model, 0.0),
+                             usable=usable, scale=scale,
+                             mean_ratio=np.where(np.isfinite(ratio), ratio, 0.0))
+
+
+class ChiSquareNull:
+    """The window tests' distributions for a white Gaussian residual under the model:
+    Wilks' ``Lambda(n, L - n, n)`` (Rao's F), the scale chi-square with ``n L`` degrees of
+    freedom (two-sided), the mean ``F(n, n (L - 1))``."""
+
+    by = "chi-square"
+
+    def p_values(self, statistics: _WindowStatistics, length: int, state_dim: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from scipy.special import fdtrc
+        n, L = state_dim, length
+        p_transition = np.where(statistics.usable, _wilks_p_value(
+            statistics.log_ratio, n, n, L - n), 1.0)
+        p_scale = _two_sided(n * L, statistics.scale)
+        p_mean = fdtrc(n, n * max(L - 1, 1), statistics.mean_ratio)
+        return p_transition, p_scale, p_mean
+
+
+def _empirical_upper(null: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``P(null >= value)`` with the add-one rule, from sorted null samples."""
+    above = null.size - np.searchsorted(null, values, side="left")
+    return (1.0 + above) / (1.0 + null.size)
+
+
+def _empirical_lower(null: np.ndarray, values: np.ndarray) -> np.ndarray:
+    below = np.searchsorted(null, values, side="right")
+    return (1.0 + below) / (1.0 + null.size)
+
+
 def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
                   mean: np.ndarray, whitening: np.ndarray, level: float, *,
                   decided: np.ndarray | None = None, moved: np.ndarray | None = None,
-                  refit: bool = True) -> WindowOutcome:
+                  refit: bool = True, null: Any = None) -> WindowOutcome:
     """Decide from each window whether (and how) the model changed.
 
     Three tests of the model in force ``(A, Sigma, mu)`` on the window's residuals
@@ -389,6 +471,9 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
     * the mean: ``L (rbar - mu)' Sigma^-1 (rbar - mu) / (n c)`` with ``c`` the window's
       own scale about ``rbar`` (so that a change of the scale alone does not reject the
       mean), ``F(n, n (L - 1))``.
+
+    (Those are the distributions of :class:`ChiSquareNull`; ``null`` may give others,
+    such as the simulated ones of :func:`calibrate_by_simulation`.)
 
     A rejected ``A`` gives the refitted model (the fit's ``A`` and the mean and covariance
     of its residuals; ``n^2 + n (n + 1) / 2 + n`` numbers). Else a rejected scale or mean
@@ -414,6 +499,8 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
         False: a rejected ``A`` gives the rescaled model too (an interim model, whose
         covariance takes in the part of the residual the old ``A`` no longer predicts),
         for a refit from a longer window later.
+    null : ChiSquareNull or SimulatedNull, optional
+        The tests' distributions (default: chi-square).
 
     Returns
     -------
@@ -421,30 +508,10 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
     """
     M, L1, n = states.shape
     L = L1 - 1
-    fit = fit_windows(states)
-    residual = states[:, 1:] - np.einsum("mij,mlj->mli", A, states[:, :-1])
-    average = residual.mean(axis=1)
+    statistics = _window_statistics(states, A, mean, whitening)
+    fit, residual, average = statistics.fit, statistics.residual, statistics.average
     if decided is None:
-        model_sscp = np.einsum("mli,mlj->mij", residual, residual)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sign_fit, log_fit = np.linalg.slogdet(fit.residual_sscp)
-            sign_model, log_model = np.linalg.slogdet(model_sscp)
-        usable = (sign_fit > 0) & (sign_model > 0)
-        p_transition = np.where(usable, _wilks_p_value(
-            np.where(usable, log_fit - log_model, 0.0), n, n, L - n), 1.0)
-        z = _whiten(whitening, residual - mean[:, None])
-        p_scale = _two_sided(n * L, np.einsum("mli,mli->m", z, z))
-        # The mean against the window's own scale (which may have changed too):
-        # F(n, n (L - 1)) under the model's mean.
-        from scipy.special import fdtrc
-        z_mean = _whiten(whitening, average - mean)
-        spread = _whiten(whitening, residual - average[:, None])
-        scale = np.einsum("mli,mli->m", spread, spread) / (n * (L - 1)) if L > 1 \
-            else np.full(M, np.inf)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (n * scale)
-        p_mean = np.where(np.isfinite(ratio), fdtrc(n, n * max(L - 1, 1),
-                                                    np.nan_to_num(ratio)), 1.0)
+        p_transition, p_scale, p_mean = (null or ChiSquareNull()).p_values(statistics, L, n)
         changed = p_transition < level
         refit = changed if refit else np.zeros(M, dtype=bool)
         noise = ~refit & (changed | (p_scale < level) | (p_mean < level))
@@ -491,6 +558,191 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
                          whitening=np.tril(new_whitening), numbers=numbers, moved=moved,
                          transition_changed=changed, p_transition=p_transition,
                          p_scale=p_scale, p_mean=p_mean)
+
+
+# -- calibration by simulation ------------------------------------------------------------
+
+#: Where the simulated calibration draws from (fixed: a property of the detector's
+#: design for the plant, not of the experiment's seed).
+_CALIBRATION_SEED = (2023, 0x43414C)
+#: Steps of each simulated calibration run, and the most system-steps simulated.
+_CALIBRATION_STEPS = 1000
+_CALIBRATION_BUDGET = 1_000_000
+#: Alarms below which the CUSUM's rate is extrapolated rather than counted.
+_COUNTED_ALARMS = 30
+
+
+def changeless_plant(plant: Plant) -> Plant:
+    """The plant without its changes: what its model of step 0 describes.
+
+    A :class:`~commsched.LinearFleet` without its changes, a cart-pole fleet without its
+    mass changes and later holds.
+
+    Raises
+    ------
+    ConfigError
+        For another kind of plant.
+    """
+    import dataclasses
+
+    from .systems.linear import LinearFleet
+    if isinstance(plant, LinearFleet):
+        return dataclasses.replace(plant, changes=())
+    if hasattr(plant, "mass_changes") and hasattr(plant, "holds"):
+        return dataclasses.replace(plant, mass_changes=(),
+                                   holds=tuple(h for h in plant.holds if h.step == 0))
+    raise ConfigError(f"detection.calibration: 'simulation' needs a LinearFleet or a "
+                      f"cart-pole fleet to simulate without its changes, got a "
+                      f"{type(plant).__name__}; use 'chi-square'")
+
+
+def _cusum_alarm_rate(increments: np.ndarray, threshold: float) -> float:
+    """Alarms per step of a CUSUM (restarted at each alarm) over ``increments`` (T, C)."""
+    g = np.zeros(increments.shape[1])
+    count = 0
+    for row in increments:
+        g += row
+        np.maximum(g, 0.0, out=g)
+        alarm = g > threshold
+        count += int(alarm.sum())
+        g[alarm] = 0.0
+    return count / increments.size
+
+
+def _empirical_threshold(increments: np.ndarray, rate: float) -> float:
+    """The CUSUM threshold whose alarm rate on ``increments`` is ``rate``: counted where
+    the simulation gives at least a few dozen alarms, else extrapolated from two counted
+    rates on the logarithm of the rate, which is nearly linear in the threshold (the run
+    length grows exponentially with it)."""
+    def solve(target: float) -> float:
+        low, high = 0.0, 1.0
+        while _cusum_alarm_rate(increments, high) > target:
+            low, high = high, 2.0 * high
+        for _ in range(40):
+            middle = 0.5 * (low + high)
+            if _cusum_alarm_rate(increments, middle) > target:
+                low = middle
+            else:
+                high = middle
+            if high - low < 1e-4 * high:
+                break
+        return 0.5 * (low + high)
+
+    counted = _COUNTED_ALARMS / increments.size
+    if rate >= counted:
+        return solve(rate)
+    near, far = min(10 * counted, 0.5), counted
+    h_near, h_far = solve(near), solve(far)
+    slope = (math.log(far) - math.log(near)) / (h_far - h_near)
+    return h_far + (math.log(rate) - math.log(far)) / slope
+
+
+class SimulatedNull:
+    """The window tests' distributions from windows of a simulated plant without changes
+    (under its model of step 0): empirical p-values with the add-one rule, per window
+    length (computed when a length is first needed)."""
+
+    by = "simulation"
+
+    def __init__(self, states: np.ndarray, A: np.ndarray, mean: np.ndarray,
+                 whitening: np.ndarray) -> None:
+        # states (R, T + 1, N, n); per-system model arrays (N, ...).
+        self._states, self._A, self._mean, self._whitening = states, A, mean, whitening
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _samples(self, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if length not in self._cache:
+            R, T1, N, n = self._states.shape
+            blocks = (T1 - 1) // length
+            if blocks < 1:
+                raise ConfigError(f"detection.window: {length} steps are longer than the "
+                                  f"simulated calibration runs ({T1 - 1} steps)")
+            windows = np.stack([self._states[:, b * length:(b + 1) * length + 1]
+                                for b in range(blocks)], axis=1)   # (R, B, L+1, N, n)
+            windows = np.moveaxis(windows, 3, 2).reshape(-1, length + 1, n)
+            systems = np.tile(np.arange(N), R * blocks)
+            statistics = _window_statistics(windows, self._A[systems], self._mean[systems],
+                                            self._whitening[systems])
+            self._cache[length] = (np.sort(statistics.log_ratio[statistics.usable]),
+                                   np.sort(statistics.scale), np.sort(statistics.mean_ratio))
+        return self._cache[length]
+
+    def p_values(self, statistics: _WindowStatistics, length: int, state_dim: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        log_ratio, scale, mean_ratio = self._samples(length)
+        # A smaller log ratio (the fit explains much more) speaks against A.
+        p_transition = np.where(statistics.usable, _empirical_lower(log_ratio,
+                                                                     statistics.log_ratio),
+                                1.0)
+        p_scale = np.minimum(1.0, 2.0 * np.minimum(
+            _empirical_upper(scale, statistics.scale),
+            _empirical_lower(scale, statistics.scale)))
+        p_mean = _empirical_upper(mean_ratio, statistics.mean_ratio)
+        return p_transition, p_scale, p_mean
+
+
+@functools.lru_cache(maxsize=2)
+def _calibration_trajectory(plant: Plant, runs: int, steps: int
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """States (R, T + 1, N, n) and residuals (R, T, N, n) of the changeless plant."""
+    from .seeding import make_rng
+    rng = make_rng(np.random.SeedSequence(_CALIBRATION_SEED[0],
+                                          spawn_key=(_CALIBRATION_SEED[1],)))
+    states, residuals = [], []
+    for x, w, following in state_trajectory(changeless_plant(plant), runs, steps, rng):
+        states.append(x)
+        residuals.append(w)
+    states.append(following)
+    return np.stack(states, axis=1), np.stack(residuals, axis=1)
+
+
+def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.ndarray,
+                            mean: np.ndarray, whitening: np.ndarray
+                            ) -> tuple[CusumDesign, SimulatedNull, dict[str, Any]]:
+    """The CUSUM's thresholds and the window tests' distributions from simulated runs.
+
+    The plant without its changes (:func:`changeless_plant`) is simulated for runs of
+    1000 steps from a fixed seed, enough for about 300 alarms per side at the target rate
+    (at most 1e6 system-steps). The normalised squared residuals under the model of step
+    0 give each side of the CUSUM the threshold at which it alarms at half the target
+    rate (counted, or extrapolated on the logarithm of the rate where the simulation is
+    too short to count it); windows of the same runs give the tests' distributions.
+
+    Parameters
+    ----------
+    plant : Plant
+    settings : DetectionSettings
+    A, mean, whitening : ndarray
+        The per-system model of step 0: (N, n, n), (N, n), (N, n, n).
+
+    Returns
+    -------
+    design : CusumDesign
+    null : SimulatedNull
+    report : dict
+        What was simulated, for the summary.
+    """
+    N, n = plant.systems, plant.state_dim
+    rate = settings.false_alarm_rate
+    wanted = min(10 * _COUNTED_ALARMS / (rate / 2), _CALIBRATION_BUDGET)
+    runs = int(np.clip(math.ceil(wanted / (N * _CALIBRATION_STEPS)), 1, 256))
+    states, residuals = _calibration_trajectory(plant, runs, _CALIBRATION_STEPS)
+    u = residuals - mean
+    z = np.einsum("nij,rtnj->rtni", whitening, u)
+    s = np.einsum("rtni,rtni->rtn", z, z)
+    series = np.moveaxis(s, 1, 0).reshape(s.shape[1], -1)          # (T, R N)
+    chi = cusum_design(n, settings.shift, rate)
+    k_up, k_low = chi.reference_up, chi.reference_low
+    h_up = _empirical_threshold(series - k_up, rate / 2)
+    h_low = _empirical_threshold(k_low - series, rate / 2)
+    design = CusumDesign(state_dim=n, shift=settings.shift, false_alarm_rate=rate,
+                         reference_up=k_up, threshold_up=h_up, reference_low=k_low,
+                         threshold_low=h_low)
+    report = {"runs": runs, "steps": _CALIBRATION_STEPS,
+              "mean_normalised_squared_residual": float(s.mean()),
+              "chi_square_threshold_up": chi.threshold_up,
+              "chi_square_threshold_low": chi.threshold_low}
+    return design, SimulatedNull(states, A, mean, whitening), report
 
 
 # -- what the plant gives the detectors ------------------------------------------------------
@@ -682,8 +934,6 @@ class DetectionRun:
             self.isotropic = False
             self.inverse_std0 = np.zeros(1)
             self.whitening0 = np.ascontiguousarray(np.tril(np.linalg.inv(factor)))
-        self.design = cusum_design(n, settings.shift, settings.false_alarm_rate)
-        self.thresholds = self.design.array
         P = len(policies)
         self.x = np.zeros((runs, N, n))
         self.g = np.zeros((runs, N, 2))
@@ -718,6 +968,16 @@ class DetectionRun:
                                       np.ndarray]] = []
         self._postponed_first: tuple[int, int, int, int] | None = None
         self._paused = np.zeros(runs)       # system-steps without a test (windows), per run
+        self.null: Any = ChiSquareNull()
+        self.calibration_report: dict[str, Any] = {}
+        if settings.calibration == "simulation":
+            systems = np.arange(N)
+            _, _, mean, whitening = self._models(np.full(N, -1), systems)
+            self.design, self.null, self.calibration_report = calibrate_by_simulation(
+                plant, settings, self._model_A(np.full(N, -1), systems), mean, whitening)
+        else:
+            self.design = cusum_design(n, settings.shift, settings.false_alarm_rate)
+        self.thresholds = self.design.array
         self.notify: dict[int, np.ndarray] = {}
 
     # -- models ------------------------------------------------------------------------
@@ -977,7 +1237,7 @@ class DetectionRun:
                 # window only: a short one gives a rescaled interim model.
                 outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
                                         whitening, settings.test_level,
-                                        refit=settings.refine_window <= L)
+                                        refit=settings.refine_window <= L, null=self.null)
             else:
                 outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
                                         whitening, settings.test_level,
@@ -1225,8 +1485,12 @@ def detection_statistics(run: DetectionRun,
     # Refined models are re-identifications too (each is announced).
     return {
         "settings": run.settings.to_dict(),
-        "calibration": {"by": "chi-square distribution of the normalised squared residual "
-                              "under the model (Markov-chain average run length)",
+        "calibration": {"by": ("chi-square distribution of the normalised squared "
+                               "residual under the model (Markov-chain average run length)"
+                               if run.settings.calibration == "chi-square" else
+                               "simulation of the plant without its changes under its "
+                               "model of step 0"),
+                        **run.calibration_report,
                         "reference_up": run.design.reference_up,
                         "threshold_up": run.design.threshold_up,
                         "reference_low": run.design.reference_low,

@@ -221,6 +221,17 @@ _MAGER_CLAIM = ("one cart held 1 m from its set point by a force its estimator d
                 "round-robin (paper Sec. 3.3, citing Mager et al. 2021)")
 
 
+#: The adaptive scheme without the oracle (see paper-synthetic for its criterion's size).
+_DETECTED = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
+             "runs": 5, "horizon": 60}
+#: The identified models leave the sine's share in the residual, which is not white: the
+#: detectors are calibrated by simulating the fleet without its change. A change of the
+#: closed loop needs more data than one of the noise: a refit from 50 steps after the
+#: alarm, refined from 150.
+_DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3, "window": 50,
+              "refine_window": 150, "calibration": "simulation"}
+
+
 @experiment("paper-cartpole",
             "Sec. 4.2: 20 MuJoCo cart-poles under LQR with a sine on the input, identified "
             "closed loops, cart mass of carts 15..19 divided by 3 at step 100")
@@ -239,7 +250,8 @@ def paper_cartpole() -> Scenario:
         "dynamics": {"kind": "cartpole"},
         "change": [{"step": 100, "systems": [15, 16, 17, 18, 19], "mass_factor": 3.0}],
         "network": {"slots_periodic": 5, "slots_predictive": 4},
-        "policy": _POLICIES,
+        "policy": [*_POLICIES, _DETECTED],
+        "detection": _DETECTION,
         "expect": {"winners": ["tie", "predictive"], "claim": _PAPER_CLAIM},
     })
 

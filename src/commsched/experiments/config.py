@@ -36,6 +36,13 @@ from typing import Any
 import numpy as np
 
 from ..channels import Channel, channel_kinds, channel_options, make_channel
+from ..detection import (
+    CALIBRATIONS,
+    CHANGES,
+    DETECTION_METHODS,
+    RATE_RANGE,
+    DetectionSettings,
+)
 from ..errors import (
     ConfigError,
     as_matrix_stack,
@@ -52,6 +59,7 @@ __all__ = [
     "RESETS",
     "ChangeSection",
     "ChannelSection",
+    "DetectionSection",
     "ExpectSection",
     "Frozen",
     "GaussianNoise",
@@ -394,7 +402,8 @@ class Table(Value):
 #: Options every policy kind may share, typed here; a kind's other options are checked by
 #: its constructor.
 COMMON_POLICY_OPTIONS: dict[str, Value] = {"name": Text(), "slots": Integer(minimum=1),
-                                           "delta": Real(minimum=0.0)}
+                                           "delta": Real(minimum=0.0),
+                                           "changes": Choice(CHANGES)}
 
 
 def entry(value: Value, default: Any = MISSING, *, doc: str, missing: str | None = None
@@ -1040,8 +1049,9 @@ def policy_options(kind: str) -> dict[str, Any] | None:
              if p.kind in (inspect.Parameter.KEYWORD_ONLY,
                            inspect.Parameter.POSITIONAL_OR_KEYWORD)
              and name not in (*_NETWORK_ARGUMENTS, "self")]
-    if "delta" not in names:
-        names.append("delta")
+    for common in ("delta", "changes"):
+        if common not in names:
+            names.append(common)
     ordered = [n for n in COMMON_POLICY_OPTIONS if n in names] + \
         [n for n in names if n not in COMMON_POLICY_OPTIONS]
     return {name: hints.get(name, Any) for name in ordered}
@@ -1062,6 +1072,9 @@ class PolicySection(Record):
         predictive-type kinds); ``K < N``, and ``<= network.slots_periodic`` for those.
     delta : float, optional
         Own trigger threshold instead of ``scenario.delta``.
+    changes : {"known", "detected"}, optional
+        How the policy's estimators learn of a change: the plant's model (default) or by
+        the sensors' detection and re-identification (``[detection]``).
     options : Frozen
         The kind's own options (checked by its constructor when the scenario loads).
     """
@@ -1070,6 +1083,7 @@ class PolicySection(Record):
     name: str | None = None
     slots: int | None = None
     delta: float | None = None
+    changes: str | None = None
     options: Frozen = dataclasses.field(default_factory=Frozen)
 
     @classmethod
@@ -1130,7 +1144,7 @@ class PolicySection(Record):
 
     def factory_options(self) -> dict[str, Any]:
         """Keyword arguments for the kind's factory besides the slot counts and ``delta``."""
-        given = {key: getattr(self, key) for key in ("name", "slots")
+        given = {key: getattr(self, key) for key in ("name", "slots", "changes")
                  if getattr(self, key) is not None}
         return {**given, **plain(self.options)}
 
@@ -1149,6 +1163,71 @@ class PolicySection(Record):
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return ("kind", *COMMON_POLICY_OPTIONS)
+
+
+class AutoOrCount(Value):
+    """``"auto"`` or an integer >= 0."""
+
+    def check(self, field: str, value: Any) -> str | int:
+        if isinstance(value, str):
+            return check_choice(field, value, ("auto",))
+        return check_int(field, value, minimum=0)
+
+    def schema(self) -> dict[str, Any]:
+        return {"anyOf": [{"const": "auto"}, {"type": "integer", "minimum": 0}]}
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class DetectionSection(Record):
+    """``[detection]``: how the sensors of policies with ``changes = "detected"`` detect
+    changes and re-identify their models (docs/semantics.md).
+
+    Attributes: those of :class:`~commsched.detection.DetectionSettings`.
+    """
+
+    method: str = entry(Choice(DETECTION_METHODS), "cusum",
+                        doc="the detector: a two-sided CUSUM on the normalised squared "
+                            "residual of the sensor's model")
+    false_alarm_rate: float = entry(
+        Real(minimum=0.0, strict=True), 1e-3,
+        doc=f"alarms per system per step while the model holds, in [{RATE_RANGE[0]:g}, "
+            f"{RATE_RANGE[1]:g}] (calibrated by the chi-square distribution)")
+    window: int = entry(Integer(minimum=1), 50,
+                        doc="transitions of data after an alarm for the re-identification")
+    shift: float = entry(Real(minimum=1.0, strict=True), 2.0,
+                         doc="covariance ratio (up and down) the CUSUM is tuned to")
+    test_level: float = entry(Real(minimum=0.0, strict=True), 0.01,
+                              doc="level of each test that decides whether the model "
+                                  "changed (Wilks' test of A, scale, mean)")
+    announcement: str | int = entry(
+        AutoOrCount(), "auto",
+        doc="messages a new model takes in place of states: auto (n numbers a message; "
+            "a new scale rides on a state message) or a fixed count (0: free)")
+    refine_window: int = entry(Integer(minimum=0), 0,
+                               doc="0, or the steps after an alarm from which a "
+                                   "re-identified model is estimated once more (> window)")
+    calibration: str = entry(Choice(CALIBRATIONS), "chi-square",
+                             doc="thresholds and test distributions from the chi-square "
+                                 "distribution, or from simulated runs of the plant "
+                                 "without its changes")
+
+    @classmethod
+    def parse(cls, field: str, table: Any) -> DetectionSection:
+        """Read the table; relations between the fields are checked by the settings.
+
+        Parameters
+        ----------
+        field : str
+            ``"detection"``.
+        table : any
+        """
+        record = cls(**cls.read(field, table))
+        record.build()
+        return record
+
+    def build(self) -> DetectionSettings:
+        """The :class:`~commsched.detection.DetectionSettings`."""
+        return DetectionSettings(**self.to_dict())
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

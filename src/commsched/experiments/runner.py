@@ -106,8 +106,10 @@ def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, A
             "predictive" not in result.policies:
         return None
     tolerance = expect.tie_tolerance
+    # The paper's claim is about the scheme that knows the changes.
     adaptive = [name for name, details in zip(result.policies, result.policy_details)
-                if details.get("criterion") == "simulation"]
+                if details.get("criterion") == "simulation"
+                and details.get("changes") != "detected"]
     phases = []
     for j, expected in enumerate(expect.winners):
         comparison = compare_schemes(result, j, tolerance)
@@ -220,7 +222,7 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
     delta, network = scenario.scenario.delta, scenario.network
     decisions: dict[str, dict[int, str]] = {}
     for policy, details in zip(policies, result.policy_details):
-        if isinstance(policy, Adaptive):
+        if isinstance(policy, Adaptive) and policy.changes == "known":
             decisions.setdefault(policy.criterion, {
                 d["step"]: d["choice"] for d in details["decisions"]})
     out = []

@@ -40,6 +40,7 @@ from ..systems.linear import Change, LinearFleet
 from .config import (
     ChangeSection,
     ChannelSection,
+    DetectionSection,
     ExpectSection,
     Frozen,
     GaussianNoise,
@@ -64,7 +65,7 @@ __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_polic
 
 #: The sections of a scenario file, in file order.
 SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "channel", "policy",
-            "expect")
+            "detection", "expect")
 #: The policies of a scenario without ``[[policy]]`` tables.
 DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
                     {"kind": "adaptive", "criterion": "bound"},
@@ -318,6 +319,10 @@ class Scenario:
         The channel from step 0 on (:attr:`channels` has those after changes).
     policy : tuple of PolicySection
     expect : ExpectSection or None
+    detection : DetectionSection or None
+        How the sensors of policies with ``changes = "detected"`` detect and re-identify
+        (the defaults when such a policy has no ``[detection]`` table); None when no
+        policy detects and there is no table.
     """
 
     scenario: ScenarioSection
@@ -328,6 +333,7 @@ class Scenario:
     channel: ChannelSection
     policy: tuple[PolicySection, ...]
     expect: ExpectSection | None = None
+    detection: DetectionSection | None = None
 
     @classmethod
     def from_dict(cls, mapping: Mapping[str, Any]) -> Scenario:
@@ -397,7 +403,11 @@ class Scenario:
         channel = ChannelSection.parse("channel", raw.get("channel", {}), systems=N)
         phases = 1 + len({_step(c) for c in changes})
         expect = ExpectSection.parse("expect", raw.get("expect", {}), phases=phases)
-        scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect)
+        detection = None
+        if raw.get("detection") or any(p.changes == "detected" for p in policies):
+            detection = DetectionSection.parse("detection", raw.get("detection", {}))
+        scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
+                       detection)
         scenario.channels  # noqa: B018 -- channel changes are validated now, not at run time
         # Building the policies checks their own options now, before anything runs.
         build_policies(scenario)
@@ -466,6 +476,8 @@ class Scenario:
                 "noise": plain(self.noise), "change": [plain(c) for c in self.change],
                 "network": self.network.to_dict(), "channel": self.channel.to_dict(),
                 "policy": [p.to_dict() for p in self.policy],
+                **({"detection": self.detection.to_dict()} if self.detection is not None
+                   else {}),
                 "expect": self.expect.to_dict() if self.expect is not None else {}}
 
     @property
@@ -623,7 +635,7 @@ def build_channel(scenario: Scenario) -> Channel | list[tuple[int, Channel]] | N
 
 def engine_options(scenario: Scenario) -> dict[str, Any]:
     """The keyword arguments of :func:`commsched.simulate` that the scenario sets beyond
-    the plant, policies, runs, steps and seed: ``channel`` and ``reset``.
+    the plant, policies, runs, steps and seed: ``channel``, ``reset`` and ``detection``.
 
     Each is left out where it is the engine's default (an ideal channel, ``reset =
     "noise"``), so a scenario without them runs exactly as the engine does by default.
@@ -638,4 +650,6 @@ def engine_options(scenario: Scenario) -> dict[str, Any]:
         options["channel"] = channel
     if scenario.scenario.reset != "noise":
         options["reset"] = scenario.scenario.reset
+    if scenario.detection is not None:
+        options["detection"] = scenario.detection.build()
     return options

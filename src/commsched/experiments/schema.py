@@ -32,6 +32,7 @@ from ..policies.base import policy_kinds
 from .config import (
     COMMON_POLICY_OPTIONS,
     ChangeSection,
+    DetectionSection,
     ExpectSection,
     GaussianNoise,
     NetworkSection,
@@ -52,7 +53,9 @@ _PROBABILITY_OPTIONS = frozenset({"loss", "good_to_bad", "bad_to_good", "loss_go
 _COMMON_DOCS = {"name": "result name (default: the policy's own)",
                 "slots": "own slot count instead of [network]'s (K < N; K_pred <= K_per for "
                          "predictive-type kinds)",
-                "delta": "own trigger threshold instead of scenario.delta"}
+                "delta": "own trigger threshold instead of scenario.delta",
+                "changes": "how the policy's estimators learn of a change: known (the "
+                           "plant's model) or detected (the sensors' detection, [detection])"}
 
 
 def _ref(name: str) -> dict[str, str]:
@@ -141,6 +144,7 @@ def _section_properties() -> dict[str, Any]:
         "policy": {"type": "array", "items": _ref("policy"),
                    "description": "the policies compared, in order (default: round-robin, "
                                   "predictive and both adaptive ones)"},
+        "detection": _ref("detection"),
         "expect": _ref("expect"),
     }
 
@@ -195,6 +199,7 @@ def scenario_schema() -> dict[str, Any]:
         "channel": _tagged("channel", channel_kinds(), "ideal",
                            "[channel]: whether a transmitted message is delivered"),
         "policy": _tagged("policy", policy_kinds(), None, "[[policy]]: one policy"),
+        "detection": DetectionSection.schema(),
         "expect": ExpectSection.schema(),
         "sweep": SweepSection.schema(),
         "sweep.plot": PlotSettings.schema(),

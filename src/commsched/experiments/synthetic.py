@@ -18,6 +18,17 @@ _CLAIM = ("phase 1 (steps 0-99): round-robin and predictive close; phase 2 (100-
           "follows the better one (paper Sec. 4.1, Fig. 2)")
 
 
+#: The adaptive scheme without the oracle. Its criterion runs for every run whose models
+#: change, so it simulates fewer and shorter replicates than the oracle's (the schemes'
+#: differences here are large enough for them).
+_DETECTED = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
+             "runs": 5, "horizon": 60}
+#: The changes are of the noise only: a short window rescales the covariance soon after an
+#: alarm, a longer one refines it (and the detector's calibration on it).
+_DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3, "window": 10,
+              "refine_window": 50}
+
+
 def _synthetic(name: str, description: str, *, variance: float, stable: bool,
                last_group: list[int]) -> Scenario:
     return Scenario.from_dict({
@@ -31,7 +42,9 @@ def _synthetic(name: str, description: str, *, variance: float, stable: bool,
         "network": {"slots_periodic": 5, "slots_predictive": 2},
         "policy": [{"kind": "round-robin"}, {"kind": "predictive"},
                    {"kind": "adaptive", "criterion": "bound"},
-                   {"kind": "adaptive", "criterion": "simulation"}],
+                   {"kind": "adaptive", "criterion": "simulation"},
+                   _DETECTED],
+        "detection": _DETECTION,
         "expect": {"winners": ["tie", "predictive", "round-robin"], "claim": _CLAIM},
     })
 

@@ -185,11 +185,10 @@ class Adaptive(ShapedPolicy):
 
 @register_policy("adaptive")
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
-                   **options: Any) -> Adaptive:
-    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
-               "changes"}
+                   changes: str = "known", **options: Any) -> Adaptive:
+    allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
-                          f"policy; expected one of {sorted(allowed)}")
-    return Adaptive(slots_periodic, slots_predictive, delta, **options)
+                          f"policy; expected one of {sorted(allowed | {'changes'})}")
+    return Adaptive(slots_periodic, slots_predictive, delta, changes=changes, **options)

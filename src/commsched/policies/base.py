@@ -319,7 +319,7 @@ def policy_options(kind: str) -> tuple[str, ...] | None:
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
         return None
     return tuple(p.name for p in parameters
-                 if p.name not in ("slots_periodic", "slots_predictive"))
+                 if p.name not in ("slots_periodic", "slots_predictive", "changes"))
 
 
 def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta: float,
@@ -327,7 +327,10 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
     """Build a registered policy from scenario values and its own options.
 
     An option named like a scenario value (``delta``; ``slots`` for the policy's own slot
-    count) overrides it for this policy.
+    count) overrides it for this policy. ``changes = "detected"`` works for every kind:
+    a kind whose factory takes ``changes`` (the adaptive policy) handles it; any other
+    policy is wrapped by :func:`commsched.detection.detected` (its estimators learn
+    changes by detection; ``"<name>-detected"`` unless a ``name`` is given).
 
     Parameters
     ----------
@@ -350,6 +353,11 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
     """
     check_choice(field_name, kind, policy_kinds())
     table = field_name.rsplit(".", 1)[0]
+    from ..detection import CHANGES, detected
+    changes = check_choice(f"{table}.changes", options.pop("changes", "known"), CHANGES)
+    import inspect
+    if "changes" in inspect.signature(_REGISTRY[kind]).parameters:
+        options["changes"] = changes
     allowed = policy_options(kind)
     if allowed is not None:
         for key in options:
@@ -360,10 +368,13 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
         from ..errors import check_real
         delta = check_real(f"{table}.delta", options.pop("delta"), minimum=0.0)
     try:
-        return _REGISTRY[kind](slots_periodic=slots_periodic,
-                               slots_predictive=slots_predictive, delta=delta, **options)
+        policy = _REGISTRY[kind](slots_periodic=slots_periodic,
+                                 slots_predictive=slots_predictive, delta=delta, **options)
     except TypeError as exc:  # an option the factory does not take
         raise ConfigError(f"{table}: invalid options for a {kind!r} policy ({exc})") from None
+    if changes == "detected" and getattr(policy, "changes", "known") != "detected":
+        policy = detected(policy, name=options.get("name"))
+    return policy
 
 
 def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,

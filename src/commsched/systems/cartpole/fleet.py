@@ -768,6 +768,17 @@ class CartPoleFleet:
         :meth:`balance_report` holds the balance check of this simulation; poles that fell
         raise a :class:`PoleFellWarning` just before it is yielded.
         """
+        for _, residual, _ in self.trajectory(runs, steps, rng):
+            yield residual
+
+    def trajectory(self, runs: int, steps: int, rng: np.random.Generator
+                   ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Like :meth:`residuals`, with the states: yield ``(x(k), w(k), x(k+1))``.
+
+        The sensors' detectors (:mod:`commsched.detection`) need the true states; the
+        generator is consumed exactly as by :meth:`residuals`, so the residuals are the
+        same numbers.
+        """
         runs = check_int("runs", runs, minimum=1)
         steps = check_int("steps", steps, minimum=1)
         phase_of = [self._phase_index(k) for k in range(steps)]
@@ -783,8 +794,8 @@ class CartPoleFleet:
                 balance = rollout.balance
                 self._memo.last_balance = balance
                 if not balance.all_balanced:
-                    warnings.warn(balance.message(), PoleFellWarning, stacklevel=2)
-            yield residual
+                    warnings.warn(balance.message(), PoleFellWarning, stacklevel=3)
+            yield x, residual, x_next
             x = x_next
 
     # -- simulation ----------------------------------------------------------------------
