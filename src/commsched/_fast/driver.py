@@ -72,8 +72,10 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
         return "full traces (traces=True) are kept by the numpy engine only"
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
-    if any(getattr(policy, "changes", "known") == "detected" for policy in policies):
-        return "detection is not compiled yet"
+    for policy in policies:
+        if type(policy).reidentified is not Policy.reidentified:
+            return (f"policy {policy.name!r} reacts to re-identified models "
+                    "(reidentified()), in Python between steps")
     for policy, state in zip(policies, states, strict=True):
         lowered = policy.lower(context, state)
         if isinstance(lowered, str):
@@ -215,6 +217,32 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
     return A, factor, scale, np.ascontiguousarray(mean, dtype=np.float64), options
 
 
+def _detection_arrays(detection: Any, P: int, runs: int, systems: int,
+                      n: int) -> tuple[tuple, tuple, tuple]:
+    """The kernels' detection arguments: ``(pending, estimation, states, cusum, alarm,
+    window_data, detection)``, from a :class:`~commsched.detection.DetectionRun` or, for
+    a simulation without detection, dummies of the same types."""
+    if detection is None:
+        ints3 = np.zeros((1, 1, 1), dtype=np.int64)
+        flags3 = np.zeros((1, 1, 1), dtype=np.bool_)
+        floats3 = np.zeros((1, 1, 1))
+        estimation = (ints3, flags3, floats3, floats3, floats3)
+        sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.bool_),
+                   np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3, np.zeros(1),
+                   floats3, np.zeros((1, 1)), floats3, floats3, np.zeros((1, 1)),
+                   np.zeros(4), False)
+        return (ints3, estimation, floats3, floats3, np.zeros((1, 1), np.uint8), floats3,
+                sensors)
+    pool = detection.pool
+    estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0, detection.x)
+    sensors = (detection.det_id, detection.det_flag, detection.window_slot,
+               detection.window_start, detection.A0, detection.inverse_std0,
+               detection.whitening0, detection.mean0, pool.A, pool.whitening, pool.mean,
+               detection.thresholds, bool(detection.isotropic))
+    return (detection.pending, estimation, detection.x, detection.g, detection.alarm,
+            detection.window_data, sensors)
+
+
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
                       context: PolicyContext, channels: Sequence[ChannelPhase],
                       channel_context: Any, *, runs: int, steps: int,
@@ -224,7 +252,9 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws
     them, and the channel outcomes from the same keys as the numpy channel shapes, so both
-    engines see the same noise and the same losses.
+    engines see the same noise and the same losses. With ``detection`` (a
+    :class:`~commsched.detection.DetectionRun`) the kernels advance one step per call and
+    the run's windows, re-identifications and announcements are handled between steps.
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -304,24 +334,35 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             if channel_kind == 2 and previous != 2:
                 medium = phase.shape.init(channel_context).astype(np.uint8)
         options = np.array([*options[:2], per_system, reset == "zero", channel_kind,
-                            plan.ranks_age], dtype=np.int64)
+                            plan.ranks_age, detection is not None], dtype=np.int64)
         channel = (channel_params, medium, keys)
-        if layout.replicate_parallel:
-            kernels.advance_replicates(
-                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
-                layout.run_edges, group_edges, rng_state, error, squared, step_sum,
-                step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum, channels_max)
-        else:
-            kernels.advance_blocks(
-                start, stop, j, A, factor, scale, mean, options, schedule, channel, memory,
-                layout.system_edges, run_groups.astype(np.int64), rng_state, error, squared,
-                squared.view(np.uint64), work["mode"], work["threshold"], work["quota"],
-                work["hist"], work["candidates"], work["candidate_count"], work["bucket"],
-                work["rank"], work["above"], work["block_sum"], work["block_sent"],
-                work["block_got"], work["block_hit"], work["block_counts"], work["counts"],
-                step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum)
+        # With detection, one step per call: windows and models change between steps.
+        spans = [(start, stop)] if detection is None else [(k, k + 1)
+                                                           for k in range(start, stop)]
+        for first, last in spans:
+            if detection is not None:
+                detection.start_step(first)
+            sensing = _detection_arrays(detection, P, runs, N, n)
+            if layout.replicate_parallel:
+                kernels.advance_replicates(
+                    first, last, j, A, factor, scale, mean, options, schedule, channel,
+                    memory, layout.run_edges, group_edges, rng_state, error, squared,
+                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
+                    first_nonfinite, phase_run, phase_system, system_sum, channels_max,
+                    *sensing)
+            else:
+                kernels.advance_blocks(
+                    first, last, j, A, factor, scale, mean, options, schedule, channel,
+                    memory, layout.system_edges, run_groups.astype(np.int64), rng_state,
+                    error, squared, squared.view(np.uint64), work["mode"],
+                    work["threshold"], work["quota"], work["hist"], work["candidates"],
+                    work["candidate_count"], work["bucket"], work["rank"], work["above"],
+                    work["block_sum"], work["block_sent"], work["block_got"],
+                    work["block_hit"], work["block_counts"], work["counts"], step_sum,
+                    step_sum_sq, transmit_count, delivered_count, collision_count,
+                    first_nonfinite, phase_run, phase_system, system_sum, *sensing)
+            if detection is not None:
+                detection.finish_step(first)
 
     # Groups are summed in a fixed order: the result does not depend on the threads.
     first = first_nonfinite.min(axis=0)

@@ -44,6 +44,7 @@ from numba.np.random._constants import (
 )
 
 from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
+from .detection import apply_correction, consume_announcement, detect_range, estimator_correction
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
 # suite checks the resulting stream against numpy's own generator, bit for bit.
@@ -523,11 +524,14 @@ def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
 @njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
             schedule, channel_kind, channel, track_age, age, score, next_score, next_index,
-            per_system, phase_system, g, phase, system_sum, access_q, counts):
+            per_system, phase_system, g, phase, system_sum, access_q, counts, detecting,
+            pending):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
     the trigger, the channel (contention, then loss); then the age and next score.
-    Returns ``(cost, transmitted, delivered, cursor, collided)``. Loop invariants come in
-    as scalars (hoisted by the caller)."""
+    Returns ``(cost, transmitted, delivered, state_delivered, cursor, collided)``:
+    ``state_delivered`` is False for a delivered message that carries part of an announced
+    model (``detecting``, :func:`commsched._fast.detection.consume_announcement`). Loop
+    invariants come in as scalars (hoisted by the caller)."""
     range_low, range_high, lookup, keys = schedule[4], schedule[5], schedule[6], schedule[8]
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
@@ -549,15 +553,18 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
         channel_params, medium, channel_keys = channel
         delivered = _delivered(delivered, channel_kind, channel_params, medium, channel_keys,
                                k, r, i, squared.shape[1], squared.shape[2])
+    state = delivered
+    if detecting:
+        state = consume_announcement(p, r, i, delivered, pending)
     if track_age:
-        _remember(p, r, i, delivered, age, score, next_score, next_index, lookup)
-    return s, transmit, delivered, cursor, collided
+        _remember(p, r, i, state, age, score, next_score, next_index, lookup)
+    return s, transmit, delivered, state, cursor, collided
 
 
 @njit(inline="always")
 def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, next_score,
            next_index, schedule, channel, age, score, flags, phase_system, g, phase,
-           system_sum, x, access_q, counts):
+           system_sum, x, access_q, counts, pending, estimation, correction):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
@@ -565,7 +572,9 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     of the recorded costs (left to right), the transmissions, the deliveries and the
     collisions. ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``flags``
     the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
-    ages.
+    ages, detecting policies present (their announcements, ``pending``, and estimators
+    with models of their own, ``estimation``: :mod:`commsched._fast.detection`;
+    ``correction`` is scratch).
     """
     # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
     # The arrays they write come as arguments, not unpacked from a tuple inside a prange
@@ -573,7 +582,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     # inlined functions keep at most 30 arguments: CPython passes more as *args, which
     # numba cannot inline.)
     mode, low, high, cursor, threshold, quota = decision
-    per_system, reset_zero, channel_kind, track_age = flags
+    per_system, reset_zero, channel_kind, track_age, detecting = flags
     shared = A.shape[0] == 1
     total = 0.0
     sent = 0
@@ -582,30 +591,42 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     if error.shape[3] == 4:
         M = _matrix4(A, 0)
         for i in range(lo, hi):
-            s, transmit, delivered, cursor, collided = _stages(
+            s, transmit, delivered, state, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
                 ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts,
+                detecting, pending)
             total += s
             sent += transmit
             got += delivered
             hit += collided
+            corrected = detecting and estimator_correction(
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, estimation,
+                correction)
             if not shared:
                 M = _matrix4(A, i)
-            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, delivered,
+            squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, state,
                                          reset_zero)
+            if corrected:
+                squared[p, r, i] = apply_correction(p, r, i, error, correction)
     else:
         for i in range(lo, hi):
-            s, transmit, delivered, cursor, collided = _stages(
+            s, transmit, delivered, state, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
                 ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts)
+                next_index, per_system, phase_system, g, phase, system_sum, access_q, counts,
+                detecting, pending)
             total += s
             sent += transmit
             got += delivered
             hit += collided
+            corrected = detecting and estimator_correction(
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, estimation,
+                correction)
             squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
-                                        i - lo, delivered, reset_zero, x)
+                                        i - lo, state, reset_zero, x)
+            if corrected:
+                squared[p, r, i] = apply_correction(p, r, i, error, correction)
     return total, sent, got, hit
 
 
@@ -639,7 +660,8 @@ def _cyclic_decision(k, index, lo, schedule):
 def advance_replicates(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
                        memory, run_edges, group_edges, rng_state, error, squared, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
-                       first_nonfinite, phase_run, phase_system, system_sum, channels_max):
+                       first_nonfinite, phase_run, phase_system, system_sum, channels_max,
+                       pending, estimation, states, cusum, alarm, window_data, detection):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -676,6 +698,11 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
     channels_max : int
         The most channels of a random-access policy (1 when there is none).
+    pending, estimation, states, cusum, alarm, window_data, detection
+        Change detection, when ``options[6]`` (see :mod:`commsched._fast.detection`):
+        announcements still pending (P, R, N), the estimators' own models, the states
+        ``x`` (R, N, n), the CUSUM sums (R, N, 2), alarms (R, N), the windows' data and
+        the detectors' models; dummies otherwise.
     """
     policies, runs, systems, n = error.shape
     # Names distinct from those of the inlined stages: a prange body must not rebind a
@@ -687,12 +714,15 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
-    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    sensing = options[6] != 0
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0, sensing)
     steps = policy_plan.shape[1]
     for g in prange(group_edges.shape[0] - 1):
         buffer = np.empty((systems, n))
         z = np.empty(n)
         x = np.empty(n)
+        correction = np.empty(n)
+        sensor_scratch = np.empty((3, n))
         top = np.empty(_INSERTION_SLOTS)
         scratch = np.empty(systems)
         # What a cyclic table decides at step k is the same for every run: once per step.
@@ -739,7 +769,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                             ranking, policy_plan[p, following, 3],
                             policy_plan[p, following, 2], schedule, channel, ranked_age,
                             ranked_score, invariants, phase_system, g, phase, system_sum, x,
-                            access_probability[p, k], channel_count)
+                            access_probability[p, k], channel_count, pending, estimation,
+                            correction)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -752,6 +783,9 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                     if markov:
                         _move_medium(k, r, 0, systems, medium_params, medium_state,
                                      medium_keys, runs, systems)
+                    if sensing:
+                        detect_range(k, r, 0, systems, A, buffer, states, cusum, alarm,
+                                     window_data, detection, sensor_scratch)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
 
 
@@ -931,7 +965,8 @@ def _contention_blocks(k, system_edges, schedule, squared, block_counts, counts)
 def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                   system_sum):
+                   system_sum, pending, estimation, states, cusum, alarm, window_data,
+                   detection):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
@@ -942,13 +977,16 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
-    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    sensing = options[6] != 0
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0, sensing)
     following = min(k + 1, policy_plan.shape[1] - 1)
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
         buffer = np.empty((s1 - s0, n))
         z = np.empty(n)
         x = np.empty(n)
+        correction = np.empty(n)
+        sensor_scratch = np.empty((3, n))
         for r in range(runs):
             c = r * blocks + b
             state = _draw_residuals(s0, s1, buffer, z, factor, scale, mean, isotropic,
@@ -973,7 +1011,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                     policy_delta[p, k], ranking, policy_plan[p, following, 3],
                     policy_plan[p, following, 2], schedule, channel, ranked_age,
                     ranked_score, invariants, phase_system, 0, phase, system_sum, x,
-                    access_probability[p, k], counts[p, r])
+                    access_probability[p, k], counts[p, r], pending, estimation, correction)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
@@ -981,6 +1019,9 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
             if markov:
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
+            if sensing:
+                detect_range(k, r, s0, s1, A, buffer, states, cusum, alarm, window_data,
+                             detection, sensor_scratch)
 
 
 @njit(cache=True)
@@ -1017,7 +1058,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                    mode, threshold, quota, hist, candidates, candidate_count, bucket, rank,
                    above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                   first_nonfinite, phase_run, phase_system, system_sum):
+                   first_nonfinite, phase_run, phase_system, system_sum, pending, estimation,
+                   states, cusum, alarm, window_data, detection):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -1050,7 +1092,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                       system_sum)
+                       system_sum, pending, estimation, states, cusum, alarm, window_data,
+                       detection)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, systems)
