@@ -72,6 +72,9 @@ _ARL_STATES = 200
 POSTPONED, DISMISSED, RESCALED, REFITTED = -1, 0, 1, 2
 #: A refinement of a re-identified model from the longer window (the log's kind).
 REFINED = 3
+#: Bits of a detector's status: its model's A differs from the plant's, it is a
+#: re-identified model, a window is collecting (0: the model of step 0, nothing to do).
+FLAG, POOLED, WINDOW = np.uint8(1), np.uint8(2), np.uint8(4)
 _OUTCOMES = {POSTPONED: "postponed", DISMISSED: "dismissed", RESCALED: "rescaled",
              REFITTED: "refitted", REFINED: "refined"}
 
@@ -360,8 +363,10 @@ def _two_sided(dof: float, statistic: np.ndarray) -> np.ndarray:
 
 
 def _whiten(whitening: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """``T v`` for lower-triangular ``T`` (M, n, n) and vectors (M, ..., n)."""
-    return np.einsum("mij,m...j->m...i", whitening, vectors)
+    """``T v`` for ``T`` (M, n, n) and vectors (M, n) or (M, L, n)."""
+    if vectors.ndim == 2:
+        return np.matmul(whitening, vectors[:, :, None])[:, :, 0]
+    return np.matmul(vectors, np.swapaxes(whitening, -1, -2))
 
 
 def _wilks_p_value(log_ratio: np.ndarray, responses: int, regressors: int,
@@ -390,36 +395,57 @@ class _WindowStatistics:
     """The three test statistics of windows under a model, and the least-squares fit."""
 
     fit: Any
-    residual: np.ndarray          # (M, L, n) under the model's A
-    average: np.ndarray           # (M, n)
+    residual_sscp: np.ndarray     # (M, n, n) sum r r' of the residuals r = y - A x
+    residual_sum: np.ndarray      # (M, n)
     log_ratio: np.ndarray         # ln det E - ln det E_0 (Wilks), 0 where unusable
     usable: np.ndarray            # both determinants positive
     scale: np.ndarray             # sum_j (r_j - mu)' Sigma^-1 (r_j - mu)
     mean_ratio: np.ndarray        # L (rbar - mu)' Sigma^-1 (rbar - mu) / (n c)
 
 
-def _window_statistics(states: np.ndarray, A: np.ndarray, mean: np.ndarray,
+def _weighted_trace(whitening: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``tr(T C T')`` per window: the sum of ``(T v)' (T v)`` over the vectors that make
+    ``C``."""
+    return np.einsum("mij,mij->m", np.matmul(whitening, matrix), whitening)
+
+
+def _centred(sscp: np.ndarray, total: np.ndarray, centre: np.ndarray,
+             length: int) -> np.ndarray:
+    """``sum (r - c)(r - c)'`` from ``sum r r'`` and ``sum r``."""
+    return (sscp - total[:, :, None] * centre[:, None, :] - centre[:, :, None] * total[:, None, :]
+            + length * centre[:, :, None] * centre[:, None, :])
+
+
+def _window_statistics(sums: np.ndarray, length: int, A: np.ndarray, mean: np.ndarray,
                        whitening: np.ndarray) -> _WindowStatistics:
-    M, L1, n = states.shape
-    L = L1 - 1
-    fit = fit_windows(states)
-    residual = states[:, 1:] - np.einsum("mij,mlj->mli", A, states[:, :-1])
-    average = residual.mean(axis=1)
-    model_sscp = np.einsum("mli,mlj->mij", residual, residual)
+    """The tests' statistics from the windows' sufficient statistics
+    (:func:`commsched.identification.window_sums`)."""
+    from .identification import fit_sums
+    M = sums.shape[0]
+    n, L = A.shape[-1], length
+    fit = fit_sums(sums, L, n)
+    sxx = sums[:, :n * n].reshape(M, n, n)
+    sxy = sums[:, n * n:2 * n * n].reshape(M, n, n)
+    syy = sums[:, 2 * n * n:3 * n * n].reshape(M, n, n)
+    sx, sy = sums[:, 3 * n * n:3 * n * n + n], sums[:, 3 * n * n + n:]
+    At = np.swapaxes(A, -1, -2)
+    cross = np.matmul(A, sxy)
+    sscp = syy - cross - np.swapaxes(cross, -1, -2) + np.matmul(np.matmul(A, sxx), At)
+    sscp = (sscp + np.swapaxes(sscp, -1, -2)) / 2
+    total = sy - np.matmul(A, sx[:, :, None])[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         sign_fit, log_fit = np.linalg.slogdet(fit.residual_sscp)
-        sign_model, log_model = np.linalg.slogdet(model_sscp)
+        sign_model, log_model = np.linalg.slogdet(sscp)
     usable = (sign_fit > 0) & (sign_model > 0)
-    z = _whiten(whitening, residual - mean[:, None])
-    scale = np.einsum("mli,mli->m", z, z)
+    scale = _weighted_trace(whitening, _centred(sscp, total, mean, L))
     # The mean against the window's own scale about its mean (which may have changed too).
+    average = total / L
     z_mean = _whiten(whitening, average - mean)
-    spread = _whiten(whitening, residual - average[:, None])
-    own = np.einsum("mli,mli->m", spread, spread) / (n * (L - 1)) if L > 1 \
-        else np.full(M, np.inf)
+    own = _weighted_trace(whitening, _centred(sscp, total, average, L)) / (n * (L - 1)) \
+        if L > 1 else np.full(M, np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (n * own)
-    return _WindowStatistics(fit=fit, residual=residual, average=average,
+    return _WindowStatistics(fit=fit, residual_sscp=sscp, residual_sum=total,
                              log_ratio=np.where(usable, log_fit - log_model, 0.0),
                              usable=usable, scale=scale,
                              mean_ratio=np.where(np.isfinite(ratio), ratio, 0.0))
@@ -454,7 +480,7 @@ def _empirical_lower(null: np.ndarray, values: np.ndarray) -> np.ndarray:
     return (1.0 + below) / (1.0 + null.size)
 
 
-def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
+def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.ndarray,
                   mean: np.ndarray, whitening: np.ndarray, level: float, *,
                   decided: np.ndarray | None = None, moved: np.ndarray | None = None,
                   refit: bool = True, null: Any = None) -> WindowOutcome:
@@ -484,8 +510,11 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
 
     Parameters
     ----------
-    states : ndarray, shape (M, L + 1, n)
-        The windows' states.
+    sums : ndarray, shape (M, 3 n^2 + 2 n)
+        The windows' sufficient statistics
+        (:func:`~commsched.identification.window_sums`, accumulated by the sensors).
+    length : int
+        ``L``, the transitions of each window.
     A, covariance : ndarray, shape (M, n, n)
     mean : ndarray, shape (M, n)
     whitening : ndarray, shape (M, n, n)
@@ -506,10 +535,10 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
     -------
     WindowOutcome
     """
-    M, L1, n = states.shape
-    L = L1 - 1
-    statistics = _window_statistics(states, A, mean, whitening)
-    fit, residual, average = statistics.fit, statistics.residual, statistics.average
+    M, n, L = sums.shape[0], A.shape[-1], length
+    statistics = _window_statistics(sums, L, A, mean, whitening)
+    fit = statistics.fit
+    average = statistics.residual_sum / L
     if decided is None:
         p_transition, p_scale, p_mean = (null or ChiSquareNull()).p_values(statistics, L, n)
         changed = p_transition < level
@@ -533,8 +562,9 @@ def select_models(states: np.ndarray, A: np.ndarray, covariance: np.ndarray,
     # Rescaled: A kept; the mean replaced where it was rejected; Sigma times the mean
     # normalised squared residual about that mean, over n.
     new_mean[moved] = average[moved]
-    z = _whiten(whitening, residual - new_mean[:, None])
-    factor = np.einsum("mli,mli->m", z, z) / (n * L)
+    factor = _weighted_trace(whitening, _centred(statistics.residual_sscp,
+                                                  statistics.residual_sum, new_mean, L)) \
+        / (n * L)
     scaled = noise & (factor > 0) & np.isfinite(factor)
     new_covariance[scaled] = covariance[scaled] * factor[scaled, None, None]
     new_whitening[scaled] = whitening[scaled] / np.sqrt(factor[scaled])[:, None, None]
@@ -657,11 +687,13 @@ class SimulatedNull:
             if blocks < 1:
                 raise ConfigError(f"detection.window: {length} steps are longer than the "
                                   f"simulated calibration runs ({T1 - 1} steps)")
+            from .identification import window_sums
             windows = np.stack([self._states[:, b * length:(b + 1) * length + 1]
                                 for b in range(blocks)], axis=1)   # (R, B, L+1, N, n)
             windows = np.moveaxis(windows, 3, 2).reshape(-1, length + 1, n)
             systems = np.tile(np.arange(N), R * blocks)
-            statistics = _window_statistics(windows, self._A[systems], self._mean[systems],
+            statistics = _window_statistics(window_sums(windows), length,
+                                            self._A[systems], self._mean[systems],
                                             self._whitening[systems])
             self._cache[length] = (np.sort(statistics.log_ratio[statistics.usable]),
                                    np.sort(statistics.scale), np.sort(statistics.mean_ratio))
@@ -890,11 +922,12 @@ class DetectionRun:
 
     Attributes (shapes with ``R`` runs, ``N`` systems, ``P`` policies)
     -------------------------------------------------------------------
-    x : (R, N, n) the states ``x(k)``; g : (R, N, 2) the CUSUM sums (upper, lower);
-    alarm : (R, N) uint8, set by the stage; det_id, det_flag : (R, N) the detector's model
-    (-1: the model of step 0, else a pool row) and whether its ``A`` differs from the
-    plant's; est_id, est_flag, pending : (P, R, N) the same for each policy's estimator and
-    the messages its announcement still needs.
+    sensor : (R, N, n + 2) the states ``x(k)`` (``x``, the first ``n``) and the CUSUM
+    sums (``g``, upper and lower); alarm : (R, N) uint8, set by the stage; det_id,
+    det_status : (R, N) the detector's model (-1: the model of step 0, else a pool row) and
+    its bits (``FLAG``, ``POOLED``, ``WINDOW``); est_id, est_flag, pending : (P, R, N)
+    each policy's estimator's model, whether its ``A`` differs from the plant's, and the
+    messages its announcement still needs.
     """
 
     def __init__(self, plant: Plant, settings: DetectionSettings, policies: Sequence[Any],
@@ -935,11 +968,15 @@ class DetectionRun:
             self.inverse_std0 = np.zeros(1)
             self.whitening0 = np.ascontiguousarray(np.tril(np.linalg.inv(factor)))
         P = len(policies)
-        self.x = np.zeros((runs, N, n))
-        self.g = np.zeros((runs, N, 2))
+        # The sensors' states and CUSUM sums side by side (one stream for the kernels).
+        self.sensor = np.zeros((runs, N, n + 2))
+        self.x = self.sensor[..., :n]
+        self.g = self.sensor[..., n:]
         self.alarm = np.zeros((runs, N), dtype=np.uint8)
         self.det_id = np.full((runs, N), -1, dtype=np.int64)
-        self.det_flag = np.zeros((runs, N), dtype=np.bool_)
+        # Bits: FLAG (A differs from the plant's), POOLED (a re-identified model), WINDOW.
+        self.det_status = np.zeros((runs, N), dtype=np.uint8)
+        self.has_mean0 = bool(np.any(self.mean0))
         self.est_id = np.full((P, runs, N), -1, dtype=np.int64)
         self.est_flag = np.zeros((P, runs, N), dtype=np.bool_)
         self.pending = np.zeros((P, runs, N), dtype=np.int64)
@@ -957,7 +994,8 @@ class DetectionRun:
         self._window_base = np.full(8, -1, dtype=np.int64)   # the model when it opened
         self._window_decided = np.zeros(8, dtype=np.int64)
         self._window_moved = np.zeros(8, dtype=bool)
-        self.window_data = np.zeros((8, settings.window + 1, n))
+        # Each window's sufficient statistics (identification.window_sums' layout).
+        self.window_sums = np.zeros((8, 3 * n * n + 2 * n))
         self._free_slots = list(range(7, -1, -1))
         self.oracle_A = self.A0
         self._differs0 = np.zeros(self.A0.shape[0], dtype=bool)
@@ -1001,6 +1039,15 @@ class DetectionRun:
                                  != self._oracle_rows(systems[pooled]), axis=(1, 2))
         return out
 
+    def _set_flag(self, rows: Any, cols: Any, flag: np.ndarray) -> None:
+        status = self.det_status[rows, cols]
+        self.det_status[rows, cols] = (status & ~FLAG) | (np.asarray(flag) * FLAG)
+
+    @property
+    def det_flag(self) -> np.ndarray:
+        """Whether each detector's model differs in ``A`` from the plant's, (R, N)."""
+        return (self.det_status & FLAG) != 0
+
     def start_step(self, step: int) -> None:
         """At a change step the plant's ``A`` changes: recompute which models differ."""
         if step == 0 or step not in self.phase_starts:
@@ -1015,10 +1062,10 @@ class DetectionRun:
                                     axis=(1, 2))
         everyone = np.broadcast_to(self._differs0, (self.systems,)) \
             if self._differs0.shape[0] == 1 else self._differs0
-        self.det_flag[:] = everyone[None, :]
+        self._set_flag(slice(None), slice(None), everyone[None, :])
         rows, cols = np.nonzero(self.det_id >= 0)
         if rows.size:
-            self.det_flag[rows, cols] = self._flags(self.det_id[rows, cols], rows, cols)
+            self._set_flag(rows, cols, self._flags(self.det_id[rows, cols], rows, cols))
         for p in np.flatnonzero(self.detecting):
             self.est_flag[p] = everyone[None, :]
             rows, cols = np.nonzero(self.est_id[p] >= 0)
@@ -1077,7 +1124,7 @@ class DetectionRun:
         (``following``, or by the model) and open windows record them."""
         x, n = self.x, self.state_dim
         r = w.copy()
-        rows, cols = np.nonzero(self.det_flag)
+        rows, cols = np.nonzero(self.det_status & FLAG)
         if rows.size:
             D = self._oracle_rows(cols) - self._model_A(self.det_id[rows, cols], cols)
             xs = x[rows, cols]
@@ -1085,7 +1132,7 @@ class DetectionRun:
             for m in range(1, n):
                 c += D[:, :, m] * xs[:, None, m]
             r[rows, cols] = w[rows, cols] + c
-        u = r - self.mean0
+        u = r - self.mean0 if self.has_mean0 else r
         if self.isotropic:
             z = u * self.inverse_std0[:, None]
         else:
@@ -1127,15 +1174,23 @@ class DetectionRun:
         self.alarm[alarm] = 1
         if following is None:
             following = _propagate_states(self.oracle_A, x, w)
-        self.x = np.ascontiguousarray(following, dtype=np.float64)
-        slots = self.window_slot
-        rows, cols = np.nonzero(slots >= 0)
+        rows, cols = np.nonzero(self.window_slot >= 0)
         if rows.size:
-            slot = slots[rows, cols]
-            position = step + 1 - self.window_start[slot]
-            inside = position < self.window_data.shape[1]
-            self.window_data[slot[inside], position[inside]] = self.x[rows[inside],
-                                                                      cols[inside]]
+            # Each open window takes the transition (x(k), x(k+1)), in the compiled
+            # stage's order.
+            slot = self.window_slot[rows, cols]
+            before, after = x[rows, cols], following[rows, cols]
+            sums = self.window_sums
+            for block, (left, right) in enumerate(((before, before), (before, after),
+                                                   (after, after))):
+                for a in range(n):
+                    for b in range(n):
+                        column = block * n * n + a * n + b
+                        sums[slot, column] = sums[slot, column] + left[:, a] * right[:, b]
+            for a in range(n):
+                sums[slot, 3 * n * n + a] = sums[slot, 3 * n * n + a] + before[:, a]
+                sums[slot, 3 * n * n + n + a] = sums[slot, 3 * n * n + n + a] + after[:, a]
+        self.x[...] = following
 
     # -- after every step (both engines) -----------------------------------------------
     def finish_step(self, step: int) -> dict[int, np.ndarray]:
@@ -1182,9 +1237,9 @@ class DetectionRun:
                 array = getattr(self, name)
                 setattr(self, name, np.concatenate([array, np.full(old, fill, np.int64)]))
             self._window_moved = np.concatenate([self._window_moved, np.zeros(old, bool)])
-            data = np.zeros((new, *self.window_data.shape[1:]))
-            data[:old] = self.window_data
-            self.window_data = data
+            sums = np.zeros((new, self.window_sums.shape[1]))
+            sums[:old] = self.window_sums
+            self.window_sums = sums
             self._free_slots.extend(range(new - 1, old - 1, -1))
         slots = np.array([self._free_slots.pop() for _ in range(count)], dtype=np.int64)
         self.window_slot[rows, cols] = slots
@@ -1194,7 +1249,8 @@ class DetectionRun:
         self._window_owner[slots, 1] = cols
         self._window_stage[slots] = 1
         self._window_base[slots] = self.det_id[rows, cols]
-        self.window_data[slots, 0] = self.x[rows, cols]
+        self.det_status[rows, cols] |= WINDOW
+        self.window_sums[slots] = 0.0
 
     def _models(self, ids: np.ndarray, systems: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1235,11 +1291,11 @@ class DetectionRun:
             if stage == 1:
                 # With a refinement to come, a change of A is refitted from the long
                 # window only: a short one gives a rescaled interim model.
-                outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
+                outcome = select_models(self.window_sums[s], L, A, covariance, mean,
                                         whitening, settings.test_level,
                                         refit=settings.refine_window <= L, null=self.null)
             else:
-                outcome = select_models(self.window_data[s, :L + 1], A, covariance, mean,
+                outcome = select_models(self.window_sums[s], L, A, covariance, mean,
                                         whitening, settings.test_level,
                                         decided=self._window_decided[s],
                                         moved=self._window_moved[s])
@@ -1266,12 +1322,6 @@ class DetectionRun:
             self._window_length[grow] = settings.refine_window
             self._window_decided[grow] = np.where(changed[refine], REFITTED, kinds[refine])
             self._window_moved[grow] = moved[refine]
-        if postponed.any() or refine.any():
-            needed = int(self._window_length[slots].max()) + 1
-            if needed > self.window_data.shape[1]:
-                data = np.zeros((self.window_data.shape[0], needed, n))
-                data[:, :self.window_data.shape[1]] = self.window_data
-                self.window_data = data
         done = ~(postponed | refine)
         finished = slots[done]
         np.add.at(self._paused, rows[done], step + 1 - self.window_start[finished])
@@ -1286,7 +1336,8 @@ class DetectionRun:
         """The sensor takes its new model at once; each detecting policy's estimator
         after the announcement."""
         self.det_id[rows, cols] = model
-        self.det_flag[rows, cols] = self._flags(model, rows, cols)
+        self.det_status[rows, cols] |= POOLED
+        self._set_flag(rows, cols, self._flags(model, rows, cols))
         messages = np.array([self.settings.messages(int(c), self.state_dim)
                              for c in numbers], dtype=np.int64)
         for p in np.flatnonzero(self.detecting):

@@ -31,8 +31,8 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["LinearFit", "WindowFit", "fit_transition", "fit_windows", "one_step_residuals",
-           "residual_statistics", "spectral_radius"]
+__all__ = ["LinearFit", "WindowFit", "fit_sums", "fit_transition", "fit_windows",
+           "one_step_residuals", "residual_statistics", "spectral_radius", "window_sums"]
 
 #: Largest condition number of a window's regressors for a well-posed fit: beyond it, half
 #: of the float64 digits of the solution are noise.
@@ -365,17 +365,94 @@ def fit_windows(states: Any) -> WindowFit:
     rank = kept.sum(axis=1)
     inverse = np.where(kept, 1.0 / np.where(kept, singular, 1.0), 0.0)
     # theta = V diag(1/s) U' Y, shape (M, n, n); A = theta'.
-    theta = np.einsum("mrn,mr,mlr,mlj->mnj", Vt, inverse, U, Y)
+    theta = np.matmul(np.swapaxes(Vt, -1, -2),
+                      inverse[:, :, None] * np.matmul(np.swapaxes(U, -1, -2), Y))
     A = np.swapaxes(theta, -1, -2)
-    residuals = Y - np.einsum("mij,mlj->mli", A, X)
+    residuals = Y - np.matmul(X, theta)
     mean = residuals.mean(axis=1)
     centred = residuals - mean[:, None]
-    covariance = np.einsum("mli,mlj->mij", centred, centred) / max(L - 1, 1)
+    covariance = np.matmul(np.swapaxes(centred, -1, -2), centred) / max(L - 1, 1)
     covariance = (covariance + np.swapaxes(covariance, -1, -2)) / 2
-    sscp = np.einsum("mli,mlj->mij", residuals, residuals)
+    sscp = np.matmul(np.swapaxes(residuals, -1, -2), residuals)
     with np.errstate(divide="ignore", invalid="ignore"):
         condition = np.where(rank == n, largest[:, 0] / singular[:, -1], np.inf)
     well_posed = (rank == n) & (condition < WINDOW_CONDITION_LIMIT) & (L >= 2 * n)
     return WindowFit(A=A, residual_mean=mean, residual_covariance=covariance,
                      residual_sscp=sscp, rank=rank, condition=condition,
+                     well_posed=well_posed)
+
+
+def window_sums(states: Any) -> np.ndarray:
+    """The sufficient statistics of ``M`` logs for :func:`fit_sums`.
+
+    Parameters
+    ----------
+    states : array_like, shape (M, L + 1, n)
+
+    Returns
+    -------
+    ndarray, shape (M, 3 n^2 + 2 n)
+        Per log, with ``x_j`` the regressors and ``y_j = x_{j+1}`` the targets:
+        ``sum x x'``, ``sum x y'``, ``sum y y'`` (row by row), ``sum x``, ``sum y``. The
+        sensors of :mod:`commsched.detection` accumulate the same sums step by step.
+    """
+    states = np.asarray(states, dtype=float)
+    M, _, n = states.shape
+    X, Y = states[:, :-1], states[:, 1:]
+    def outer(a, b):
+        return np.matmul(np.swapaxes(a, -1, -2), b).reshape(M, n * n)
+    return np.concatenate([outer(X, X), outer(X, Y), outer(Y, Y), X.sum(axis=1),
+                           Y.sum(axis=1)], axis=1)
+
+
+def fit_sums(sums: np.ndarray, length: int, state_dim: int) -> WindowFit:
+    """:func:`fit_windows` from the sufficient statistics of the logs (:func:`window_sums`).
+
+    The least-squares solution of the normal equations ``A' = (sum x x')^+ sum x y'``
+    (pseudo-inverse, from the eigen-decomposition); the residual matrix is ``sum y y' - (sum x y')' A'``. Forming the
+    normal equations squares the condition number, so a log is well-posed here when the
+    condition number of ``sum x x'`` is below :data:`WINDOW_CONDITION_LIMIT` (that of the
+    regressors below its square root, 1e4), besides full rank and ``L >= 2 n``.
+
+    Parameters
+    ----------
+    sums : ndarray, shape (M, 3 n^2 + 2 n)
+    length : int
+        ``L``, the transitions in each log.
+    state_dim : int
+        ``n``.
+
+    Returns
+    -------
+    WindowFit
+    """
+    sums = np.asarray(sums, dtype=float)
+    n, L = state_dim, length
+    M = sums.shape[0]
+    sxx = sums[:, :n * n].reshape(M, n, n)
+    sxy = sums[:, n * n:2 * n * n].reshape(M, n, n)
+    syy = sums[:, 2 * n * n:3 * n * n].reshape(M, n, n)
+    sx = sums[:, 3 * n * n:3 * n * n + n]
+    sy = sums[:, 3 * n * n + n:]
+    sxx = (sxx + np.swapaxes(sxx, -1, -2)) / 2
+    values, vectors = np.linalg.eigh(sxx)
+    largest = values[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.where(values[:, 0] > 0, largest / values[:, 0], np.inf)
+    tolerance = np.maximum(largest, np.finfo(float).tiny) * n * np.finfo(float).eps * 10
+    kept = values > tolerance[:, None]
+    rank = kept.sum(axis=1)
+    # The pseudo-inverse from the eigen-decomposition of the symmetric sum x x'.
+    inverse = np.where(kept, 1.0 / np.where(kept, values, 1.0), 0.0)
+    theta = np.matmul(vectors * inverse[:, None, :],
+                      np.matmul(np.swapaxes(vectors, -1, -2), sxy))          # A'
+    A = np.swapaxes(theta, -1, -2)
+    sscp = syy - np.matmul(np.swapaxes(sxy, -1, -2), theta)
+    sscp = (sscp + np.swapaxes(sscp, -1, -2)) / 2
+    mean = (sy - np.matmul(A, sx[:, :, None])[:, :, 0]) / L
+    covariance = (sscp - L * mean[:, :, None] * mean[:, None, :]) / max(L - 1, 1)
+    covariance = (covariance + np.swapaxes(covariance, -1, -2)) / 2
+    well_posed = (rank == n) & (condition < WINDOW_CONDITION_LIMIT) & (L >= 2 * n)
+    return WindowFit(A=A, residual_mean=mean, residual_covariance=covariance,
+                     residual_sscp=sscp, rank=rank, condition=np.sqrt(condition),
                      well_posed=well_posed)

@@ -14,13 +14,18 @@ The same floating-point operations, in the same order, as the numpy forms in
 :func:`detect_range`
     the sensors' detectors on systems ``lo .. hi - 1`` of one run, after every policy's
     step: the model's residual ``w + (A(k) - A_d) x``, its normalised squared norm, the
-    two-sided CUSUM and its alarms, the states' step to ``x(k+1)``, the windows' data.
+    two-sided CUSUM and its alarms, the states' step to ``x(k+1)``, the sums of the
+    open windows.
 
 Arrays these functions write come as arguments (never unpacked from a tuple inside a
 prange body, where numba would lose the writes); what they only read comes in the tuples
-``estimation = (est_id, est_flag, pool_A, A0, states)`` and ``detection = (det_id,
-det_flag, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool_A,
-pool_whitening, pool_mean, thresholds, isotropic)``.
+``estimation = (est_id, est_flag, pool_A, A0, sensor)`` and ``detection = (det_id,
+det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool_A,
+pool_whitening, pool_mean, thresholds, isotropic, has_mean)``. ``sensor`` (R, N, n + 2)
+holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower); the bits of
+``det_status`` say which of ``det_id`` and ``window_slot`` need reading (1: the model's
+``A`` differs from the plant's, 2: a re-identified model, 4: a window collects), so that
+the common case reads neither.
 """
 
 from __future__ import annotations
@@ -44,12 +49,12 @@ def consume_announcement(p, r, i, delivered, pending):
 
 
 @njit(inline="always")
-def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, estimation,
-                         corr):
+def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, est_id,
+                         est_flag, pool_A, A0, states, corr):
     """Write ``(A(k) - A_model)(x(k) - (1 - d) e(k))`` into ``corr`` for an estimator whose
     model differs from the plant's (with the zero reset: ``x - e``, nothing after a
-    delivery); return whether there is one. Call before the kernel's update of ``e``."""
-    est_id, est_flag, pool_A, A0, states = estimation
+    delivery); return whether there is one. Call before the kernel's update of ``e``; the
+    arrays are those of ``estimation``, unpacked once by the caller (not per system)."""
     if not est_flag[p, r, i]:
         return False
     if reset_zero and state_delivered:
@@ -88,23 +93,23 @@ def apply_correction(p, r, i, error, corr):
 
 
 @njit(inline="always")
-def detect_range(k, r, lo, hi, A, buffer, states, cusum, alarm, window_data, detection,
-                 scratch):
+def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch):
     """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
-    lo]``): test, alarm, move the states to ``x(k+1)``, record open windows."""
-    (det_id, det_flag, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
-     pool_A, pool_whitening, pool_mean, thresholds, isotropic) = detection
-    n = states.shape[2]
+    lo]``): test, alarm, move the states to ``x(k+1)``, add the transition to the sums of
+    open windows (:func:`commsched.identification.window_sums`' layout)."""
+    (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean) = detection
+    n = states.shape[2] - 2
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
-    capacity = window_data.shape[1]
     for i in range(lo, hi):
         row = i - lo
         a = 0 if shared else i
-        model = det_id[r, i]
+        status = det_status[r, i]
+        model = det_id[r, i] if status & 2 else -1
         a0 = i if A0.shape[0] > 1 else 0
         # The residual of the sensor's model (scratch[0]).
-        if det_flag[r, i]:
+        if status & 1:
             for j in range(n):
                 if model < 0:
                     d = A[a, j, 0] - A0[a0, j, 0]
@@ -124,7 +129,7 @@ def detect_range(k, r, lo, hi, A, buffer, states, cusum, alarm, window_data, det
         # Its normalised squared norm.
         if model < 0:
             for j in range(n):
-                scratch[1, j] = scratch[0, j] - mean0[i, j]
+                scratch[1, j] = scratch[0, j] - mean0[i, j] if has_mean else scratch[0, j]
             if isotropic:
                 inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
                 for j in range(n):
@@ -147,30 +152,154 @@ def detect_range(k, r, lo, hi, A, buffer, states, cusum, alarm, window_data, det
         for j in range(1, n):
             s += scratch[2, j] * scratch[2, j]
         # The CUSUM; a sensor collecting a window waits.
-        slot = window_slot[r, i]
-        up = cusum[r, i, 0] + s - k_up
+        slot = window_slot[r, i] if status & 4 else -1
+        up = states[r, i, n] + s - k_up
         up = up if up > 0 else 0.0
-        low = cusum[r, i, 1] + k_low - s
+        low = states[r, i, n + 1] + k_low - s
         low = low if low > 0 else 0.0
         raised = slot < 0 and (up > h_up or low > h_low)
         if raised:
             alarm[r, i] = 1
         if slot < 0 and not raised:
-            cusum[r, i, 0] = up
-            cusum[r, i, 1] = low
+            states[r, i, n] = up
+            states[r, i, n + 1] = low
         else:
-            cusum[r, i, 0] = 0.0
-            cusum[r, i, 1] = 0.0
+            states[r, i, n] = 0.0
+            states[r, i, n + 1] = 0.0
         # The state moves on: x(k+1) = A(k) x(k) + w(k) (scratch[0] reused).
         for j in range(n):
             acc = A[a, j, 0] * states[r, i, 0]
             for m in range(1, n):
                 acc += A[a, j, m] * states[r, i, m]
             scratch[0, j] = acc + buffer[row, j]
+        if slot >= 0:
+            for p in range(n):
+                for q in range(n):
+                    column = p * n + q
+                    window_sums[slot, column] += states[r, i, p] * states[r, i, q]
+                    window_sums[slot, n * n + column] += states[r, i, p] * scratch[0, q]
+                    window_sums[slot, 2 * n * n + column] += scratch[0, p] * scratch[0, q]
+            for p in range(n):
+                window_sums[slot, 3 * n * n + p] += states[r, i, p]
+                window_sums[slot, 3 * n * n + n + p] += scratch[0, p]
         for j in range(n):
             states[r, i, j] = scratch[0, j]
+
+
+@njit(inline="always")
+def _transition4(A, a):
+    return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
+            A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
+            A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
+            A[a, 3, 0], A[a, 3, 1], A[a, 3, 2], A[a, 3, 3])
+
+
+@njit(inline="always")
+def _difference_row(A, a, B, b, j, x0, x1, x2, x3):
+    """``sum_m (A[a, j, m] - B[b, j, m]) x_m``, left to right."""
+    c = (A[a, j, 0] - B[b, j, 0]) * x0
+    c += (A[a, j, 1] - B[b, j, 1]) * x1
+    c += (A[a, j, 2] - B[b, j, 2]) * x2
+    c += (A[a, j, 3] - B[b, j, 3]) * x3
+    return c
+
+
+@njit(inline="always")
+def _whiten4(T, t, u0, u1, u2, u3):
+    """``T[t] u`` for a lower-triangular ``T[t]`` (4 x 4), summed left to right."""
+    z0 = T[t, 0, 0] * u0
+    z1 = T[t, 1, 0] * u0
+    z1 += T[t, 1, 1] * u1
+    z2 = T[t, 2, 0] * u0
+    z2 += T[t, 2, 1] * u1
+    z2 += T[t, 2, 2] * u2
+    z3 = T[t, 3, 0] * u0
+    z3 += T[t, 3, 1] * u1
+    z3 += T[t, 3, 2] * u2
+    z3 += T[t, 3, 3] * u3
+    return z0, z1, z2, z3
+
+
+@njit(inline="always")
+def _accumulate4(window_sums, slot, before, after):
+    """Add the transition ``(before, after)`` to a window's sums (``n = 4``)."""
+    for p in range(4):
+        for q in range(4):
+            column = p * 4 + q
+            window_sums[slot, column] += before[p] * before[q]
+            window_sums[slot, 16 + column] += before[p] * after[q]
+            window_sums[slot, 32 + column] += after[p] * after[q]
+    for p in range(4):
+        window_sums[slot, 48 + p] += before[p]
+        window_sums[slot, 52 + p] += after[p]
+
+
+@njit(inline="always")
+def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection):
+    """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
+    operations in the same order."""
+    (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean) = detection
+    k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
+    shared = A.shape[0] == 1
+    M = _transition4(A, 0)
+    for i in range(lo, hi):
+        row = i - lo
+        a = 0 if shared else i
+        if not shared:
+            M = _transition4(A, i)
+        status = det_status[r, i]
+        model = det_id[r, i] if status & 2 else -1
+        x0, x1, x2, x3 = states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3]
+        w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        if status & 1:
+            if model < 0:
+                a0 = i if A0.shape[0] > 1 else 0
+                e0 = w0 + _difference_row(A, a, A0, a0, 0, x0, x1, x2, x3)
+                e1 = w1 + _difference_row(A, a, A0, a0, 1, x0, x1, x2, x3)
+                e2 = w2 + _difference_row(A, a, A0, a0, 2, x0, x1, x2, x3)
+                e3 = w3 + _difference_row(A, a, A0, a0, 3, x0, x1, x2, x3)
+            else:
+                e0 = w0 + _difference_row(A, a, pool_A, model, 0, x0, x1, x2, x3)
+                e1 = w1 + _difference_row(A, a, pool_A, model, 1, x0, x1, x2, x3)
+                e2 = w2 + _difference_row(A, a, pool_A, model, 2, x0, x1, x2, x3)
+                e3 = w3 + _difference_row(A, a, pool_A, model, 3, x0, x1, x2, x3)
+        else:
+            e0, e1, e2, e3 = w0, w1, w2, w3
+        if model < 0:
+            if has_mean:
+                u0, u1 = e0 - mean0[i, 0], e1 - mean0[i, 1]
+                u2, u3 = e2 - mean0[i, 2], e3 - mean0[i, 3]
+            else:
+                u0, u1, u2, u3 = e0, e1, e2, e3
+            if isotropic:
+                inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
+                z0, z1, z2, z3 = u0 * inverse, u1 * inverse, u2 * inverse, u3 * inverse
+            else:
+                z0, z1, z2, z3 = _whiten4(whitening0, i, u0, u1, u2, u3)
+        else:
+            u0, u1 = e0 - pool_mean[model, 0], e1 - pool_mean[model, 1]
+            u2, u3 = e2 - pool_mean[model, 2], e3 - pool_mean[model, 3]
+            z0, z1, z2, z3 = _whiten4(pool_whitening, model, u0, u1, u2, u3)
+        s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
+        slot = window_slot[r, i] if status & 4 else -1
+        up = states[r, i, 4] + s - k_up
+        up = up if up > 0 else 0.0
+        low = states[r, i, 5] + k_low - s
+        low = low if low > 0 else 0.0
+        raised = slot < 0 and (up > h_up or low > h_low)
+        if raised:
+            alarm[r, i] = 1
+        if slot < 0 and not raised:
+            states[r, i, 4] = up
+            states[r, i, 5] = low
+        else:
+            states[r, i, 4] = 0.0
+            states[r, i, 5] = 0.0
+        y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
+        y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
+        y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
+        y3 = M[12] * x0 + M[13] * x1 + M[14] * x2 + M[15] * x3 + w3
+        states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3] = y0, y1, y2, y3
         if slot >= 0:
-            position = k + 1 - window_start[slot]
-            if position < capacity:
-                for j in range(n):
-                    window_data[slot, position, j] = scratch[0, j]
+            _accumulate4(window_sums, slot, (x0, x1, x2, x3), (y0, y1, y2, y3))

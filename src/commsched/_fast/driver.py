@@ -217,30 +217,30 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
     return A, factor, scale, np.ascontiguousarray(mean, dtype=np.float64), options
 
 
-def _detection_arrays(detection: Any, P: int, runs: int, systems: int,
-                      n: int) -> tuple[tuple, tuple, tuple]:
-    """The kernels' detection arguments: ``(pending, estimation, states, cusum, alarm,
-    window_data, detection)``, from a :class:`~commsched.detection.DetectionRun` or, for
-    a simulation without detection, dummies of the same types."""
+def _detection_arrays(detection: Any) -> tuple:
+    """The kernels' detection arguments: ``(pending, estimation, sensor, alarm,
+    window_sums, detection)`` (see :mod:`commsched._fast.detection`), from a
+    :class:`~commsched.detection.DetectionRun` or, for a simulation without detection,
+    dummies of the same types."""
     if detection is None:
         ints3 = np.zeros((1, 1, 1), dtype=np.int64)
-        flags3 = np.zeros((1, 1, 1), dtype=np.bool_)
         floats3 = np.zeros((1, 1, 1))
-        estimation = (ints3, flags3, floats3, floats3, floats3)
-        sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.bool_),
+        estimation = (ints3, np.zeros((1, 1, 1), dtype=np.bool_), floats3, floats3, floats3)
+        sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.uint8),
                    np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3, np.zeros(1),
                    floats3, np.zeros((1, 1)), floats3, floats3, np.zeros((1, 1)),
-                   np.zeros(4), False)
-        return (ints3, estimation, floats3, floats3, np.zeros((1, 1), np.uint8), floats3,
-                sensors)
+                   np.zeros(4), False, False)
+        return ints3, estimation, floats3, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), \
+            sensors
     pool = detection.pool
-    estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0, detection.x)
-    sensors = (detection.det_id, detection.det_flag, detection.window_slot,
+    estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0,
+                  detection.sensor)
+    sensors = (detection.det_id, detection.det_status, detection.window_slot,
                detection.window_start, detection.A0, detection.inverse_std0,
                detection.whitening0, detection.mean0, pool.A, pool.whitening, pool.mean,
-               detection.thresholds, bool(detection.isotropic))
-    return (detection.pending, estimation, detection.x, detection.g, detection.alarm,
-            detection.window_data, sensors)
+               detection.thresholds, bool(detection.isotropic), detection.has_mean0)
+    return (detection.pending, estimation, detection.sensor, detection.alarm,
+            detection.window_sums, sensors)
 
 
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
@@ -342,7 +342,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
         for first, last in spans:
             if detection is not None:
                 detection.start_step(first)
-            sensing = _detection_arrays(detection, P, runs, N, n)
+            sensing = _detection_arrays(detection)
             if layout.replicate_parallel:
                 kernels.advance_replicates(
                     first, last, j, A, factor, scale, mean, options, schedule, channel,

@@ -44,7 +44,13 @@ from numba.np.random._constants import (
 )
 
 from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
-from .detection import apply_correction, consume_announcement, detect_range, estimator_correction
+from .detection import (
+    apply_correction,
+    consume_announcement,
+    detect_range,
+    detect_range4,
+    estimator_correction,
+)
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
 # suite checks the resulting stream against numpy's own generator, bit for bit.
@@ -583,6 +589,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     # numba cannot inline.)
     mode, low, high, cursor, threshold, quota = decision
     per_system, reset_zero, channel_kind, track_age, detecting = flags
+    est_ids, est_flags, est_pool_A, est_A0, est_states = estimation
     shared = A.shape[0] == 1
     total = 0.0
     sent = 0
@@ -601,8 +608,8 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             got += delivered
             hit += collided
             corrected = detecting and estimator_correction(
-                p, r, i, error, state, reset_zero, A, 0 if shared else i, estimation,
-                correction)
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, est_ids,
+                est_flags, est_pool_A, est_A0, est_states, correction)
             if not shared:
                 M = _matrix4(A, i)
             squared[p, r, i] = _advance4(error, p, r, i, M, buffer, i - lo, state,
@@ -621,8 +628,8 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
             got += delivered
             hit += collided
             corrected = detecting and estimator_correction(
-                p, r, i, error, state, reset_zero, A, 0 if shared else i, estimation,
-                correction)
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, est_ids,
+                est_flags, est_pool_A, est_A0, est_states, correction)
             squared[p, r, i] = _advance(error, p, r, i, A, 0 if shared else i, buffer,
                                         i - lo, state, reset_zero, x)
             if corrected:
@@ -661,7 +668,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                        memory, run_edges, group_edges, rng_state, error, squared, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, phase_system, system_sum, channels_max,
-                       pending, estimation, states, cusum, alarm, window_data, detection):
+                       pending, estimation, states, alarm, window_sums, detection):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -698,11 +705,11 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
     channels_max : int
         The most channels of a random-access policy (1 when there is none).
-    pending, estimation, states, cusum, alarm, window_data, detection
+    pending, estimation, states, alarm, window_sums, detection
         Change detection, when ``options[6]`` (see :mod:`commsched._fast.detection`):
-        announcements still pending (P, R, N), the estimators' own models, the states
-        ``x`` (R, N, n), the CUSUM sums (R, N, 2), alarms (R, N), the windows' data and
-        the detectors' models; dummies otherwise.
+        announcements still pending (P, R, N), the estimators' own models, the sensors'
+        states and CUSUM sums (R, N, n + 2), alarms (R, N), the windows' data and the
+        detectors' models; dummies otherwise.
     """
     policies, runs, systems, n = error.shape
     # Names distinct from those of the inlined stages: a prange body must not rebind a
@@ -783,9 +790,12 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                     if markov:
                         _move_medium(k, r, 0, systems, medium_params, medium_state,
                                      medium_keys, runs, systems)
-                    if sensing:
-                        detect_range(k, r, 0, systems, A, buffer, states, cusum, alarm,
-                                     window_data, detection, sensor_scratch)
+                    if sensing and n == 4:
+                        detect_range4(k, r, 0, systems, A, buffer, states, alarm,
+                                      window_sums, detection)
+                    elif sensing:
+                        detect_range(k, r, 0, systems, A, buffer, states, alarm,
+                                     window_sums, detection, sensor_scratch)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
 
 
@@ -965,7 +975,7 @@ def _contention_blocks(k, system_edges, schedule, squared, block_counts, counts)
 def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                   system_sum, pending, estimation, states, cusum, alarm, window_data,
+                   system_sum, pending, estimation, states, alarm, window_sums,
                    detection):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     policies, runs, systems, n = error.shape
@@ -1019,8 +1029,11 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
             if markov:
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
-            if sensing:
-                detect_range(k, r, s0, s1, A, buffer, states, cusum, alarm, window_data,
+            if sensing and n == 4:
+                detect_range4(k, r, s0, s1, A, buffer, states, alarm, window_sums,
+                              detection)
+            elif sensing:
+                detect_range(k, r, s0, s1, A, buffer, states, alarm, window_sums,
                              detection, sensor_scratch)
 
 
@@ -1059,7 +1072,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                    above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
                    first_nonfinite, phase_run, phase_system, system_sum, pending, estimation,
-                   states, cusum, alarm, window_data, detection):
+                   states, alarm, window_sums, detection):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -1092,7 +1105,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
         _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel, memory,
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
-                       system_sum, pending, estimation, states, cusum, alarm, window_data,
+                       system_sum, pending, estimation, states, alarm, window_sums,
                        detection)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
