@@ -265,7 +265,7 @@ def test_paper_cartpole_runs_end_to_end():
         summary = run(scenario).summary()
     assert summary["experiment"] == "paper-cartpole"
     assert summary["policies"] == ["round-robin", "predictive", "adaptive-bound",
-                                   "adaptive-simulation"]
+                                   "adaptive-simulation", "adaptive-detected"]
     assert [(p["start"], p["stop"]) for p in summary["phases"]] == [(0, 30), (30, 60)]
     plant = summary["plant"]
     assert plant["balance"]["all_balanced"] and plant["warnings"] == []

@@ -171,7 +171,7 @@ def test_reproduce_writes_table(tmp_path, capsys):
     assert (out / "paper-synthetic" / "summary.json").exists()
     table = (out / "reproduction.md").read_text()
     assert "| paper-synthetic | 100-199 | predictive |" in table
-    assert len(pd.read_csv(out / "reproduction.csv")) == 3 * 4
+    assert len(pd.read_csv(out / "reproduction.csv")) == 3 * 5
 
 
 def test_paper_synthetic_reproduces_described_pattern(tmp_path):

@@ -1,4 +1,5 @@
-"""The ``commsched`` command line: ``list``, ``run``, ``reproduce``, ``advise``, ``sweep``.
+"""The ``commsched`` command line: ``list``, ``run``, ``reproduce``, ``advise``, ``sweep``,
+``detect-curve``.
 
 ``main(argv) -> int`` runs in-process (tests call it directly). Exit codes: 0 success,
 1 unexpected failure, 2 bad input (the message names the field). Heavy modules are
@@ -16,7 +17,7 @@ from typing import Any
 
 import click
 
-__all__ = ["cli", "format_summary", "main"]
+__all__ = ["cli", "format_detection", "format_summary", "main"]
 
 
 def _format_value(entry: dict[str, Any]) -> str:
@@ -52,6 +53,7 @@ def format_summary(summary: dict[str, Any]) -> str:
                 line += (f"   delivered/step {phase['delivered_per_step'][name]:.2f} "
                          f"(loss {100 * loss:.1f}%)")
             lines.append(line)
+    lines.extend(format_detection(summary.get("detection") or {}))
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
@@ -67,6 +69,51 @@ def format_summary(summary: dict[str, Any]) -> str:
     for warning in plant.get("warnings", []):
         lines.append(f"  WARNING: {warning}")
     return "\n".join(lines)
+
+
+def _systems_text(systems: list[int]) -> str:
+    if len(systems) > 2 and systems == list(range(systems[0], systems[-1] + 1)):
+        return f"{systems[0]}-{systems[-1]}"
+    return ", ".join(str(i) for i in systems)
+
+
+def format_detection(detection: dict[str, Any]) -> list[str]:
+    """Console lines of a summary's ``detection`` block (empty when there is none)."""
+    if not detection:
+        return []
+    names = list(detection)
+    block = detection[names[0]]          # the sensors' part is the same for every policy
+    settings = block["settings"]
+    lines = [f"  detection ({', '.join(names)}): {settings['method']}, false-alarm rate "
+             f"{settings['false_alarm_rate']:g} per system-step "
+             f"(calibrated by {settings['calibration']}), window {settings['window']}"
+             + (f", refined at {settings['refine_window']}" if settings["refine_window"]
+                else "")]
+    for change in block["changes"]:
+        delay = change["delay"]
+        text = "not detected" if delay["mean"] is None else \
+            f"mean delay {_format_value(delay)} steps"
+        lines.append(f"    change at step {change['step']} (systems "
+                     f"{_systems_text(change['systems'])}): detected in "
+                     f"{100 * change['detected_fraction']:.1f}% of runs (least-detected "
+                     f"system {100 * change['min_detected_fraction']:.1f}%), {text}")
+    windows = block["windows"]
+    lines.append(f"    false alarms per 1000 system-steps "
+                 f"{_format_value(block['false_alarms_per_1000_system_steps'])}; "
+                 f"re-identifications {block['reidentifications']} (rescaled "
+                 f"{windows['rescaled']}, refitted {windows['refitted']}, refined "
+                 f"{windows['refined']}), alarms dismissed {windows['dismissed']}, "
+                 f"postponed {windows['postponed']}")
+    for name in names:
+        announced = detection[name]["announcements"]
+        wait = announced["steps_to_model"]["mean"]
+        lines.append(f"    {name}: {announced['models']} models announced, "
+                     f"{announced['messages']} messages in place of states "
+                     f"({announced['messages_per_step']:.3f} per step), "
+                     f"{announced['on_state_messages']} on state messages"
+                     + (f", {wait:.1f} steps from fit to estimator on average"
+                        if wait is not None else ""))
+    return lines
 
 
 def _load(name: str | None, config: str | None):
@@ -322,6 +369,59 @@ def sweep_command(file, out, workers, scheduler, force, quiet) -> None:
                f"criterion in {int((selected['simulation_choice'] == 'predictive').sum())}")
     click.echo("  wrote " + ", ".join(p.name for p in outcome.files)
                + ", sweep.json, runs/, criteria/")
+
+
+@cli.command("detect-curve")
+@click.argument("file")
+@click.option("--rates", default=None, metavar="R1,R2,...",
+              help="False-alarm rates per system per step, comma-separated "
+                   "[default: 1e-5,1e-4,3e-4,1e-3,3e-3,1e-2].")
+@_apply(_run_options)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/NAME-detect-curve].")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
+    """The detectors' operating characteristic for scenario FILE (or a named experiment):
+    sweep [detection] false_alarm_rate and plot each change's mean detection delay
+    against the measured false alarms per 1000 system-steps. Writes detect_curve.json,
+    detect_curve.csv, detect_curve.png and detect_curve.pdf."""
+    from .detect_curve import DEFAULT_RATES, detection_curve, save_detection_curve
+    from .errors import ConfigError
+    from .experiments import experiment_names, get_experiment, load_scenario
+    if Path(file).exists():
+        scenario = load_scenario(file)
+    elif file in experiment_names():
+        scenario = get_experiment(file)
+    else:
+        raise ConfigError(f"{file}: no such scenario file or experiment (see 'commsched "
+                          "list')")
+    if rates is None:
+        values = DEFAULT_RATES
+    else:
+        try:
+            values = tuple(float(v) for v in rates.split(",") if v.strip())
+        except ValueError:
+            raise ConfigError(f"--rates: expected comma-separated numbers, got "
+                              f"{rates!r}") from None
+    from .experiments.runner import resolve
+    scenario = resolve(scenario, runs, seed)
+    out_dir = Path(out) if out else Path("results") / f"{scenario.name}-detect-curve"
+    curve = detection_curve(scenario, values)
+    save_detection_curve(curve, out_dir)
+    if quiet:
+        return
+    click.echo(f"{curve['experiment']}: detectors only, {curve['runs']} runs x "
+               f"{curve['steps']} steps")
+    for point in curve["points"]:
+        alarms = point["false_alarms_per_1000_system_steps"]
+        parts = [f"step {c['step']}: delay "
+                 + ("-" if c["delay"]["mean"] is None else f"{c['delay']['mean']:.3g}")
+                 + f", detected {100 * c['detected_fraction']:.1f}%"
+                 for c in point["changes"]]
+        click.echo(f"  rate {point['false_alarm_rate']:<8g} false alarms/1000 "
+                   f"{_format_value(alarms)}   " + "; ".join(parts))
+    click.echo(f"  wrote {out_dir}/detect_curve.json, detect_curve.csv, detect_curve.png, "
+               "detect_curve.pdf")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -713,6 +713,20 @@ class SimulatedNull:
         return p_transition, p_scale, p_mean
 
 
+def _calibration_size(plant: Plant, rate: float) -> tuple[int, int]:
+    """Runs and steps of the simulated calibration. A plant that identifies its models
+    from simulated logs (the cart-poles) is simulated as long as those logs, which is what
+    its settings spend on modelling; any other for enough steps to count about 300 alarms
+    per side at the target rate (at most 1e6 system-steps)."""
+    runs, steps = getattr(plant, "identification_runs", None), \
+        getattr(plant, "identification_steps", None)
+    if isinstance(runs, int) and isinstance(steps, int):
+        return runs, steps
+    wanted = min(10 * _COUNTED_ALARMS / (rate / 2), _CALIBRATION_BUDGET)
+    return int(np.clip(math.ceil(wanted / (plant.systems * _CALIBRATION_STEPS)), 1, 256)), \
+        _CALIBRATION_STEPS
+
+
 @functools.lru_cache(maxsize=2)
 def _calibration_trajectory(plant: Plant, runs: int, steps: int
                             ) -> tuple[np.ndarray, np.ndarray]:
@@ -733,8 +747,9 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
                             ) -> tuple[CusumDesign, SimulatedNull, dict[str, Any]]:
     """The CUSUM's thresholds and the window tests' distributions from simulated runs.
 
-    The plant without its changes (:func:`changeless_plant`) is simulated for runs of
-    1000 steps from a fixed seed, enough for about 300 alarms per side at the target rate
+    The plant without its changes (:func:`changeless_plant`) is simulated from a fixed
+    seed: as long as its identification logs for a plant that has them (the cart-poles),
+    else for runs of 1000 steps, enough for about 300 alarms per side at the target rate
     (at most 1e6 system-steps). The normalised squared residuals under the model of step
     0 give each side of the CUSUM the threshold at which it alarms at half the target
     rate (counted, or extrapolated on the logarithm of the rate where the simulation is
@@ -756,9 +771,8 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     """
     N, n = plant.systems, plant.state_dim
     rate = settings.false_alarm_rate
-    wanted = min(10 * _COUNTED_ALARMS / (rate / 2), _CALIBRATION_BUDGET)
-    runs = int(np.clip(math.ceil(wanted / (N * _CALIBRATION_STEPS)), 1, 256))
-    states, residuals = _calibration_trajectory(plant, runs, _CALIBRATION_STEPS)
+    runs, steps = _calibration_size(plant, rate)
+    states, residuals = _calibration_trajectory(plant, runs, steps)
     u = residuals - mean
     z = np.einsum("nij,rtnj->rtni", whitening, u)
     s = np.einsum("rtni,rtni->rtn", z, z)
@@ -770,7 +784,7 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     design = CusumDesign(state_dim=n, shift=settings.shift, false_alarm_rate=rate,
                          reference_up=k_up, threshold_up=h_up, reference_low=k_low,
                          threshold_low=h_low)
-    report = {"runs": runs, "steps": _CALIBRATION_STEPS,
+    report = {"runs": runs, "steps": steps,
               "mean_normalised_squared_residual": float(s.mean()),
               "chi_square_threshold_up": chi.threshold_up,
               "chi_square_threshold_low": chi.threshold_low}

@@ -15,6 +15,8 @@ POLICY_STYLES: dict[str, dict[str, Any]] = {
     "predictive": {"color": "#d62728", "linestyle": "-"},
     "adaptive-bound": {"color": "#7f7f7f", "linestyle": ":"},
     "adaptive-simulation": {"color": "#2ca02c", "linestyle": "--"},
+    "adaptive-detected": {"color": "#ff7f0e", "linestyle": "-."},
+    "adaptive-bound-detected": {"color": "#8c564b", "linestyle": "-."},
 }
 _FALLBACK = ["#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#ff7f0e"]
 
@@ -50,8 +52,11 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
     Returns
     -------
     dict
-        ``{"lines": [...], "bands": [...], "changes": [...]}`` of matplotlib artists.
-        A policy that diverged is drawn up to its divergence step and marked in the legend.
+        ``{"lines": [...], "bands": [...], "changes": [...], "detections": [...]}`` of
+        matplotlib artists. A policy that diverged is drawn up to its divergence step and
+        marked in the legend. Where policies detect changes (``result.detection``), each
+        change's mean detection time (change step plus mean delay) is marked by a dotted
+        line.
     """
     if ax is None:
         plt = _pyplot()
@@ -59,7 +64,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
     names = list(result.policies if policies is None else policies)
     steps = np.arange(result.steps)
     low, high = result.ci_low, result.ci_high
-    artists: dict[str, list] = {"lines": [], "bands": [], "changes": []}
+    artists: dict[str, list] = {"lines": [], "bands": [], "changes": [], "detections": []}
     for number, name in enumerate(names):
         p = result.index(name)
         style = dict(POLICY_STYLES.get(name, {"color": _FALLBACK[number % len(_FALLBACK)]}))
@@ -80,6 +85,18 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
                                              linewidth=0.8, alpha=0.6))
     if artists["changes"]:
         artists["changes"][0].set_label("change step")
+    detection = getattr(result, "detection", None) or {}
+    if detection:
+        block = next(iter(detection.values()))       # the sensors' part is shared
+        for change in block.get("changes", []):
+            delay = change.get("delay", {}).get("mean")
+            if delay is None:
+                continue
+            artists["detections"].append(ax.axvline(
+                change["step"] + delay, color="#ff7f0e", linestyle=":", linewidth=1.2,
+                alpha=0.9))
+        if artists["detections"]:
+            artists["detections"][0].set_label("detected (mean delay)")
     ax.set_xlabel("time step k")
     ax.set_ylabel(r"mean of $\|e_i(k)\|^2$ over systems")
     ax.set_xlim(0, result.steps - 1)
