@@ -99,7 +99,10 @@ def format_detection(detection: dict[str, Any]) -> list[str]:
                      f"system {100 * change['min_detected_fraction']:.1f}%), {text}")
     windows = block["windows"]
     lines.append(f"    false alarms per 1000 system-steps "
-                 f"{_format_value(block['false_alarms_per_1000_system_steps'])}; "
+                 f"{_format_value(block['false_alarms_per_1000_system_steps'])} (on the "
+                 f"model of step 0: "
+                 f"{_format_value(block['false_alarms_per_1000_system_steps_initial_model'])}"
+                 f"); "
                  f"re-identifications {block['reidentifications']} (rescaled "
                  f"{windows['rescaled']}, refitted {windows['refitted']}, refined "
                  f"{windows['refined']}), alarms dismissed {windows['dismissed']}, "

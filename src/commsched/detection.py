@@ -97,7 +97,8 @@ class DetectionSettings:
     shift : float
         The covariance ratio the CUSUM is tuned to (up and down), > 1.
     test_level : float
-        Level of each test that decides, from the window, whether the model changed.
+        Level of the tests that decide, from the window, whether the model changed (shared
+        by the three: each at a third of it).
     announcement : int or "auto"
         Messages a new model takes in place of states: ``"auto"``, as many as its numbers
         need (``n`` numbers a message, like a state), except a new scale of the covariance
@@ -487,7 +488,8 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
     """Decide from each window whether (and how) the model changed.
 
     Three tests of the model in force ``(A, Sigma, mu)`` on the window's residuals
-    ``r_j = x(j+1) - A x(j)``, each at ``level``:
+    ``r_j = x(j+1) - A x(j)``, each at a third of ``level`` (so that a window of a model
+    that holds re-identifies it with probability at most ``level``):
 
     * the transition: Wilks' test of ``A`` against the least-squares fit (``Lambda =
       det E / det E_0`` with ``E`` the fit's and ``E_0`` the model's residual matrix,
@@ -541,10 +543,13 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
     average = statistics.residual_sum / L
     if decided is None:
         p_transition, p_scale, p_mean = (null or ChiSquareNull()).p_values(statistics, L, n)
-        changed = p_transition < level
+        # The three tests share the level (Bonferroni): a window of an unchanged model
+        # re-identifies it with probability at most ``level``.
+        each = level / 3
+        changed = p_transition < each
         refit = changed if refit else np.zeros(M, dtype=bool)
-        noise = ~refit & (changed | (p_scale < level) | (p_mean < level))
-        moved = noise & (p_mean < level)
+        noise = ~refit & (changed | (p_scale < each) | (p_mean < each))
+        moved = noise & (p_mean < each)
     else:
         p_transition = p_scale = p_mean = np.full(M, np.nan)
         changed = decided == REFITTED
@@ -1020,6 +1025,7 @@ class DetectionRun:
                                       np.ndarray]] = []
         self._postponed_first: tuple[int, int, int, int] | None = None
         self._paused = np.zeros(runs)       # system-steps without a test (windows), per run
+        self._spans: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
         self.null: Any = ChiSquareNull()
         self.calibration_report: dict[str, Any] = {}
         if settings.calibration == "simulation":
@@ -1339,6 +1345,8 @@ class DetectionRun:
         done = ~(postponed | refine)
         finished = slots[done]
         np.add.at(self._paused, rows[done], step + 1 - self.window_start[finished])
+        self._spans.append((rows[done], cols[done], self.window_start[finished].copy(),
+                            step + 1))
         self.window_slot[rows[done], cols[done]] = -1
         self._window_owner[finished] = -1
         self._free_slots.extend(int(s) for s in finished)
@@ -1470,7 +1478,9 @@ def detection_statistics(run: DetectionRun,
     old model still in force). Every other alarm is a *false alarm*: those of unchanged
     systems, of changed ones before their change, and after their model was
     re-identified. False alarms are counted per 1000 *tested* system-steps: a detector
-    waits while its window collects data.
+    waits while its window collects data. ``..._initial_model`` counts only the sensors
+    still on the model of step 0 before any change of their system: the part the
+    calibration is for (a re-identified model is an estimate).
     """
     R, N, T = run.runs, run.systems, run.steps
     if run._alarms:
@@ -1528,6 +1538,26 @@ def detection_statistics(run: DetectionRun,
     np.add.at(paused, run._window_owner[open_slots, 0], T - run.window_start[open_slots])
     tested = N * T - paused
     per_run = np.bincount(a_run[false], minlength=R) / np.maximum(tested, 1) * 1000.0
+    # The calibrated part: sensors still on the model of step 0, before any change of
+    # their system (afterwards the model is an estimate, and its detector less calibrated).
+    bound = np.full((R, N), T, dtype=np.int64)
+    for i, steps_changed in changed_at.items():
+        bound[:, i] = min(steps_changed)
+    for rows, cols, kinds, t, _ in run._windows:
+        new = kinds >= RESCALED
+        np.minimum.at(bound, (rows[new], cols[new]), t)
+    spans = [(r, i, start, np.full(r.size, close)) for r, i, start, close in run._spans]
+    if open_slots.size:
+        spans.append((run._window_owner[open_slots, 0], run._window_owner[open_slots, 1],
+                      run.window_start[open_slots], np.full(open_slots.size, T)))
+    paused_initial = np.zeros(R)
+    for r, i, start, close in spans:
+        overlap = np.clip(np.minimum(close, bound[r, i]) - start, 0, None)
+        np.add.at(paused_initial, r, overlap)
+    tested_initial = bound.sum(axis=1) - paused_initial
+    initial = false & (a_time <= bound[a_run, a_sys])
+    per_run_initial = np.bincount(a_run[initial], minlength=R) \
+        / np.maximum(tested_initial, 1) * 1000.0
     out_changes = []
     for step, members in changes:
         entries, delays_all, hits_all = [], [], []
@@ -1562,6 +1592,9 @@ def detection_statistics(run: DetectionRun,
                         "threshold_low": run.design.threshold_low},
         "changes": out_changes,
         "false_alarms_per_1000_system_steps": _mean_ci(per_run),
+        "false_alarms_per_1000_system_steps_initial_model": _mean_ci(per_run_initial),
+        "false_alarms_initial_model": int(initial.sum()),
+        "tested_system_steps_initial_model": float(tested_initial.sum()),
         "alarms": int(a_time.size),
         "false_alarms": int(false.sum()),
         "tested_fraction": float(tested.sum() / (R * N * T)),
