@@ -71,7 +71,8 @@ class SweepOutcome:
 
 
 def _needs_criteria(scenario: Scenario) -> bool:
-    return any(isinstance(p, Adaptive) for p in build_policies(scenario))
+    return any(isinstance(p, Adaptive) and p.changes == "known"
+               for p in build_policies(scenario))
 
 
 def _criteria_call(sweep: Sweep, task: Task) -> tuple[Callable, tuple]:

@@ -49,6 +49,12 @@ CRITERIA_COLUMNS = (
     "simulation_runs", "decisions")
 
 
+def _decides_per_point(policy: Policy) -> bool:
+    """An adaptive policy that knows the changes: it decides per grid point, the same for
+    every chunk (one with detected changes decides per run, inside each chunk)."""
+    return isinstance(policy, Adaptive) and policy.changes == "known"
+
+
 def _settings(policy: Adaptive) -> tuple:
     """What an adaptive policy's decision depends on besides the model and the seed."""
     if policy.criterion == "bound":
@@ -60,7 +66,7 @@ def _simulation_reference(scenario: Scenario, policies: Sequence[Policy]) -> Ada
     """The simulation criterion recorded per point: that of the scenario's first adaptive
     policy with the simulation criterion, else the defaults of :class:`Adaptive`."""
     for policy in policies:
-        if isinstance(policy, Adaptive) and policy.criterion == "simulation":
+        if _decides_per_point(policy) and policy.criterion == "simulation":
             return policy
     network = scenario.network
     return Adaptive(network.slots_periodic, network.slots_predictive, scenario.scenario.delta,
@@ -90,7 +96,7 @@ def compute_criteria(scenario: Scenario, point: int,
     """
     plant = build_plant(scenario)
     policies = build_policies(scenario)
-    adaptive = [p for p in policies if isinstance(p, Adaptive)]
+    adaptive = [p for p in policies if _decides_per_point(p)]
     reference = _simulation_reference(scenario, policies)
     delta = scenario.scenario.delta
     network = scenario.network
@@ -144,7 +150,7 @@ def _with_decisions(scenario: Scenario, criteria: Sequence[dict[str, Any]] | Non
                     ) -> list[Policy]:
     """The scenario's policies, adaptive ones fixed to their point's decisions."""
     policies = build_policies(scenario)
-    adaptive = {i: p.name for i, p in enumerate(policies) if isinstance(p, Adaptive)}
+    adaptive = {i: p.name for i, p in enumerate(policies) if _decides_per_point(p)}
     if not adaptive:
         return policies
     if criteria is None:
