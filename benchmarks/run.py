@@ -40,6 +40,8 @@ from benchmarks.workloads import Workload, large_fleet, suite  # noqa: E402
 TARGETS = {"round-robin": 5e7, "predictive": 3e7}
 #: A lossy channel's rate must stay at least this fraction of the same lossless workload's.
 LOSSY_FRACTION = 0.8
+#: The detectors may add at most this fraction to the time of the same workload without them.
+DETECTION_OVERHEAD = 0.3
 PLAIN_LOOP_FACTOR = 200
 CLI_SECONDS = 5.0
 HELP_SECONDS = 1.0
@@ -77,9 +79,9 @@ def _time(workload: Workload, backend: str, repeats: int) -> list[float]:
 
 def _time_paired(workload: Workload, backend: str, repeats: int) -> tuple[list[float],
                                                                           list[float]]:
-    """Times of ``workload`` and of the same workload without its channel, alternated."""
-    from dataclasses import replace
-    twin = replace(workload, channel=None)
+    """Times of ``workload`` and of its twin (the same workload without its channel or
+    its detectors), alternated."""
+    twin = workload.twin
     times, twin_times = [], []
     for _ in range(repeats):
         for target, out in ((workload, times), (twin, twin_times)):
@@ -95,6 +97,9 @@ def _warm_up(engines: list[str]) -> float:
     for backend in engines:
         large_fleet(40, 3, "predictive", shared=True, label="warm-up").simulate(backend)
         large_fleet(8192, 3, "predictive", shared=False, label="warm-up").simulate(backend)
+        # The detectors' kernels and their calibration (computed once per process).
+        large_fleet(40, 3, "predictive", shared=True, label="warm-up",
+                    detect=True).simulate(backend)
     return time.perf_counter() - start
 
 
@@ -122,14 +127,16 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
         if workload.channel is not None:
             entry["channel"] = repr(workload.channel)
             entry["lossless"] = label.replace(f", {workload.channel!r}", "")
+        if workload.twin is not None:
+            entry["twin"] = workload.notes.get("twin", "channel")
         for backend in engines:
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
             engine = "numba" if backend == "compiled" else backend
-            if workload.channel is None:
+            if workload.twin is None:
                 times = _time(workload, engine, reps)
             else:
-                # The channel's cost is a ratio: time the same workload without the
-                # channel in alternation, so that the machine's drift cancels.
+                # A stage's cost is a ratio: time the same workload without it in
+                # alternation, so that the machine's drift cancels.
                 times, twin = _time_paired(workload, engine, reps)
                 entry.setdefault("paired_lossless", {})[backend] = twin
             rate = workload.system_steps / float(np.median(times))
@@ -141,8 +148,8 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
 
 
 def lossy_ratio(row: dict, backend: str = "compiled") -> float:
-    """A lossy row's rate over that of the same workload without the channel, from the
-    median times of the two, measured in alternation."""
+    """A paired row's rate over that of its twin (the same workload without the channel
+    or the detectors), from the median times of the two, measured in alternation."""
     lossy = float(np.median(row["engines"][backend]["seconds"]))
     return float(np.median(row["paired_lossless"][backend])) / lossy
 
@@ -165,8 +172,9 @@ def format_table(rows: list[dict]) -> str:
     notes = [f"{row['workload'].split(',')[0]}: policies {', '.join(row['policies'])}"
              for row in rows if len(row["policies"]) > 1]
     notes += [f"{row['workload']}: {lossy_ratio(row, backend):.2f} of the rate without the "
-              f"channel ({backend}, timed in alternation)"
-              for row in rows if row.get("channel") for backend in row["engines"]]
+              f"{row['twin'] if row['twin'] == 'channel' else 'detectors'} ({backend}, timed "
+              f"in alternation; {1 / lossy_ratio(row, backend):.2f} times the time)"
+              for row in rows if row.get("twin") for backend in row["engines"]]
     return "\n".join(lines + [""] + notes)
 
 
@@ -243,14 +251,20 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             lines.append(f"{'meets' if factor >= PLAIN_LOOP_FACTOR else 'BELOW'}: (a) "
                          f"{factor:.0f}x the plain loop (target {PLAIN_LOOP_FACTOR}x)")
         else:
-            target = TARGETS[row["policies"][0]]
+            target = TARGETS[row["policies"][0].removesuffix("-detected")]
             lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
                          f"{rate:.3g} (target {target:.0e})")
-            if row.get("channel"):
+            if row.get("twin") == "channel":
                 ratio = lossy_ratio(row)
                 lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
                              f"{row['workload']}: {ratio:.2f} of the lossless rate, timed "
                              f"in alternation (target {LOSSY_FRACTION})")
+            elif row.get("twin") == "detection":
+                added = 1 / lossy_ratio(row) - 1
+                lines.append(f"{'meets' if added <= DETECTION_OVERHEAD else 'ABOVE'}: "
+                             f"{row['workload']}: the detectors add {100 * added:.0f}% to the "
+                             f"time, timed in alternation (target at most "
+                             f"{100 * DETECTION_OVERHEAD:.0f}%)")
     if cli is not None and cli["runs"] == 1000:
         run, help_ = float(np.median(cli["run"])), float(np.median(cli["help"]))
         lines.append(f"{'meets' if run < CLI_SECONDS else 'BELOW'}: commsched run "

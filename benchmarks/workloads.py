@@ -8,7 +8,9 @@
 (b) and (c) scale the paper's network: ``K_per = N / 4`` and ``K_pred = N / 10`` slots,
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
 (b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
-the channel stage's cost against the same workload without it.
+the channel stage's cost against the same workload without it; and with change detection
+(the same policy with ``changes = "detected"``, default ``[detection]`` settings): the
+detectors' cost against the same workload without them.
 """
 
 from __future__ import annotations
@@ -38,6 +40,9 @@ class Workload:
     seed: int = 1
     notes: dict = field(default_factory=dict)
     channel: Channel | None = None
+    #: The same workload without what this row measures the cost of (its channel, its
+    #: detectors), timed in alternation with it; None: no such twin.
+    twin: Workload | None = None
 
     @property
     def system_steps(self) -> int:
@@ -73,7 +78,9 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 
     scenario = get_experiment("paper-synthetic").replace({"scenario.runs": runs})
     plant = build_plant(scenario)
-    policies = build_policies(scenario)
+    # The policies that know the changes (the one that detects them runs on the numpy
+    # engine: its criterion decides per run between steps).
+    policies = [p for p in build_policies(scenario) if p.changes == "known"]
     seed = scenario_seed(scenario, 1)
     s = scenario["scenario"]
     return Workload(f"(a) paper-synthetic, N={plant.systems}, {len(policies)} policies",
@@ -82,17 +89,28 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 
 
 def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
-                label: str, channel: Channel | None = None) -> Workload:
-    """Workloads (b) and (c): one policy on a large fleet, one replicate."""
+                label: str, channel: Channel | None = None,
+                detect: bool = False) -> Workload:
+    """Workloads (b) and (c): one policy on a large fleet, one replicate (with ``detect``,
+    the same policy with detected changes, default detection settings)."""
+    from commsched.detection import detected
     rng = np.random.default_rng(2023)
     A = stable_matrix(rng) if shared else stable_matrices(rng, systems)
     plant = LinearFleet(A, covariance=VARIANCE, systems=systems)
     scheme = (RoundRobin(max(1, systems // 4), DELTA) if policy == "round-robin"
               else Predictive(max(1, systems // 10), DELTA))
     lossy = "" if channel is None else f", {channel!r}"
-    return Workload(f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, "
-                    f"{policy}{lossy}", plant, [scheme], runs=1, steps=steps,
-                    channel=channel)
+    label = f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, " \
+            f"{policy}{lossy}"
+    if detect:
+        twin = Workload(label, plant, [scheme], runs=1, steps=steps)
+        return Workload(f"{label}, detecting", plant, [detected(scheme)], runs=1,
+                        steps=steps, twin=twin, notes={"twin": "detection"})
+    workload = Workload(label, plant, [scheme], runs=1, steps=steps, channel=channel)
+    if channel is not None:
+        workload.twin = Workload(label, plant, [scheme], runs=1, steps=steps)
+        workload.notes["twin"] = "channel"
+    return workload
 
 
 def suite(quick: bool = False) -> list[Workload]:
@@ -108,6 +126,10 @@ def suite(quick: bool = False) -> list[Workload]:
         for policy in ("round-robin", "predictive"):
             rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                     channel=channel))
+    for shared in (True, False):
+        for policy in ("round-robin", "predictive"):
+            rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)",
+                                    detect=True))
     for policy in ("round-robin", "predictive"):
         rows.append(large_fleet(size_c, steps_c, policy, shared=True, label="(c)"))
     return rows

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, DetectionWarning, check_choice, check_int, check_real
-from .identification import fit_windows
+from .identification import WINDOW_CONDITION_LIMIT
 from .systems.base import Plant, SystemParameters, noise_factor
 
 __all__ = ["CALIBRATIONS", "CHANGES", "DETECTION_METHODS", "CusumDesign", "DetectionRun", "DetectionSettings",
@@ -595,6 +595,165 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
                          p_scale=p_scale, p_mean=p_mean)
 
 
+def _dismissal_limits(null: Any, length: int, state_dim: int, level: float) -> np.ndarray:
+    """Critical values for dismissing an alarm where a window completes (in the sensors'
+    stage, :func:`dismissals`): ``[smallest Wilks ratio, scale low, scale high, largest
+    mean ratio, window length, smallest pivot ratio]``. A window whose tests all pass them
+    is dismissed there; any other goes to :func:`select_models`."""
+    n, L = state_dim, length
+    each = level / 3
+    if L < 2 * n:
+        return np.array([np.inf, 0.0, 0.0, 0.0, -1.0, 1.0])
+    if isinstance(null, SimulatedNull):
+        log_ratio, scale, mean_ratio = null._samples(L)
+        lowest = math.exp(float(np.quantile(log_ratio, each))) if log_ratio.size else np.inf
+        return np.array([lowest, float(np.quantile(scale, each / 2)),
+                         float(np.quantile(scale, 1 - each / 2)),
+                         float(np.quantile(mean_ratio, 1 - each)), float(L),
+                         1.0 / WINDOW_CONDITION_LIMIT])
+    from scipy.special import chdtri, fdtri
+    low, high = -1.0, 0.0
+    while _wilks_p_value(np.array([low]), n, n, L - n)[0] >= each:
+        low *= 2.0
+    for _ in range(80):
+        middle = 0.5 * (low + high)
+        if _wilks_p_value(np.array([middle]), n, n, L - n)[0] >= each:
+            high = middle
+        else:
+            low = middle
+    # Dismiss only clearly inside: the root's upper end.
+    return np.array([math.exp(high), float(chdtri(n * L, 1 - each / 2)),
+                     float(chdtri(n * L, each / 2)), float(fdtri(n, n * (L - 1), 1 - each)),
+                     float(L), 1.0 / WINDOW_CONDITION_LIMIT])
+
+
+def dismissals(sums: np.ndarray, A: np.ndarray, whitening: np.ndarray, mean: np.ndarray,
+               length: int, limits: np.ndarray) -> np.ndarray:
+    """The stage's verdict on complete windows: 1 dismissed (every test passes its
+    critical value), 2 for :func:`select_models` to decide.
+
+    The numpy form of :func:`commsched._fast.detection.decide_window`, operation for
+    operation (explicit Cholesky factors, the Wilks ratio as a product of squared ratios
+    of their diagonals), so that both engines dismiss the same alarms.
+
+    Parameters
+    ----------
+    sums : ndarray, shape (M, 3 n^2 + 2 n)
+    A, whitening : ndarray, shape (M, n, n)
+    mean : ndarray, shape (M, n)
+    length : int
+    limits : ndarray, shape (6,)
+        From :func:`_dismissal_limits`.
+    """
+    M = sums.shape[0]
+    n = A.shape[-1]
+    nn = n * n
+    verdict = np.full(M, 2, dtype=np.uint8)
+    if M == 0:
+        return verdict
+    ok = np.ones(M, dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        S = [sums[:, j] for j in range(sums.shape[1])]
+        P = [[None] * n for _ in range(n)]
+        Q = [[None] * n for _ in range(n)]
+        for p in range(n):
+            for q in range(n):
+                acc = A[:, p, 0] * S[nn + q]
+                acc2 = A[:, p, 0] * S[q]
+                for m in range(1, n):
+                    acc = acc + A[:, p, m] * S[nn + m * n + q]
+                    acc2 = acc2 + A[:, p, m] * S[m * n + q]
+                P[p][q], Q[p][q] = acc, acc2
+        E0 = [[None] * n for _ in range(n)]
+        for p in range(n):
+            for q in range(p + 1):
+                acc = Q[p][0] * A[:, q, 0]
+                for m in range(1, n):
+                    acc = acc + Q[p][m] * A[:, q, m]
+                E0[p][q] = ((S[2 * nn + p * n + q] - P[p][q]) - P[q][p]) + acc
+
+        def cholesky(entry):
+            factor = [[None] * n for _ in range(n)]
+            good = np.ones(M, dtype=bool)
+            for q in range(n):
+                d = entry(q, q)
+                for m in range(q):
+                    d = d - factor[q][m] * factor[q][m]
+                good &= d > 0.0
+                factor[q][q] = np.sqrt(np.where(d > 0.0, d, 1.0))
+                for p in range(q + 1, n):
+                    v = entry(p, q)
+                    for m in range(q):
+                        v = v - factor[p][m] * factor[q][m]
+                    factor[p][q] = v / factor[q][q]
+            return factor, good
+
+        L0, good0 = cholesky(lambda p, q: E0[p][q])
+        Lx, goodx = cholesky(lambda p, q: S[p * n + q])
+        ok &= good0 & goodx
+        smallest = Lx[0][0]
+        largest = Lx[0][0]
+        for q in range(1, n):
+            smallest = np.minimum(smallest, Lx[q][q])
+            largest = np.maximum(largest, Lx[q][q])
+        ok &= (smallest / largest) * (smallest / largest) > limits[5]
+        theta = [[None] * n for _ in range(n)]
+        for q in range(n):
+            for p in range(n):
+                v = S[nn + p * n + q]
+                for m in range(p):
+                    v = v - Lx[p][m] * theta[m][q]
+                theta[p][q] = v / Lx[p][p]
+            for p in range(n - 1, -1, -1):
+                v = theta[p][q]
+                for m in range(n - 1, p, -1):
+                    v = v - Lx[m][p] * theta[m][q]
+                theta[p][q] = v / Lx[p][p]
+        E = [[None] * n for _ in range(n)]
+        for p in range(n):
+            for q in range(p + 1):
+                acc = S[nn + p] * theta[0][q]
+                for m in range(1, n):
+                    acc = acc + S[nn + m * n + p] * theta[m][q]
+                E[p][q] = S[2 * nn + p * n + q] - acc
+        LE, goodE = cholesky(lambda p, q: E[p][q])
+        ok &= goodE
+        ratio = np.ones(M)
+        for q in range(n):
+            f = LE[q][q] / L0[q][q]
+            ratio = ratio * (f * f)
+        ok &= ratio >= limits[0]
+        total, average = [], []
+        for p in range(n):
+            acc = A[:, p, 0] * S[3 * nn]
+            for m in range(1, n):
+                acc = acc + A[:, p, m] * S[3 * nn + m]
+            total.append(S[3 * nn + n + p] - acc)
+            average.append(total[p] / length)
+        scale = np.zeros(M)
+        spread = np.zeros(M)
+        for p in range(n):
+            for j in range(n):
+                for q in range(n):
+                    e0 = E0[j][q] if q <= j else E0[q][j]
+                    c = ((e0 - total[j] * mean[:, q]) - mean[:, j] * total[q]) \
+                        + (length * mean[:, j]) * mean[:, q]
+                    c2 = e0 - total[j] * average[q]
+                    scale = scale + (whitening[:, p, j] * c) * whitening[:, p, q]
+                    spread = spread + (whitening[:, p, j] * c2) * whitening[:, p, q]
+        ok &= (limits[1] <= scale) & (scale <= limits[2])
+        offset = np.zeros(M)
+        for p in range(n):
+            acc = np.zeros(M)
+            for j in range(n):
+                acc = acc + whitening[:, p, j] * (average[j] - mean[:, j])
+            offset = offset + acc * acc
+        own = spread / (n * (length - 1))
+        ok &= (length * offset) / (n * own) <= limits[3]
+    verdict[ok] = 1
+    return verdict
+
+
 # -- calibration by simulation ------------------------------------------------------------
 
 #: Where the simulated calibration draws from (fixed: a property of the detector's
@@ -1007,9 +1166,12 @@ class DetectionRun:
         # Windows: slot per (run, system), or -1; data rows 0 .. length are x(start + j).
         self.window_slot = np.full((runs, N), -1, dtype=np.int64)
         self.window_start = np.zeros(8, dtype=np.int64)
-        self._window_length = np.zeros(8, dtype=np.int64)
+        self.window_length = np.zeros(8, dtype=np.int64)
         self._window_owner = np.full((8, 2), -1, dtype=np.int64)
-        self._window_stage = np.zeros(8, dtype=np.int64)     # 1: first window, 2: refining
+        # Events of windows complete at a step, set by the stage: 1 dismissed there,
+        # 2 for finish_step to decide.
+        self.events = np.zeros((runs, N), dtype=np.uint8)
+        self.window_stage = np.zeros(8, dtype=np.int64)     # 1: first window, 2: refining
         self._window_base = np.full(8, -1, dtype=np.int64)   # the model when it opened
         self._window_decided = np.zeros(8, dtype=np.int64)
         self._window_moved = np.zeros(8, dtype=bool)
@@ -1036,6 +1198,7 @@ class DetectionRun:
         else:
             self.design = cusum_design(n, settings.shift, settings.false_alarm_rate)
         self.thresholds = self.design.array
+        self.limits = _dismissal_limits(self.null, settings.window, n, settings.test_level)
         self.notify: dict[int, np.ndarray] = {}
 
     # -- models ------------------------------------------------------------------------
@@ -1210,7 +1373,23 @@ class DetectionRun:
             for a in range(n):
                 sums[slot, 3 * n * n + a] = sums[slot, 3 * n * n + a] + before[:, a]
                 sums[slot, 3 * n * n + n + a] = sums[slot, 3 * n * n + n + a] + after[:, a]
+            complete = step + 1 - self.window_start[slot] == self.window_length[slot]
+            if complete.any():
+                self._judge(rows[complete], cols[complete], slot[complete])
         self.x[...] = following
+
+    def _judge(self, rows: np.ndarray, cols: np.ndarray, slots: np.ndarray) -> None:
+        """Events of windows complete at this step (the compiled stage's
+        ``_verdict``): first windows of the configured length are dismissed here when their
+        tests pass; the rest are left to :meth:`finish_step`."""
+        verdict = np.full(rows.size, 2, dtype=np.uint8)
+        mine = (self.window_stage[slots] == 1) & (self.window_length[slots] == self.limits[4])
+        if mine.any():
+            ids = self.det_id[rows[mine], cols[mine]]
+            A, _, mean, whitening = self._models(ids, cols[mine])
+            verdict[mine] = dismissals(self.window_sums[slots[mine]], A, whitening, mean,
+                                       int(self.limits[4]), self.limits)
+        self.events[rows, cols] = verdict
 
     # -- after every step (both engines) -----------------------------------------------
     def finish_step(self, step: int) -> dict[int, np.ndarray]:
@@ -1234,12 +1413,20 @@ class DetectionRun:
             opening = self.window_slot[rows, cols] < 0
             if opening.any():
                 self._open(step + 1, rows[opening], cols[opening])
-        # Windows complete with this step's state.
-        length = self._window_length
-        active = self._window_owner[:, 0] >= 0
-        closing = np.flatnonzero(active & (self.window_start + length == step + 1))
-        if closing.size:
-            self._close(step, closing, notify)
+        # Windows complete with this step's state: dismissed by the stage, or decided here.
+        flat = np.flatnonzero(self.events.ravel())
+        if flat.size:
+            rows, cols = np.divmod(flat, self.systems)
+            kinds = self.events.ravel()[flat]
+            self.events.ravel()[flat] = 0
+            slots = self.window_slot[rows, cols]
+            dismissed = kinds == 1
+            if dismissed.any():
+                self._finish_windows(step, slots[dismissed], rows[dismissed],
+                                     cols[dismissed], np.full(int(dismissed.sum()),
+                                                              DISMISSED))
+            if not dismissed.all():
+                self._close(step, slots[~dismissed], notify)
         return {p: np.unique(np.concatenate(runs)) for p, runs in notify.items()}
 
     def _open(self, start: int, rows: np.ndarray, cols: np.ndarray) -> None:
@@ -1248,11 +1435,11 @@ class DetectionRun:
             old = self.window_start.shape[0]
             new = 2 * old
             self.window_start = np.concatenate([self.window_start, np.zeros(old, np.int64)])
-            self._window_length = np.concatenate([self._window_length,
+            self.window_length = np.concatenate([self.window_length,
                                                   np.zeros(old, np.int64)])
             self._window_owner = np.concatenate([self._window_owner,
                                                  np.full((old, 2), -1, np.int64)])
-            for name, fill in (("_window_stage", 0), ("_window_base", -1),
+            for name, fill in (("window_stage", 0), ("_window_base", -1),
                                ("_window_decided", 0)):
                 array = getattr(self, name)
                 setattr(self, name, np.concatenate([array, np.full(old, fill, np.int64)]))
@@ -1264,10 +1451,10 @@ class DetectionRun:
         slots = np.array([self._free_slots.pop() for _ in range(count)], dtype=np.int64)
         self.window_slot[rows, cols] = slots
         self.window_start[slots] = start
-        self._window_length[slots] = self.settings.window
+        self.window_length[slots] = self.settings.window
         self._window_owner[slots, 0] = rows
         self._window_owner[slots, 1] = cols
-        self._window_stage[slots] = 1
+        self.window_stage[slots] = 1
         self._window_base[slots] = self.det_id[rows, cols]
         self.det_status[rows, cols] |= WINDOW
         self.window_sums[slots] = 0.0
@@ -1296,8 +1483,8 @@ class DetectionRun:
     def _close(self, step: int, slots: np.ndarray, notify: dict) -> None:
         settings, n = self.settings, self.state_dim
         rows, cols = self._window_owner[slots, 0], self._window_owner[slots, 1]
-        lengths = self._window_length[slots]
-        stages = self._window_stage[slots]
+        lengths = self.window_length[slots]
+        stages = self.window_stage[slots]
         kinds = np.empty(slots.size, dtype=np.int64)
         moved = np.zeros(slots.size, dtype=bool)
         changed = np.zeros(slots.size, dtype=bool)
@@ -1334,24 +1521,32 @@ class DetectionRun:
                 j = int(np.flatnonzero(postponed)[0])
                 self._postponed_first = (int(rows[j]), int(cols[j]), step + 1,
                                          int(lengths[j]))
-            self._window_length[slots[postponed]] += settings.window
+            self.window_length[slots[postponed]] += settings.window
         refine = first & (kinds >= RESCALED) & (settings.refine_window > lengths)
         if refine.any():
             grow = slots[refine]
-            self._window_stage[grow] = 2
-            self._window_length[grow] = settings.refine_window
+            self.window_stage[grow] = 2
+            self.window_length[grow] = settings.refine_window
             self._window_decided[grow] = np.where(changed[refine], REFITTED, kinds[refine])
             self._window_moved[grow] = moved[refine]
         done = ~(postponed | refine)
-        finished = slots[done]
-        np.add.at(self._paused, rows[done], step + 1 - self.window_start[finished])
-        self._spans.append((rows[done], cols[done], self.window_start[finished].copy(),
-                            step + 1))
-        self.window_slot[rows[done], cols[done]] = -1
-        self._window_owner[finished] = -1
-        self._free_slots.extend(int(s) for s in finished)
-        self._windows.append((rows, cols, np.where(first, kinds, np.where(kinds >= RESCALED, REFINED, DISMISSED)),
-                              step + 1, self.window_start[slots].copy()))
+        logged = np.where(first, kinds, np.where(kinds >= RESCALED, REFINED, DISMISSED))
+        if not done.all():
+            self._windows.append((rows[~done], cols[~done], logged[~done], step + 1,
+                                  self.window_start[slots[~done]].copy()))
+        self._finish_windows(step, slots[done], rows[done], cols[done], logged[done])
+
+    def _finish_windows(self, step: int, slots: np.ndarray, rows: np.ndarray,
+                        cols: np.ndarray, logged: np.ndarray) -> None:
+        """Log and free finished windows; their sensors test again from the next step."""
+        starts = self.window_start[slots].copy()
+        self._windows.append((rows, cols, logged, step + 1, starts))
+        np.add.at(self._paused, rows, step + 1 - starts)
+        self._spans.append((rows, cols, starts, step + 1))
+        self.window_slot[rows, cols] = -1
+        self.det_status[rows, cols] &= ~np.uint8(WINDOW)
+        self._window_owner[slots] = -1
+        self._free_slots.extend(slots.tolist())
 
     def _adopt(self, step: int, rows: np.ndarray, cols: np.ndarray, model: np.ndarray,
                numbers: np.ndarray, notify: dict) -> None:

@@ -21,14 +21,18 @@ Arrays these functions write come as arguments (never unpacked from a tuple insi
 prange body, where numba would lose the writes); what they only read comes in the tuples
 ``estimation = (est_id, est_flag, pool_A, A0, sensor)`` and ``detection = (det_id,
 det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool_A,
-pool_whitening, pool_mean, thresholds, isotropic, has_mean)``. ``sensor`` (R, N, n + 2)
+pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length, window_stage,
+limits)``. ``sensor`` (R, N, n + 2)
 holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower); the bits of
 ``det_status`` say which of ``det_id`` and ``window_slot`` need reading (1: the model's
 ``A`` differs from the plant's, 2: a re-identified model, 4: a window collects), so that
-the common case reads neither.
+the common case reads neither. A window complete at a step gets an event (``events``,
+written): 1 when :func:`decide_window` dismisses its alarm here, 2 when Python decides.
 """
 
 from __future__ import annotations
+
+import math
 
 from numba import njit
 
@@ -93,12 +97,14 @@ def apply_correction(p, r, i, error, corr):
 
 
 @njit(inline="always")
-def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch):
+def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
+                 events, work):
     """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
     lo]``): test, alarm, move the states to ``x(k+1)``, add the transition to the sums of
     open windows (:func:`commsched.identification.window_sums`' layout)."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
-     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean) = detection
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
+     window_stage, limits) = detection
     n = states.shape[2] - 2
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
@@ -182,6 +188,11 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             for p in range(n):
                 window_sums[slot, 3 * n * n + p] += states[r, i, p]
                 window_sums[slot, 3 * n * n + n + p] += scratch[0, p]
+            if k + 1 - window_start[slot] == window_length[slot]:
+                events[r, i] = _verdict(window_sums, slot, model, i, A0, a0, pool_A,
+                                        inverse_std0, isotropic, whitening0,
+                                        pool_whitening, mean0, has_mean, pool_mean,
+                                        window_length, window_stage, limits, work)
         for j in range(n):
             states[r, i, j] = scratch[0, j]
 
@@ -235,11 +246,13 @@ def _accumulate4(window_sums, slot, before, after):
 
 
 @njit(inline="always")
-def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection):
+def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
+                  work):
     """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
     operations in the same order."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
-     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean) = detection
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
+     window_stage, limits) = detection
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
     M = _transition4(A, 0)
@@ -303,3 +316,167 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
         states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3] = y0, y1, y2, y3
         if slot >= 0:
             _accumulate4(window_sums, slot, (x0, x1, x2, x3), (y0, y1, y2, y3))
+            if k + 1 - window_start[slot] == window_length[slot]:
+                events[r, i] = _verdict(window_sums, slot, model, i, A0,
+                                        i if A0.shape[0] > 1 else 0, pool_A, inverse_std0,
+                                        isotropic, whitening0, pool_whitening, mean0,
+                                        has_mean, pool_mean, window_length, window_stage,
+                                        limits, work)
+
+
+@njit(inline="always")
+def _verdict(window_sums, slot, model, i, A0, a0, pool_A, inverse_std0, isotropic,
+             whitening0, pool_whitening, mean0, has_mean, pool_mean, window_length,
+             window_stage, limits, work):
+    """The event of a window complete at this step: 1 dismissed here (a first window of
+    the configured length whose tests all pass), 2 for Python to decide."""
+    if window_stage[slot] != 1 or window_length[slot] != limits[4]:
+        return 2
+    inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
+    return decide_window(window_sums, slot, model, i, A0, a0, pool_A, inverse, isotropic,
+                         whitening0, pool_whitening, mean0, has_mean, pool_mean,
+                         window_length[slot], limits, work)
+
+
+@njit(inline="always")
+def _whitening_entry(model, i, p, q, inverse, isotropic, whitening0, pool_whitening):
+    """Entry (p, q) of the whitening of system ``i``'s model ``model``."""
+    if model >= 0:
+        return pool_whitening[model, p, q]
+    if isotropic:
+        return inverse if p == q else 0.0
+    return whitening0[i, p, q]
+
+
+@njit
+def decide_window(sums, slot, model, i, A0, a0, pool_A, inverse, isotropic, whitening0,
+                  pool_whitening, mean0, has_mean, pool_mean, length, limits, work):
+    """Whether a complete window dismisses its alarm: 1 dismissed, 2 left to Python.
+
+    The three tests of :func:`commsched.detection.select_models` against critical values
+    (``limits``: the smallest Wilks ratio, the scale's two bounds, the mean's bound),
+    from the window's sums and the model it tests, with explicit formulas (Cholesky
+    factors, products of ratios instead of logarithms) that the numpy form
+    (:func:`commsched.detection.dismissals`) repeats operation for operation. A window
+    whose matrices are not clearly positive definite is left to Python. ``work`` is
+    scratch of shape (8, n, n).
+    """
+    n = work.shape[1]
+    nn = n * n
+    # work[0] = A, work[1] = A sxy, work[2] = A sxx, work[3] = E0, work[4] = L0,
+    # work[5] = Lx, work[6] = theta, work[7] = LE.
+    for p in range(n):
+        for q in range(n):
+            work[0, p, q] = pool_A[model, p, q] if model >= 0 else A0[a0, p, q]
+    for p in range(n):
+        for q in range(n):
+            acc = work[0, p, 0] * sums[slot, nn + q]
+            acc2 = work[0, p, 0] * sums[slot, q]
+            for m in range(1, n):
+                acc += work[0, p, m] * sums[slot, nn + m * n + q]
+                acc2 += work[0, p, m] * sums[slot, m * n + q]
+            work[1, p, q] = acc
+            work[2, p, q] = acc2
+    for p in range(n):
+        for q in range(p + 1):
+            acc = work[2, p, 0] * work[0, q, 0]
+            for m in range(1, n):
+                acc += work[2, p, m] * work[0, q, m]
+            work[3, p, q] = ((sums[slot, 2 * nn + p * n + q] - work[1, p, q]) - work[1, q, p]) \
+                + acc
+    # Cholesky factors of E0 (work[4]) and of sxx (work[5]).
+    for which in range(2):
+        target = 4 if which == 0 else 5
+        for q in range(n):
+            d = work[3, q, q] if which == 0 else sums[slot, q * n + q]
+            for m in range(q):
+                d -= work[target, q, m] * work[target, q, m]
+            if not d > 0.0:
+                return 2
+            work[target, q, q] = math.sqrt(d)
+            for p in range(q + 1, n):
+                v = work[3, p, q] if which == 0 else sums[slot, p * n + q]
+                for m in range(q):
+                    v -= work[target, p, m] * work[target, q, m]
+                work[target, p, q] = v / work[target, q, q]
+    smallest = largest = work[5, 0, 0]
+    for q in range(1, n):
+        smallest = min(smallest, work[5, q, q])
+        largest = max(largest, work[5, q, q])
+    if not (smallest / largest) * (smallest / largest) > limits[5]:
+        return 2
+    # theta = sxx^-1 sxy, column by column (forward, then back substitution).
+    for q in range(n):
+        for p in range(n):
+            v = sums[slot, nn + p * n + q]
+            for m in range(p):
+                v -= work[5, p, m] * work[6, m, q]
+            work[6, p, q] = v / work[5, p, p]
+        for p in range(n - 1, -1, -1):
+            v = work[6, p, q]
+            for m in range(n - 1, p, -1):
+                v -= work[5, m, p] * work[6, m, q]
+            work[6, p, q] = v / work[5, p, p]
+    # E = syy - sxy' theta (lower triangle, into work[7] first), and its Cholesky factor.
+    for p in range(n):
+        for q in range(p + 1):
+            acc = sums[slot, nn + p] * work[6, 0, q]
+            for m in range(1, n):
+                acc += sums[slot, nn + m * n + p] * work[6, m, q]
+            work[7, p, q] = sums[slot, 2 * nn + p * n + q] - acc
+    for q in range(n):
+        d = work[7, q, q]
+        for m in range(q):
+            d -= work[7, q, m] * work[7, q, m]
+        if not d > 0.0:
+            return 2
+        work[7, q, q] = math.sqrt(d)
+        for p in range(q + 1, n):
+            v = work[7, p, q]
+            for m in range(q):
+                v -= work[7, p, m] * work[7, q, m]
+            work[7, p, q] = v / work[7, q, q]
+    ratio = 1.0
+    for q in range(n):
+        f = work[7, q, q] / work[4, q, q]
+        ratio *= f * f
+    if not ratio >= limits[0]:
+        return 2
+    # The residuals' sum t (work[1, 0]), their mean (work[1, 1]) and the mean's offset.
+    for p in range(n):
+        acc = work[0, p, 0] * sums[slot, 3 * nn]
+        for m in range(1, n):
+            acc += work[0, p, m] * sums[slot, 3 * nn + m]
+        work[1, 0, p] = sums[slot, 3 * nn + n + p] - acc
+        work[1, 1, p] = work[1, 0, p] / length
+        mu = (pool_mean[model, p] if model >= 0 else (mean0[i, p] if has_mean else 0.0))
+        work[1, 2, p] = mu
+    scale = 0.0
+    spread = 0.0
+    for p in range(n):
+        for j in range(n):
+            for q in range(n):
+                e0 = work[3, j, q] if q <= j else work[3, q, j]
+                c = ((e0 - work[1, 0, j] * work[1, 2, q]) - work[1, 2, j] * work[1, 0, q]) \
+                    + (length * work[1, 2, j]) * work[1, 2, q]
+                c2 = e0 - work[1, 0, j] * work[1, 1, q]
+                tj = _whitening_entry(model, i, p, j, inverse, isotropic, whitening0,
+                                      pool_whitening)
+                tq = _whitening_entry(model, i, p, q, inverse, isotropic, whitening0,
+                                      pool_whitening)
+                scale += (tj * c) * tq
+                spread += (tj * c2) * tq
+    if not (limits[1] <= scale <= limits[2]):
+        return 2
+    offset = 0.0
+    for p in range(n):
+        acc = 0.0
+        for j in range(n):
+            tj = _whitening_entry(model, i, p, j, inverse, isotropic, whitening0,
+                                  pool_whitening)
+            acc += tj * (work[1, 1, j] - work[1, 2, j])
+        offset += acc * acc
+    own = spread / (n * (length - 1))
+    if not (length * offset) / (n * own) <= limits[3]:
+        return 2
+    return 1

@@ -219,7 +219,7 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
 
 def _detection_arrays(detection: Any) -> tuple:
     """The kernels' detection arguments: ``(pending, estimation, sensor, alarm,
-    window_sums, detection)`` (see :mod:`commsched._fast.detection`), from a
+    window_sums, detection, events)`` (see :mod:`commsched._fast.detection`), from a
     :class:`~commsched.detection.DetectionRun` or, for a simulation without detection,
     dummies of the same types."""
     if detection is None:
@@ -229,18 +229,20 @@ def _detection_arrays(detection: Any) -> tuple:
         sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.uint8),
                    np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3, np.zeros(1),
                    floats3, np.zeros((1, 1)), floats3, floats3, np.zeros((1, 1)),
-                   np.zeros(4), False, False)
+                   np.zeros(4), False, False, np.zeros(1, np.int64), np.zeros(1, np.int64),
+                   np.zeros(6))
         return ints3, estimation, floats3, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), \
-            sensors
+            sensors, np.zeros((1, 1), np.uint8)
     pool = detection.pool
     estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0,
                   detection.sensor)
     sensors = (detection.det_id, detection.det_status, detection.window_slot,
                detection.window_start, detection.A0, detection.inverse_std0,
                detection.whitening0, detection.mean0, pool.A, pool.whitening, pool.mean,
-               detection.thresholds, bool(detection.isotropic), detection.has_mean0)
+               detection.thresholds, bool(detection.isotropic), detection.has_mean0,
+               detection.window_length, detection.window_stage, detection.limits)
     return (detection.pending, estimation, detection.sensor, detection.alarm,
-            detection.window_sums, sensors)
+            detection.window_sums, sensors, detection.events)
 
 
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],

@@ -668,7 +668,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                        memory, run_edges, group_edges, rng_state, error, squared, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, phase_system, system_sum, channels_max,
-                       pending, estimation, states, alarm, window_sums, detection):
+                       pending, estimation, states, alarm, window_sums, detection, events):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -708,8 +708,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     pending, estimation, states, alarm, window_sums, detection
         Change detection, when ``options[6]`` (see :mod:`commsched._fast.detection`):
         announcements still pending (P, R, N), the estimators' own models, the sensors'
-        states and CUSUM sums (R, N, n + 2), alarms (R, N), the windows' data and the
-        detectors' models; dummies otherwise.
+        states and CUSUM sums (R, N, n + 2), alarms (R, N), the windows' sums, the
+        detectors' models, and the events of complete windows (R, N); dummies otherwise.
     """
     policies, runs, systems, n = error.shape
     # Names distinct from those of the inlined stages: a prange body must not rebind a
@@ -730,6 +730,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         x = np.empty(n)
         correction = np.empty(n)
         sensor_scratch = np.empty((3, n))
+        decision_work = np.empty((8, n, n))
         top = np.empty(_INSERTION_SLOTS)
         scratch = np.empty(systems)
         # What a cyclic table decides at step k is the same for every run: once per step.
@@ -792,10 +793,11 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                                      medium_keys, runs, systems)
                     if sensing and n == 4:
                         detect_range4(k, r, 0, systems, A, buffer, states, alarm,
-                                      window_sums, detection)
+                                      window_sums, detection, events, decision_work)
                     elif sensing:
                         detect_range(k, r, 0, systems, A, buffer, states, alarm,
-                                     window_sums, detection, sensor_scratch)
+                                     window_sums, detection, sensor_scratch, events,
+                                     decision_work)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
 
 
@@ -976,7 +978,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
                    system_sum, pending, estimation, states, alarm, window_sums,
-                   detection):
+                   detection, events):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     policies, runs, systems, n = error.shape
     policy_plan, policy_delta = schedule[0], schedule[1]     # names: see advance_replicates
@@ -997,6 +999,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
         x = np.empty(n)
         correction = np.empty(n)
         sensor_scratch = np.empty((3, n))
+        decision_work = np.empty((8, n, n))
         for r in range(runs):
             c = r * blocks + b
             state = _draw_residuals(s0, s1, buffer, z, factor, scale, mean, isotropic,
@@ -1031,10 +1034,10 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                              systems)
             if sensing and n == 4:
                 detect_range4(k, r, s0, s1, A, buffer, states, alarm, window_sums,
-                              detection)
+                              detection, events, decision_work)
             elif sensing:
                 detect_range(k, r, s0, s1, A, buffer, states, alarm, window_sums,
-                             detection, sensor_scratch)
+                             detection, sensor_scratch, events, decision_work)
 
 
 @njit(cache=True)
@@ -1072,7 +1075,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                    above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
                    first_nonfinite, phase_run, phase_system, system_sum, pending, estimation,
-                   states, alarm, window_sums, detection):
+                   states, alarm, window_sums, detection, events):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -1106,7 +1109,7 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
                        system_sum, pending, estimation, states, alarm, window_sums,
-                       detection)
+                       detection, events)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, systems)
