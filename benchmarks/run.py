@@ -13,9 +13,9 @@ numpy engine. Each workload also gets its two references, measured in the same r
 plain Python loop (on a reduced size, reported as a rate; for the schedulers the reference
 loop implements: round-robin and predictive triggering) and the rate of drawing its
 standard normals alone (the hardware floor); every row shows its ratio to both. A row with
-a twin (the same workload without its channel, or round-robin on the same fleet) is timed
-in alternation with it, and a second table gives their ratio. Then the peak memory of
-workload (c) at two horizons, and the command line end to end: ``commsched --help``,
+a twin (the same workload without its channel or its detectors, or round-robin on the same
+fleet) is timed in alternation with it, and a second table gives their ratio. Then the peak
+memory of workload (c) at two horizons, and the command line end to end: ``commsched --help``,
 ``commsched run paper-synthetic``, and the large-fleet scenarios
 ``benchmarks/fleet-1e5.toml`` and ``fleet-1e6.toml`` against in-process ``simulate``
 (:mod:`benchmarks.fleet`).
@@ -51,6 +51,8 @@ LOSSY_FRACTION = 0.8
 #: Predictive triggering's rate must stay at least this fraction of round-robin's on the
 #: same large fleet.
 PREDICTIVE_FRACTION = 0.75
+#: The detectors may add at most this fraction to the time of the same workload without them.
+DETECTION_OVERHEAD = 0.3
 PLAIN_LOOP_FACTOR = 200
 CLI_SECONDS = 5.0
 HELP_SECONDS = 1.0
@@ -88,7 +90,8 @@ def _time(workload: Workload, backend: str, repeats: int) -> list[float]:
 
 def _time_paired(workload: Workload, backend: str, repeats: int) -> tuple[list[float],
                                                                           list[float]]:
-    """Times of ``workload`` and of its twin, alternated (the twin first every other
+    """Times of ``workload`` and of its twin (the same workload without its channel or its
+    detectors, or round-robin on the same fleet), alternated (the twin first every other
     time), so that the machine's drift cancels in their ratio."""
     twin = workload.twin
     times, twin_times = [], []
@@ -116,6 +119,9 @@ def _warm_up(engines: list[str]) -> float:
     for backend in engines:
         large_fleet(40, 3, "predictive", shared=True, label="warm-up").simulate(backend)
         large_fleet(8192, 3, "predictive", shared=False, label="warm-up").simulate(backend)
+        # The detectors' kernels and their calibration (computed once per process).
+        large_fleet(40, 3, "predictive", shared=True, label="warm-up",
+                    detect=True).simulate(backend)
     return time.perf_counter() - start
 
 
@@ -145,10 +151,13 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
         if workload.twin is not None:
             entry["twin"] = f"{workload.twin.label}, R={workload.runs}, T={workload.steps}"
             entry["twin_policies"] = [p.name for p in workload.twin.policies]
+            if workload.notes.get("twin"):
+                entry["twin_kind"] = workload.notes["twin"]
         for backend in engines:
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
             engine = "numba" if backend == "compiled" else backend
-            if workload.twin is None or (backend == "numpy" and workload.channel is None):
+            if workload.twin is None or (backend == "numpy" and workload.channel is None
+                                         and workload.notes.get("twin") != "detection"):
                 times = _time(workload, engine, reps)
             else:
                 # A cost relative to the twin is a ratio: the two are timed in alternation.
@@ -163,14 +172,17 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
 
 
 def paired_ratio(row: dict, backend: str = "compiled") -> float:
-    """A row's rate over its twin's (the same workload without the channel, or round-robin
-    on the same fleet), from the median times of the two, measured in alternation."""
+    """A row's rate over its twin's (the same workload without the channel or the
+    detectors, or round-robin on the same fleet), from the median times of the two,
+    measured in alternation."""
     rate = row["system_steps"] / float(np.median(row["engines"][backend]["seconds"]))
     twin = row["system_steps"] / float(np.median(row["paired"][backend]))
     return rate / twin
 
 
 def _twin_name(row: dict) -> str:
+    if row.get("twin_kind") == "detection":
+        return "the rate without the detectors"
     return ("the rate without the channel" if row.get("channel")
             else f"{row['twin_policies'][0]}'s rate")
 
@@ -288,13 +300,19 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             lines.append(f"{'meets' if factor >= PLAIN_LOOP_FACTOR else 'BELOW'}: (a) "
                          f"{factor:.0f}x the plain loop (target {PLAIN_LOOP_FACTOR}x)")
         else:
-            target = TARGETS[row["policies"][0]]
+            target = TARGETS[row["policies"][0].removesuffix("-detected")]
             lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
                          f"{rate:.3g} (target {target:.0e})")
             if "paired" not in row or "compiled" not in row["paired"]:
                 continue
             ratio = paired_ratio(row)
-            if row.get("channel"):
+            if row.get("twin_kind") == "detection":
+                added = 1 / ratio - 1
+                lines.append(f"{'meets' if added <= DETECTION_OVERHEAD else 'ABOVE'}: "
+                             f"{row['workload']}: the detectors add {100 * added:.0f}% to the "
+                             f"time, timed in alternation (target at most "
+                             f"{100 * DETECTION_OVERHEAD:.0f}%)")
+            elif row.get("channel"):
                 lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
                              f"{row['workload']}: {ratio:.2f} of the lossless rate, timed "
                              f"in alternation (target {LOSSY_FRACTION})")
@@ -368,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
           "system-step, shared by the policies of a run\n")
     print(format_table(rows))
     print("\nRates relative to a twin timed in alternation (the same workload without its "
-          "channel, or round-robin on the same fleet), and to the normals floor\n")
+          "channel or its detectors, or round-robin on the same fleet), and to the normals "
+          "floor\n")
     print(format_ratios(rows))
     if memory:
         print("\nPeak memory of workload (c), fresh process per row (statistics stream: "

@@ -8,13 +8,16 @@
 (b) and (c) scale the paper's network: ``K_per = N / 4`` and ``K_pred = N / 10`` slots,
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
 (b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
-the channel stage's cost against the same workload without it; and, with shared A, under
+the channel stage's cost against the same workload without it; with shared A, under
 the schedulers beyond the paper (max-age, whittle and aloha with ``K_per``,
-random-priority with ``K_pred``).
+random-priority with ``K_pred``); and with change detection (the same policy with
+``changes = "detected"``, default ``[detection]`` settings): the detectors' cost against the
+same workload without them.
 
 A workload may name a *twin*, timed in alternation with it so that the machine's drift
-cancels in their ratio: a lossy row's twin is the same workload without the channel, and
-every other large-fleet row's twin is round-robin on the same fleet.
+cancels in their ratio: a lossy row's twin is the same workload without the channel, a
+detecting row's the same workload without the detectors, and every other large-fleet row's
+twin is round-robin on the same fleet.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ class Workload:
     seed: int = 1
     notes: dict = field(default_factory=dict)
     channel: Channel | None = None
+    #: The same workload without what this row measures the cost of (its channel, its
+    #: detectors), timed in alternation with it; None: no such twin.
     twin: Workload | None = None
 
     @property
@@ -81,7 +86,9 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 
     scenario = get_experiment("paper-synthetic").replace({"scenario.runs": runs})
     plant = build_plant(scenario)
-    policies = build_policies(scenario)
+    # The policies that know the changes (the one that detects them runs on the numpy
+    # engine: its criterion decides per run between steps).
+    policies = [p for p in build_policies(scenario) if p.changes == "known"]
     seed = scenario_seed(scenario, 1)
     s = scenario["scenario"]
     return Workload(f"(a) paper-synthetic, N={plant.systems}, {len(policies)} policies",
@@ -111,14 +118,22 @@ def fleet(systems: int, *, shared: bool) -> LinearFleet:
 def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
                 label: str, channel: Channel | None = None,
                 plant: LinearFleet | None = None,
-                twin: Workload | None = None) -> Workload:
+                twin: Workload | None = None, detect: bool = False) -> Workload:
     """Workloads (b) and (c): one policy (a kind of :data:`SCHEDULERS`) on a large fleet,
-    one replicate; ``plant`` reuses a fleet built by :func:`fleet`."""
+    one replicate; ``plant`` reuses a fleet built by :func:`fleet` (with ``detect``, the
+    same policy with detected changes, default detection settings, its twin the same
+    workload without the detectors)."""
     plant = fleet(systems, shared=shared) if plant is None else plant
     lossy = "" if channel is None else f", {channel!r}"
-    return Workload(f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, "
-                    f"{policy}{lossy}", plant, [SCHEDULERS[policy](systems)], runs=1,
-                    steps=steps, channel=channel, twin=twin)
+    label = f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, " \
+            f"{policy}{lossy}"
+    scheme = SCHEDULERS[policy](systems)
+    if detect:
+        from commsched.detection import detected
+        plain = Workload(label, plant, [scheme], runs=1, steps=steps)
+        return Workload(f"{label}, detecting", plant, [detected(scheme)], runs=1,
+                        steps=steps, twin=plain, notes={"twin": "detection"})
+    return Workload(label, plant, [scheme], runs=1, steps=steps, channel=channel, twin=twin)
 
 
 def suite(quick: bool = False) -> list[Workload]:
@@ -139,10 +154,16 @@ def suite(quick: bool = False) -> list[Workload]:
         for policy in ("round-robin", "predictive"):
             lossy = large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                 channel=channel, plant=plant)
-            rows.append(replace(lossy, twin=replace(lossy, channel=None)))
+            rows.append(replace(lossy, twin=replace(lossy, channel=None),
+                                notes={"twin": "channel"}))
     for policy in ("max-age", "whittle", "aloha", "random-priority"):
         rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                 plant=plant, twin=rows[1]))
+    for shared in (True, False):
+        plant = rows[1].plant if shared else rows[3].plant
+        for policy in ("round-robin", "predictive"):
+            rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)",
+                                    plant=plant, detect=True))
     plant = fleet(size_c, shared=True)
     rr = large_fleet(size_c, steps_c, "round-robin", shared=True, label="(c)", plant=plant)
     rows += [rr, large_fleet(size_c, steps_c, "predictive", shared=True, label="(c)",

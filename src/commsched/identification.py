@@ -31,8 +31,12 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["LinearFit", "fit_transition", "one_step_residuals", "residual_statistics",
-           "spectral_radius"]
+__all__ = ["LinearFit", "WindowFit", "fit_sums", "fit_transition", "fit_windows",
+           "one_step_residuals", "residual_statistics", "spectral_radius", "window_sums"]
+
+#: Largest condition number of a window's regressors for a well-posed fit: beyond it, half
+#: of the float64 digits of the solution are noise.
+WINDOW_CONDITION_LIMIT = 1e8
 
 
 def _as_log(field: str, value: Any, *, lag: int) -> np.ndarray:
@@ -267,3 +271,189 @@ def fit_transition(states: Any, inputs: Any = None) -> LinearFit:
         A=A, B=B, residual_mean=mean, residual_covariance=covariance, samples=samples,
         rank=rank, residual_rms=np.sqrt(squared / samples),
         relative_residual=np.sqrt(squared / np.maximum(target_squared, np.finfo(float).tiny)))
+
+
+@dataclass(frozen=True, eq=False)
+class WindowFit:
+    """Least-squares fits ``x(j+1) ~ A x(j)`` of ``M`` short logs, one system each.
+
+    What a sensor re-identifies its model from after a detected change
+    (:mod:`commsched.detection`): each log is one system's states over a window of ``L``
+    transitions.
+
+    Attributes
+    ----------
+    A : ndarray, shape (M, n, n)
+        Identified transition matrices (meaningless where ``well_posed`` is False).
+    residual_mean : ndarray, shape (M, n)
+    residual_covariance : ndarray, shape (M, n, n)
+        Sample covariance of the fit's residuals about their mean (``ddof = 1``).
+    residual_sscp : ndarray, shape (M, n, n)
+        ``sum_j u_j u_j'`` of the residuals ``u_j`` (not centred): the error matrix of the
+        regression, for tests of ``A``.
+    rank : ndarray of int, shape (M,)
+        Numerical rank of each log's regressor matrix (full rank: ``n``).
+    condition : ndarray, shape (M,)
+        Condition number of each regressor matrix (inf where rank-deficient).
+    well_posed : ndarray of bool, shape (M,)
+        Full rank, condition number below :data:`WINDOW_CONDITION_LIMIT`, and at least
+        ``2 n`` transitions, so that the residual covariance of a fitted ``A`` has at
+        least ``n`` degrees of freedom and is positive definite.
+    """
+
+    A: np.ndarray
+    residual_mean: np.ndarray
+    residual_covariance: np.ndarray
+    residual_sscp: np.ndarray
+    rank: np.ndarray
+    condition: np.ndarray
+    well_posed: np.ndarray
+
+
+def fit_windows(states: Any) -> WindowFit:
+    """Identify ``x(j+1) ~ A x(j)`` by least squares on each of ``M`` logs at once.
+
+    The batched counterpart of :func:`fit_transition` for many short logs (one system
+    each, no inputs): the regression is solved through the singular value decomposition
+    of each regressor matrix (the minimum-norm least-squares solution, as
+    :func:`numpy.linalg.lstsq`), so that a rank-deficient log gives a finite answer that
+    ``well_posed`` marks as unusable instead of an error.
+
+    Parameters
+    ----------
+    states : array_like, shape (M, L + 1, n)
+        ``M`` logs of ``L + 1`` consecutive states.
+
+    Returns
+    -------
+    WindowFit
+
+    Raises
+    ------
+    ConfigError
+        When the logs have the wrong shape or non-finite entries.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> A = np.array([[0.9, 0.2], [0.0, 0.7]])
+    >>> rng = np.random.default_rng(0)
+    >>> x = np.zeros((1, 201, 2))
+    >>> for k in range(200):
+    ...     x[0, k + 1] = A @ x[0, k] + 0.1 * rng.standard_normal(2)
+    >>> fit = fit_windows(x)
+    >>> bool(fit.well_posed[0]), bool(np.allclose(fit.A[0], A, atol=0.1))
+    (True, True)
+    """
+    try:
+        states = np.asarray(states, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"states: expected numbers, got {states!r} ({exc})") from None
+    if states.ndim != 3 or states.shape[1] < 2:
+        raise ConfigError(f"states: expected shape (logs, steps + 1, n) with at least 2 "
+                          f"steps, got shape {states.shape}")
+    if not np.all(np.isfinite(states)):
+        raise ConfigError("states: expected finite numbers, got non-finite entries (did a "
+                          "simulation diverge?)")
+    M, L1, n = states.shape
+    L = L1 - 1
+    X, Y = states[:, :-1], states[:, 1:]
+    U, singular, Vt = np.linalg.svd(X, full_matrices=False)      # (M, L, r), (M, r), (M, r, n)
+    largest = singular[:, :1]
+    cutoff = largest * max(L, n) * np.finfo(float).eps
+    kept = singular > cutoff
+    rank = kept.sum(axis=1)
+    inverse = np.where(kept, 1.0 / np.where(kept, singular, 1.0), 0.0)
+    # theta = V diag(1/s) U' Y, shape (M, n, n); A = theta'.
+    theta = np.matmul(np.swapaxes(Vt, -1, -2),
+                      inverse[:, :, None] * np.matmul(np.swapaxes(U, -1, -2), Y))
+    A = np.swapaxes(theta, -1, -2)
+    residuals = Y - np.matmul(X, theta)
+    mean = residuals.mean(axis=1)
+    centred = residuals - mean[:, None]
+    covariance = np.matmul(np.swapaxes(centred, -1, -2), centred) / max(L - 1, 1)
+    covariance = (covariance + np.swapaxes(covariance, -1, -2)) / 2
+    sscp = np.matmul(np.swapaxes(residuals, -1, -2), residuals)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.where(rank == n, largest[:, 0] / singular[:, -1], np.inf)
+    well_posed = (rank == n) & (condition < WINDOW_CONDITION_LIMIT) & (L >= 2 * n)
+    return WindowFit(A=A, residual_mean=mean, residual_covariance=covariance,
+                     residual_sscp=sscp, rank=rank, condition=condition,
+                     well_posed=well_posed)
+
+
+def window_sums(states: Any) -> np.ndarray:
+    """The sufficient statistics of ``M`` logs for :func:`fit_sums`.
+
+    Parameters
+    ----------
+    states : array_like, shape (M, L + 1, n)
+
+    Returns
+    -------
+    ndarray, shape (M, 3 n^2 + 2 n)
+        Per log, with ``x_j`` the regressors and ``y_j = x_{j+1}`` the targets:
+        ``sum x x'``, ``sum x y'``, ``sum y y'`` (row by row), ``sum x``, ``sum y``. The
+        sensors of :mod:`commsched.detection` accumulate the same sums step by step.
+    """
+    states = np.asarray(states, dtype=float)
+    M, _, n = states.shape
+    X, Y = states[:, :-1], states[:, 1:]
+    def outer(a, b):
+        return np.matmul(np.swapaxes(a, -1, -2), b).reshape(M, n * n)
+    return np.concatenate([outer(X, X), outer(X, Y), outer(Y, Y), X.sum(axis=1),
+                           Y.sum(axis=1)], axis=1)
+
+
+def fit_sums(sums: np.ndarray, length: int, state_dim: int) -> WindowFit:
+    """:func:`fit_windows` from the sufficient statistics of the logs (:func:`window_sums`).
+
+    The least-squares solution of the normal equations ``A' = (sum x x')^+ sum x y'``
+    (pseudo-inverse, from the eigen-decomposition); the residual matrix is
+    ``sum y y' - (sum x y')' A'``. Forming the normal equations squares the condition
+    number, so a log is well-posed here when the condition number of ``sum x x'`` is
+    below :data:`WINDOW_CONDITION_LIMIT` (that of the
+    regressors below its square root, 1e4), besides full rank and ``L >= 2 n``.
+
+    Parameters
+    ----------
+    sums : ndarray, shape (M, 3 n^2 + 2 n)
+    length : int
+        ``L``, the transitions in each log.
+    state_dim : int
+        ``n``.
+
+    Returns
+    -------
+    WindowFit
+    """
+    sums = np.asarray(sums, dtype=float)
+    n, L = state_dim, length
+    M = sums.shape[0]
+    sxx = sums[:, :n * n].reshape(M, n, n)
+    sxy = sums[:, n * n:2 * n * n].reshape(M, n, n)
+    syy = sums[:, 2 * n * n:3 * n * n].reshape(M, n, n)
+    sx = sums[:, 3 * n * n:3 * n * n + n]
+    sy = sums[:, 3 * n * n + n:]
+    sxx = (sxx + np.swapaxes(sxx, -1, -2)) / 2
+    values, vectors = np.linalg.eigh(sxx)
+    largest = values[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.where(values[:, 0] > 0, largest / values[:, 0], np.inf)
+    tolerance = np.maximum(largest, np.finfo(float).tiny) * n * np.finfo(float).eps * 10
+    kept = values > tolerance[:, None]
+    rank = kept.sum(axis=1)
+    # The pseudo-inverse from the eigen-decomposition of the symmetric sum x x'.
+    inverse = np.where(kept, 1.0 / np.where(kept, values, 1.0), 0.0)
+    theta = np.matmul(vectors * inverse[:, None, :],
+                      np.matmul(np.swapaxes(vectors, -1, -2), sxy))          # A'
+    A = np.swapaxes(theta, -1, -2)
+    sscp = syy - np.matmul(np.swapaxes(sxy, -1, -2), theta)
+    sscp = (sscp + np.swapaxes(sscp, -1, -2)) / 2
+    mean = (sy - np.matmul(A, sx[:, :, None])[:, :, 0]) / L
+    covariance = (sscp - L * mean[:, :, None] * mean[:, None, :]) / max(L - 1, 1)
+    covariance = (covariance + np.swapaxes(covariance, -1, -2)) / 2
+    well_posed = (rank == n) & (condition < WINDOW_CONDITION_LIMIT) & (L >= 2 * n)
+    return WindowFit(A=A, residual_mean=mean, residual_covariance=covariance,
+                     residual_sscp=sscp, rank=rank, condition=np.sqrt(condition),
+                     well_posed=well_posed)

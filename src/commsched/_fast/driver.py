@@ -86,6 +86,10 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
         return "full traces (traces=True) are kept by the numpy engine only"
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
+    for policy in policies:
+        if type(policy).reidentified is not Policy.reidentified:
+            return (f"policy {policy.name!r} reacts to re-identified models "
+                    "(reidentified()), in Python between steps")
     for policy, state in zip(policies, states, strict=True):
         lowered = policy.lower(context, state)
         if isinstance(lowered, str):
@@ -281,18 +285,50 @@ def _call(kernel: Any, first: int, stop: int, rest: tuple,
         advance(b - a)
 
 
+def _detection_arrays(detection: Any) -> tuple:
+    """The kernels' detection arguments: ``(pending, estimation, sensor, alarm,
+    window_sums, detection, events)`` (see :mod:`commsched._fast.detection`), from a
+    :class:`~commsched.detection.DetectionRun` or, for a simulation without detection,
+    dummies of the same types."""
+    if detection is None:
+        ints3 = np.zeros((1, 1, 1), dtype=np.int64)
+        floats3 = np.zeros((1, 1, 1))
+        estimation = (ints3, np.zeros((1, 1, 1), dtype=np.bool_), floats3, floats3, floats3)
+        sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.uint8),
+                   np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3, np.zeros(1),
+                   floats3, np.zeros((1, 1)), floats3, floats3, np.zeros((1, 1)),
+                   np.zeros(4), False, False, np.zeros(1, np.int64), np.zeros(1, np.int64),
+                   np.zeros(6))
+        return ints3, estimation, floats3, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), \
+            sensors, np.zeros((1, 1), np.uint8)
+    pool = detection.pool
+    estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0,
+                  detection.sensor)
+    sensors = (detection.det_id, detection.det_status, detection.window_slot,
+               detection.window_start, detection.A0, detection.inverse_std0,
+               detection.whitening0, detection.mean0, pool.A, pool.whitening, pool.mean,
+               detection.thresholds, bool(detection.isotropic), detection.has_mean0,
+               detection.window_length, detection.window_stage, detection.limits)
+    return (detection.pending, estimation, detection.sensor, detection.alarm,
+            detection.window_sums, sensors, detection.events)
+
+
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
                       context: PolicyContext, channels: Sequence[ChannelPhase],
                       channel_context: Any, *, runs: int, steps: int,
                       rng: np.random.Generator, per_system: bool,
                       reset: str = "noise",
-                      advance: Callable[[int], None] | None = None) -> Statistics:
+                      advance: Callable[[int], None] | None = None,
+                      detection: Any = None) -> Statistics:
     """Run the kernels; ``rng`` is the generator the numpy engine hands to ``residuals``.
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws
     them, and the channel outcomes from the same keys as the numpy channel shapes, so both
     engines see the same noise and the same losses. ``advance(steps)`` is called as steps
-    finish (the kernels then run in slices of steps; the numbers are the same).
+    finish (the kernels then run in slices of steps; the numbers are the same). With
+    ``detection`` (a :class:`~commsched.detection.DetectionRun`) the kernels advance one
+    step per call and the run's windows, re-identifications and announcements are handled
+    between steps.
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -382,24 +418,35 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             if channel_kind == 2 and previous != 2:
                 medium = phase.shape.init(channel_context).astype(np.uint8)
         options = np.array([*options[:2], per_system, reset == "zero", channel_kind,
-                            plan.tracks_age], dtype=np.int64)
+                            plan.tracks_age, detection is not None], dtype=np.int64)
         channel = (channel_params, medium, keys)
-        if layout.replicate_parallel:
-            _call(kernels.advance_replicates, start, stop, (
-                j, A, factor, scale, mean, options, schedule, channel, memory,
-                layout.run_edges, group_edges, rng_state, error, squared, step_sum,
-                step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum, channels_max), advance)
-        else:
-            _call(kernels.advance_blocks, start, stop, (
-                j, A, factor, scale, mean, options, schedule, channel, memory,
-                layout.system_edges, run_groups.astype(np.int64), rng_state, error, squared,
-                squared.view(np.uint64), work["mode"], work["threshold"], work["quota"],
-                work["hist"], work["candidates"], work["candidate_count"], work["bucket"],
-                work["rank"], work["above"], work["block_sum"], work["block_sent"],
-                work["block_got"], work["block_hit"], work["block_counts"], work["counts"],
-                step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                first_nonfinite, phase_run, phase_system, system_sum, look_ahead), advance)
+        # With detection, one step per call: windows and models change between steps.
+        spans = [(start, stop)] if detection is None else [(k, k + 1)
+                                                           for k in range(start, stop)]
+        for first, last in spans:
+            if detection is not None:
+                detection.start_step(first)
+            sensing = _detection_arrays(detection)
+            if layout.replicate_parallel:
+                _call(kernels.advance_replicates, first, last, (
+                    j, A, factor, scale, mean, options, schedule, channel, memory,
+                    layout.run_edges, group_edges, rng_state, error, squared, step_sum,
+                    step_sum_sq, transmit_count, delivered_count, collision_count,
+                    first_nonfinite, phase_run, phase_system, system_sum, channels_max,
+                    *sensing), advance)
+            else:
+                _call(kernels.advance_blocks, first, last, (
+                    j, A, factor, scale, mean, options, schedule, channel, memory,
+                    layout.system_edges, run_groups.astype(np.int64), rng_state, error,
+                    squared, squared.view(np.uint64), work["mode"], work["threshold"],
+                    work["quota"], work["hist"], work["candidates"], work["candidate_count"],
+                    work["bucket"], work["rank"], work["above"], work["block_sum"],
+                    work["block_sent"], work["block_got"], work["block_hit"],
+                    work["block_counts"], work["counts"], step_sum, step_sum_sq,
+                    transmit_count, delivered_count, collision_count, first_nonfinite,
+                    phase_run, phase_system, system_sum, look_ahead, *sensing), advance)
+            if detection is not None:
+                detection.finish_step(first)
     if not layout.replicate_parallel:
         _last_tally[0] = look_ahead[-1].copy()
 

@@ -51,6 +51,13 @@ from numba.np.random._constants import (
 
 from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
 from ..policies.shapes import _LG, _LN2, _SQRT_HALF  # -ln(1 - u) of the numpy form
+from .detection import (
+    apply_correction,
+    consume_announcement,
+    detect_range,
+    detect_range4,
+    estimator_correction,
+)
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
 # suite checks the resulting stream against numpy's own generator, bit for bit.
@@ -672,14 +679,19 @@ def _contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
 
 @njit(inline="always")
 def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta, ranking,
-            schedule, channel_kind, channel, track_age, age, score, next_score, next_index,
-            per_system, phase_system, g, phase, system_sum, access, counts, choice):
+            schedule, channel, flags, age, score, ahead, phase_system, g, system_sum, access,
+            counts, choice, pending):
     """Stages 1-4 of the pipeline for system ``i``: record the cost, the scheduler's slot,
     the trigger, the channel (contention, then loss); then the age and next score.
-    Returns ``(cost, transmitted, delivered, cursor, collided)``. Loop invariants come in
-    as scalars (hoisted by the caller); ``access`` is ``(probability, stored)``: with
+    Returns ``(cost, transmitted, delivered, state_delivered, cursor, collided)``:
+    ``state_delivered`` is False for a delivered message that carries part of an announced
+    model (``detecting``, :func:`commsched._fast.detection.consume_announcement`). Loop
+    invariants come in as ``flags`` (:func:`_sweep`; hoisted by the caller, and in one
+    tuple: an inlined function takes fewer than 30 arguments); ``ahead`` is what step
+    ``k + 1`` ranks by (:func:`_sweep`); ``access`` is ``(probability, stored)``: with
     ``stored``, the previous step's pass has drawn the random access into ``choice`` (the
     channel, or -1 for no message)."""
+    per_system, _zero, channel_kind, track_age, detecting, phase = flags
     range_low, range_high, lookup, keys = schedule[4], schedule[5], schedule[6], schedule[8]
     s = squared[p, r, i]
     phase_system[g, p, phase, i] += s
@@ -706,15 +718,18 @@ def _stages(p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delt
         channel_params, medium, channel_keys = channel
         delivered = _delivered(delivered, channel_kind, channel_params, medium, channel_keys,
                                k, r, i, squared.shape[1], squared.shape[2])
+    state = delivered
+    if detecting:
+        state = consume_announcement(p, r, i, delivered, pending)
     if track_age:
-        _remember(p, r, i, delivered, age, score, next_score, next_index, lookup)
-    return s, transmit, delivered, cursor, collided
+        _remember(p, r, i, state, age, score, ahead[0], ahead[1], lookup)
+    return s, transmit, delivered, state, cursor, collided
 
 
 @njit(inline="always")
-def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking, ahead,
-           schedule, channel, age, score, flags, phase_system, g, phase, system_sum, x,
-           access, counts, fused, candidates, next_counts, choice):
+def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, ahead, schedule, channel,
+           age, score, flags, phase_system, g, system_sum, x, access, counts, fused,
+           candidates, next_counts, choice, pending, estimation, correction):
     """The pipeline of one policy on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     Record the cost ``||e_i(k)||^2``, decide the slot (scheduler), apply the threshold
@@ -722,23 +737,26 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     new squared error in hand prepare step ``k + 1`` (:func:`_look_ahead`). Returns the
     sum of the recorded costs (left to right), the transmissions, the deliveries, the
     collisions, and the look-ahead counts (NaN, above the window, inside it).
-    ``decision`` is ``(mode, low, high, cursor, threshold, quota)``; ``access`` the
+    ``decision`` is ``(mode, low, high, cursor, threshold, quota, delta, ranking)`` (the
+    threshold and whether the scheduler ranks by a score, in the tuple: an inlined
+    function takes fewer than 30 arguments); ``access`` the
     random access's ``(probability, stored)`` (:func:`_stages`); ``ahead`` what step
     ``k + 1`` ranks and counts: ``(score, score index, fuse, window low, window high,
     window scale, block, delta, access probability, channels, count access, dense
-    window)``; ``flags``
-    the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
-    ages.
+    window)``; ``flags`` the kernel call's invariants: keep per-system sums, zero reset,
+    channel kind, track ages, detecting policies present (their announcements, ``pending``,
+    and estimators with models of their own, ``estimation``:
+    :mod:`commsched._fast.detection`; ``correction`` is scratch), the phase.
     """
     # (Names inside inlined stages differ from the kernels' own: see advance_replicates.
     # The arrays they write come as arguments, not unpacked from a tuple inside a prange
     # body: numba loses writes of an inlined function to arrays unpacked there. Calls to
-    # inlined functions keep at most 30 arguments: CPython passes more as *args, which
-    # numba cannot inline.)
-    mode, low, high, cursor, threshold, quota = decision
-    per_system, reset_zero, channel_kind, track_age = flags
-    next_score, next_index = ahead[0], ahead[1]
+    # inlined functions keep fewer than 30 arguments: CPython passes 30 or more as *args,
+    # which numba cannot inline.)
+    mode, low, high, cursor, threshold, quota, delta, ranking = decision
+    reset_zero, detecting = flags[1], flags[4]
     keys = schedule[8]
+    est_ids, est_flags, est_pool_A, est_A0, est_states = estimation
     shared = A.shape[0] == 1
     total = 0.0
     sent = 0
@@ -751,35 +769,43 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
         M = _matrix4(A, 0)
         blend = mode == _THRESHOLD
         for i in range(lo, hi):
-            s, transmit, delivered, cursor, collided = _stages(
+            s, transmit, delivered, state, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access, counts,
-                choice)
+                ranking, schedule, channel, flags, age, score, ahead, phase_system, g,
+                system_sum, access, counts, choice, pending)
             total += s
             sent += transmit
             got += delivered
             hit += collided
+            corrected = detecting and estimator_correction(
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, est_ids,
+                est_flags, est_pool_A, est_A0, est_states, correction)
             if not shared:
                 M = _matrix4(A, i)
-            s = _advance4(error, p, r, i, M, buffer, i - lo, delivered, reset_zero, blend)
+            s = _advance4(error, p, r, i, M, buffer, i - lo, state, reset_zero, blend)
+            if corrected:
+                s = apply_correction(p, r, i, error, correction)
             squared[p, r, i] = s
             nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
                                              fused, candidates, next_counts, choice, lo, nan,
                                              above, inside)
     else:
         for i in range(lo, hi):
-            s, transmit, delivered, cursor, collided = _stages(
+            s, transmit, delivered, state, cursor, collided = _stages(
                 p, r, i, k, squared, mode, low, high, cursor, threshold, quota, delta,
-                ranking, schedule, channel_kind, channel, track_age, age, score, next_score,
-                next_index, per_system, phase_system, g, phase, system_sum, access, counts,
-                choice)
+                ranking, schedule, channel, flags, age, score, ahead, phase_system, g,
+                system_sum, access, counts, choice, pending)
             total += s
             sent += transmit
             got += delivered
             hit += collided
-            s = _advance(error, p, r, i, A, 0 if shared else i, buffer, i - lo, delivered,
+            corrected = detecting and estimator_correction(
+                p, r, i, error, state, reset_zero, A, 0 if shared else i, est_ids,
+                est_flags, est_pool_A, est_A0, est_states, correction)
+            s = _advance(error, p, r, i, A, 0 if shared else i, buffer, i - lo, state,
                          reset_zero, x)
+            if corrected:
+                s = apply_correction(p, r, i, error, correction)
             squared[p, r, i] = s
             nan, above, inside = _look_ahead(p, r, i, k, s, ahead, keys, squared, score,
                                              fused, candidates, next_counts, choice, lo, nan,
@@ -817,7 +843,8 @@ def _cyclic_decision(k, index, lo, schedule):
 def advance_replicates(first, stop, phase, A, factor, scale, mean, options, schedule, channel,
                        memory, run_edges, group_edges, rng_state, error, squared, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
-                       first_nonfinite, phase_run, phase_system, system_sum, channels_max):
+                       first_nonfinite, phase_run, phase_system, system_sum, channels_max,
+                       pending, estimation, states, alarm, window_sums, detection, events):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -855,6 +882,11 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     system_sum : ndarray, shape (groups, P, T, N), or a dummy when not kept
     channels_max : int
         The most channels of a random-access policy (1 when there is none).
+    pending, estimation, states, alarm, window_sums, detection
+        Change detection, when ``options[6]`` (see :mod:`commsched._fast.detection`):
+        announcements still pending (P, R, N), the estimators' own models, the sensors'
+        states and CUSUM sums (R, N, n + 2), alarms (R, N), the windows' sums, the
+        detectors' models, and the events of complete windows (R, N); dummies otherwise.
     """
     policies, runs, systems, n = error.shape
     # Names distinct from those of the inlined stages: a prange body must not rebind a
@@ -866,12 +898,17 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
-    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    sensing = options[6] != 0
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0, sensing,
+                  phase)
     steps = policy_plan.shape[1]
     for g in prange(group_edges.shape[0] - 1):
         buffer = np.empty((systems, n))
         z = np.empty(n)
         x = np.empty(n)
+        correction = np.empty(n)
+        sensor_scratch = np.empty((3, n))
+        decision_work = np.empty((8, n, n))
         top = np.empty(_INSERTION_SLOTS)
         scratch = np.empty(systems)
         # What a cyclic table decides at step k is the same for every run: once per step.
@@ -921,11 +958,12 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                                  False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False, False)
                         total, sent, got, hit, _nan, _above, _inside = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared,
-                            (mode, low, high, cursor, threshold, quota), policy_delta[p, k],
-                            ranking, ahead, schedule, channel, ranked_age, ranked_score,
-                            invariants, phase_system, g, phase, system_sum, x,
+                            (mode, low, high, cursor, threshold, quota, policy_delta[p, k],
+                             ranking), ahead, schedule, channel, ranked_age, ranked_score,
+                            invariants, phase_system, g, system_sum, x,
                             (access_probability[p, k], False), channel_count, no_fused,
-                            no_candidates, no_counts, no_choice)
+                            no_candidates, no_counts, no_choice, pending, estimation,
+                            correction)
                         run_mean = total / systems
                         step_sum[g, p, k] += run_mean
                         step_sum_sq[g, p, k] += run_mean * run_mean
@@ -938,6 +976,13 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                     if markov:
                         _move_medium(k, r, 0, systems, medium_params, medium_state,
                                      medium_keys, runs, systems)
+                    if sensing and n == 4:
+                        detect_range4(k, r, 0, systems, A, buffer, states, alarm,
+                                      window_sums, detection, events, decision_work)
+                    elif sensing:
+                        detect_range(k, r, 0, systems, A, buffer, states, alarm,
+                                     window_sums, detection, sensor_scratch, events,
+                                     decision_work)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw
 
 
@@ -1137,7 +1182,8 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                    system_edges, rng_state, error, squared, mode, threshold, quota,
                    block_sum, block_sent, block_got, block_hit, counts, phase_system,
                    system_sum, window, fuse, fused, candidates, count_next, block_counts,
-                   stale, choice):
+                   stale, choice, pending, estimation, states, alarm, window_sums, detection,
+                   events):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks).
 
     Besides the step itself it prepares step ``k + 1`` (:func:`_look_ahead`): for the
@@ -1157,13 +1203,18 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     isotropic = options[0] != 0
     has_mean = options[1] != 0
     markov = options[4] == CHANNEL_MARKOV
-    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
+    sensing = options[6] != 0
+    invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0, sensing,
+                  phase)
     following = min(k + 1, policy_plan.shape[1] - 1)
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
         buffer = np.empty((s1 - s0, n))
         z = np.empty(n)
         x = np.empty(n)
+        correction = np.empty(n)
+        sensor_scratch = np.empty((3, n))
+        decision_work = np.empty((8, n, n))
         for r in range(runs):
             c = r * blocks + b
             state = _draw_residuals(s0, s1, buffer, z, factor, scale, mean, isotropic,
@@ -1196,11 +1247,11 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                          next_channels, counting, window[p, r, 5] != 0.0)
                 total, sent, got, hit, nan, above, inside = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared,
-                    (decision, low, high, cursor, threshold[p, r], quota[b, p, r]),
-                    policy_delta[p, k], ranking, ahead, schedule, channel, ranked_age,
-                    ranked_score, invariants, phase_system, 0, phase, system_sum, x,
+                    (decision, low, high, cursor, threshold[p, r], quota[b, p, r],
+                     policy_delta[p, k], ranking), ahead, schedule, channel, ranked_age,
+                    ranked_score, invariants, phase_system, 0, system_sum, x,
                     (access_probability[p, k], stale[p] == 0), counts[p, r], fused,
-                    candidates, block_counts[b, p, r], choice)
+                    candidates, block_counts[b, p, r], choice, pending, estimation, correction)
                 block_sum[b, p, r] = total
                 block_sent[b, p, r] = sent
                 block_got[b, p, r] = got
@@ -1212,6 +1263,12 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
             if markov:
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
+            if sensing and n == 4:
+                detect_range4(k, r, s0, s1, A, buffer, states, alarm, window_sums,
+                              detection, events, decision_work)
+            elif sensing:
+                detect_range(k, r, s0, s1, A, buffer, states, alarm, window_sums,
+                             detection, sensor_scratch, events, decision_work)
 
 
 @njit(cache=True)
@@ -1374,7 +1431,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                    mode, threshold, quota, hist, candidates, candidate_count, bucket, rank,
                    above, block_sum, block_sent, block_got, block_hit, block_counts, counts,
                    step_sum, step_sum_sq, transmit_count, delivered_count, collision_count,
-                   first_nonfinite, phase_run, phase_system, system_sum, look_ahead):
+                   first_nonfinite, phase_run, phase_system, system_sum, look_ahead, pending,
+                   estimation, states, alarm, window_sums, detection, events):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`advance_replicates`, with ``system_edges`` the blocks, every
@@ -1465,7 +1523,8 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
                        system_edges, rng_state, error, squared, mode, threshold, quota,
                        block_sum, block_sent, block_got, block_hit, counts, phase_system,
                        system_sum, window, fuse, fused, candidates, count_next, block_counts,
-                       stale, choice)
+                       stale, choice, pending, estimation, states, alarm, window_sums,
+                       detection, events)
         _reduce_blocks(k, phase, block_sum, block_sent, block_got, block_hit, step_sum,
                        step_sum_sq, transmit_count, delivered_count, collision_count,
                        first_nonfinite, phase_run, systems)

@@ -99,14 +99,33 @@ class Adaptive(ShapedPolicy):
         The schedulers to choose from: registered kinds (``"max-age"``), or tables with a
         ``kind`` and that kind's options (``{"kind": "optimised-periodic", "objective":
         "worst"}``); at least two, with distinct names. Default: round-robin and
-        predictive triggering. Only the simulation criterion takes other candidates.
+        predictive triggering. Only the simulation criterion takes other candidates, and
+        only with ``changes = "known"``.
+    changes : {"known", "detected"}
+        How the policy learns of a change: ``"known"`` (the paper's oracle: the change
+        steps and the new model are given) or ``"detected"`` (the sensors detect and
+        re-identify, :mod:`commsched.detection`; the criterion is re-evaluated per run
+        whenever a model is re-identified, see
+        :class:`~commsched.policies.detected.DetectedAdaptive`). Default name with
+        ``"detected"``: ``"adaptive-detected"`` (simulation criterion) or
+        ``"adaptive-bound-detected"``.
     """
+
+    def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
+        # Detection makes another policy of the same options (decisions per run).
+        if cls is Adaptive and changes == "detected":
+            from .detected import DetectedAdaptive
+            return super().__new__(DetectedAdaptive)
+        return super().__new__(cls)
 
     def __init__(self, slots_periodic: int, slots_predictive: int, delta: float,
                  criterion: str = "simulation", name: str | None = None,
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
                  objective: str = "mean", decisions: Sequence[str] | None = None,
-                 candidates: Sequence[str | Mapping[str, Any]] | None = None) -> None:
+                 candidates: Sequence[str | Mapping[str, Any]] | None = None,
+                 changes: str = "known") -> None:
+        from ..detection import CHANGES
+        self.changes = check_choice("policy.changes", changes, CHANGES)
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
@@ -138,6 +157,17 @@ class Adaptive(ShapedPolicy):
         self.network_slots = (slots_periodic, slots_predictive)
         self.slots = max(c.slots for c in self.candidates)
         self.name = name or f"adaptive-{criterion}"
+        if changes == "detected":
+            self.name = name or ("adaptive-detected" if criterion == "simulation"
+                                 else f"adaptive-{criterion}-detected")
+            if not self.default_candidates:
+                raise ConfigError("policy.candidates: not with changes = 'detected' (the "
+                                  "policy with detected changes chooses per run between "
+                                  "round-robin and predictive triggering only)")
+            if decisions is not None:
+                raise ConfigError("policy.decisions: not with changes = 'detected' (the "
+                                  "policy decides per run, whenever a model is "
+                                  "re-identified)")
         if decisions is not None and (isinstance(decisions, str)
                                       or not isinstance(decisions, Sequence)):
             raise ConfigError(f"policy.decisions: expected a list of candidate names "
@@ -316,11 +346,11 @@ def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
 
 @register_policy("adaptive")
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
-                   **options: Any) -> Adaptive:
+                   changes: str = "known", **options: Any) -> Adaptive:
     allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
                "candidates"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
-                          f"policy; expected one of {sorted(allowed)}")
-    return Adaptive(slots_periodic, slots_predictive, delta, **options)
+                          f"policy; expected one of {sorted(allowed | {'changes'})}")
+    return Adaptive(slots_periodic, slots_predictive, delta, changes=changes, **options)

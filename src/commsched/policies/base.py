@@ -87,6 +87,10 @@ class Policy(ABC):
     name: str
     slots: int
     delta: float
+    #: How the policy's remote estimators learn of a change of the dynamics: ``"known"``
+    #: (the plant's model at every step, the paper's assumption) or ``"detected"`` (the
+    #: sensors detect and re-identify, :mod:`commsched.detection`).
+    changes: str = "known"
 
     def init(self, context: PolicyContext) -> Any:
         """Return the initial state (``None`` for stateless policies)."""
@@ -109,6 +113,14 @@ class Policy(ABC):
     def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
         """Return the state after the channel stage: ``delivered`` (R, N) holds the
         messages of ``step`` that arrived (acknowledged delivery). The default ignores it."""
+        return state
+
+    def reidentified(self, step: int, runs: np.ndarray, models: Callable[[int], Any],
+                     state: Any) -> Any:
+        """Return the state after the estimators of ``runs`` took new models (for a
+        policy with ``changes = "detected"``): in force from ``step`` on; ``models(run)``
+        gives a run's models as :class:`~commsched.SystemParameters`. The default ignores
+        it (the schedule does not depend on the models)."""
         return state
 
     def lower(self, context: PolicyContext, state: Any) -> tuple[Segment, ...] | str:
@@ -314,7 +326,7 @@ def policy_options(kind: str) -> tuple[str, ...] | None:
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
         return None
     return tuple(p.name for p in parameters
-                 if p.name not in ("slots_periodic", "slots_predictive"))
+                 if p.name not in ("slots_periodic", "slots_predictive", "changes"))
 
 
 def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta: float,
@@ -322,7 +334,10 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
     """Build a registered policy from scenario values and its own options.
 
     An option named like a scenario value (``delta``; ``slots`` for the policy's own slot
-    count) overrides it for this policy.
+    count) overrides it for this policy. ``changes = "detected"`` works for every kind:
+    a kind whose factory takes ``changes`` (the adaptive policy) handles it; any other
+    policy is wrapped by :func:`commsched.detection.detected` (its estimators learn
+    changes by detection; ``"<name>-detected"`` unless a ``name`` is given).
 
     Parameters
     ----------
@@ -345,6 +360,11 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
     """
     check_choice(field_name, kind, policy_kinds())
     table = field_name.rsplit(".", 1)[0]
+    from ..detection import CHANGES, detected
+    changes = check_choice(f"{table}.changes", options.pop("changes", "known"), CHANGES)
+    import inspect
+    if "changes" in inspect.signature(_REGISTRY[kind]).parameters:
+        options["changes"] = changes
     allowed = policy_options(kind)
     if allowed is not None:
         for key in options:
@@ -355,10 +375,13 @@ def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta:
         from ..errors import check_real
         delta = check_real(f"{table}.delta", options.pop("delta"), minimum=0.0)
     try:
-        return _REGISTRY[kind](slots_periodic=slots_periodic,
-                               slots_predictive=slots_predictive, delta=delta, **options)
+        policy = _REGISTRY[kind](slots_periodic=slots_periodic,
+                                 slots_predictive=slots_predictive, delta=delta, **options)
     except TypeError as exc:  # an option the factory does not take
         raise ConfigError(f"{table}: invalid options for a {kind!r} policy ({exc})") from None
+    if changes == "detected" and getattr(policy, "changes", "known") != "detected":
+        policy = detected(policy, name=options.get("name"))
+    return policy
 
 
 def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,

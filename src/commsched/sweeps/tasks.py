@@ -49,6 +49,12 @@ CRITERIA_COLUMNS = (
     "simulation_runs", "decisions")
 
 
+def _decides_per_point(policy: Policy) -> bool:
+    """An adaptive policy that knows the changes: it decides per grid point, the same for
+    every chunk (one with detected changes decides per run, inside each chunk)."""
+    return isinstance(policy, Adaptive) and policy.changes == "known"
+
+
 def _settings(policy: Adaptive) -> tuple:
     """What an adaptive policy's decision depends on besides the model and the seed."""
     if policy.criterion == "bound":
@@ -62,7 +68,7 @@ def _simulation_reference(scenario: Scenario, policies: Sequence[Policy]) -> Ada
     policy with the simulation criterion between the paper's two schemes, else the
     defaults of :class:`Adaptive`."""
     for policy in policies:
-        if isinstance(policy, Adaptive) and policy.criterion == "simulation" and \
+        if _decides_per_point(policy) and policy.criterion == "simulation" and \
                 policy.default_candidates:
             return policy
     network = scenario.network
@@ -93,7 +99,7 @@ def compute_criteria(scenario: Scenario, point: int,
     """
     plant = build_plant(scenario)
     policies = build_policies(scenario)
-    adaptive = [p for p in policies if isinstance(p, Adaptive)]
+    adaptive = [p for p in policies if _decides_per_point(p)]
     reference = _simulation_reference(scenario, policies)
     delta = scenario.scenario.delta
     network = scenario.network
@@ -147,7 +153,7 @@ def _with_decisions(scenario: Scenario, criteria: Sequence[dict[str, Any]] | Non
                     ) -> list[Policy]:
     """The scenario's policies, adaptive ones fixed to their point's decisions."""
     policies = build_policies(scenario)
-    adaptive = {i: p.name for i, p in enumerate(policies) if isinstance(p, Adaptive)}
+    adaptive = {i: p.name for i, p in enumerate(policies) if _decides_per_point(p)}
     if not adaptive:
         return policies
     if criteria is None:

@@ -1,0 +1,482 @@
+"""Compiled stages of change detection (numba), inlined into the kernels' step pipeline.
+
+The same floating-point operations, in the same order, as the numpy forms in
+:mod:`commsched.detection` (:meth:`~commsched.detection.DetectionRun.consume`,
+:meth:`~commsched.detection.DetectionRun.correct`,
+:meth:`~commsched.detection.DetectionRun.detect`), so that both engines agree bit for bit:
+
+:func:`consume_announcement`
+    the channel stage's delivery of a message that carries part of an announced model
+    (no state, no reset);
+:func:`estimator_correction`, :func:`apply_correction`
+    the propagation of an estimator whose model ``A_model`` differs from the plant's
+    ``A(k)``: ``(A(k) - A_model) (x(k) - (1 - d) e(k))`` added to the kernel's update;
+:func:`detect_range`
+    the sensors' detectors on systems ``lo .. hi - 1`` of one run, after every policy's
+    step: the model's residual ``w + (A(k) - A_d) x``, its normalised squared norm, the
+    two-sided CUSUM and its alarms, the states' step to ``x(k+1)``, the sums of the
+    open windows.
+
+Arrays these functions write come as arguments (never unpacked from a tuple inside a
+prange body, where numba would lose the writes); what they only read comes in the tuples
+``estimation = (est_id, est_flag, pool_A, A0, sensor)`` and ``detection = (det_id,
+det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool_A,
+pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length, window_stage,
+limits)``. ``sensor`` (R, N, n + 2)
+holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower); the bits of
+``det_status`` say which of ``det_id`` and ``window_slot`` need reading (1: the model's
+``A`` differs from the plant's, 2: a re-identified model, 4: a window collects), so that
+the common case reads neither. A window complete at a step gets an event (``events``,
+written): 1 when :func:`decide_window` dismisses its alarm here, 2 when Python decides.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+
+@njit(inline="always")
+def consume_announcement(p, r, i, delivered, pending):
+    """Whether a delivered message of system ``i`` carries its state: not while model
+    parts are pending (``pending > 0``, one consumed); a pending ``-1`` rides along."""
+    if not delivered:
+        return False
+    left = pending[p, r, i]
+    if left > 0:
+        pending[p, r, i] = left - 1
+        return False
+    if left < 0:
+        pending[p, r, i] = 0
+    return True
+
+
+@njit(inline="always")
+def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, est_id,
+                         est_flag, pool_A, A0, states, corr):
+    """Write ``(A(k) - A_model)(x(k) - (1 - d) e(k))`` into ``corr`` for an estimator whose
+    model differs from the plant's (with the zero reset: ``x - e``, nothing after a
+    delivery); return whether there is one. Call before the kernel's update of ``e``; the
+    arrays are those of ``estimation``, unpacked once by the caller (not per system)."""
+    if not est_flag[p, r, i]:
+        return False
+    if reset_zero and state_delivered:
+        return False
+    n = error.shape[3]
+    model = est_id[p, r, i]
+    a0 = i if A0.shape[0] > 1 else 0
+    for j in range(n):
+        if model < 0:
+            d = A[a, j, 0] - A0[a0, j, 0]
+        else:
+            d = A[a, j, 0] - pool_A[model, j, 0]
+        v = states[r, i, 0] if state_delivered else states[r, i, 0] - error[p, r, i, 0]
+        acc = d * v
+        for m in range(1, n):
+            if model < 0:
+                d = A[a, j, m] - A0[a0, j, m]
+            else:
+                d = A[a, j, m] - pool_A[model, j, m]
+            v = states[r, i, m] if state_delivered else states[r, i, m] - error[p, r, i, m]
+            acc += d * v
+        corr[j] = acc
+    return True
+
+
+@njit(inline="always")
+def apply_correction(p, r, i, error, corr):
+    """``e += corr`` after the kernel's update; returns the new squared norm."""
+    n = error.shape[3]
+    for j in range(n):
+        error[p, r, i, j] = error[p, r, i, j] + corr[j]
+    squared = error[p, r, i, 0] * error[p, r, i, 0]
+    for j in range(1, n):
+        squared += error[p, r, i, j] * error[p, r, i, j]
+    return squared
+
+
+@njit(inline="always")
+def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
+                 events, work):
+    """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
+    lo]``): test, alarm, move the states to ``x(k+1)``, add the transition to the sums of
+    open windows (:func:`commsched.identification.window_sums`' layout)."""
+    (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
+     window_stage, limits) = detection
+    n = states.shape[2] - 2
+    k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
+    shared = A.shape[0] == 1
+    for i in range(lo, hi):
+        row = i - lo
+        a = 0 if shared else i
+        status = det_status[r, i]
+        model = det_id[r, i] if status & 2 else -1
+        a0 = i if A0.shape[0] > 1 else 0
+        # The residual of the sensor's model (scratch[0]).
+        if status & 1:
+            for j in range(n):
+                if model < 0:
+                    d = A[a, j, 0] - A0[a0, j, 0]
+                else:
+                    d = A[a, j, 0] - pool_A[model, j, 0]
+                c = d * states[r, i, 0]
+                for m in range(1, n):
+                    if model < 0:
+                        d = A[a, j, m] - A0[a0, j, m]
+                    else:
+                        d = A[a, j, m] - pool_A[model, j, m]
+                    c += d * states[r, i, m]
+                scratch[0, j] = buffer[row, j] + c
+        else:
+            for j in range(n):
+                scratch[0, j] = buffer[row, j]
+        # Its normalised squared norm.
+        if model < 0:
+            for j in range(n):
+                scratch[1, j] = scratch[0, j] - mean0[i, j] if has_mean else scratch[0, j]
+            if isotropic:
+                inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
+                for j in range(n):
+                    scratch[2, j] = scratch[1, j] * inverse
+            else:
+                for j in range(n):
+                    acc = whitening0[i, j, 0] * scratch[1, 0]
+                    for m in range(1, j + 1):
+                        acc += whitening0[i, j, m] * scratch[1, m]
+                    scratch[2, j] = acc
+        else:
+            for j in range(n):
+                scratch[1, j] = scratch[0, j] - pool_mean[model, j]
+            for j in range(n):
+                acc = pool_whitening[model, j, 0] * scratch[1, 0]
+                for m in range(1, j + 1):
+                    acc += pool_whitening[model, j, m] * scratch[1, m]
+                scratch[2, j] = acc
+        s = scratch[2, 0] * scratch[2, 0]
+        for j in range(1, n):
+            s += scratch[2, j] * scratch[2, j]
+        # The CUSUM; a sensor collecting a window waits.
+        slot = window_slot[r, i] if status & 4 else -1
+        up = states[r, i, n] + s - k_up
+        up = up if up > 0 else 0.0
+        low = states[r, i, n + 1] + k_low - s
+        low = low if low > 0 else 0.0
+        raised = slot < 0 and (up > h_up or low > h_low)
+        if raised:
+            alarm[r, i] = 1
+        if slot < 0 and not raised:
+            states[r, i, n] = up
+            states[r, i, n + 1] = low
+        else:
+            states[r, i, n] = 0.0
+            states[r, i, n + 1] = 0.0
+        # The state moves on: x(k+1) = A(k) x(k) + w(k) (scratch[0] reused).
+        for j in range(n):
+            acc = A[a, j, 0] * states[r, i, 0]
+            for m in range(1, n):
+                acc += A[a, j, m] * states[r, i, m]
+            scratch[0, j] = acc + buffer[row, j]
+        if slot >= 0:
+            for p in range(n):
+                for q in range(n):
+                    column = p * n + q
+                    window_sums[slot, column] += states[r, i, p] * states[r, i, q]
+                    window_sums[slot, n * n + column] += states[r, i, p] * scratch[0, q]
+                    window_sums[slot, 2 * n * n + column] += scratch[0, p] * scratch[0, q]
+            for p in range(n):
+                window_sums[slot, 3 * n * n + p] += states[r, i, p]
+                window_sums[slot, 3 * n * n + n + p] += scratch[0, p]
+            if k + 1 - window_start[slot] == window_length[slot]:
+                events[r, i] = _verdict(window_sums, slot, model, i, A0, a0, pool_A,
+                                        inverse_std0, isotropic, whitening0,
+                                        pool_whitening, mean0, has_mean, pool_mean,
+                                        window_length, window_stage, limits, work)
+        for j in range(n):
+            states[r, i, j] = scratch[0, j]
+
+
+@njit(inline="always")
+def _transition4(A, a):
+    return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
+            A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
+            A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
+            A[a, 3, 0], A[a, 3, 1], A[a, 3, 2], A[a, 3, 3])
+
+
+@njit(inline="always")
+def _difference_row(A, a, B, b, j, x0, x1, x2, x3):
+    """``sum_m (A[a, j, m] - B[b, j, m]) x_m``, left to right."""
+    c = (A[a, j, 0] - B[b, j, 0]) * x0
+    c += (A[a, j, 1] - B[b, j, 1]) * x1
+    c += (A[a, j, 2] - B[b, j, 2]) * x2
+    c += (A[a, j, 3] - B[b, j, 3]) * x3
+    return c
+
+
+@njit(inline="always")
+def _whiten4(T, t, u0, u1, u2, u3):
+    """``T[t] u`` for a lower-triangular ``T[t]`` (4 x 4), summed left to right."""
+    z0 = T[t, 0, 0] * u0
+    z1 = T[t, 1, 0] * u0
+    z1 += T[t, 1, 1] * u1
+    z2 = T[t, 2, 0] * u0
+    z2 += T[t, 2, 1] * u1
+    z2 += T[t, 2, 2] * u2
+    z3 = T[t, 3, 0] * u0
+    z3 += T[t, 3, 1] * u1
+    z3 += T[t, 3, 2] * u2
+    z3 += T[t, 3, 3] * u3
+    return z0, z1, z2, z3
+
+
+@njit(inline="always")
+def _accumulate4(window_sums, slot, before, after):
+    """Add the transition ``(before, after)`` to a window's sums (``n = 4``)."""
+    for p in range(4):
+        for q in range(4):
+            column = p * 4 + q
+            window_sums[slot, column] += before[p] * before[q]
+            window_sums[slot, 16 + column] += before[p] * after[q]
+            window_sums[slot, 32 + column] += after[p] * after[q]
+    for p in range(4):
+        window_sums[slot, 48 + p] += before[p]
+        window_sums[slot, 52 + p] += after[p]
+
+
+@njit(inline="always")
+def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
+                  work):
+    """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
+    operations in the same order."""
+    (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
+     pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
+     window_stage, limits) = detection
+    k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
+    shared = A.shape[0] == 1
+    M = _transition4(A, 0)
+    for i in range(lo, hi):
+        row = i - lo
+        a = 0 if shared else i
+        if not shared:
+            M = _transition4(A, i)
+        status = det_status[r, i]
+        model = det_id[r, i] if status & 2 else -1
+        x0, x1, x2, x3 = states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3]
+        w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        if status & 1:
+            if model < 0:
+                a0 = i if A0.shape[0] > 1 else 0
+                e0 = w0 + _difference_row(A, a, A0, a0, 0, x0, x1, x2, x3)
+                e1 = w1 + _difference_row(A, a, A0, a0, 1, x0, x1, x2, x3)
+                e2 = w2 + _difference_row(A, a, A0, a0, 2, x0, x1, x2, x3)
+                e3 = w3 + _difference_row(A, a, A0, a0, 3, x0, x1, x2, x3)
+            else:
+                e0 = w0 + _difference_row(A, a, pool_A, model, 0, x0, x1, x2, x3)
+                e1 = w1 + _difference_row(A, a, pool_A, model, 1, x0, x1, x2, x3)
+                e2 = w2 + _difference_row(A, a, pool_A, model, 2, x0, x1, x2, x3)
+                e3 = w3 + _difference_row(A, a, pool_A, model, 3, x0, x1, x2, x3)
+        else:
+            e0, e1, e2, e3 = w0, w1, w2, w3
+        if model < 0:
+            if has_mean:
+                u0, u1 = e0 - mean0[i, 0], e1 - mean0[i, 1]
+                u2, u3 = e2 - mean0[i, 2], e3 - mean0[i, 3]
+            else:
+                u0, u1, u2, u3 = e0, e1, e2, e3
+            if isotropic:
+                inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
+                z0, z1, z2, z3 = u0 * inverse, u1 * inverse, u2 * inverse, u3 * inverse
+            else:
+                z0, z1, z2, z3 = _whiten4(whitening0, i, u0, u1, u2, u3)
+        else:
+            u0, u1 = e0 - pool_mean[model, 0], e1 - pool_mean[model, 1]
+            u2, u3 = e2 - pool_mean[model, 2], e3 - pool_mean[model, 3]
+            z0, z1, z2, z3 = _whiten4(pool_whitening, model, u0, u1, u2, u3)
+        s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
+        slot = window_slot[r, i] if status & 4 else -1
+        up = states[r, i, 4] + s - k_up
+        up = up if up > 0 else 0.0
+        low = states[r, i, 5] + k_low - s
+        low = low if low > 0 else 0.0
+        raised = slot < 0 and (up > h_up or low > h_low)
+        if raised:
+            alarm[r, i] = 1
+        if slot < 0 and not raised:
+            states[r, i, 4] = up
+            states[r, i, 5] = low
+        else:
+            states[r, i, 4] = 0.0
+            states[r, i, 5] = 0.0
+        y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
+        y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
+        y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
+        y3 = M[12] * x0 + M[13] * x1 + M[14] * x2 + M[15] * x3 + w3
+        states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3] = y0, y1, y2, y3
+        if slot >= 0:
+            _accumulate4(window_sums, slot, (x0, x1, x2, x3), (y0, y1, y2, y3))
+            if k + 1 - window_start[slot] == window_length[slot]:
+                events[r, i] = _verdict(window_sums, slot, model, i, A0,
+                                        i if A0.shape[0] > 1 else 0, pool_A, inverse_std0,
+                                        isotropic, whitening0, pool_whitening, mean0,
+                                        has_mean, pool_mean, window_length, window_stage,
+                                        limits, work)
+
+
+@njit(inline="always")
+def _verdict(window_sums, slot, model, i, A0, a0, pool_A, inverse_std0, isotropic,
+             whitening0, pool_whitening, mean0, has_mean, pool_mean, window_length,
+             window_stage, limits, work):
+    """The event of a window complete at this step: 1 dismissed here (a first window of
+    the configured length whose tests all pass), 2 for Python to decide."""
+    if window_stage[slot] != 1 or window_length[slot] != limits[4]:
+        return 2
+    inverse = inverse_std0[i if inverse_std0.shape[0] > 1 else 0]
+    return decide_window(window_sums, slot, model, i, A0, a0, pool_A, inverse, isotropic,
+                         whitening0, pool_whitening, mean0, has_mean, pool_mean,
+                         window_length[slot], limits, work)
+
+
+@njit(inline="always")
+def _whitening_entry(model, i, p, q, inverse, isotropic, whitening0, pool_whitening):
+    """Entry (p, q) of the whitening of system ``i``'s model ``model``."""
+    if model >= 0:
+        return pool_whitening[model, p, q]
+    if isotropic:
+        return inverse if p == q else 0.0
+    return whitening0[i, p, q]
+
+
+@njit
+def decide_window(sums, slot, model, i, A0, a0, pool_A, inverse, isotropic, whitening0,
+                  pool_whitening, mean0, has_mean, pool_mean, length, limits, work):
+    """Whether a complete window dismisses its alarm: 1 dismissed, 2 left to Python.
+
+    The three tests of :func:`commsched.detection.select_models` against critical values
+    (``limits``: the smallest Wilks ratio, the scale's two bounds, the mean's bound),
+    from the window's sums and the model it tests, with explicit formulas (Cholesky
+    factors, products of ratios instead of logarithms) that the numpy form
+    (:func:`commsched.detection.dismissals`) repeats operation for operation. A window
+    whose matrices are not clearly positive definite is left to Python. ``work`` is
+    scratch of shape (8, n, n).
+    """
+    n = work.shape[1]
+    nn = n * n
+    # work[0] = A, work[1] = A sxy, work[2] = A sxx, work[3] = E0, work[4] = L0,
+    # work[5] = Lx, work[6] = theta, work[7] = LE.
+    for p in range(n):
+        for q in range(n):
+            work[0, p, q] = pool_A[model, p, q] if model >= 0 else A0[a0, p, q]
+    for p in range(n):
+        for q in range(n):
+            acc = work[0, p, 0] * sums[slot, nn + q]
+            acc2 = work[0, p, 0] * sums[slot, q]
+            for m in range(1, n):
+                acc += work[0, p, m] * sums[slot, nn + m * n + q]
+                acc2 += work[0, p, m] * sums[slot, m * n + q]
+            work[1, p, q] = acc
+            work[2, p, q] = acc2
+    for p in range(n):
+        for q in range(p + 1):
+            acc = work[2, p, 0] * work[0, q, 0]
+            for m in range(1, n):
+                acc += work[2, p, m] * work[0, q, m]
+            work[3, p, q] = ((sums[slot, 2 * nn + p * n + q] - work[1, p, q]) - work[1, q, p]) \
+                + acc
+    # Cholesky factors of E0 (work[4]) and of sxx (work[5]).
+    for which in range(2):
+        target = 4 if which == 0 else 5
+        for q in range(n):
+            d = work[3, q, q] if which == 0 else sums[slot, q * n + q]
+            for m in range(q):
+                d -= work[target, q, m] * work[target, q, m]
+            if not d > 0.0:
+                return 2
+            work[target, q, q] = math.sqrt(d)
+            for p in range(q + 1, n):
+                v = work[3, p, q] if which == 0 else sums[slot, p * n + q]
+                for m in range(q):
+                    v -= work[target, p, m] * work[target, q, m]
+                work[target, p, q] = v / work[target, q, q]
+    smallest = largest = work[5, 0, 0]
+    for q in range(1, n):
+        smallest = min(smallest, work[5, q, q])
+        largest = max(largest, work[5, q, q])
+    if not (smallest / largest) * (smallest / largest) > limits[5]:
+        return 2
+    # theta = sxx^-1 sxy, column by column (forward, then back substitution).
+    for q in range(n):
+        for p in range(n):
+            v = sums[slot, nn + p * n + q]
+            for m in range(p):
+                v -= work[5, p, m] * work[6, m, q]
+            work[6, p, q] = v / work[5, p, p]
+        for p in range(n - 1, -1, -1):
+            v = work[6, p, q]
+            for m in range(n - 1, p, -1):
+                v -= work[5, m, p] * work[6, m, q]
+            work[6, p, q] = v / work[5, p, p]
+    # E = syy - sxy' theta (lower triangle, into work[7] first), and its Cholesky factor.
+    for p in range(n):
+        for q in range(p + 1):
+            acc = sums[slot, nn + p] * work[6, 0, q]
+            for m in range(1, n):
+                acc += sums[slot, nn + m * n + p] * work[6, m, q]
+            work[7, p, q] = sums[slot, 2 * nn + p * n + q] - acc
+    for q in range(n):
+        d = work[7, q, q]
+        for m in range(q):
+            d -= work[7, q, m] * work[7, q, m]
+        if not d > 0.0:
+            return 2
+        work[7, q, q] = math.sqrt(d)
+        for p in range(q + 1, n):
+            v = work[7, p, q]
+            for m in range(q):
+                v -= work[7, p, m] * work[7, q, m]
+            work[7, p, q] = v / work[7, q, q]
+    ratio = 1.0
+    for q in range(n):
+        f = work[7, q, q] / work[4, q, q]
+        ratio *= f * f
+    if not ratio >= limits[0]:
+        return 2
+    # The residuals' sum t (work[1, 0]), their mean (work[1, 1]) and the mean's offset.
+    for p in range(n):
+        acc = work[0, p, 0] * sums[slot, 3 * nn]
+        for m in range(1, n):
+            acc += work[0, p, m] * sums[slot, 3 * nn + m]
+        work[1, 0, p] = sums[slot, 3 * nn + n + p] - acc
+        work[1, 1, p] = work[1, 0, p] / length
+        mu = (pool_mean[model, p] if model >= 0 else (mean0[i, p] if has_mean else 0.0))
+        work[1, 2, p] = mu
+    scale = 0.0
+    spread = 0.0
+    for p in range(n):
+        for j in range(n):
+            for q in range(n):
+                e0 = work[3, j, q] if q <= j else work[3, q, j]
+                c = ((e0 - work[1, 0, j] * work[1, 2, q]) - work[1, 2, j] * work[1, 0, q]) \
+                    + (length * work[1, 2, j]) * work[1, 2, q]
+                c2 = e0 - work[1, 0, j] * work[1, 1, q]
+                tj = _whitening_entry(model, i, p, j, inverse, isotropic, whitening0,
+                                      pool_whitening)
+                tq = _whitening_entry(model, i, p, q, inverse, isotropic, whitening0,
+                                      pool_whitening)
+                scale += (tj * c) * tq
+                spread += (tj * c2) * tq
+    if not (limits[1] <= scale <= limits[2]):
+        return 2
+    offset = 0.0
+    for p in range(n):
+        acc = 0.0
+        for j in range(n):
+            tj = _whitening_entry(model, i, p, j, inverse, isotropic, whitening0,
+                                  pool_whitening)
+            acc += tj * (work[1, 1, j] - work[1, 2, j])
+        offset += acc * acc
+    own = spread / (n * (length - 1))
+    if not (length * offset) / (n * own) <= limits[3]:
+        return 2
+    return 1
