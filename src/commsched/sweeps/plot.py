@@ -210,6 +210,11 @@ def _fixed_description(sweep: Sweep) -> str:
     return ", ".join(parts)
 
 
+def _short(name: str) -> str:
+    """A policy name that fits a cell: long hyphenated names break at their hyphens."""
+    return name.replace("-", "-\n") if len(name) > 11 else name
+
+
 def _policy_order(summary: pd.DataFrame) -> list[str]:
     """The policies of a summary, in the scenario's order (that of its columns)."""
     prefix = "mean_squared_error["
@@ -333,7 +338,8 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
                                                   hatch=_HATCH, edgecolor="0.3",
                                                   linewidth=0)))
         if annotate:
-            label = name if significant[i, j] else f"{name}\n≈ {runner[i, j]}"
+            label = _short(name) if significant[i, j] else \
+                f"{_short(name)}\n≈ {_short(runner[i, j])}"
             size = 6.5 if nx <= 6 else 5.5
             texts.append(ax.text(j, i, label, ha="center", va="center", fontsize=size,
                                  bbox={"facecolor": "white", "alpha": 0.75, "linewidth": 0,
