@@ -544,11 +544,11 @@ def _exponential(u):
     # 1 - u is a normal number in (0, 1]: its mantissa in [1, 2) from the bits, then into
     # [sqrt(1/2), sqrt(2)) as the numpy form does from frexp's [1/2, 1).
     bits = _float_bits(1.0 - u)
-    exponent = np.int64(bits >> _U52) - 1023
     mantissa = _bits_float((bits & _MANTISSA) | _ONE_BITS)
-    if 0.5 * mantissa >= _SQRT_HALF:
-        mantissa *= 0.5
-        exponent += 1
+    # Half the draws take each side: selects, not a branch that mispredicts.
+    high = 0.5 * mantissa >= _SQRT_HALF
+    exponent = np.int64(bits >> _U52) - 1023 + high
+    mantissa = 0.5 * mantissa if high else mantissa
     t = mantissa - 1.0
     s = t / (2.0 + t)
     z = s * s
@@ -1392,8 +1392,9 @@ def advance_blocks(first, stop, phase, A, factor, scale, mean, options, schedule
     counted). ``window`` (P, R, 4) float, ``fuse`` and ``ready`` (P, R) int64 (the step
     whose counts ``fused`` (blocks, P, R, FUSED_WIDTH) holds), ``scratch`` (N,),
     ``ends`` (blocks,), ``access_ready`` (P,) int64 (the step ``counts`` is for, per
-    policy), ``choice`` (P, R, N) int32 (each system's channel then), ``tally`` (3,) int64: top-K selections from the look-ahead, by
-    :func:`_thresholds`, and random-access counts from the look-ahead.
+    policy), ``choice`` (P, R, N) int32 (each system's channel then), ``tally`` (3,)
+    int64: top-K selections from the look-ahead, by :func:`_thresholds`, and
+    random-access counts from the look-ahead.
     """
     policies, runs, systems, n = error.shape
     plan = schedule[0]
