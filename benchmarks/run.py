@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    python -m benchmarks            # the full table (a few minutes on 2 cores)
+    python -m benchmarks            # the full table (10 to 20 minutes on 2 shared cores)
     python -m benchmarks --quick    # small sizes, a smoke test for CI (asserts nothing)
     python benchmarks/run.py --json results.json
 
