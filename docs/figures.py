@@ -177,15 +177,22 @@ def _counts(cells: list[dict[str, Any]], slots_axis: str = "network.slots_predic
     }
 
 
-def sweep_heterogeneity(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
+def _sweep(file: str, image: str, directory: Path | None, workers: int | None):
+    """``commsched sweep FILE`` into a fresh folder (never a stale, resumed sweep); with
+    ``directory``, its phase diagram copied to docs/images/``image``."""
     from commsched.sweeps import load_sweep, run_sweep
-    sweep = load_sweep(ROOT / SWEEP_FILE)
-    with tempfile.TemporaryDirectory() as scratch:  # never a stale, resumed sweep
+    sweep = load_sweep(ROOT / file)
+    with tempfile.TemporaryDirectory() as scratch:
         out = Path(scratch) / "sweep"
         outcome = run_sweep(sweep, out, workers=workers, progress=sys.stderr.isatty(),
                             plot=directory is not None)
         if directory is not None:
-            shutil.copyfile(out / "phase_diagram.png", IMAGES / "phase_diagram.png")
+            shutil.copyfile(out / "phase_diagram.png", IMAGES / image)
+    return sweep, outcome
+
+
+def sweep_heterogeneity(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
+    sweep, outcome = _sweep(SWEEP_FILE, "phase_diagram.png", directory, workers)
     cells = _cell_rows(sweep, outcome.summary)
     settings = {"file": SWEEP_FILE, "phase": sweep.plot.phase,
                 "slots_periodic": sweep.base.network.slots_periodic}
@@ -243,14 +250,7 @@ def _best_counts(cells: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def sweep_schedulers(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
-    from commsched.sweeps import load_sweep, run_sweep
-    sweep = load_sweep(ROOT / SCHEDULERS_SWEEP_FILE)
-    with tempfile.TemporaryDirectory() as scratch:  # never a stale, resumed sweep
-        out = Path(scratch) / "sweep"
-        outcome = run_sweep(sweep, out, workers=workers, progress=sys.stderr.isatty(),
-                            plot=directory is not None)
-        if directory is not None:
-            shutil.copyfile(out / "phase_diagram.png", IMAGES / "schedulers_map.png")
+    sweep, outcome = _sweep(SCHEDULERS_SWEEP_FILE, "schedulers_map.png", directory, workers)
     cells = _best_rows(sweep, outcome.summary)
     return {"settings": {"file": SCHEDULERS_SWEEP_FILE, "phase": sweep.plot.phase},
             **_best_counts(cells), "cell_table": cells}
