@@ -229,7 +229,17 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
             scale = scale[:1].copy()      # one variance for all: one stream less to read
     # The kernels read the mean only when there is one: no (N, n) copy of zeros.
     mean = np.ascontiguousarray(mean, dtype=np.float64) if options[1] else np.zeros((1, n))
-    return A, factor, scale, mean, options
+    # Always read-only views: a plant may hand out its own arrays read-only (shared
+    # models), and numba compiles a kernel anew, for over a minute, for every mix of
+    # writeable and read-only arguments.
+    return (*(_read_only(array) for array in (A, factor, scale, mean)), options)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array`` (no copy)."""
+    view = array.view()
+    view.flags.writeable = False
+    return view
 
 
 def _cached(kernel: Any, signature: tuple) -> bool | None:

@@ -559,13 +559,32 @@ def _exponential(u):
 
 
 @njit(inline="always")
-def _priority_key(w, key, k, r, i, runs, systems):
-    """The random-priority key of system ``i`` of run ``r`` at step ``k``: ``w / E`` with
-    ``E`` exponential from the uniform of ``(k, r, i)`` in stream ``key``, 0 for ``w = 0``
-    (as :func:`commsched.policies.shapes.priority_keys`)."""
+def _draw_exponentials(out, key, k, r, lo, hi, runs, systems):
+    """``out[i - lo]``: the exponential of the uniform of ``(k, r, i)`` in stream ``key``
+    for systems ``lo .. hi - 1``, the draws of the random-priority keys of step ``k``.
+
+    A loop of its own, without branches, so that the compiler vectorises the hash and the
+    logarithm (in the pass over the systems they were a long chain of latency per system);
+    the same operations per element, so the same bits."""
+    for i in range(lo, hi):
+        out[i - lo] = _exponential(_channel_uniform(key, k, r, i, runs, systems))
+
+
+@njit(inline="always")
+def _keys_next(plan, following):
+    """Whether a policy ranks step ``following`` by random-priority keys."""
+    for p in range(plan.shape[0]):
+        if plan[p, following, 3] == SCORE_RANDOM:
+            return True
+    return False
+
+
+@njit(inline="always")
+def _priority_key(w, e):
+    """The random-priority key ``w / E`` of a squared error ``w`` and its exponential draw
+    ``E``, 0 for ``w = 0`` (as :func:`commsched.policies.shapes.priority_keys`)."""
     if w == 0.0:
         return 0.0
-    e = _exponential(_channel_uniform(key, k, r, i, runs, systems))
     if e == 0.0:
         return w * np.inf          # w / 0 in IEEE arithmetic (numba would raise)
     return w / e
@@ -587,10 +606,10 @@ def _look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, n
     kept as a candidate); its random-access message, counted on its channel (saturating at
     2: one message or a collision), and its channel (-1: none) in ``choice``."""
     (next_score, _, fuse, window_low, window_high, window_scale, b, next_delta, next_q,
-     next_channels, count_access, dense) = ahead
+     next_channels, count_access, dense, exponential) = ahead
     runs, systems = squared.shape[1], squared.shape[2]
     if next_score == SCORE_RANDOM:
-        score[p, r, i] = _priority_key(s, keys[2], k + 1, r, i, runs, systems)
+        score[p, r, i] = _priority_key(s, exponential[i - lo])
     if fuse:
         v = s if next_score == SCORE_SQUARED else score[p, r, i]
         nan += v != v
@@ -726,7 +745,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, delta, ranking,
     random access's ``(probability, stored)`` (:func:`_stages`); ``ahead`` what step
     ``k + 1`` ranks and counts: ``(score, score index, fuse, window low, window high,
     window scale, block, delta, access probability, channels, count access, dense
-    window)``; ``flags``
+    window, exponential draws of the random-priority keys from ``lo`` on)``; ``flags``
     the kernel call's invariants: keep per-system sums, zero reset, channel kind, track
     ages.
     """
@@ -885,6 +904,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
         no_candidates = np.zeros((1, 1, 1))
         no_counts = np.zeros(1, np.uint8)
         no_choice = np.zeros((1, 1, 1), np.int32)
+        exponential = np.empty(systems)
         for c in range(group_edges[g], group_edges[g + 1]):
             sa, sb, sc, sw = rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3]
             for k in range(first, stop):
@@ -894,9 +914,13 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                          table_cursor[p]) = _cyclic_decision(k, policy_plan[p, k, 2], 0,
                                                              schedule)
                 following = min(k + 1, steps - 1)
+                keyed = _keys_next(policy_plan, following)
                 for r in range(run_edges[c], run_edges[c + 1]):
                     sa, sb, sc, sw = _draw_residuals(0, systems, buffer, z, factor, scale, mean,
                                                      isotropic, has_mean, sa, sb, sc, sw)
+                    if keyed:
+                        _draw_exponentials(exponential, access_keys[2], k + 1, r, 0, systems,
+                                           runs, systems)
                     for p in range(policies):
                         quota = 0
                         threshold = 0.0
@@ -918,7 +942,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                             mode, threshold, quota = _kth_largest(values, policy_plan[p, k, 1],
                                                                   top, scratch)
                         ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2],
-                                 False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False, False)
+                                 False, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 1, False, False,
+                                 exponential)
                         total, sent, got, hit, _nan, _above, _inside = _sweep(
                             p, r, 0, systems, k, A, buffer, error, squared,
                             (mode, low, high, cursor, threshold, quota), policy_delta[p, k],
@@ -1159,17 +1184,22 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     markov = options[4] == CHANNEL_MARKOV
     invariants = (options[2] != 0, options[3] != 0, options[4], options[5] != 0)
     following = min(k + 1, policy_plan.shape[1] - 1)
+    keyed = _keys_next(policy_plan, following)
+    key = schedule[8][2]
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
         buffer = np.empty((s1 - s0, n))
         z = np.empty(n)
         x = np.empty(n)
+        exponential = np.empty(s1 - s0)
         for r in range(runs):
             c = r * blocks + b
             state = _draw_residuals(s0, s1, buffer, z, factor, scale, mean, isotropic,
                                     has_mean, rng_state[c, 0], rng_state[c, 1],
                                     rng_state[c, 2], rng_state[c, 3])
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = state
+            if keyed:
+                _draw_exponentials(exponential, key, k + 1, r, s0, s1, runs, systems)
             for p in range(policies):
                 low = high = cursor = 0
                 ranking = False
@@ -1193,7 +1223,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                 ahead = (policy_plan[p, following, 3], policy_plan[p, following, 2], fusing,
                          window[p, r, 0], window[p, r, 1], window[p, r, 2], b,
                          policy_delta[p, following], access_probability[p, following],
-                         next_channels, counting, window[p, r, 5] != 0.0)
+                         next_channels, counting, window[p, r, 5] != 0.0, exponential)
                 total, sent, got, hit, nan, above, inside = _sweep(
                     p, r, s0, s1, k, A, buffer, error, squared,
                     (decision, low, high, cursor, threshold[p, r], quota[b, p, r]),
