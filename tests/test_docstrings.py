@@ -52,3 +52,15 @@ def test_public_name_is_documented(qualname, obj):
             listed.update(part.strip().lstrip("*") for part in head.split(","))
     missing = [n for n in names if n not in listed]
     assert not missing, f"{qualname}: parameters not documented: {missing}"
+
+
+def test_docs_hold_no_control_characters():
+    """The Markdown documents hold no stray control characters (a TeX ``\\b`` or ``\\t``
+    written through an escaping string ends up as a backspace or a tab)."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    for path in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        text = path.read_text(encoding="utf-8")
+        bad = [(number, line) for number, line in enumerate(text.splitlines(), 1)
+               if any(ord(c) < 32 for c in line)]
+        assert not bad, f"{path.name}: control characters on lines {[n for n, _ in bad]}"
