@@ -75,8 +75,18 @@ def _run_numbers(result, **settings: Any) -> dict[str, Any]:
                  for name, details in summary["policy_details"].items()
                  if "decisions" in details}
     balance = (summary.get("plant") or {}).get("balance") or {}
+    # Per detecting policy: each change's detection (the least-detected changed system,
+    # the mean delay) and the false alarms.
+    detection = {
+        name: {"changes": [{"step": c["step"], "systems": c["systems"],
+                            "min_detected_fraction": c["min_detected_fraction"],
+                            "mean_delay": c["delay"]["mean"]} for c in block["changes"]],
+               "false_alarms_per_1000_system_steps":
+                   block["false_alarms_per_1000_system_steps"]["mean"],
+               "reidentifications": block["reidentifications"]}
+        for name, block in (summary.get("detection") or {}).items()}
     return {"settings": {"runs": result.runs, "steps": result.steps, **settings},
-            "phases": phases, "decisions": decisions,
+            "phases": phases, "decisions": decisions, "detection": detection,
             "diverged": [name for name, flag in summary["diverged"].items() if flag],
             "all_balanced": balance.get("all_balanced"),
             "reproduces_paper": summary["reproduces_paper"]}
