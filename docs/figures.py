@@ -92,14 +92,21 @@ def _run_numbers(result, **settings: Any) -> dict[str, Any]:
             "reproduces_paper": summary["reproduces_paper"]}
 
 
+def _false_alarm_rate(name: str) -> float:
+    import commsched
+    return commsched.get_experiment(name)["detection"]["false_alarm_rate"]
+
+
 def paper_synthetic(directory: Path | None) -> dict[str, Any]:
     result = _run("paper-synthetic", 500, 1, directory, "paper_synthetic.png")
-    return _run_numbers(result, experiment="paper-synthetic", seed=1)
+    return _run_numbers(result, experiment="paper-synthetic", seed=1,
+                        false_alarm_rate=_false_alarm_rate("paper-synthetic"))
 
 
 def paper_cartpole(directory: Path | None) -> dict[str, Any]:
     result = _run("paper-cartpole", 50, 1, directory, "paper_cartpole.png")
-    numbers = _run_numbers(result, experiment="paper-cartpole", seed=1)
+    numbers = _run_numbers(result, experiment="paper-cartpole", seed=1,
+                           false_alarm_rate=_false_alarm_rate("paper-cartpole"))
     # Where the phase-2 gap between the schemes lies: the share in the first 50 steps.
     start = numbers["phases"][1]["start"]
     gap = (result.mean[result.index("round-robin"), start:]
@@ -304,6 +311,32 @@ def _follows(numbers: dict, policy: str) -> str:
     return f"{what}, the lower scheme in {hits} of {len(better)} phases"
 
 
+def _without_oracle(numbers: dict, who: str, changed: list[str],
+                    oracle: str = "adaptive-simulation") -> str:
+    """What the detecting adaptive policy's sensors found, and its error against the
+    oracle's per phase; ``changed`` names each change's systems."""
+    block = numbers["detection"][who]
+    found = [f"{label} {_share_of_runs(c['min_detected_fraction'])} after"
+             f" {c['mean_delay']:.2f} steps on average"
+             for label, c in zip(changed, block["changes"], strict=True)]
+    values = [f"{_phase(numbers, j, who) / _phase(numbers, j, oracle):.2f}"
+              for j in range(len(numbers["phases"]))]
+    ratios = ", ".join(values[:-1]) + " and " + values[-1] if len(values) > 1 else values[0]
+    rate = numbers["settings"].get("false_alarm_rate")
+    configured = f" (configured: {1000 * rate:g})" if rate is not None else ""
+    return (f"Without the oracle ({who}, squares) the sensors detect "
+            + " and ".join(found)
+            + f" (dotted lines: the mean detection times), with"
+            f" {_f(block['false_alarms_per_1000_system_steps'])} false alarms per 1000"
+            f" system-steps{configured}; re-evaluating its criterion at each new model, its"
+            f" error is {ratios} times the oracle's in the {len(numbers['phases'])} phases"
+            " (each from its change on, the detection delay included).")
+
+
+def _share_of_runs(fraction: float) -> str:
+    return "in every run" if fraction == 1.0 else f"in at least {100 * fraction:.0f}% of runs"
+
+
 def caption_paper_synthetic(n: dict) -> str:
     s = n["paper-synthetic"]
     settings = s["settings"]
@@ -322,8 +355,26 @@ def caption_paper_synthetic(n: dict) -> str:
         + _follows(s, "adaptive-simulation")
         + "; with the paper's bound criterion (triangles) it "
         + _follows(s, "adaptive-bound")
-        + ' (see "Bounds" below). Adaptive curves are drawn beneath the others, their'
-        " markers on the curve they follow.*")
+        + ' (see "Bounds" below). '
+        + _without_oracle(s, "adaptive-detected", ["system 19's change", "the 15 systems'"])
+        + " Adaptive curves are drawn beneath the others, their markers on the curve they"
+        " follow.*")
+
+
+def _detected_carts(c: dict) -> str:
+    """The cart-poles' detection: the mass change of the light carts, without the oracle."""
+    block = c["detection"]["adaptive-detected"]
+    change = block["changes"][0]
+    after = {name: _phase(c, 1, name)
+             for name in ("adaptive-detected", "round-robin", "predictive")}
+    return (f"Without the oracle (adaptive-detected, squares; detectors calibrated by"
+            f" simulation) the sensors detect the change of the five light carts"
+            f" {_share_of_runs(change['min_detected_fraction'])}, after"
+            f" {change['mean_delay']:.2f} steps on average, with"
+            f" {_f(block['false_alarms_per_1000_system_steps'])} false alarms per 1000"
+            f" system-steps (configured: {1000 * c['settings']['false_alarm_rate']:g}); after"
+            f" the change its error is {_f(after['adaptive-detected'])}, against round-robin's"
+            f" {_f(after['round-robin'])} and predictive's {_f(after['predictive'])}.")
 
 
 def caption_paper_cartpole(n: dict) -> str:
@@ -346,7 +397,9 @@ def caption_paper_cartpole(n: dict) -> str:
         + "; after it "
         + _compare(rr, _phase(c, 1, "round-robin"), pr, _phase(c, 1, "predictive"))
         + f", {100 * c['gap_share_first_50_steps']:.0f}% of the gap in the 50 steps after"
-        " the change. In `mager-disturbance` (cart 19 held at 1 m by a force its estimator"
+        " the change. "
+        + _detected_carts(c)
+        + " In `mager-disturbance` (cart 19 held at 1 m by a force its estimator"
         f" does not model; K_pred = 2, K_per = 3; {m['settings']['runs']} runs) {mager}"
         f" ({_f(mager_pr)} vs {_f(mager_rr)}). The paper gives no physical, controller or"
         " noise values: ours are documented in `commsched.systems.cartpole`. With the sine"

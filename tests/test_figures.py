@@ -146,3 +146,26 @@ def test_differences_name_what_changed():
     assert figures.differences({"a": [1.0]}, {"a": [1.1]}) == [
         "a.0: stored 1.0 != fresh 1.1"]
     assert figures.differences({"a": 1}, {"b": 1}) == ["a: only in stored", "b: only in fresh"]
+
+
+def test_the_paper_experiments_adapt_without_the_oracle(stored):
+    """paper-synthetic (500 runs) and paper-cartpole (50 runs), as stored (and checked
+    against fresh runs above): every change detected for the changed systems in at least
+    95% (synthetic) and 90% (cart-poles) of runs; without the oracle the synthetic error
+    stays within 10% of the oracle adaptive's in every phase, and after the cart-poles'
+    change the detecting policy keeps predictive triggering's advantage over round-robin."""
+    synthetic = stored["paper-synthetic"]
+    for change in synthetic["detection"]["adaptive-detected"]["changes"]:
+        assert change["min_detected_fraction"] >= 0.95, change
+        assert change["mean_delay"] >= 1
+    for j in range(len(synthetic["phases"])):
+        ratio = figures._phase(synthetic, j, "adaptive-detected") \
+            / figures._phase(synthetic, j, "adaptive-simulation")
+        assert ratio <= 1.10, (j, ratio)
+    cartpole = stored["paper-cartpole"]
+    (change,) = cartpole["detection"]["adaptive-detected"]["changes"]
+    assert change["systems"] == [15, 16, 17, 18, 19]
+    assert change["min_detected_fraction"] >= 0.90, change
+    after = {name: figures._phase(cartpole, 1, name)
+             for name in ("adaptive-detected", "round-robin", "predictive")}
+    assert after["adaptive-detected"] < after["round-robin"], after
