@@ -83,6 +83,8 @@ def _run_numbers(result, **settings: Any) -> dict[str, Any]:
                             "mean_delay": c["delay"]["mean"]} for c in block["changes"]],
                "false_alarms_per_1000_system_steps":
                    block["false_alarms_per_1000_system_steps"]["mean"],
+               "false_alarms_per_1000_system_steps_initial_model":
+                   block["false_alarms_per_1000_system_steps_initial_model"]["mean"],
                "reidentifications": block["reidentifications"]}
         for name, block in (summary.get("detection") or {}).items()}
     return {"settings": {"runs": result.runs, "steps": result.steps, **settings},
@@ -372,7 +374,10 @@ def _detected_carts(c: dict) -> str:
             f" {_share_of_runs(change['min_detected_fraction'])}, after"
             f" {change['mean_delay']:.2f} steps on average, with"
             f" {_f(block['false_alarms_per_1000_system_steps'])} false alarms per 1000"
-            f" system-steps (configured: {1000 * c['settings']['false_alarm_rate']:g}); after"
+            f" system-steps"
+            f" ({_f(block['false_alarms_per_1000_system_steps_initial_model'])} on the model of"
+            f" step 0, the one calibrated; configured:"
+            f" {1000 * c['settings']['false_alarm_rate']:g}); after"
             f" the change its error is {_f(after['adaptive-detected'])}, against round-robin's"
             f" {_f(after['round-robin'])} and predictive's {_f(after['predictive'])}.")
 
