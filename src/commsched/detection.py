@@ -1102,12 +1102,12 @@ class DetectionRun:
 
     Attributes (shapes with ``R`` runs, ``N`` systems, ``P`` policies)
     -------------------------------------------------------------------
-    sensor : (R, N, n + 2) the states ``x(k)`` (``x``, the first ``n``) and the CUSUM
-    sums (``g``, upper and lower); alarm : (R, N) uint8, set by the stage; det_id,
-    det_status : (R, N) the detector's model (-1: the model of step 0, else a pool row) and
-    its bits (``FLAG``, ``POOLED``, ``WINDOW``); est_id, est_flag, pending : (P, R, N)
-    each policy's estimator's model, whether its ``A`` differs from the plant's, and the
-    messages its announcement still needs.
+    sensor : (n + 2, R, N) the states ``x(k)`` (``x``, the first ``n``, an (R, N, n) view)
+    and the CUSUM sums (``g``, upper and lower, an (R, N, 2) view); alarm : (R, N) uint8,
+    set by the stage; det_id, det_status : (R, N) the detector's model (-1: the model of
+    step 0, else a pool row) and its bits (``FLAG``, ``POOLED``, ``WINDOW``); est_id,
+    est_flag, pending : (P, R, N) each policy's estimator's model, whether its ``A`` differs
+    from the plant's, and the messages its announcement still needs.
     """
 
     def __init__(self, plant: Plant, settings: DetectionSettings, policies: Sequence[Any],
@@ -1148,10 +1148,12 @@ class DetectionRun:
             self.inverse_std0 = np.zeros(1)
             self.whitening0 = np.ascontiguousarray(np.tril(np.linalg.inv(factor)))
         P = len(policies)
-        # The sensors' states and CUSUM sums side by side (one stream for the kernels).
-        self.sensor = np.zeros((runs, N, n + 2))
-        self.x = self.sensor[..., :n]
-        self.g = self.sensor[..., n:]
+        # The sensors' states and CUSUM sums, one component after the other (each
+        # contiguous over the systems, for the kernels' vectorised pass); x and g are
+        # (R, N, n) and (R, N, 2) views.
+        self.sensor = np.zeros((n + 2, runs, N))
+        self.x = np.moveaxis(self.sensor[:n], 0, -1)
+        self.g = np.moveaxis(self.sensor[n:], 0, -1)
         self.alarm = np.zeros((runs, N), dtype=np.uint8)
         self.det_id = np.full((runs, N), -1, dtype=np.int64)
         # Bits: FLAG (A differs from the plant's), POOLED (a re-identified model), WINDOW.
@@ -1407,7 +1409,8 @@ class DetectionRun:
                 self._complete(step, pq[done], pr[done], pi[done], notify)
                 self._pending_list = (pq[~done], pr[~done], pi[~done])
         # Alarms.
-        flat = np.flatnonzero(self.alarm.ravel())
+        # (A comparison first: flatnonzero of a bool array is far quicker than of uint8.)
+        flat = np.flatnonzero(self.alarm.ravel() != 0)
         if flat.size:
             rows, cols = np.divmod(flat, self.systems)
             self.alarm.ravel()[flat] = 0
@@ -1416,7 +1419,7 @@ class DetectionRun:
             if opening.any():
                 self._open(step + 1, rows[opening], cols[opening])
         # Windows complete with this step's state: dismissed by the stage, or decided here.
-        flat = np.flatnonzero(self.events.ravel())
+        flat = np.flatnonzero(self.events.ravel() != 0)
         if flat.size:
             rows, cols = np.divmod(flat, self.systems)
             kinds = self.events.ravel()[flat]

@@ -22,8 +22,9 @@ prange body, where numba would lose the writes); what they only read comes in th
 ``estimation = (est_id, est_flag, pool_A, A0, sensor)`` and ``detection = (det_id,
 det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool_A,
 pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length, window_stage,
-limits)``. ``sensor`` (R, N, n + 2)
-holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower); the bits of
+limits)``. ``sensor`` (n + 2, R, N)
+holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower), each
+component contiguous over the systems; the bits of
 ``det_status`` say which of ``det_id`` and ``window_slot`` need reading (1: the model's
 ``A`` differs from the plant's, 2: a re-identified model, 4: a window collects), so that
 the common case reads neither. A window complete at a step gets an event (``events``,
@@ -71,14 +72,14 @@ def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, est_
             d = A[a, j, 0] - A0[a0, j, 0]
         else:
             d = A[a, j, 0] - pool_A[model, j, 0]
-        v = states[r, i, 0] if state_delivered else states[r, i, 0] - error[p, r, i, 0]
+        v = states[0, r, i] if state_delivered else states[0, r, i] - error[p, r, i, 0]
         acc = d * v
         for m in range(1, n):
             if model < 0:
                 d = A[a, j, m] - A0[a0, j, m]
             else:
                 d = A[a, j, m] - pool_A[model, j, m]
-            v = states[r, i, m] if state_delivered else states[r, i, m] - error[p, r, i, m]
+            v = states[m, r, i] if state_delivered else states[m, r, i] - error[p, r, i, m]
             acc += d * v
         corr[j] = acc
     return True
@@ -105,7 +106,7 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
      pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
      window_stage, limits) = detection
-    n = states.shape[2] - 2
+    n = states.shape[0] - 2
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
     for i in range(lo, hi):
@@ -121,13 +122,13 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
                     d = A[a, j, 0] - A0[a0, j, 0]
                 else:
                     d = A[a, j, 0] - pool_A[model, j, 0]
-                c = d * states[r, i, 0]
+                c = d * states[0, r, i]
                 for m in range(1, n):
                     if model < 0:
                         d = A[a, j, m] - A0[a0, j, m]
                     else:
                         d = A[a, j, m] - pool_A[model, j, m]
-                    c += d * states[r, i, m]
+                    c += d * states[m, r, i]
                 scratch[0, j] = buffer[row, j] + c
         else:
             for j in range(n):
@@ -159,34 +160,34 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             s += scratch[2, j] * scratch[2, j]
         # The CUSUM; a sensor collecting a window waits.
         slot = window_slot[r, i] if status & 4 else -1
-        up = states[r, i, n] + s - k_up
+        up = states[n, r, i] + s - k_up
         up = up if up > 0 else 0.0
-        low = states[r, i, n + 1] + k_low - s
+        low = states[n + 1, r, i] + k_low - s
         low = low if low > 0 else 0.0
         raised = slot < 0 and (up > h_up or low > h_low)
         if raised:
             alarm[r, i] = 1
         if slot < 0 and not raised:
-            states[r, i, n] = up
-            states[r, i, n + 1] = low
+            states[n, r, i] = up
+            states[n + 1, r, i] = low
         else:
-            states[r, i, n] = 0.0
-            states[r, i, n + 1] = 0.0
+            states[n, r, i] = 0.0
+            states[n + 1, r, i] = 0.0
         # The state moves on: x(k+1) = A(k) x(k) + w(k) (scratch[0] reused).
         for j in range(n):
-            acc = A[a, j, 0] * states[r, i, 0]
+            acc = A[a, j, 0] * states[0, r, i]
             for m in range(1, n):
-                acc += A[a, j, m] * states[r, i, m]
+                acc += A[a, j, m] * states[m, r, i]
             scratch[0, j] = acc + buffer[row, j]
         if slot >= 0:
             for p in range(n):
                 for q in range(n):
                     column = p * n + q
-                    window_sums[slot, column] += states[r, i, p] * states[r, i, q]
-                    window_sums[slot, n * n + column] += states[r, i, p] * scratch[0, q]
+                    window_sums[slot, column] += states[p, r, i] * states[q, r, i]
+                    window_sums[slot, n * n + column] += states[p, r, i] * scratch[0, q]
                     window_sums[slot, 2 * n * n + column] += scratch[0, p] * scratch[0, q]
             for p in range(n):
-                window_sums[slot, 3 * n * n + p] += states[r, i, p]
+                window_sums[slot, 3 * n * n + p] += states[p, r, i]
                 window_sums[slot, 3 * n * n + n + p] += scratch[0, p]
             if k + 1 - window_start[slot] == window_length[slot]:
                 events[r, i] = _verdict(window_sums, slot, model, i, A0, a0, pool_A,
@@ -194,7 +195,7 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
                                         pool_whitening, mean0, has_mean, pool_mean,
                                         window_length, window_stage, limits, work)
         for j in range(n):
-            states[r, i, j] = scratch[0, j]
+            states[j, r, i] = scratch[0, j]
 
 
 @njit(inline="always")
@@ -246,24 +247,69 @@ def _accumulate4(window_sums, slot, before, after):
 
 
 @njit(inline="always")
+def _quiet4(r, i, row, M, inverse, buffer, states, alarm, det_status, k_up, h_up, k_low,
+            h_low):
+    """:func:`detect_range4`'s step of a sensor with status 0 (the model of step 0, whose
+    ``A`` is the plant's, no window), isotropic noise of one scale and no mean, without a
+    branch: every value is computed, and a sensor with another status keeps its own."""
+    quiet = det_status[r, i] == 0
+    x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]
+    g_up, g_low = states[4, r, i], states[5, r, i]
+    w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+    z0, z1, z2, z3 = w0 * inverse, w1 * inverse, w2 * inverse, w3 * inverse
+    s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
+    up = g_up + s - k_up
+    up = up if up > 0 else 0.0
+    low = g_low + k_low - s
+    low = low if low > 0 else 0.0
+    raised = (up > h_up) | (low > h_low)
+    y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
+    y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
+    y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
+    y3 = M[12] * x0 + M[13] * x1 + M[14] * x2 + M[15] * x3 + w3
+    states[0, r, i] = y0 if quiet else x0
+    states[1, r, i] = y1 if quiet else x1
+    states[2, r, i] = y2 if quiet else x2
+    states[3, r, i] = y3 if quiet else x3
+    states[4, r, i] = (0.0 if raised else up) if quiet else g_up
+    states[5, r, i] = (0.0 if raised else low) if quiet else g_low
+    alarm[r, i] = alarm[r, i] | (quiet & raised)
+
+
+@njit(inline="always")
 def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
                   work):
     """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
-    operations in the same order."""
+    operations in the same order. With isotropic noise of one scale and no mean, the
+    sensors with status 0 (nearly all) take a pass of their own, without branches (one
+    that the compiler vectorises), and the loop that follows handles the others."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
      pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
      window_stage, limits) = detection
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
     M = _transition4(A, 0)
+    quick = isotropic and inverse_std0.shape[0] == 1 and not has_mean
+    if quick:
+        inverse = inverse_std0[0]
+        if shared:
+            for i in range(lo, hi):
+                _quiet4(r, i, i - lo, M, inverse, buffer, states, alarm, det_status, k_up,
+                        h_up, k_low, h_low)
+        else:
+            for i in range(lo, hi):
+                _quiet4(r, i, i - lo, _transition4(A, i), inverse, buffer, states, alarm,
+                        det_status, k_up, h_up, k_low, h_low)
     for i in range(lo, hi):
+        if quick and det_status[r, i] == 0:
+            continue
         row = i - lo
         a = 0 if shared else i
         if not shared:
             M = _transition4(A, i)
         status = det_status[r, i]
         model = det_id[r, i] if status & 2 else -1
-        x0, x1, x2, x3 = states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3]
+        x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]
         w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
         if status & 1:
             if model < 0:
@@ -296,24 +342,24 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
             z0, z1, z2, z3 = _whiten4(pool_whitening, model, u0, u1, u2, u3)
         s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
         slot = window_slot[r, i] if status & 4 else -1
-        up = states[r, i, 4] + s - k_up
+        up = states[4, r, i] + s - k_up
         up = up if up > 0 else 0.0
-        low = states[r, i, 5] + k_low - s
+        low = states[5, r, i] + k_low - s
         low = low if low > 0 else 0.0
         raised = slot < 0 and (up > h_up or low > h_low)
         if raised:
             alarm[r, i] = 1
         if slot < 0 and not raised:
-            states[r, i, 4] = up
-            states[r, i, 5] = low
+            states[4, r, i] = up
+            states[5, r, i] = low
         else:
-            states[r, i, 4] = 0.0
-            states[r, i, 5] = 0.0
+            states[4, r, i] = 0.0
+            states[5, r, i] = 0.0
         y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
         y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
         y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
         y3 = M[12] * x0 + M[13] * x1 + M[14] * x2 + M[15] * x3 + w3
-        states[r, i, 0], states[r, i, 1], states[r, i, 2], states[r, i, 3] = y0, y1, y2, y3
+        states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i] = y0, y1, y2, y3
         if slot >= 0:
             _accumulate4(window_sums, slot, (x0, x1, x2, x3), (y0, y1, y2, y3))
             if k + 1 - window_start[slot] == window_length[slot]:

@@ -905,7 +905,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
     pending, estimation, states, alarm, window_sums, detection
         Change detection, when ``options[6]`` (see :mod:`commsched._fast.detection`):
         announcements still pending (P, R, N), the estimators' own models, the sensors'
-        states and CUSUM sums (R, N, n + 2), alarms (R, N), the windows' sums, the
+        states and CUSUM sums (n + 2, R, N), alarms (R, N), the windows' sums, the
         detectors' models, and the events of complete windows (R, N); dummies otherwise.
     """
     policies, runs, systems, n = error.shape
