@@ -263,7 +263,7 @@ def _cached(kernel: Any, signature: tuple) -> bool | None:
 def _prepare(kernel: Any, arguments: tuple) -> None:
     """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
     and tell the user, once, when that means compiling and how long it took."""
-    if kernel.signatures:
+    if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
         return
     from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
