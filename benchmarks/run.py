@@ -44,8 +44,8 @@ from benchmarks.reference import normals_per_second, plain_loop_rate  # noqa: E4
 from benchmarks.workloads import Workload, large_fleet, suite  # noqa: E402
 
 #: Targets (system-steps per second on the 2-core development machine).
-TARGETS = {"round-robin": 5e7, "predictive": 3e7, "max-age": 3e7, "whittle": 3e7,
-           "aloha": 3e7, "random-priority": 3e7}
+TARGETS = {"round-robin": 5e7, "predictive": 3e7, "optimised-periodic": 3e7, "max-age": 3e7,
+           "whittle": 3e7, "aloha": 3e7, "random-priority": 3e7}
 #: A lossy channel's rate must stay at least this fraction of the same lossless workload's.
 LOSSY_FRACTION = 0.8
 #: Predictive triggering's rate must stay at least this fraction of round-robin's on the

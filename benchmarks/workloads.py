@@ -9,8 +9,8 @@
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
 (b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
 the channel stage's cost against the same workload without it; and, with shared A, under
-the schedulers beyond the paper (max-age, whittle and aloha with ``K_per``,
-random-priority with ``K_pred``).
+the schedulers beyond the paper (optimised-periodic, max-age, whittle and aloha with
+``K_per``, random-priority with ``K_pred``).
 
 A workload may name a *twin*, timed in alternation with it so that the machine's drift
 cancels in their ratio: a lossy row's twin is the same workload without the channel, and
@@ -26,7 +26,7 @@ import numpy as np
 import commsched
 from commsched import Channel, LinearFleet, Policy, Predictive, RoundRobin
 from commsched.channels import Bernoulli, GilbertElliott
-from commsched.policies import Aloha, MaxAge, RandomPriority, Whittle
+from commsched.policies import Aloha, MaxAge, OptimisedPeriodic, RandomPriority, Whittle
 
 STATE_DIM = 4
 DELTA = 0.1
@@ -94,6 +94,7 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 SCHEDULERS = {
     "round-robin": lambda N: RoundRobin(max(1, N // 4), DELTA),
     "predictive": lambda N: Predictive(max(1, N // 10), DELTA),
+    "optimised-periodic": lambda N: OptimisedPeriodic(max(1, N // 4), DELTA),
     "max-age": lambda N: MaxAge(max(1, N // 4), DELTA),
     "whittle": lambda N: Whittle(max(1, N // 4), DELTA),
     "aloha": lambda N: Aloha(max(1, N // 4), DELTA),
@@ -140,7 +141,7 @@ def suite(quick: bool = False) -> list[Workload]:
             lossy = large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                 channel=channel, plant=plant)
             rows.append(replace(lossy, twin=replace(lossy, channel=None)))
-    for policy in ("max-age", "whittle", "aloha", "random-priority"):
+    for policy in ("optimised-periodic", "max-age", "whittle", "aloha", "random-priority"):
         rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                 plant=plant, twin=rows[1]))
     plant = fleet(size_c, shared=True)
