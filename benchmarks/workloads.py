@@ -9,8 +9,8 @@
 ``delta = 0.1``, noise variance 0.01, stable 4 x 4 matrices with U[-1, 1] entries.
 (b) also runs with a lossy channel (Bernoulli loss 0.1, and bursty Gilbert-Elliott loss):
 the channel stage's cost against the same workload without it; with shared A, under
-the schedulers beyond the paper (max-age, whittle and aloha with ``K_per``,
-random-priority with ``K_pred``); and with change detection (the same policy with
+the schedulers beyond the paper (optimised-periodic, max-age, whittle and aloha with
+``K_per``, random-priority with ``K_pred``); and with change detection (the same policy with
 ``changes = "detected"``, default ``[detection]`` settings): the detectors' cost against the
 same workload without them.
 
@@ -29,7 +29,7 @@ import numpy as np
 import commsched
 from commsched import Channel, LinearFleet, Policy, Predictive, RoundRobin
 from commsched.channels import Bernoulli, GilbertElliott
-from commsched.policies import Aloha, MaxAge, RandomPriority, Whittle
+from commsched.policies import Aloha, MaxAge, OptimisedPeriodic, RandomPriority, Whittle
 
 STATE_DIM = 4
 DELTA = 0.1
@@ -101,6 +101,7 @@ def paper_synthetic(runs: int = 1000) -> Workload:
 SCHEDULERS = {
     "round-robin": lambda N: RoundRobin(max(1, N // 4), DELTA),
     "predictive": lambda N: Predictive(max(1, N // 10), DELTA),
+    "optimised-periodic": lambda N: OptimisedPeriodic(max(1, N // 4), DELTA),
     "max-age": lambda N: MaxAge(max(1, N // 4), DELTA),
     "whittle": lambda N: Whittle(max(1, N // 4), DELTA),
     "aloha": lambda N: Aloha(max(1, N // 4), DELTA),
@@ -156,7 +157,7 @@ def suite(quick: bool = False) -> list[Workload]:
                                 channel=channel, plant=plant)
             rows.append(replace(lossy, twin=replace(lossy, channel=None),
                                 notes={"twin": "channel"}))
-    for policy in ("max-age", "whittle", "aloha", "random-priority"):
+    for policy in ("optimised-periodic", "max-age", "whittle", "aloha", "random-priority"):
         rows.append(large_fleet(size_b, steps_b, policy, shared=True, label="(b)",
                                 plant=plant, twin=rows[1]))
     for shared in (True, False):
