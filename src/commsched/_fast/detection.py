@@ -97,7 +97,7 @@ def apply_correction(p, r, i, error, corr):
     return squared
 
 
-@njit(inline="always")
+@njit(cache=True)
 def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
                  events, work):
     """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
@@ -276,7 +276,7 @@ def _quiet4(r, i, row, M, inverse, buffer, states, alarm, det_status, k_up, h_up
     alarm[r, i] = alarm[r, i] | (quiet & raised)
 
 
-@njit(inline="always")
+@njit(cache=True)
 def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
                   work):
     """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
