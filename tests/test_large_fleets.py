@@ -328,3 +328,28 @@ def test_per_system_rows_keep_the_fleet_columns_meaning(tmp_path):
     pd.testing.assert_frame_equal(first[rows.columns], rows)
     means = wide.groupby(["policy", "step"], sort=False)["system_mean_squared_error"].mean()
     np.testing.assert_allclose(means.to_numpy(), rows["mean_squared_error"], rtol=1e-12)
+
+
+def test_a_run_that_compiles_the_kernels_records_no_rate(tmp_path, monkeypatch, capsys):
+    """The first run compiles the kernels for a minute or more: its simulation time is not
+    the engine's rate, so it must not make later estimates of the same size hours long."""
+    import commsched.experiments
+    from commsched._fast import driver
+    monkeypatch.setenv("COMMSCHED_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(resources, "MIN_MEASURED_SECONDS", 0.0)
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    real_run = commsched.experiments.run
+
+    def compiling_run(*args, **kwargs):
+        monkeypatch.setattr(driver, "_compiling", [driver.compile_seconds() + 60.0])
+        return real_run(*args, **kwargs)
+
+    monkeypatch.setattr(commsched.experiments, "run", compiling_run)
+    assert main(["run", "--config", str(path), "--out", str(tmp_path / "a"),
+                 "--no-figure"]) == 0
+    assert not (tmp_path / "cache" / "rates.json").exists()
+    monkeypatch.setattr(commsched.experiments, "run", real_run)
+    assert main(["run", "--config", str(path), "--out", str(tmp_path / "b"),
+                 "--no-figure"]) == 0
+    assert json.loads((tmp_path / "cache" / "rates.json").read_text())

@@ -195,13 +195,16 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
         if not quiet:
             click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
         estimate = _estimate(scenario, per_system, False, quiet)
+    from ._fast.driver import compile_seconds
     reporter = progress.Reporter(enabled=not quiet)
+    compiled = compile_seconds()
     with progress.reporting(reporter), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # divergence is reported in the summary instead
         result = run(scenario, per_system=per_system or None)
         result.save(out, figure=figure)
     seconds = reporter.seconds.get("simulation")
-    if seconds is not None and result.engine is not None:
+    # A run that compiled the kernels measures their compilation, not the engine's rate.
+    if seconds is not None and result.engine is not None and compile_seconds() == compiled:
         size = len(result.policies) * result.runs * result.steps * settings.systems
         resources.record_rate(resources.rate_key(scenario, result.engine), size, seconds)
     summary = result.summary()

@@ -38,6 +38,14 @@ _import_error: BaseException | None = None
 #: Whether this process has said that it compiles the kernels.
 _announced = False
 _last_tally: list[np.ndarray | None] = [None]
+#: Seconds this process spent compiling kernels (not loading them from numba's cache).
+_compiling = [0.0]
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent compiling the kernels so far (loads from numba's
+    cache not counted): not the engine's speed, so a run that compiled measures no rate."""
+    return _compiling[0]
 
 
 def last_tally() -> np.ndarray | None:
@@ -276,6 +284,7 @@ def _prepare(kernel: Any, arguments: tuple) -> None:
     misses = sum(kernel.stats.cache_misses.values())
     kernel.compile(signature)
     if sum(kernel.stats.cache_misses.values()) > misses:
+        _compiling[0] += time.perf_counter() - started
         progress.note(f"compiled the simulation kernels in {time.perf_counter() - started:.1f} s"
                       f" (cached for later runs in {kernel.stats.cache_path})")
 
