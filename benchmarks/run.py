@@ -300,9 +300,10 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
             lines.append(f"{'meets' if factor >= PLAIN_LOOP_FACTOR else 'BELOW'}: (a) "
                          f"{factor:.0f}x the plain loop (target {PLAIN_LOOP_FACTOR}x)")
         else:
-            target = TARGETS[row["policies"][0].removesuffix("-detected")]
-            lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
-                         f"{rate:.3g} (target {target:.0e})")
+            if row.get("twin_kind") != "detection":    # its target: what detection adds
+                target = TARGETS[row["policies"][0]]
+                lines.append(f"{'meets' if rate >= target else 'BELOW'}: {row['workload']}: "
+                             f"{rate:.3g} (target {target:.0e})")
             if "paired" not in row or "compiled" not in row["paired"]:
                 continue
             ratio = paired_ratio(row)
