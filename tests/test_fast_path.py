@@ -394,9 +394,11 @@ def test_importing_commsched_and_its_cli_does_not_import_numba():
 
 def test_benchmark_quick_mode_runs():
     """``python -m benchmarks --quick`` (the CI smoke test) prints its tables."""
-    # The package of this checkout (src/) before any installed one, and the benchmarks.
-    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"),
-                                                                str(ROOT)])}
+    # The very package these tests import (installed or this checkout's src/: its kernels
+    # are then already compiled, as numba's cache is per source file), and the benchmarks.
+    import commsched
+    package = Path(commsched.__file__).resolve().parent.parent
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(package), str(ROOT)])}
     with warnings.catch_warnings():
         completed = subprocess.run(
             [sys.executable, "-m", "benchmarks", "--quick", "--no-cli"], cwd=ROOT,

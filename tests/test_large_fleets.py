@@ -309,6 +309,10 @@ def test_rates_are_remembered_for_the_next_estimate(tmp_path, monkeypatch):
     rate, when = resources.measured_rate("numba")
     assert rate == 5e7 and when
     assert json.loads((tmp_path / "rates.json").read_text())["numba"]["system_steps"] == 10**8
+    # An entry of an older version (which may have timed a compilation) is not used.
+    (tmp_path / "rates.json").write_text(json.dumps(
+        {"numba": {"rate": 26.0, "measured": "2026-12-15", "system_steps": 10**3}}))
+    assert resources.measured_rate("numba") is None
 
 
 # -- files ---------------------------------------------------------------------------------

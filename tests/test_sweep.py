@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -514,3 +515,14 @@ def test_cli_help_lists_sweep(capsys):
     assert "sweep" in capsys.readouterr().out
     assert main(["sweep", "--help"]) == 0
     assert "--scheduler" in capsys.readouterr().out
+
+
+def test_sweep_in_a_pipe_reports_lines_not_carriage_returns(tmp_path, capsys):
+    """Without a terminal (a pipe, a log file) the sweep's progress is a line per 10% of its
+    tasks, as a run's stages are, never a bar's carriage-return updates."""
+    path = write(tmp_path, sweep_text(adaptive=False, change=False))
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert re.search(r"^sweep: 100% \(\d+/\d+ tasks, \d+ s, about 0 s left\)$", err,
+                     re.MULTILINE), err

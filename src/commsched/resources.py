@@ -45,6 +45,9 @@ REPORT_ROW_BYTES = 2500
 USABLE_FRACTION = 0.9
 #: Runs whose simulation took less than this (seconds) do not update the measured rate.
 MIN_MEASURED_SECONDS = 1.0
+#: Version of the measured rates' entries: those of another version are not used (before
+#: version 2 a run that compiled the kernels recorded its compilation as simulation time).
+RATES_VERSION = 2
 #: Environment variable naming the folder of the measured rates.
 CACHE_VARIABLE = "COMMSCHED_CACHE_DIR"
 
@@ -146,8 +149,10 @@ def measured_rate(engine: str) -> tuple[float, str] | None:
     ``engine`` (``"numba"``, ``"numpy"``, or a :func:`rate_key`), or None."""
     try:
         entry = json.loads(_rates_file().read_text())[engine]
+        if entry.get("version") != RATES_VERSION:
+            return None        # an older measurement could include the kernels' compilation
         return float(entry["rate"]), str(entry["measured"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 
 
@@ -164,7 +169,8 @@ def record_rate(engine: str, system_steps: int, seconds: float) -> None:
     except (OSError, ValueError):
         rates = {}
     rates[engine] = {"rate": system_steps / seconds, "system_steps": int(system_steps),
-                     "seconds": round(seconds, 3), "measured": time.strftime("%Y-%m-%d")}
+                     "seconds": round(seconds, 3), "measured": time.strftime("%Y-%m-%d"),
+                     "version": RATES_VERSION}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         partial = path.with_suffix(f".{os.getpid()}.tmp")

@@ -1002,11 +1002,13 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                     if markov:
                         _move_medium(k, r, 0, systems, medium_params, medium_state,
                                      medium_keys, runs, systems)
+                    # (np.int64(0), not 0: a literal 0 would make numba compile these
+                    # stages a second time, for Literal[int](0).)
                     if sensing and n == 4:
-                        detect_range4(k, r, 0, systems, A, buffer, states, alarm,
+                        detect_range4(k, r, np.int64(0), systems, A, buffer, states, alarm,
                                       window_sums, detection, events, decision_work)
                     elif sensing:
-                        detect_range(k, r, 0, systems, A, buffer, states, alarm,
+                        detect_range(k, r, np.int64(0), systems, A, buffer, states, alarm,
                                      window_sums, detection, sensor_scratch, events,
                                      decision_work)
             rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = sa, sb, sc, sw

@@ -15,7 +15,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import closing, contextmanager
+from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ from typing import Any
 from ..errors import ConfigError, check_int
 from ..experiments.scenario import Scenario, build_policies
 from ..policies.adaptive import Adaptive
+from ..progress import Reporter
 from .analysis import summarise
 from .spec import Sweep, Task
 from .store import SweepStore
@@ -326,7 +327,8 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
     force : bool
         Discard the results of a different sweep in ``out``.
     progress : bool
-        Show a progress bar (tqdm, on stderr) with done/total and the time left.
+        Show progress on stderr: on a terminal a bar (tqdm) with done/total and the
+        time left, elsewhere a line per 10% of the tasks left.
     plot : bool
         Write ``phase_diagram.png`` and ``.pdf``.
     on_part : callable, optional
@@ -379,24 +381,34 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
                 pending = [t for t in tasks if t.id not in finished]
                 log(f"sweep: {len(sweep.points)} grid points, {len(tasks)} tasks "
                     f"({len(finished)} finished before), running {description}")
+                # On a terminal a bar; in a pipe or a log, a line per 10% of the tasks
+                # left (no carriage returns), as a run reports its stages.
+                interactive = progress and sys.stderr.isatty()
                 bar = tqdm(total=len(tasks), initial=len(finished), unit="task",
-                           desc="sweep", disable=not progress, file=sys.stderr,
+                           desc="sweep", disable=not interactive, file=sys.stderr,
                            smoothing=0.1)
+                lines = ExitStack()
+                advance = lines.enter_context(
+                    Reporter(bar=False, delay=0.0, enabled=progress and not interactive)
+                    .stage("sweep", len(pending), "task"))
                 try:
                     with closing(executor.run(sweep, pending, stored_criteria)) as results:
                         for task, columns in results:
                             path = store.write(task, columns, sweep.digest)
                             bar.update()
+                            advance(1)
                             if on_part is not None:
                                 on_part(task, path)
                 except KeyboardInterrupt:
                     bar.close()  # end the bar's line before the message
+                    lines.close()
                     done = len(store.finished(sweep))
                     log(f"interrupted: {done} of {len(tasks)} tasks are saved in {out}; "
                         "run the same command again to finish the rest")
                     raise
                 finally:
                     bar.close()
+                    lines.close()
         else:
             store.open(sweep, force=force)  # lock, and record the current plot settings
         summary = summarise(sweep, store.read(sweep, "runs"), store.read(sweep, "criteria"))
