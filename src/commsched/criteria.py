@@ -292,11 +292,15 @@ class _ModelBatch:
         self.models, self.replicates, self.seeds = models, replicates, seeds
         self.systems, self.state_dim = models[0].systems, models[0].state_dim
         self.change_steps = (burn_in,)
-        A = np.repeat(np.stack([np.array(m.A_per_system) for m in models]), replicates,
-                      axis=0)
-        # Stored (n, n, runs, N) so that every entry A[..., i, j] the engine reads is one
-        # contiguous (runs, N) slab.
-        self._A = np.ascontiguousarray(A.transpose(2, 3, 0, 1)).transpose(2, 3, 0, 1)
+        first = np.asarray(models[0].A)
+        if all(np.array_equal(np.asarray(m.A), first) for m in models[1:]):
+            self._A = first               # one A for every model: the engine's fast path
+        else:
+            A = np.repeat(np.stack([np.array(m.A_per_system) for m in models]),
+                          replicates, axis=0)
+            # Stored (n, n, runs, N) so that every entry A[..., i, j] the engine reads is
+            # one contiguous (runs, N) slab.
+            self._A = np.ascontiguousarray(A.transpose(2, 3, 0, 1)).transpose(2, 3, 0, 1)
         self._factors = [noise_factor(m.covariance) for m in models]
 
     def parameters(self, step: int) -> SystemParameters:
@@ -311,9 +315,12 @@ class _ModelBatch:
             z = make_rng(seed).standard_normal(shape)
             rows = slice(m * self.replicates, (m + 1) * self.replicates)
             if scale is not None:                     # Sigma = v I: no product needed
-                noise[:, rows] = z * scale[:, None] + model.mean
+                z *= scale[:, None]
             else:
-                noise[:, rows] = np.einsum("nij,trnj->trni", factor, z) + model.mean
+                z = np.einsum("nij,trnj->trni", factor, z)
+            if np.any(model.mean):
+                z += model.mean
+            noise[:, rows] = z
         yield from noise
 
 
