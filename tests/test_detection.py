@@ -378,8 +378,8 @@ def test_policy_changes_option_is_checked_and_names_the_policy():
     import tomllib
 
     from commsched.experiments import Scenario
-    scenario = Scenario.from_dict(tomllib.loads(SCENARIO))
     from commsched.experiments.scenario import build_policies
+    scenario = Scenario.from_dict(tomllib.loads(SCENARIO))
     names = [p.name for p in build_policies(scenario)]
     assert names == ["round-robin", "predictive-detected", "adaptive-detected"]
     with pytest.raises(ConfigError, match=r"policy\[1\]\.changes: expected one of 'known', "
@@ -434,3 +434,21 @@ def test_detect_curve_writes_its_files_and_refuses_bad_rates(tmp_path, capsys):
                  str(tmp_path / "x")]) == 2
     assert "--rates: expected comma-separated numbers" in capsys.readouterr().err
     assert main(["detect-curve", "no-such-thing", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_a_sweep_chunk_runs_an_adaptive_policy_with_detected_changes():
+    """It decides per run, inside the chunk: no criteria task is needed for it."""
+    import tomllib
+
+    from commsched.experiments import Scenario
+    from commsched.sweeps.execute import _needs_criteria
+    from commsched.sweeps.tasks import compute_runs
+    text = SCENARIO.replace('[[policy]]\nkind = "round-robin"\n', "")
+    text = text.replace('[[policy]]\nkind = "predictive"\nchanges = "detected"\n', "")
+    scenario = Scenario.from_dict(tomllib.loads(text))
+    assert not _needs_criteria(scenario)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DetectionWarning)
+        rows = compute_runs(scenario, 0, 0, 0, 4, np.random.SeedSequence(1))
+    assert set(rows["policy"]) == {"adaptive-detected"}
+    assert np.all(np.isfinite(rows["mean_squared_error"]))

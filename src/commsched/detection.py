@@ -19,13 +19,15 @@ known distribution (a Markov-chain evaluation of the average run length, Brook a
 1972), each side to twice the average run length ``1 / false_alarm_rate``.
 
 **Re-identification.** An alarm opens a window: the next ``window`` transitions of that
-system, during which its detector waits. When it is complete, least squares
-(:func:`commsched.identification.fit_windows`) and three tests at ``test_level`` decide:
+system, during which its detector waits and its sensor accumulates the window's sufficient
+statistics. When it is complete, least squares
+(:func:`commsched.identification.fit_sums`) and three tests sharing ``test_level`` decide:
 if the window rejects the current ``A`` (Wilks' test), the model is refitted (``A``,
-``Sigma``, ``mu``); else if it rejects the noise scale
-or mean, the covariance is rescaled (and the mean replaced); else the alarm is dismissed
-and nothing changes. A window too short or too poor for a well-posed fit is extended by
-another ``window`` steps, with a :class:`~commsched.errors.DetectionWarning`.
+``Sigma``, ``mu``); else if it rejects the noise scale or mean, the covariance is rescaled
+(and the mean replaced); else the alarm is dismissed and nothing changes. Most dismissals
+are decided where the window completes (:func:`dismissals`, in both engines' stages). A
+window too short or too poor for a well-posed fit is extended by another ``window``
+steps, with a :class:`~commsched.errors.DetectionWarning`.
 
 **Announcement.** The sensor's detector uses a new model at once; the remote estimator
 only when the model has arrived: it takes the place of the state in that system's next
@@ -55,9 +57,9 @@ from .identification import WINDOW_CONDITION_LIMIT
 from .systems.base import Plant, SystemParameters, noise_factor
 
 __all__ = ["CALIBRATIONS", "CHANGES", "DETECTION_METHODS", "CusumDesign", "DetectionRun",
-           "DetectionSettings",
-           "calibrate_by_simulation", "cusum_design", "cusum_run_length",
-           "declared_changes", "detected",
+           "DetectionSettings", "calibrate_by_simulation", "changeless_plant", "cusum_design",
+           "cusum_run_length", "declared_changes", "detected", "detection_statistics",
+           "dismissals",
            "run_detectors", "select_models", "state_trajectory"]
 
 #: Values of a policy's ``changes`` option: how its estimators learn of a change.
@@ -904,7 +906,8 @@ def _calibration_trajectory(plant: Plant, runs: int, steps: int
     for x, w, following in state_trajectory(changeless_plant(plant), runs, steps, rng):  # noqa: B007
         states.append(x)
         residuals.append(w)
-    states.append(following)
+        last = following
+    states.append(last)
     return np.stack(states, axis=1), np.stack(residuals, axis=1)
 
 

@@ -411,9 +411,9 @@ def fit_sums(sums: np.ndarray, length: int, state_dim: int) -> WindowFit:
     The least-squares solution of the normal equations ``A' = (sum x x')^+ sum x y'``
     (pseudo-inverse, from the eigen-decomposition); the residual matrix is
     ``sum y y' - (sum x y')' A'``. Forming the normal equations squares the condition
-    number, so a log is well-posed here when the condition number of ``sum x x'`` is
-    below :data:`WINDOW_CONDITION_LIMIT` (that of the
-    regressors below its square root, 1e4), besides full rank and ``L >= 2 n``.
+    number, so a log is well-posed here when the condition number of ``sum x x'`` is below
+    :data:`WINDOW_CONDITION_LIMIT` (that of the regressors below its square root, 1e4),
+    besides full rank and ``L >= 2 n``.
 
     Parameters
     ----------
