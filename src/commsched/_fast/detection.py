@@ -199,7 +199,9 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
 
 
 @njit(inline="always")
-def _transition4(A, a):
+def matrix4(A, a):
+    """The entries of ``A[a]`` (4 x 4), row by row, as a tuple that lives in registers
+    (the kernels' error update uses it too)."""
     return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
             A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
             A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
@@ -288,7 +290,7 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
      window_stage, limits) = detection
     k_up, h_up, k_low, h_low = thresholds[0], thresholds[1], thresholds[2], thresholds[3]
     shared = A.shape[0] == 1
-    M = _transition4(A, 0)
+    M = matrix4(A, 0)
     quick = isotropic and inverse_std0.shape[0] == 1 and not has_mean
     if quick:
         inverse = inverse_std0[0]
@@ -298,7 +300,7 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
                         h_up, k_low, h_low)
         else:
             for i in range(lo, hi):
-                _quiet4(r, i, i - lo, _transition4(A, i), inverse, buffer, states, alarm,
+                _quiet4(r, i, i - lo, matrix4(A, i), inverse, buffer, states, alarm,
                         det_status, k_up, h_up, k_low, h_low)
     for i in range(lo, hi):
         if quick and det_status[r, i] == 0:
@@ -306,7 +308,7 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
         row = i - lo
         a = 0 if shared else i
         if not shared:
-            M = _transition4(A, i)
+            M = matrix4(A, i)
         status = det_status[r, i]
         model = det_id[r, i] if status & 2 else -1
         x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]

@@ -57,6 +57,7 @@ from .detection import (
     detect_range,
     detect_range4,
     estimator_correction,
+    matrix4,
 )
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
@@ -360,15 +361,6 @@ def _advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
 # The state dimension of the paper's systems (and of a cart-pole) is 4: a path with the
 # matrix and the vectors in registers, about twice as fast as the loops above, and the very
 # same operations in the same order.
-
-@njit(inline="always")
-def _matrix4(A, a):
-    """The entries of ``A[a]`` (4 x 4), row by row, as a tuple that lives in registers."""
-    return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
-            A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
-            A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
-            A[a, 3, 0], A[a, 3, 1], A[a, 3, 2], A[a, 3, 3])
-
 
 @njit(inline="always")
 def _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic, has_mean):
@@ -786,7 +778,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, ahead, schedule
     above = 0
     inside = 0
     if error.shape[3] == 4:
-        M = _matrix4(A, 0)
+        M = matrix4(A, 0)
         blend = mode == _THRESHOLD
         for i in range(lo, hi):
             s, transmit, delivered, state, cursor, collided = _stages(
@@ -801,7 +793,7 @@ def _sweep(p, r, lo, hi, k, A, buffer, error, squared, decision, ahead, schedule
                 p, r, i, error, state, reset_zero, A, 0 if shared else i, est_ids,
                 est_flags, est_pool_A, est_A0, est_states, correction)
             if not shared:
-                M = _matrix4(A, i)
+                M = matrix4(A, i)
             s = _advance4(error, p, r, i, M, buffer, i - lo, state, reset_zero, blend)
             if corrected:
                 s = apply_correction(p, r, i, error, correction)
