@@ -100,7 +100,7 @@ def apply_correction(p, r, i, error, corr):
 @njit(cache=True)
 def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
                  events, work):
-    """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
+    """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[:, i -
     lo]``): test, alarm, move the states to ``x(k+1)``, add the transition to the sums of
     open windows (:func:`commsched.identification.window_sums`' layout)."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
@@ -129,10 +129,10 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
                     else:
                         d = A[a, j, m] - pool_A[model, j, m]
                     c += d * states[m, r, i]
-                scratch[0, j] = buffer[row, j] + c
+                scratch[0, j] = buffer[j, row] + c
         else:
             for j in range(n):
-                scratch[0, j] = buffer[row, j]
+                scratch[0, j] = buffer[j, row]
         # Its normalised squared norm.
         if model < 0:
             for j in range(n):
@@ -178,7 +178,7 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             acc = A[a, j, 0] * states[0, r, i]
             for m in range(1, n):
                 acc += A[a, j, m] * states[m, r, i]
-            scratch[0, j] = acc + buffer[row, j]
+            scratch[0, j] = acc + buffer[j, row]
         if slot >= 0:
             for p in range(n):
                 for q in range(n):
@@ -249,15 +249,17 @@ def _accumulate4(window_sums, slot, before, after):
 
 
 @njit(inline="always")
-def _quiet4(r, i, row, M, inverse, buffer, states, alarm, det_status, k_up, h_up, k_low,
-            h_low):
+def _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up, h_up,
+            k_low, h_low):
     """:func:`detect_range4`'s step of a sensor with status 0 (the model of step 0, whose
     ``A`` is the plant's, no window), isotropic noise of one scale and no mean, without a
-    branch: every value is computed, and a sensor with another status keeps its own."""
-    quiet = det_status[r, i] == 0
-    x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]
-    g_up, g_low = states[4, r, i], states[5, r, i]
-    w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+    branch: every value is computed, and a sensor with another status keeps its own. The
+    arrays are one-dimensional views over the block's systems (each component of the
+    states and of the residuals contiguous), so that the compiler vectorises the loop."""
+    quiet = ST[j] == 0
+    x0, x1, x2, x3 = X0[j], X1[j], X2[j], X3[j]
+    g_up, g_low = GU[j], GL[j]
+    w0, w1, w2, w3 = W0[j], W1[j], W2[j], W3[j]
     z0, z1, z2, z3 = w0 * inverse, w1 * inverse, w2 * inverse, w3 * inverse
     s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
     up = g_up + s - k_up
@@ -269,13 +271,13 @@ def _quiet4(r, i, row, M, inverse, buffer, states, alarm, det_status, k_up, h_up
     y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
     y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
     y3 = M[12] * x0 + M[13] * x1 + M[14] * x2 + M[15] * x3 + w3
-    states[0, r, i] = y0 if quiet else x0
-    states[1, r, i] = y1 if quiet else x1
-    states[2, r, i] = y2 if quiet else x2
-    states[3, r, i] = y3 if quiet else x3
-    states[4, r, i] = (0.0 if raised else up) if quiet else g_up
-    states[5, r, i] = (0.0 if raised else low) if quiet else g_low
-    alarm[r, i] = alarm[r, i] | (quiet & raised)
+    X0[j] = y0 if quiet else x0
+    X1[j] = y1 if quiet else x1
+    X2[j] = y2 if quiet else x2
+    X3[j] = y3 if quiet else x3
+    GU[j] = (0.0 if raised else up) if quiet else g_up
+    GL[j] = (0.0 if raised else low) if quiet else g_low
+    AL[j] = AL[j] | (quiet & raised)
 
 
 @njit(cache=True)
@@ -294,14 +296,19 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
     quick = isotropic and inverse_std0.shape[0] == 1 and not has_mean
     if quick:
         inverse = inverse_std0[0]
+        X0, X1 = states[0, r, lo:hi], states[1, r, lo:hi]
+        X2, X3 = states[2, r, lo:hi], states[3, r, lo:hi]
+        GU, GL = states[4, r, lo:hi], states[5, r, lo:hi]
+        AL, ST = alarm[r, lo:hi], det_status[r, lo:hi]
+        W0, W1, W2, W3 = buffer[0], buffer[1], buffer[2], buffer[3]
         if shared:
-            for i in range(lo, hi):
-                _quiet4(r, i, i - lo, M, inverse, buffer, states, alarm, det_status, k_up,
+            for j in range(hi - lo):
+                _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
                         h_up, k_low, h_low)
         else:
-            for i in range(lo, hi):
-                _quiet4(r, i, i - lo, matrix4(A, i), inverse, buffer, states, alarm,
-                        det_status, k_up, h_up, k_low, h_low)
+            for j in range(hi - lo):
+                _quiet4(j, matrix4(A, lo + j), inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU,
+                        GL, AL, ST, k_up, h_up, k_low, h_low)
     for i in range(lo, hi):
         if quick and det_status[r, i] == 0:
             continue
@@ -312,7 +319,7 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
         status = det_status[r, i]
         model = det_id[r, i] if status & 2 else -1
         x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]
-        w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        w0, w1, w2, w3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
         if status & 1:
             if model < 0:
                 a0 = i if A0.shape[0] > 1 else 0
