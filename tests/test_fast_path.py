@@ -409,3 +409,24 @@ def test_benchmark_quick_mode_runs():
     assert "(a) paper-synthetic" in out and "(b) N=" in out and "(c) N=" in out
     assert "random-priority" in out and "round-robin's rate" in out
     assert "| N | T | policy | engine peak" in out
+
+
+@needs_numba
+def test_kernels_record_the_digest_of_the_stages_they_link():
+    """numba's cache of the kernels notices edits of ``kernels.py`` only, not of the
+    detectors' stages it inlines from ``detection.py``: the recorded digest must be the
+    file's (updating it edits ``kernels.py``), and the driver refuses a stale one."""
+    from commsched._fast import kernels
+    assert kernels.linked_sources_digest() == kernels.LINKED_SOURCES_DIGEST, (
+        f"set LINKED_SOURCES_DIGEST in commsched/_fast/kernels.py to "
+        f"{kernels.linked_sources_digest()!r}")
+
+
+@needs_numba
+def test_driver_refuses_kernels_older_than_their_stages(monkeypatch):
+    from commsched._fast import kernels
+    monkeypatch.setattr(driver, "_linked_checked", [False])
+    monkeypatch.setattr(kernels, "LINKED_SOURCES_DIGEST", "0" * 64)
+    with pytest.raises(RuntimeError, match="LINKED_SOURCES_DIGEST"):
+        simulate(LinearFleet(np.eye(2) * 0.5, systems=4), [RoundRobin(1, 0.0)], runs=1,
+                 steps=2, backend="numba")

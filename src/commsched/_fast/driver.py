@@ -34,6 +34,7 @@ _HISTOGRAM_BYTES = 32 << 20
 _PROGRESS_SLICES = 50
 
 _kernels: Any = None
+_linked_checked = [False]
 _import_error: BaseException | None = None
 #: Whether this process has said that it compiles the kernels.
 _announced = False
@@ -304,6 +305,22 @@ def _call(kernel: Any, first: int, stop: int, rest: tuple,
         advance(b - a)
 
 
+def _check_linked_sources(kernels: Any) -> None:
+    """Refuse stale kernels: numba's cache would reuse kernels compiled from an older
+    ``detection.py`` (edited in a checkout without ``kernels.py``; an installed package
+    is always consistent)."""
+    if _linked_checked[0]:
+        return
+    digest = kernels.linked_sources_digest()
+    if digest != kernels.LINKED_SOURCES_DIGEST:
+        raise RuntimeError(
+            f"commsched/_fast/detection.py changed since its digest was recorded in "
+            f"commsched/_fast/kernels.py, so numba's cache may hold kernels built from the "
+            f"old stages; set LINKED_SOURCES_DIGEST in kernels.py to \"{digest}\" (which "
+            f"makes numba compile the kernels again)")
+    _linked_checked[0] = True
+
+
 def _detection_arrays(detection: Any) -> tuple:
     """The kernels' detection arguments: ``(pending, estimation, sensor, alarm,
     window_sums, detection, events)`` (see :mod:`commsched._fast.detection`), from a
@@ -352,6 +369,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
     kernels = _kernels
+    _check_linked_sources(kernels)
     P, N, n = len(policies), plant.systems, plant.state_dim
     layout = noise_layout(runs, N)
     rng_state = chunk_states(rng, layout)
