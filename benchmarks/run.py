@@ -119,9 +119,10 @@ def _warm_up(engines: list[str]) -> float:
     for backend in engines:
         large_fleet(40, 3, "predictive", shared=True, label="warm-up").simulate(backend)
         large_fleet(8192, 3, "predictive", shared=False, label="warm-up").simulate(backend)
-        # The detectors' kernels and their calibration (computed once per process).
-        large_fleet(40, 3, "predictive", shared=True, label="warm-up",
-                    detect=True).simulate(backend)
+        # The detectors' kernels and their calibrations (computed once per process).
+        for rate in (None, 1e-5):
+            large_fleet(40, 3, "predictive", shared=True, label="warm-up", detect=True,
+                        false_alarm_rate=rate).simulate(backend)
     return time.perf_counter() - start
 
 

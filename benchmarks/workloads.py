@@ -11,8 +11,9 @@
 the channel stage's cost against the same workload without it; with shared A, under
 the schedulers beyond the paper (optimised-periodic, max-age, whittle and aloha with
 ``K_per``, random-priority with ``K_pred``); and with change detection (the same policy with
-``changes = "detected"``, default ``[detection]`` settings): the detectors' cost against the
-same workload without them.
+``changes = "detected"``, default ``[detection]`` settings, and once at a false-alarm rate
+of 1e-5, where windows are rare): the detectors' cost against the same workload without
+them, and how much of it the false alarms' re-identification windows make.
 
 A workload may name a *twin*, timed in alternation with it so that the machine's drift
 cancels in their ratio: a lossy row's twin is the same workload without the channel, a
@@ -29,6 +30,7 @@ import numpy as np
 import commsched
 from commsched import Channel, LinearFleet, Policy, Predictive, RoundRobin
 from commsched.channels import Bernoulli, GilbertElliott
+from commsched.detection import DetectionSettings, detected
 from commsched.policies import Aloha, MaxAge, OptimisedPeriodic, RandomPriority, Whittle
 
 STATE_DIM = 4
@@ -51,6 +53,8 @@ class Workload:
     #: The same workload without what this row measures the cost of (its channel, its
     #: detectors), timed in alternation with it; None: no such twin.
     twin: Workload | None = None
+    #: The ``[detection]`` settings of a detecting row (None: the defaults).
+    detection: DetectionSettings | None = None
 
     @property
     def system_steps(self) -> int:
@@ -61,7 +65,7 @@ class Workload:
         """Run the workload once."""
         return commsched.simulate(self.plant, self.policies, runs=self.runs,
                                   steps=self.steps, seed=self.seed, backend=backend,
-                                  channel=self.channel)
+                                  channel=self.channel, detection=self.detection)
 
 
 def stable_matrix(rng: np.random.Generator, n: int = STATE_DIM) -> np.ndarray:
@@ -119,21 +123,26 @@ def fleet(systems: int, *, shared: bool) -> LinearFleet:
 def large_fleet(systems: int, steps: int, policy: str, *, shared: bool,
                 label: str, channel: Channel | None = None,
                 plant: LinearFleet | None = None,
-                twin: Workload | None = None, detect: bool = False) -> Workload:
+                twin: Workload | None = None, detect: bool = False,
+                false_alarm_rate: float | None = None) -> Workload:
     """Workloads (b) and (c): one policy (a kind of :data:`SCHEDULERS`) on a large fleet,
     one replicate; ``plant`` reuses a fleet built by :func:`fleet` (with ``detect``, the
-    same policy with detected changes, default detection settings, its twin the same
-    workload without the detectors)."""
+    same policy with detected changes, default detection settings or the given
+    ``false_alarm_rate``, its twin the same workload without the detectors)."""
     plant = fleet(systems, shared=shared) if plant is None else plant
     lossy = "" if channel is None else f", {channel!r}"
     label = f"{label} N={systems:.0e}, {'shared' if shared else 'per-system'} A, " \
             f"{policy}{lossy}"
     scheme = SCHEDULERS[policy](systems)
     if detect:
-        from commsched.detection import detected
         plain = Workload(label, plant, [scheme], runs=1, steps=steps)
-        return Workload(f"{label}, detecting", plant, [detected(scheme)], runs=1,
-                        steps=steps, twin=plain, notes={"twin": "detection"})
+        settings, rate = None, ""
+        if false_alarm_rate is not None:
+            settings = DetectionSettings(false_alarm_rate=false_alarm_rate)
+            rate = f", false_alarm_rate {false_alarm_rate:g}"
+        return Workload(f"{label}, detecting{rate}", plant, [detected(scheme)], runs=1,
+                        steps=steps, twin=plain, notes={"twin": "detection"},
+                        detection=settings)
     return Workload(label, plant, [scheme], runs=1, steps=steps, channel=channel, twin=twin)
 
 
@@ -165,6 +174,8 @@ def suite(quick: bool = False) -> list[Workload]:
         for policy in ("round-robin", "predictive"):
             rows.append(large_fleet(size_b, steps_b, policy, shared=shared, label="(b)",
                                     plant=plant, detect=True))
+    rows.append(large_fleet(size_b, steps_b, "round-robin", shared=True, label="(b)",
+                            plant=rows[1].plant, detect=True, false_alarm_rate=1e-5))
     plant = fleet(size_c, shared=True)
     rr = large_fleet(size_c, steps_c, "round-robin", shared=True, label="(c)", plant=plant)
     rows += [rr, large_fleet(size_c, steps_c, "predictive", shared=True, label="(c)",
