@@ -392,8 +392,9 @@ def test_importing_commsched_and_its_cli_does_not_import_numba():
 
 # -- the benchmark suite ---------------------------------------------------------------------
 
-def test_benchmark_quick_mode_runs():
-    """``python -m benchmarks --quick`` (the CI smoke test) prints its tables."""
+def test_benchmark_quick_mode_runs(tmp_path):
+    """``python -m benchmarks --quick`` (the CI smoke test) prints its tables, and its JSON
+    renders to the README's two tables (``python -m benchmarks.readme``)."""
     # The very package these tests import (installed or this checkout's src/: its kernels
     # are then already compiled, as numba's cache is per source file), and the benchmarks.
     import commsched
@@ -401,14 +402,21 @@ def test_benchmark_quick_mode_runs():
     environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(package), str(ROOT)])}
     with warnings.catch_warnings():
         completed = subprocess.run(
-            [sys.executable, "-m", "benchmarks", "--quick", "--no-cli"], cwd=ROOT,
-            capture_output=True, text=True, env=environment, timeout=600)
+            [sys.executable, "-m", "benchmarks", "--quick", "--no-cli", "--json",
+             str(tmp_path / "bench.json")], cwd=ROOT, capture_output=True, text=True,
+            env=environment, timeout=600)
     assert completed.returncode == 0, completed.stderr[-2000:]
     out = completed.stdout
     assert "| workload |" in out and "plain Python loop" in out and "normals only" in out
     assert "(a) paper-synthetic" in out and "(b) N=" in out and "(c) N=" in out
     assert "random-priority" in out and "round-robin's rate" in out
     assert "| N | T | policy | engine peak" in out
+    tables = subprocess.run(
+        [sys.executable, "-m", "benchmarks.readme", str(tmp_path / "bench.json")], cwd=ROOT,
+        capture_output=True, text=True, env=environment, timeout=60, check=True).stdout
+    assert "| workload | compiled | numpy | plain Python loop |" in tables
+    assert "detecting, false_alarm_rate = 1e-5" in tables
+    assert "| the same without the detectors |" in tables
 
 
 @needs_numba
