@@ -76,6 +76,9 @@ _ARL_STATES = 200
 POSTPONED, DISMISSED, RESCALED, REFITTED = -1, 0, 1, 2
 #: A refinement of a re-identified model from the longer window (the log's kind).
 REFINED = 3
+#: Sensors (consecutive systems of a run) whose windows take slots from one pool, in
+#: chunks of consecutive slots, so that their sums lie close together.
+_REGION_SYSTEMS, _CHUNK_SLOTS = 1024, 16
 #: Bits of a detector's status: its model's A differs from the plant's, it is a
 #: re-identified model, a window is collecting (0: the model of step 0, nothing to do).
 FLAG, POOLED, WINDOW = np.uint8(1), np.uint8(2), np.uint8(4)
@@ -1184,7 +1187,10 @@ class DetectionRun:
         self._window_moved = np.zeros(8, dtype=bool)
         # Each window's sufficient statistics (identification.window_sums' layout).
         self.window_sums = np.zeros((8, 3 * n * n + 2 * n))
-        self._free_slots = list(range(7, -1, -1))
+        # Free slots per region of sensors (see _open), and the slots handed out so far.
+        self._free_slots: dict[int, list[int]] = {}
+        self._slots_used = 0
+        self._regions_per_run = -(-N // _REGION_SYSTEMS)
         self.oracle_A = self.A0
         self._differs0 = np.zeros(self.A0.shape[0], dtype=bool)
         # Logs.
@@ -1437,26 +1443,41 @@ class DetectionRun:
                 self._close(step, slots[~dismissed], notify)
         return {p: np.unique(np.concatenate(runs)) for p, runs in notify.items()}
 
+    def _grow(self) -> int:
+        """Double the windows' arrays; returns the first new slot."""
+        old = self.window_start.shape[0]
+        self.window_start = np.concatenate([self.window_start, np.zeros(old, np.int64)])
+        self.window_length = np.concatenate([self.window_length, np.zeros(old, np.int64)])
+        self._window_owner = np.concatenate([self._window_owner,
+                                             np.full((old, 2), -1, np.int64)])
+        for name, fill in (("window_stage", 0), ("_window_base", -1),
+                           ("_window_decided", 0)):
+            array = getattr(self, name)
+            setattr(self, name, np.concatenate([array, np.full(old, fill, np.int64)]))
+        self._window_moved = np.concatenate([self._window_moved, np.zeros(old, bool)])
+        sums = np.zeros((2 * old, self.window_sums.shape[1]))
+        sums[:old] = self.window_sums
+        self.window_sums = sums
+        return old
+
+    def _regions(self, rows: np.ndarray, cols: np.ndarray) -> list[int]:
+        """The slot region of each sensor: runs, then systems by ``_REGION_SYSTEMS``."""
+        return (rows * self._regions_per_run + cols // _REGION_SYSTEMS).tolist()
+
     def _open(self, start: int, rows: np.ndarray, cols: np.ndarray) -> None:
-        count = rows.size
-        while len(self._free_slots) < count:
-            old = self.window_start.shape[0]
-            new = 2 * old
-            self.window_start = np.concatenate([self.window_start, np.zeros(old, np.int64)])
-            self.window_length = np.concatenate([self.window_length,
-                                                  np.zeros(old, np.int64)])
-            self._window_owner = np.concatenate([self._window_owner,
-                                                 np.full((old, 2), -1, np.int64)])
-            for name, fill in (("window_stage", 0), ("_window_base", -1),
-                               ("_window_decided", 0)):
-                array = getattr(self, name)
-                setattr(self, name, np.concatenate([array, np.full(old, fill, np.int64)]))
-            self._window_moved = np.concatenate([self._window_moved, np.zeros(old, bool)])
-            sums = np.zeros((new, self.window_sums.shape[1]))
-            sums[:old] = self.window_sums
-            self.window_sums = sums
-            self._free_slots.extend(range(new - 1, old - 1, -1))
-        slots = np.array([self._free_slots.pop() for _ in range(count)], dtype=np.int64)
+        # Slots come from the sensor's region, in chunks of consecutive slots: the
+        # compiled stage passes over the sensors in order, so the sums it updates stay
+        # within a few chunks at a time (scattered slots cost a cache miss each).
+        slots = np.empty(rows.size, dtype=np.int64)
+        for j, region in enumerate(self._regions(rows, cols)):
+            free = self._free_slots.setdefault(region, [])
+            if not free:
+                if self._slots_used + _CHUNK_SLOTS > self.window_start.shape[0]:
+                    self._grow()
+                first = self._slots_used
+                self._slots_used += _CHUNK_SLOTS
+                free.extend(range(first + _CHUNK_SLOTS - 1, first - 1, -1))
+            slots[j] = free.pop()
         self.window_slot[rows, cols] = slots
         self.window_start[slots] = start
         self.window_length[slots] = self.settings.window
@@ -1553,8 +1574,9 @@ class DetectionRun:
         self._spans.append((rows, cols, starts, step + 1))
         self.window_slot[rows, cols] = -1
         self.det_status[rows, cols] &= ~np.uint8(WINDOW)
+        for slot, region in zip(slots.tolist(), self._regions(rows, cols), strict=True):
+            self._free_slots[region].append(slot)
         self._window_owner[slots] = -1
-        self._free_slots.extend(slots.tolist())
 
     def _adopt(self, step: int, rows: np.ndarray, cols: np.ndarray, model: np.ndarray,
                numbers: np.ndarray, notify: dict) -> None:
