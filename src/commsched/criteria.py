@@ -34,13 +34,15 @@ largest per-system mean is taken over the reduced fleet's systems, each of which
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from . import bounds
-from .errors import check_choice, is_uniform
+from .errors import check_choice, check_int, is_uniform
 from .systems.base import SystemParameters
 
 __all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "criterion_fleet", "criterion_runs",
@@ -284,7 +286,8 @@ class _ModelBatch:
     """Several models of one fleet simulated side by side: run ``r`` of the simulation is
     replicate ``r % replicates`` of model ``r // replicates``. ``A`` is (runs, N, n, n),
     which the numpy engine broadcasts per run; each model draws its noise from its own
-    seed, so its numbers do not depend on the other models of the batch."""
+    seed (:meth:`noise`, for both paths of :func:`simulation_criterion_batch`), so its
+    numbers do not depend on the other models of the batch."""
 
     def __init__(self, models: list[SystemParameters], replicates: int, burn_in: int,
                  seeds: list[np.random.SeedSequence]) -> None:
@@ -292,36 +295,118 @@ class _ModelBatch:
         self.models, self.replicates, self.seeds = models, replicates, seeds
         self.systems, self.state_dim = models[0].systems, models[0].state_dim
         self.change_steps = (burn_in,)
-        first = np.asarray(models[0].A)
-        if all(np.array_equal(np.asarray(m.A), first) for m in models[1:]):
-            self._A = first               # one A for every model: the engine's fast path
-        else:
-            A = np.repeat(np.stack([np.array(m.A_per_system) for m in models]),
-                          replicates, axis=0)
-            # Stored (n, n, runs, N) so that every entry A[..., i, j] the engine reads is
-            # one contiguous (runs, N) slab.
-            self._A = np.ascontiguousarray(A.transpose(2, 3, 0, 1)).transpose(2, 3, 0, 1)
-        self._factors = [noise_factor(m.covariance) for m in models]
+        #: Per model, ``(factor, scale)`` of :func:`~commsched.systems.base.noise_factor`.
+        self.factors = [noise_factor(m.covariance) for m in models]
+
+    @cached_property
+    def _A(self) -> np.ndarray:
+        first = np.asarray(self.models[0].A)
+        if all(np.array_equal(np.asarray(m.A), first) for m in self.models[1:]):
+            return first                  # one A for every model: the engine's fast path
+        A = np.repeat(np.stack([np.array(m.A_per_system) for m in self.models]),
+                      self.replicates, axis=0)
+        # Stored (n, n, runs, N) so that every entry A[..., i, j] the engine reads is one
+        # contiguous (runs, N) slab.
+        return np.ascontiguousarray(A.transpose(2, 3, 0, 1)).transpose(2, 3, 0, 1)
 
     def parameters(self, step: int) -> SystemParameters:
         return SystemParameters(self._A, self.models[0].covariance, self.models[0].mean)
 
-    def residuals(self, runs: int, steps: int, rng: np.random.Generator):
+    def noise(self, model: int, steps: int) -> np.ndarray:
+        """The residuals of model ``model``, shape (steps, replicates, N, n): standard
+        normals from its seed, times its noise factor, plus its mean."""
         from .seeding import make_rng
+        factor, scale = self.factors[model]
         shape = (steps, self.replicates, self.systems, self.state_dim)
+        z = make_rng(self.seeds[model]).standard_normal(shape)
+        if scale is not None:                     # Sigma = v I: no product needed
+            z *= scale[:, None]
+        else:
+            z = np.einsum("nij,trnj->trni", factor, z)
+        mean = self.models[model].mean
+        if np.any(mean):
+            z += mean
+        return z
+
+    def residuals(self, runs: int, steps: int, rng: np.random.Generator):
         noise = np.empty((steps, runs, self.systems, self.state_dim))
-        for m, (model, (factor, scale), seed) in enumerate(zip(
-                self.models, self._factors, self.seeds, strict=True)):
-            z = make_rng(seed).standard_normal(shape)
-            rows = slice(m * self.replicates, (m + 1) * self.replicates)
-            if scale is not None:                     # Sigma = v I: no product needed
-                z *= scale[:, None]
-            else:
-                z = np.einsum("nij,trnj->trni", factor, z)
-            if np.any(model.mean):
-                z += model.mean
-            noise[:, rows] = z
+        for m in range(len(self.models)):
+            noise[:, m * self.replicates:(m + 1) * self.replicates] = self.noise(m, steps)
         yield from noise
+
+
+def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
+    """Whether :func:`simulation_criterion_batch` runs compiled: for the mean objective over
+    the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``."""
+    from .channels import channel_timeline
+    from .engine import BACKEND_VARIABLE
+    if objective != "mean":
+        return False
+    timeline = channel_timeline(channel)
+    if len(timeline) != 1 or timeline[0][1].lower(systems) is not None:
+        return False
+    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
+        return False
+    from ._fast import driver
+    return driver.available()
+
+
+def _run_means_numpy(batch: _ModelBatch, schemes: list[Any], horizon: int, channel: Any,
+                     reset: str, traces: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """The batch on the numpy engine: each run's mean over the measured phase, shape
+    (2, models, replicates), and with ``traces`` the squared errors (2, runs, T, N)."""
+    from .engine import simulate
+    result = simulate(batch, schemes, runs=batch.replicates * len(batch.models),
+                      steps=horizon, backend="numpy", channel=channel, reset=reset,
+                      traces=traces)
+    per_run = result.phase_run_mean[:, :, 1].reshape(2, len(batch.models), batch.replicates)
+    return per_run, result.squared_error
+
+
+def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
+                        reset: str) -> np.ndarray:
+    """The batch on the criterion's kernel (:mod:`commsched._fast.criterion`): each run's
+    mean over the measured phase, shape (2, models, replicates), as
+    :func:`_run_means_numpy` gives it (to the order of the sums over systems)."""
+    from ._fast.criterion import phase_means
+    from ._fast.driver import _prepare
+    from .engine import RESETS, warn_divergence
+    from .seeding import make_rng
+    reset = check_choice("reset", reset, RESETS)
+    M, N, n = len(batch.models), batch.systems, batch.state_dim
+    A = np.empty((M, N, n, n))
+    scale = np.zeros((M, N))
+    mean = np.zeros((M, N, n))
+    has_mean = np.zeros(M, dtype=np.bool_)
+    rng_state = np.zeros((M, 4), dtype=np.uint64)
+    noise_index = np.full(M, -1, dtype=np.int64)
+    full = [m for m, (_, s) in enumerate(batch.factors) if s is None]
+    given = np.empty((len(full), horizon, batch.replicates, N, n))
+    for index, m in enumerate(full):
+        noise_index[m] = index
+        given[index] = batch.noise(m, horizon)
+    for m, (model, (_, s), seed) in enumerate(zip(batch.models, batch.factors, batch.seeds,
+                                                  strict=True)):
+        A[m] = model.A
+        if s is not None:
+            scale[m] = s
+            mean[m] = model.mean
+            has_mean[m] = bool(np.any(model.mean))
+            rng_state[m] = make_rng(seed).bit_generator.state["state"]["state"]
+    # Round-robin in blocks: its slot table has one range of systems per row.
+    table = schemes[0].table(N)
+    table_rows = np.ascontiguousarray(np.column_stack([table.low, table.high]),
+                                      dtype=np.int64)
+    means = np.empty((2, M, batch.replicates))
+    first_nonfinite = np.empty((M, 2), dtype=np.int64)
+    arguments = (A, scale, mean, has_mean, rng_state, given, noise_index, table_rows,
+                 schemes[1].slots, float(schemes[1].delta), horizon, batch.change_steps[0],
+                 reset == "zero", means, first_nonfinite)
+    _prepare(phase_means, arguments)
+    phase_means(*arguments)
+    first = first_nonfinite.min(axis=0)
+    warn_divergence([s.name for s in schemes], np.where(first < horizon, first, -1))
+    return means
 
 
 def simulation_criterion_batch(models: list[SystemParameters], delta: float,
@@ -332,10 +417,14 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
                                ) -> list[tuple[str, dict[str, Any]]]:
     """:func:`simulation_criterion` for several models of one fleet in one simulation.
 
-    The models are simulated side by side on the numpy engine (which takes a model per
-    run), each with its own noise from its seed: a model's verdict does not depend on the
-    others in the batch. Used by the adaptive policy with detected changes, which
-    re-evaluates the criterion for many runs at once.
+    The models are simulated side by side (one model per run), each with its own noise from
+    its seed: a model's verdict does not depend on the others in the batch. Used by the
+    adaptive policy with detected changes, which re-evaluates the criterion for many runs
+    at once. For the mean objective over the ideal channel a compiled kernel simulates the
+    batch (:mod:`commsched._fast.criterion`: threads take models) where numba works and
+    ``COMMSCHED_BACKEND`` is not ``numpy``; it repeats the numpy engine's errors and
+    transmissions bit for bit, with the same noise, and differs from it only in the order
+    of the sums over systems. Otherwise the numpy engine simulates it.
 
     Parameters
     ----------
@@ -350,36 +439,37 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
     -------
     list of (choice, details)
     """
-    from .engine import simulate
     from .policies.schedulers import Predictive, RoundRobin
+    from .results import confidence_interval
 
     check_choice("objective", objective, OBJECTIVES)
     if not models:
         return []
+    horizon = check_int("horizon", horizon, minimum=2)
     systems = models[0].systems
-    runs = criterion_runs(systems, runs)
+    runs = check_int("runs", criterion_runs(systems, runs), minimum=1)
     burn_in = max(1, min(horizon // 2, 2 * bounds.predictive_period(systems,
                                                                     slots_predictive)))
     batch = _ModelBatch(models, runs, burn_in, seeds)
     schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    result = simulate(batch, schemes, runs=runs * len(models), steps=horizon,
-                      backend="numpy", channel=channel, reset=reset,
-                      traces=objective == "worst")
-    from .results import confidence_interval
-    per_run = result.phase_run_mean[:, :, 1].reshape(2, len(models), runs)
+    if _compiled_criterion(objective, channel, systems):
+        per_run, traces = _run_means_compiled(batch, schemes, horizon, reset), None
+    else:
+        per_run, traces = _run_means_numpy(batch, schemes, horizon, channel, reset,
+                                           traces=objective == "worst")
     out = []
     for m in range(len(models)):
         values: dict[str, Any] = {}
-        for p, name in enumerate(result.policies):
+        for p, scheme in enumerate(schemes):
             sample = per_run[p, m]
             mean = float(sample.mean())
             std = float(sample.std(ddof=1)) if runs > 1 else float("nan")
             low, high = confidence_interval(mean, std, runs)
             entry = {"mean": mean, "ci95": [float(low), float(high)]}
             if objective == "worst":
-                rows = result.squared_error[p, m * runs:(m + 1) * runs, burn_in:]
+                rows = traces[p, m * runs:(m + 1) * runs, burn_in:]
                 entry["worst_system_mean"] = float(rows.mean(axis=(0, 1)).max())
-            values[name] = entry
+            values[scheme.name] = entry
         key = "mean" if objective == "mean" else "worst_system_mean"
         choice = ("predictive" if values["predictive"][key] < values["round-robin"][key]
                   else "round-robin")

@@ -237,6 +237,17 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     return statistics, trace_error, trace_transmit, trace_delivered
 
 
+def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
+                    stacklevel: int = 3) -> None:
+    """Warn (:class:`~commsched.errors.DivergenceWarning`) for each policy whose errors
+    overflowed or became NaN; ``diverged_step`` (P,) holds the first step of a non-finite
+    run mean, or -1. ``stacklevel`` counts as in :func:`warnings.warn` from inside this
+    function: 3 names the line that called its caller."""
+    for p in np.flatnonzero(diverged_step >= 0):
+        warnings.warn(f"policy {names[p]!r} diverged (overflow or NaN in its errors) at step "
+                      f"{diverged_step[p]}", DivergenceWarning, stacklevel=stacklevel)
+
+
 def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], states: list,
                     context: PolicyContext, channels: tuple[ChannelPhase, ...],
                     traces: bool) -> tuple[str, str | None]:
@@ -381,9 +392,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         run_detection.finish()
 
     diverged_step = statistics.diverged_step
-    for p in np.flatnonzero(diverged_step >= 0):
-        warnings.warn(f"policy {names[p]!r} diverged (overflow or NaN in its errors) at step "
-                      f"{diverged_step[p]}", DivergenceWarning, stacklevel=2)
+    warn_divergence(names, diverged_step)
     mean = statistics.step_sum / runs
     with np.errstate(invalid="ignore", over="ignore"):
         variance = (statistics.step_sum_sq - runs * mean ** 2) / max(runs - 1, 1)
