@@ -190,3 +190,22 @@ def test_invalid_arguments_are_refused_on_both_paths(monkeypatch):
         with pytest.raises(ValueError, match="horizon"):
             criteria.simulation_criterion_batch(models, 0.1, 2, 2, seeds=_seeds(1),
                                                 horizon=1)
+
+
+def test_the_kernel_records_the_digest_of_the_stages_it_links():
+    """numba's cache of the criterion's kernel notices edits of ``criterion.py`` only, not
+    of the stages it inlines from ``kernels.py``: the recorded digest must be the file's
+    (updating it edits ``criterion.py``), and a stale one is refused."""
+    from commsched._fast import criterion
+    assert criterion.linked_sources_digest() == criterion.LINKED_SOURCES_DIGEST, (
+        f"set LINKED_SOURCES_DIGEST in commsched/_fast/criterion.py to "
+        f"{criterion.linked_sources_digest()!r}")
+
+
+def test_a_kernel_older_than_its_stages_is_refused(monkeypatch):
+    from commsched._fast import criterion
+    monkeypatch.setattr(criterion, "_linked_checked", [False])
+    monkeypatch.setattr(criterion, "LINKED_SOURCES_DIGEST", "0" * 64)
+    models = _models(4, 1, 8, 2, shared=True, noise="isotropic", with_mean=False)
+    with pytest.raises(RuntimeError, match="LINKED_SOURCES_DIGEST in criterion.py"):
+        _batch(models, 0.1, 2, 2, "noise", monkeypatch, "compiled")

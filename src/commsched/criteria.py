@@ -368,7 +368,7 @@ def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
     """The batch on the criterion's kernel (:mod:`commsched._fast.criterion`): each run's
     mean over the measured phase, shape (2, models, replicates), as
     :func:`_run_means_numpy` gives it (to the order of the sums over systems)."""
-    from ._fast.criterion import phase_means
+    from ._fast.criterion import check_linked_sources, phase_means
     from ._fast.driver import _prepare
     from .engine import RESETS, warn_divergence
     from .seeding import make_rng
@@ -402,6 +402,7 @@ def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
     arguments = (A, scale, mean, has_mean, rng_state, given, noise_index, table_rows,
                  schemes[1].slots, float(schemes[1].delta), horizon, batch.change_steps[0],
                  reset == "zero", means, first_nonfinite)
+    check_linked_sources()
     _prepare(phase_means, arguments)
     phase_means(*arguments)
     first = first_nonfinite.min(axis=0)

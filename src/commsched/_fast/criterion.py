@@ -26,6 +26,9 @@ does not reproduce).
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 from numba import njit, prange
 
@@ -41,7 +44,41 @@ from .kernels import (
     _kth_largest,
 )
 
-__all__ = ["phase_means"]
+__all__ = ["LINKED_SOURCES_DIGEST", "check_linked_sources", "linked_sources_digest",
+           "phase_means"]
+
+#: SHA-256 of ``kernels.py`` (line ends as ``\n``), whose stages :func:`phase_means`
+#: inlines; ``kernels.py`` records in turn the digest of ``detection.py``. numba's cache of
+#: :func:`phase_means` notices edits of this file only: after an edit of ``kernels.py``
+#: alone it would load a kernel built from the old stages. So :func:`check_linked_sources`
+#: refuses to run when the digest differs, and updating it here, which edits this file,
+#: makes numba compile the kernel again.
+LINKED_SOURCES_DIGEST = "530126ad2a0299b755493b2a87b03bf50ddb37ac2cb3fdc916b1b5797bf87bf8"
+_linked_checked = [False]
+
+
+def linked_sources_digest() -> str:
+    """The SHA-256 of ``kernels.py`` now (compare :data:`LINKED_SOURCES_DIGEST`)."""
+    source = (Path(__file__).parent / "kernels.py").read_bytes().replace(b"\r\n", b"\n")
+    return hashlib.sha256(source).hexdigest()
+
+
+def check_linked_sources() -> None:
+    """Refuse a stale kernel: one that numba's cache may hold from an older ``kernels.py``
+    or ``detection.py`` (edited in a checkout while the digest here was not; an installed
+    package is always consistent)."""
+    from . import driver, kernels
+    driver._check_linked_sources(kernels)        # detection.py against kernels.py's record
+    if _linked_checked[0]:
+        return
+    digest = linked_sources_digest()
+    if digest != LINKED_SOURCES_DIGEST:
+        raise RuntimeError(
+            f"commsched/_fast/kernels.py changed since its digest was recorded in "
+            f"commsched/_fast/criterion.py, so numba's cache may hold the criterion's kernel "
+            f"built from the old stages; set LINKED_SOURCES_DIGEST in criterion.py to "
+            f"\"{digest}\" (which makes numba compile the kernel again)")
+    _linked_checked[0] = True
 
 
 @njit(parallel=True, cache=True)
