@@ -53,7 +53,7 @@ __all__ = ["LINKED_SOURCES_DIGEST", "check_linked_sources", "linked_sources_dige
 #: alone it would load a kernel built from the old stages. So :func:`check_linked_sources`
 #: refuses to run when the digest differs, and updating it here, which edits this file,
 #: makes numba compile the kernel again.
-LINKED_SOURCES_DIGEST = "5d05fbda84507a1c91594705c596384ed93f3f065923cf463a47da2bbbef8cdb"
+LINKED_SOURCES_DIGEST = "530126ad2a0299b755493b2a87b03bf50ddb37ac2cb3fdc916b1b5797bf87bf8"
 _linked_checked = [False]
 
 
@@ -133,7 +133,7 @@ def phase_means(A, noise_scale, noise_mean, with_mean, rng_state, given, noise_i
         error = np.zeros((2, replicates, systems, dim))
         squared = np.zeros((2, replicates, systems))
         totals = np.zeros((2, replicates))
-        buffer = np.empty((systems, dim))
+        buffer = np.empty((dim, systems))
         z = np.empty(dim)
         x = np.empty(dim)
         top = np.empty(_INSERTION_SLOTS)
@@ -151,7 +151,7 @@ def phase_means(A, noise_scale, noise_mean, with_mean, rng_state, given, noise_i
                 if source >= 0:
                     for i in range(systems):
                         for j in range(dim):
-                            buffer[i, j] = given[source, k, r, i, j]
+                            buffer[j, i] = given[source, k, r, i, j]
                 else:
                     sa, sb, sc, sw = _draw_residuals(0, systems, buffer, z, no_factor,
                                                      model_scale, model_mean, True,

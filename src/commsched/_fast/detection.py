@@ -100,7 +100,7 @@ def apply_correction(p, r, i, error, corr):
 @njit(cache=True)
 def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
                  events, work):
-    """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[i -
+    """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[:, i -
     lo]``): test, alarm, move the states to ``x(k+1)``, add the transition to the sums of
     open windows (:func:`commsched.identification.window_sums`' layout)."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
@@ -129,10 +129,10 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
                     else:
                         d = A[a, j, m] - pool_A[model, j, m]
                     c += d * states[m, r, i]
-                scratch[0, j] = buffer[row, j] + c
+                scratch[0, j] = buffer[j, row] + c
         else:
             for j in range(n):
-                scratch[0, j] = buffer[row, j]
+                scratch[0, j] = buffer[j, row]
         # Its normalised squared norm.
         if model < 0:
             for j in range(n):
@@ -178,7 +178,7 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             acc = A[a, j, 0] * states[0, r, i]
             for m in range(1, n):
                 acc += A[a, j, m] * states[m, r, i]
-            scratch[0, j] = acc + buffer[row, j]
+            scratch[0, j] = acc + buffer[j, row]
         if slot >= 0:
             for p in range(n):
                 for q in range(n):
@@ -281,13 +281,12 @@ def _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
 
 
 @njit(cache=True)
-def detect_range4(k, r, lo, hi, A, buffer, columns, states, alarm, window_sums, detection,
-                  events, work):
+def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
+                  work):
     """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
     operations in the same order. With isotropic noise of one scale and no mean, the
     sensors with status 0 (nearly all) take a pass of their own, without branches (one
-    that the compiler vectorises, over the residuals copied component-major into
-    ``columns``, (n, hi - lo)), and the loop that follows handles the others."""
+    that the compiler vectorises), and the loop that follows handles the others."""
     (det_id, det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0,
      pool_A, pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length,
      window_stage, limits) = detection
@@ -301,11 +300,7 @@ def detect_range4(k, r, lo, hi, A, buffer, columns, states, alarm, window_sums, 
         X2, X3 = states[2, r, lo:hi], states[3, r, lo:hi]
         GU, GL = states[4, r, lo:hi], states[5, r, lo:hi]
         AL, ST = alarm[r, lo:hi], det_status[r, lo:hi]
-        W0, W1, W2, W3 = columns[0], columns[1], columns[2], columns[3]
-        # (The copy costs less than the pass gains: reading the rows of the residuals,
-        # the pass would not vectorise; the policies' stages want the rows.)
-        for j in range(hi - lo):
-            W0[j], W1[j], W2[j], W3[j] = buffer[j, 0], buffer[j, 1], buffer[j, 2], buffer[j, 3]
+        W0, W1, W2, W3 = buffer[0], buffer[1], buffer[2], buffer[3]
         if shared:
             for j in range(hi - lo):
                 _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
@@ -324,7 +319,7 @@ def detect_range4(k, r, lo, hi, A, buffer, columns, states, alarm, window_sums, 
         status = det_status[r, i]
         model = det_id[r, i] if status & 2 else -1
         x0, x1, x2, x3 = states[0, r, i], states[1, r, i], states[2, r, i], states[3, r, i]
-        w0, w1, w2, w3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        w0, w1, w2, w3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
         if status & 1:
             if model < 0:
                 a0 = i if A0.shape[0] > 1 else 0

@@ -67,7 +67,7 @@ from .detection import (
 #: edit of ``detection.py`` alone it would load kernels built from the old stages. So the
 #: driver refuses to run when the digest differs (:func:`linked_sources_digest`), and
 #: updating it here, which edits this file, makes numba compile the kernels again.
-LINKED_SOURCES_DIGEST = "b65a3ba3163114f0bc7c1adc215638fb4fb98171ce212a2bb8877cf031c85d82"
+LINKED_SOURCES_DIGEST = "d09ecccd5cfbeb830a6abd43c61ffe7476dd228409b318ef2a5aa09a73119305"
 
 
 def linked_sources_digest() -> str:
@@ -333,39 +333,39 @@ def _kth_largest(row, slots, top, scratch):
 
 @njit
 def _residual(i, z, buffer, row, factor, scale, mean, isotropic, has_mean):
-    """``buffer[row] = L_i z + mu_i`` in the order of
+    """``buffer[:, row] = L_i z + mu_i`` in the order of
     :func:`commsched._fast.layout.scale_noise`."""
     n = z.shape[0]
     if isotropic:
         s = scale[i if scale.shape[0] > 1 else 0]
         for j in range(n):
-            buffer[row, j] = z[j] * s
+            buffer[j, row] = z[j] * s
     else:
         for j in range(n):
             acc = factor[i, j, 0] * z[0]
             for m in range(1, n):
                 acc += factor[i, j, m] * z[m]
-            buffer[row, j] = acc
+            buffer[j, row] = acc
     if has_mean:
         for j in range(n):
-            buffer[row, j] += mean[i, j]
+            buffer[j, row] += mean[i, j]
 
 
 @njit
 def _advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
-    """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[row]``; return the new
+    """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[:, row]``; return the new
     squared norm."""
     n = error.shape[3]
     if delivered:
         # A (0) + w is w exactly: the reset error is the residual; or zero.
         for j in range(n):
-            error[p, r, i, j] = 0.0 if reset_zero else buffer[row, j]
+            error[p, r, i, j] = 0.0 if reset_zero else buffer[j, row]
     else:
         for j in range(n):
             acc = A[a, j, 0] * error[p, r, i, 0]
             for m in range(1, n):
                 acc += A[a, j, m] * error[p, r, i, m]
-            x[j] = acc + buffer[row, j]
+            x[j] = acc + buffer[j, row]
         for j in range(n):
             error[p, r, i, j] = x[j]
     squared = error[p, r, i, 0] * error[p, r, i, 0]
@@ -407,7 +407,7 @@ def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero, blend):
         # is computed for every system and the delivered ones take the reset instead.
         e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
             error[p, r, i, 3]
-        b0, b1, b2, b3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+        b0, b1, b2, b3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
         y0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + b0
         y1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + b1
         y2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + b2
@@ -422,14 +422,14 @@ def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero, blend):
         if reset_zero:
             x0 = x1 = x2 = x3 = 0.0
         else:
-            x0, x1, x2, x3 = buffer[row, 0], buffer[row, 1], buffer[row, 2], buffer[row, 3]
+            x0, x1, x2, x3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
     else:
         e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
             error[p, r, i, 3]
-        x0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + buffer[row, 0]
-        x1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + buffer[row, 1]
-        x2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + buffer[row, 2]
-        x3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + buffer[row, 3]
+        x0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + buffer[0, row]
+        x1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + buffer[1, row]
+        x2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + buffer[2, row]
+        x3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + buffer[3, row]
     error[p, r, i, 0] = x0
     error[p, r, i, 1] = x1
     error[p, r, i, 2] = x2
@@ -440,12 +440,13 @@ def _advance4(error, p, r, i, M, buffer, row, delivered, reset_zero, blend):
 @njit(inline="always")
 def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean, a, b, c,
                     counter):
-    """Residuals of systems ``lo .. hi - 1`` of one run into ``buffer[: hi - lo]``.
+    """Residuals of systems ``lo .. hi - 1`` of one run into ``buffer[:, : hi - lo]``
+    (component-major, (n, systems): each component contiguous over the systems).
 
     They are drawn once and then applied to every policy (common random numbers);
     returns the stream's new state.
     """
-    n = buffer.shape[1]
+    n = buffer.shape[0]
     if n == 4:
         for i in range(lo, hi):
             a, b, c, counter, z0 = _normal(a, b, c, counter)
@@ -454,10 +455,10 @@ def _draw_residuals(lo, hi, buffer, z, factor, scale, mean, isotropic, has_mean,
             a, b, c, counter, z3 = _normal(a, b, c, counter)
             w0, w1, w2, w3 = _residual4(i, z0, z1, z2, z3, factor, scale, mean, isotropic,
                                         has_mean)
-            buffer[i - lo, 0] = w0
-            buffer[i - lo, 1] = w1
-            buffer[i - lo, 2] = w2
-            buffer[i - lo, 3] = w3
+            buffer[0, i - lo] = w0
+            buffer[1, i - lo] = w1
+            buffer[2, i - lo] = w2
+            buffer[3, i - lo] = w3
     else:
         for i in range(lo, hi):
             for j in range(n):
@@ -931,8 +932,7 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                   phase)
     steps = policy_plan.shape[1]
     for g in prange(group_edges.shape[0] - 1):
-        buffer = np.empty((systems, n))
-        columns = np.empty((n, systems if sensing and n == 4 else 1))
+        buffer = np.empty((n, systems))
         z = np.empty(n)
         x = np.empty(n)
         correction = np.empty(n)
@@ -1014,9 +1014,8 @@ def advance_replicates(first, stop, phase, A, factor, scale, mean, options, sche
                     # (np.int64(0), not 0: a literal 0 would make numba compile these
                     # stages a second time, for Literal[int](0).)
                     if sensing and n == 4:
-                        detect_range4(k, r, np.int64(0), systems, A, buffer, columns,
-                                      states, alarm, window_sums, detection, events,
-                                      decision_work)
+                        detect_range4(k, r, np.int64(0), systems, A, buffer, states, alarm,
+                                      window_sums, detection, events, decision_work)
                     elif sensing:
                         detect_range(k, r, np.int64(0), systems, A, buffer, states, alarm,
                                      window_sums, detection, sensor_scratch, events,
@@ -1249,8 +1248,7 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
     key = schedule[8][2]
     for b in prange(blocks):
         s0, s1 = system_edges[b], system_edges[b + 1]
-        buffer = np.empty((s1 - s0, n))
-        columns = np.empty((n, s1 - s0 if sensing and n == 4 else 1))
+        buffer = np.empty((n, s1 - s0))
         z = np.empty(n)
         x = np.empty(n)
         correction = np.empty(n)
@@ -1308,8 +1306,8 @@ def _update_blocks(k, phase, A, factor, scale, mean, options, schedule, channel,
                 _move_medium(k, r, s0, s1, medium_params, medium_state, medium_keys, runs,
                              systems)
             if sensing and n == 4:
-                detect_range4(k, r, s0, s1, A, buffer, columns, states, alarm,
-                              window_sums, detection, events, decision_work)
+                detect_range4(k, r, s0, s1, A, buffer, states, alarm, window_sums,
+                              detection, events, decision_work)
             elif sensing:
                 detect_range(k, r, s0, s1, A, buffer, states, alarm, window_sums,
                              detection, sensor_scratch, events, decision_work)
