@@ -10,6 +10,7 @@ policy without the oracle; configuration, summary, console, figure and detect-cu
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import warnings
@@ -452,3 +453,28 @@ def test_a_sweep_chunk_runs_an_adaptive_policy_with_detected_changes():
         rows = compute_runs(scenario, 0, 0, 0, 4, np.random.SeedSequence(1))
     assert set(rows["policy"]) == {"adaptive-detected"}
     assert np.all(np.isfinite(rows["mean_squared_error"]))
+
+
+def test_re_evaluations_do_not_advance_the_simulations_progress(monkeypatch):
+    """The criterion's own simulations, run between the steps of a simulation with an
+    adaptive policy that detects changes, are no steps of that simulation."""
+    from commsched import progress
+    advanced: dict[tuple[str, int], int] = {}
+    original = progress._Stage.advance
+
+    def counting(stage, count=1):
+        key = (stage.name, stage.total)
+        advanced[key] = advanced.get(key, 0) + count
+        original(stage, count)
+
+    monkeypatch.setattr(progress._Stage, "advance", counting)
+    monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")     # the criterion's numpy path too
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=10,
+                           changes=[cs.Change(step=30, systems=[9], variance=2.0)])
+    policy = cs.Adaptive(3, 2, 0.05, changes="detected", runs=5, horizon=40)
+    with progress.reporting(progress.Reporter(io.StringIO(), delay=0.0)):
+        result = cs.simulate(fleet, [policy], runs=10, steps=80, seed=3,
+                             detection=DetectionSettings(window=10))
+    assert result.policy_details[0]["reevaluations"] >= 10
+    # (The first decision, before the simulation starts, is a stage of its own.)
+    assert advanced[("simulation", 80)] == 80

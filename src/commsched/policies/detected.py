@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import progress
 from ..criteria import simulation_criterion_batch
 from ..seeding import child_seed
 from .adaptive import Adaptive
@@ -87,22 +88,29 @@ class DetectedAdaptive(Adaptive):
         seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
                  for run in runs]
         channel = context.channel_at(step)
-        if self.criterion == "simulation":
-            # One simulation for all these runs' models (each with its own noise).
-            choices = [choice for choice, _ in simulation_criterion_batch(
-                [models(run) for run in runs], self.delta, self.round_robin.slots,
-                self.predictive.slots, seeds=seeds, horizon=self.horizon,
-                runs=self.criterion_runs, objective=self.objective, channel=channel,
-                reset=context.reset)]
-        else:
-            choices = [self.decide(models(run), seed, channel, context.reset)[0]
-                       for run, seed in zip(runs, seeds, strict=True)]
+        # The criterion's own simulations are no steps of the running one: they report
+        # nothing (a stage opened inside a running one would advance it).
+        with progress.reporting(None):
+            choices = self._choices(runs, models, seeds, channel, context.reset)
         for run, choice in zip(runs, choices, strict=True):
             predictive[run] = choice == "predictive"
         state.switches += int(np.sum(predictive != state.predictive))
         state.evaluations += len(runs)
         state.predictive = predictive
         return state
+
+    def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
+                 reset: str) -> list[str]:
+        """The criterion's choice for each run in ``runs`` on its models."""
+        if self.criterion == "simulation":
+            # One simulation for all these runs' models (each with its own noise).
+            return [choice for choice, _ in simulation_criterion_batch(
+                [models(run) for run in runs], self.delta, self.round_robin.slots,
+                self.predictive.slots, seeds=seeds, horizon=self.horizon,
+                runs=self.criterion_runs, objective=self.objective, channel=channel,
+                reset=reset)]
+        return [self.decide(models(run), seed, channel, reset)[0]
+                for run, seed in zip(runs, seeds, strict=True)]
 
     def lower(self, context: PolicyContext, state: Any) -> str:
         return ("adaptive with changes = 'detected' decides per run whenever a model is "
