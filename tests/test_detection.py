@@ -476,5 +476,5 @@ def test_re_evaluations_do_not_advance_the_simulations_progress(monkeypatch):
         result = cs.simulate(fleet, [policy], runs=10, steps=80, seed=3,
                              detection=DetectionSettings(window=10))
     assert result.policy_details[0]["reevaluations"] >= 10
-    # (The first decision, before the simulation starts, is a stage of its own.)
-    assert advanced[("simulation", 80)] == 80
+    # The first decision, before the simulation starts, is the criterion's stage.
+    assert advanced == {("criterion", 40): 40, ("simulation", 80): 80}

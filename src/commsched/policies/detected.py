@@ -12,6 +12,7 @@ criterion's choice for the models that run's network knows then.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,8 +59,14 @@ class DetectedAdaptive(Adaptive):
     """
 
     def init(self, context: PolicyContext) -> DetectedAdaptiveState:
-        choice, details = self.decide(context.plant.parameters(0), child_seed(context.seed, 0),
-                                      context.channel_at(0), context.reset)
+        # The first decision's simulations report as the criterion's, like the
+        # known-change policy's.
+        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
+                 else nullcontext())
+        with stage:
+            choice, details = self.decide(context.plant.parameters(0),
+                                          child_seed(context.seed, 0), context.channel_at(0),
+                                          context.reset)
         return DetectedAdaptiveState(
             predictive=np.full(context.runs, choice == "predictive"),
             round_robin=self.round_robin.init(context), scheme=self.predictive.init(context),
