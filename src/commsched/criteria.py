@@ -34,7 +34,6 @@ largest per-system mean is taken over the reduced fleet's systems, each of which
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from functools import cached_property
 from typing import Any
@@ -339,13 +338,13 @@ def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
     """Whether :func:`simulation_criterion_batch` runs compiled: for the mean objective over
     the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``."""
     from .channels import channel_timeline
-    from .engine import BACKEND_VARIABLE
+    from .engine import numpy_forced
     if objective != "mean":
         return False
     timeline = channel_timeline(channel)
     if len(timeline) != 1 or timeline[0][1].lower(systems) is not None:
         return False
-    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
+    if numpy_forced():
         return False
     from ._fast import driver
     return driver.available()

@@ -65,6 +65,11 @@ BACKEND_VARIABLE = "COMMSCHED_BACKEND"
 RESETS = ("noise", "zero")
 
 
+def numpy_forced() -> bool:
+    """Whether :data:`BACKEND_VARIABLE` turns the compiled engine off (``"numpy"``)."""
+    return os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy"
+
+
 @dataclass
 class Statistics:
     """The sums a step loop accumulates; :func:`simulate` turns them into a
@@ -266,7 +271,7 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], stat
             raise ConfigError(f"backend: the compiled engine needs numba, which failed to "
                               f"import ({driver.import_error()!r})")
         return "numba", None
-    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
+    if numpy_forced():
         return "numpy", f"the environment variable {BACKEND_VARIABLE} is 'numpy'"
     if reason is None and not driver.available():
         reason = f"numba failed to import ({driver.import_error()!r})"

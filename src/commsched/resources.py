@@ -275,10 +275,10 @@ def _linear(scenario: Any) -> bool:
 def _engine(scenario: Any, traces: bool) -> str:
     import importlib.util
 
-    from .engine import BACKEND_VARIABLE
+    from .engine import numpy_forced
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
-    if os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy":
+    if numpy_forced():
         return "numpy"
     return "numba"
 

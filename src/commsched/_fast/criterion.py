@@ -26,12 +26,10 @@ does not reproduce).
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import numpy as np
 from numba import njit, prange
 
+from . import refuse_stale, source_digest
 from .detection import matrix4
 from .kernels import (
     _INSERTION_SLOTS,
@@ -47,38 +45,26 @@ from .kernels import (
 __all__ = ["LINKED_SOURCES_DIGEST", "check_linked_sources", "linked_sources_digest",
            "phase_means"]
 
-#: SHA-256 of ``kernels.py`` (line ends as ``\n``), whose stages :func:`phase_means`
-#: inlines; ``kernels.py`` records in turn the digest of ``detection.py``. numba's cache of
-#: :func:`phase_means` notices edits of this file only: after an edit of ``kernels.py``
-#: alone it would load a kernel built from the old stages. So :func:`check_linked_sources`
-#: refuses to run when the digest differs, and updating it here, which edits this file,
-#: makes numba compile the kernel again.
-LINKED_SOURCES_DIGEST = "530126ad2a0299b755493b2a87b03bf50ddb37ac2cb3fdc916b1b5797bf87bf8"
+#: SHA-256 of ``kernels.py``, whose stages :func:`phase_means` inlines (``kernels.py``
+#: records in turn the digest of ``detection.py``; :func:`commsched._fast.source_digest`
+#: says why).
+LINKED_SOURCES_DIGEST = "cd164f7449aea4288316759cdd985aa88c69993bc2f2134b2a13bcead8d56781"
 _linked_checked = [False]
 
 
 def linked_sources_digest() -> str:
     """The SHA-256 of ``kernels.py`` now (compare :data:`LINKED_SOURCES_DIGEST`)."""
-    source = (Path(__file__).parent / "kernels.py").read_bytes().replace(b"\r\n", b"\n")
-    return hashlib.sha256(source).hexdigest()
+    return source_digest("kernels.py")
 
 
 def check_linked_sources() -> None:
     """Refuse a stale kernel: one that numba's cache may hold from an older ``kernels.py``
-    or ``detection.py`` (edited in a checkout while the digest here was not; an installed
-    package is always consistent)."""
+    or ``detection.py``."""
     from . import driver, kernels
     driver._check_linked_sources(kernels)        # detection.py against kernels.py's record
-    if _linked_checked[0]:
-        return
-    digest = linked_sources_digest()
-    if digest != LINKED_SOURCES_DIGEST:
-        raise RuntimeError(
-            f"commsched/_fast/kernels.py changed since its digest was recorded in "
-            f"commsched/_fast/criterion.py, so numba's cache may hold the criterion's kernel "
-            f"built from the old stages; set LINKED_SOURCES_DIGEST in criterion.py to "
-            f"\"{digest}\" (which makes numba compile the kernel again)")
-    _linked_checked[0] = True
+    if not _linked_checked[0]:
+        refuse_stale("criterion.py", "kernels.py", LINKED_SOURCES_DIGEST)
+        _linked_checked[0] = True
 
 
 @njit(parallel=True, cache=True)

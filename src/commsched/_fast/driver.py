@@ -19,6 +19,7 @@ from ..policies.base import Policy, PolicyContext, access_keys
 from ..policies.shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
+from . import refuse_stale
 from .layout import chunk_states, noise_layout
 
 __all__ = ["Plan", "available", "import_error", "last_tally", "lower_policies",
@@ -307,18 +308,10 @@ def _call(kernel: Any, first: int, stop: int, rest: tuple,
 
 def _check_linked_sources(kernels: Any) -> None:
     """Refuse stale kernels: numba's cache would reuse kernels compiled from an older
-    ``detection.py`` (edited in a checkout without ``kernels.py``; an installed package
-    is always consistent)."""
-    if _linked_checked[0]:
-        return
-    digest = kernels.linked_sources_digest()
-    if digest != kernels.LINKED_SOURCES_DIGEST:
-        raise RuntimeError(
-            f"commsched/_fast/detection.py changed since its digest was recorded in "
-            f"commsched/_fast/kernels.py, so numba's cache may hold kernels built from the "
-            f"old stages; set LINKED_SOURCES_DIGEST in kernels.py to \"{digest}\" (which "
-            f"makes numba compile the kernels again)")
-    _linked_checked[0] = True
+    ``detection.py`` (:func:`commsched._fast.source_digest`)."""
+    if not _linked_checked[0]:
+        refuse_stale("kernels.py", "detection.py", kernels.LINKED_SOURCES_DIGEST)
+        _linked_checked[0] = True
 
 
 def _detection_arrays(detection: Any) -> tuple:

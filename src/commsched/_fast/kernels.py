@@ -35,9 +35,7 @@ kernels know policies and channels only by these shapes.
 
 from __future__ import annotations
 
-import hashlib
 import math
-from pathlib import Path
 
 import numpy as np
 from llvmlite import ir
@@ -53,6 +51,7 @@ from numba.np.random._constants import (
 
 from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
 from ..policies.shapes import _LG, _LN2, _SQRT_HALF  # -ln(1 - u) of the numpy form
+from . import source_digest
 from .detection import (
     apply_correction,
     consume_announcement,
@@ -62,18 +61,14 @@ from .detection import (
     matrix4,
 )
 
-#: SHA-256 of ``detection.py`` (line ends as ``\n``), whose compiled stages these kernels
-#: inline or link. numba's cache of a kernel notices edits of this file only: after an
-#: edit of ``detection.py`` alone it would load kernels built from the old stages. So the
-#: driver refuses to run when the digest differs (:func:`linked_sources_digest`), and
-#: updating it here, which edits this file, makes numba compile the kernels again.
+#: SHA-256 of ``detection.py``, whose compiled stages these kernels inline or link
+#: (:func:`commsched._fast.source_digest` says why; the driver checks it).
 LINKED_SOURCES_DIGEST = "d09ecccd5cfbeb830a6abd43c61ffe7476dd228409b318ef2a5aa09a73119305"
 
 
 def linked_sources_digest() -> str:
     """The SHA-256 of ``detection.py`` now (compare :data:`LINKED_SOURCES_DIGEST`)."""
-    source = (Path(__file__).parent / "detection.py").read_bytes().replace(b"\r\n", b"\n")
-    return hashlib.sha256(source).hexdigest()
+    return source_digest("detection.py")
 
 
 # numba ships numpy's ziggurat tables to reproduce numpy's streams; so do we. The test
