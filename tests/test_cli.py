@@ -116,6 +116,8 @@ def test_bad_input_exits_2_naming_the_field(tmp_path, capsys, edit, field):
 def test_unknown_experiment_and_bad_override(capsys, tmp_path):
     assert main(["run", "no-such-experiment"]) == 2
     assert "unknown experiment 'no-such-experiment'" in capsys.readouterr().err
+    assert main(["run", "my-scenario.toml"]) == 2
+    assert "with --config FILE" in capsys.readouterr().err
     assert main(["run", "paper-synthetic", "--runs", "0", "--out", str(tmp_path / "o")]) == 2
     assert "runs: expected an integer >= 1" in capsys.readouterr().err
     assert main(["run"]) == 2  # neither NAME nor --config

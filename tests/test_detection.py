@@ -301,6 +301,68 @@ def test_adaptive_with_detected_changes_decides_per_run_after_re_identification(
     cs.check_policy(policy, cs.PolicyContext(plant=fleet, runs=3, steps=20))
 
 
+def _variance_change_fleet() -> cs.LinearFleet:
+    """Ten alike systems; the last one's noise variance triples at step 40."""
+    return cs.LinearFleet(0.95 * np.eye(2), covariance=0.01, systems=10,
+                          changes=[cs.Change(step=40, systems=[9], variance=3.0)])
+
+
+def test_a_detecting_scheduler_never_sees_the_plants_model_after_a_change():
+    # A Whittle index computed from the model: the policy that knows the changes
+    # recomputes it at step 40 and gives the noisier system 9 every step; the detecting one
+    # knows only the model of step 0 and keeps the index of alike systems.
+    fleet = _variance_change_fleet()
+    known = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0)
+    result = cs.simulate(fleet, [known, detected(known)], runs=8, steps=200, seed=3,
+                         detection=DetectionSettings(window=10), traces=True)
+    late = result.transmit[:, :, 120:, 9].mean(axis=(1, 2))
+    assert late[0] == 1.0
+    assert late[1] == pytest.approx(0.3, abs=0.1)         # 3 slots among 10 alike systems
+
+
+def test_adaptive_with_detected_changes_chooses_among_any_candidates():
+    # The first candidate wins the tie of alike systems; after the change each run's
+    # Whittle index is recomputed from the models its sensors announced, and matches the
+    # policy that knows the change.
+    fleet = _variance_change_fleet()
+    candidates = ["whittle", "max-age", "round-robin"]
+    policy = cs.Adaptive(3, 2, 0.0, changes="detected", runs=5, horizon=60,
+                         candidates=candidates)
+    known = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0)
+    result = cs.simulate(fleet, [policy, known], runs=8, steps=200, seed=3,
+                         detection=DetectionSettings(window=10), traces=True)
+    details = result.policy_details[0]
+    assert details["candidates"] == candidates
+    assert details["decisions"][0]["choice"] == "whittle"
+    assert details["reevaluations"] >= 8
+    assert set(details["shares"]) == set(details["share_per_step"]) == set(candidates)
+    assert sum(details["shares"][name]["mean"] for name in candidates) == pytest.approx(1)
+    assert result.transmit[0, :, 120:, 9].mean() == 1.0
+    late = slice(120, 200)
+    assert result.mean[0, late].mean() == pytest.approx(result.mean[1, late].mean(), rel=0.05)
+    assert cs.Adaptive(3, 2, 0.0, changes="detected", candidates=candidates,
+                       criterion="simulation").name == "adaptive-detected"
+
+
+def test_adaptive_with_detected_changes_follows_each_runs_candidate_with_its_ages():
+    # Per run, the stage of the candidate the run follows; ages are the network's.
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=6)
+    policy = cs.Adaptive(2, 1, 0.0, changes="detected", runs=3, horizon=30,
+                         candidates=["max-age", "predictive"])
+    context = cs.PolicyContext(plant=fleet, runs=4, steps=10)
+    state = policy.init(context)
+    assert state.age is not None and state.age.shape == (4, 6)
+    state.choice = np.array([0, 1, 0, 1])
+    state.age = np.array([[5, 1, 1, 1, 1, 4]] * 4)
+    squared = np.tile(np.arange(6.0), (4, 1))
+    transmit, state = policy.transmit(3, squared, state)
+    np.testing.assert_array_equal(transmit[0], [1, 0, 0, 0, 0, 1])     # oldest two
+    np.testing.assert_array_equal(transmit[1], [0, 0, 0, 0, 0, 1])     # largest error
+    state = policy.feedback(3, transmit, state)
+    np.testing.assert_array_equal(state.age[0], [1, 2, 2, 2, 2, 1])
+    cs.check_policy(policy, context)
+
+
 def test_adaptive_with_detected_changes_refuses_given_decisions():
     with pytest.raises(ConfigError, match="policy.decisions: not with changes = 'detected'"):
         cs.Adaptive(3, 2, 0.05, changes="detected", decisions=["round-robin"])
@@ -400,6 +462,10 @@ def test_run_writes_the_detection_block_and_the_console_prints_it(tmp_path, caps
     assert "detection (predictive-detected, adaptive-detected): cusum" in console
     assert "change at step 50 (systems 5): detected in" in console
     assert "false alarms per 1000 system-steps" in console
+    # Each phase's line of the adaptive policy ends with the runs' candidates there.
+    adaptive = [line for line in console.splitlines()
+                if line.split()[:1] == ["adaptive-detected"] and "squared error" in line]
+    assert len(adaptive) == 2 and all("   -> " in line and "%" in line for line in adaptive)
     summary = json.loads((out / "summary.json").read_text())
     block = summary["detection"]["adaptive-detected"]
     change = block["changes"][0]

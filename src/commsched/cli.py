@@ -78,6 +78,9 @@ def format_summary(summary: dict[str, Any], header: bool = True) -> str:
             choice = (phase.get("adaptive") or {}).get(name)
             if choice:    # an adaptive policy: the candidate it follows in this phase
                 line += f"   -> {choice}"
+            shares = _detected_shares(summary, name, phase["start"], phase["stop"])
+            if shares:    # with detected changes: the runs' candidates in this phase
+                line += f"   -> {shares}"
             lines.append(line)
             schedule = _schedule_at(summary, name, phase["start"])
             if schedule:
@@ -102,6 +105,25 @@ def format_summary(summary: dict[str, Any], header: bool = True) -> str:
     for warning in plant.get("warnings", []):
         lines.append(f"  WARNING: {warning}")
     return "\n".join(lines)
+
+
+def _detected_shares(summary: dict[str, Any], name: str, start: int, stop: int) -> str:
+    """The mean share of runs on each candidate over steps ``start .. stop - 1`` of an
+    adaptive policy with detected changes ("predictive 73%, round-robin 27%"), or ""."""
+    details = (summary.get("policy_details") or {}).get(name) or {}
+    if details.get("changes") != "detected":
+        return ""
+    if "share_per_step" in details:
+        per_step = {k: v[start:stop] for k, v in details["share_per_step"].items()}
+    elif "predictive_share_per_step" in details:
+        predictive = details["predictive_share_per_step"][start:stop]
+        per_step = {"predictive": predictive,
+                    "round-robin": [1.0 - value for value in predictive]}
+    else:
+        return ""
+    means = {k: sum(v) / len(v) for k, v in per_step.items() if v}
+    ranked = sorted((value, k) for k, value in means.items() if value > 0)[::-1]
+    return ", ".join(f"{k} {100 * value:.0f}%" for value, k in ranked)
 
 
 def _systems_text(systems: list[int]) -> str:

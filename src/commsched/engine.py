@@ -363,9 +363,14 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     rng = make_rng(noise_seed)
     context = PolicyContext(plant=plant, runs=runs, steps=steps, seed=policy_seed,
                             channel=timeline, reset=reset)
-    states = [policy.init(context) for policy in policies]
+    # A policy that detects changes schedules with what its network knows: the model of
+    # step 0, not the plant's model after a change (an optimised table, an index).
+    detecting = [getattr(policy, "changes", "known") == "detected" for policy in policies]
+    known = context.knowing(plant.parameters(0)) if any(detecting) else None
+    states = [policy.init(known if detects else context)
+              for policy, detects in zip(policies, detecting, strict=True)]
     run_detection = None
-    if any(getattr(policy, "changes", "known") == "detected" for policy in policies):
+    if any(detecting):
         from .detection import DetectionRun, DetectionSettings
         if detection is None:
             detection = DetectionSettings()

@@ -91,5 +91,8 @@ def get_experiment(name: str) -> Scenario:
     """
     if name not in _EXPERIMENTS:
         known = ", ".join(_EXPERIMENTS) or "none"
-        raise ConfigError(f"experiment: unknown experiment {name!r}; expected one of {known}")
+        hint = (" (a scenario file is read with --config FILE, or load_scenario in Python)"
+                if name.endswith(".toml") else "")
+        raise ConfigError(f"experiment: unknown experiment {name!r}; expected one of "
+                          f"{known}{hint}")
     return _EXPERIMENTS[name].factory()

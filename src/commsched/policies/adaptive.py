@@ -99,8 +99,7 @@ class Adaptive(ShapedPolicy):
         The schedulers to choose from: registered kinds (``"max-age"``), or tables with a
         ``kind`` and that kind's options (``{"kind": "optimised-periodic", "objective":
         "worst"}``); at least two, with distinct names. Default: round-robin and
-        predictive triggering. Only the simulation criterion takes other candidates, and
-        only with ``changes = "known"``.
+        predictive triggering. Only the simulation criterion takes other candidates.
     changes : {"known", "detected"}
         How the policy learns of a change: ``"known"`` (the paper's oracle: the change
         steps and the new model are given) or ``"detected"`` (the sensors detect and
@@ -160,10 +159,6 @@ class Adaptive(ShapedPolicy):
         if changes == "detected":
             self.name = name or ("adaptive-detected" if criterion == "simulation"
                                  else f"adaptive-{criterion}-detected")
-            if not self.default_candidates:
-                raise ConfigError("policy.candidates: not with changes = 'detected' (the "
-                                  "policy with detected changes chooses per run between "
-                                  "round-robin and predictive triggering only)")
             if decisions is not None:
                 raise ConfigError("policy.decisions: not with changes = 'detected' (the "
                                   "policy decides per run, whenever a model is "

@@ -147,6 +147,7 @@ class Whittle(SlottedPolicy):
     """
 
     default_name = "whittle"
+    shape_from_model = True
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
         plant = context.plant

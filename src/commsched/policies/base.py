@@ -29,8 +29,8 @@ from ..errors import ConfigError, check_choice
 from ..systems.base import Plant
 from .shapes import CyclicTable, RandomAccess, Segment, TopK
 
-__all__ = ["Policy", "PolicyContext", "ShapedPolicy", "ShapedState", "SlottedPolicy",
-           "check_policy",
+__all__ = ["KnownModel", "Policy", "PolicyContext", "ShapedPolicy", "ShapedState",
+           "SlottedPolicy", "check_policy",
            "make_policy", "policy_kinds", "policy_options", "register_policy"]
 
 
@@ -68,6 +68,38 @@ class PolicyContext:
             if start <= step:
                 current = channel
         return current
+
+    def knowing(self, parameters: Any) -> PolicyContext:
+        """The context with the plant replaced by a model that never changes,
+        ``parameters`` (a :class:`~commsched.SystemParameters`): what a network that
+        detects changes knows (the model of step 0 at first, later what its sensors
+        announced), instead of the plant's model at every step."""
+        return dataclasses.replace(self, plant=KnownModel(parameters))
+
+
+@dataclass(frozen=True, eq=False)
+class KnownModel:
+    """A plant as a policy with ``changes = "detected"`` knows it: one model, no change
+    times. It answers what schedulers ask of a plant (``systems``, ``state_dim``,
+    ``change_steps``, ``parameters(k)``), not the engine: it simulates nothing."""
+
+    model: Any
+
+    @property
+    def systems(self) -> int:
+        return self.model.systems
+
+    @property
+    def state_dim(self) -> int:
+        return self.model.state_dim
+
+    @property
+    def change_steps(self) -> tuple[int, ...]:
+        return ()
+
+    def parameters(self, step: int) -> Any:
+        """The known model, whatever the step."""
+        return self.model
 
 
 class Policy(ABC):
@@ -189,6 +221,12 @@ class ShapedPolicy(Policy):
     :meth:`shape`); the numpy form (:meth:`transmit`, :meth:`feedback`) and the compiled
     form (:meth:`lower`) follow from it. See ``docs/extending.md``.
     """
+
+    #: Whether the shapes are computed from the plant's model (an optimised table, an
+    #: index), not from its size alone. With ``changes = "detected"`` such a policy's
+    #: shapes come from the model its network knows (:meth:`PolicyContext.knowing`), and
+    #: an adaptive policy recomputes a chosen one per run from the announced models.
+    shape_from_model: bool = False
 
     def shape(self, context: PolicyContext) -> CyclicTable | TopK:
         """The policy's one shape (used by the default :meth:`segments`)."""

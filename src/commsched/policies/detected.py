@@ -7,11 +7,14 @@ oracle, each run's network learns of a change only when a sensor has detected it
 re-identified its model and announced it (:mod:`commsched.detection`), and at a time that
 differs from run to run. So the policy keeps one choice per run: the criterion's choice for
 the model of step 0 at first, then, whenever the estimators of a run take a new model, the
-criterion's choice for the models that run's network knows then.
+criterion's choice for the models that run's network knows then. A candidate whose shapes
+come from the model (an optimised periodic table, a Whittle index) is recomputed for that
+run from the same models: never from the plant's.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,26 +35,33 @@ _REEVALUATION_STREAM = 0x44455445
 
 @dataclass(eq=False)
 class DetectedAdaptiveState:
-    """State of a :class:`DetectedAdaptive`: per run whether it follows predictive
-    triggering (else round-robin), the two schemes' own states, and a log.
+    """State of a :class:`DetectedAdaptive`: the candidate each run follows, the
+    candidates' states, and a log.
 
-    ``predictive`` (R,) is replaced (not written in place) at each re-evaluation;
-    ``evaluations`` counts the criterion's evaluations and ``switches`` the changes of
-    scheme; ``share`` holds, per step, the fraction of runs on predictive triggering.
+    ``choice`` (R,) indexes the policy's candidates; it is replaced (not written in
+    place) at each re-evaluation. ``states`` holds each candidate's state with its shapes
+    from the model of step 0, for every run; ``own`` maps a run to the state of its chosen
+    candidate recomputed from that run's announced models (for candidates whose shapes
+    come from the model, :attr:`~commsched.policies.base.ShapedPolicy.shape_from_model`).
+    ``age`` (R, N) is the network's age of every system's last delivery, when a candidate
+    ranks by age (else None). ``evaluations`` counts the criterion's evaluations and
+    ``switches`` the changes of candidate; ``share`` holds, per step, the fraction of runs
+    on each candidate.
     """
 
-    predictive: np.ndarray
-    round_robin: Any
-    scheme: Any
+    choice: np.ndarray
+    states: tuple
     context: PolicyContext
     first: dict
+    own: dict = field(default_factory=dict)
+    age: np.ndarray | None = None
     evaluations: int = 0
     switches: int = 0
     share: list = field(default_factory=list)
 
 
 class DetectedAdaptive(Adaptive):
-    """Switch between round-robin and predictive triggering per run, at re-identifications.
+    """Switch between the candidates per run, at re-identifications.
 
     Made by ``Adaptive(..., changes="detected")`` (same options as
     :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
@@ -67,30 +77,69 @@ class DetectedAdaptive(Adaptive):
             choice, details = self.decide(context.plant.parameters(0),
                                           child_seed(context.seed, 0), context.channel_at(0),
                                           context.reset)
+        states = tuple(candidate.init(context) for candidate in self.candidates)
+        ranks_by_age = any(getattr(s, "age", None) is not None for s in states)
         return DetectedAdaptiveState(
-            predictive=np.full(context.runs, choice == "predictive"),
-            round_robin=self.round_robin.init(context), scheme=self.predictive.init(context),
-            context=context, first={"step": 0, "choice": choice, "details": details})
+            choice=np.full(context.runs, self._index(choice), dtype=np.int64),
+            states=states, context=context,
+            first={"step": 0, "choice": choice, "details": details},
+            age=(np.zeros((context.runs, context.plant.systems), dtype=np.int64)
+                 if ranks_by_age else None))
+
+    def _index(self, name: str) -> int:
+        return [c.name for c in self.candidates].index(name)
+
+    @staticmethod
+    def _aged(candidate_state: Any, age: np.ndarray | None) -> Any:
+        """A candidate's state with the network's ages (ages do not depend on who
+        scheduled the deliveries)."""
+        if age is None or getattr(candidate_state, "age", None) is None:
+            return candidate_state
+        return dataclasses.replace(candidate_state, age=age)
+
+    def _stage(self, state: DetectedAdaptiveState, each: Any) -> np.ndarray:
+        """One stage per run by the candidate it follows: ``each(candidate, state, rows)``
+        gives a candidate's result for all runs (``rows`` None) or for one run's row."""
+        out = None
+        for c in np.unique(state.choice).tolist():
+            result = each(self.candidates[c], self._aged(state.states[c], state.age), None)
+            if out is None:
+                out = result.copy()
+            else:
+                rows = state.choice == c
+                out[rows] = result[rows]
+        for run, own in state.own.items():
+            age = None if state.age is None else state.age[run:run + 1]
+            out[run] = each(self.candidates[state.choice[run]], self._aged(own, age),
+                            slice(run, run + 1))[0]
+        return out
 
     def transmit(self, step: int, squared_error: np.ndarray,
                  state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
-        periodic, _ = self.round_robin.transmit(step, squared_error, state.round_robin)
-        triggered, _ = self.predictive.transmit(step, squared_error, state.scheme)
-        state.share.append(float(state.predictive.mean()))
-        return np.where(state.predictive[:, None], triggered, periodic), state
+        def each(candidate, own, rows):
+            errors = squared_error if rows is None else squared_error[rows]
+            return candidate.transmit(step, errors, own)[0]
+        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
+                           / state.choice.size)
+        return self._stage(state, each), state
 
     def contend(self, step: int, transmit: np.ndarray, state: Any) -> np.ndarray:
-        return transmit
+        def each(candidate, own, rows):
+            return candidate.contend(step, transmit if rows is None else transmit[rows], own)
+        return self._stage(state, each)
 
     def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
+        if state.age is not None:
+            state.age = np.where(delivered, 1, state.age + 1)
         return state
 
     def reidentified(self, step: int, runs: np.ndarray, models: Any,
                      state: DetectedAdaptiveState) -> DetectedAdaptiveState:
         """Re-evaluate the criterion for each run in ``runs`` on the models its network
-        knows from ``step`` on."""
+        knows from ``step`` on; a chosen candidate whose shapes come from the model is
+        recomputed from them."""
         context = state.context
-        predictive = state.predictive.copy()
+        choice = state.choice.copy()
         runs = [int(run) for run in np.asarray(runs).tolist()]
         seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
                  for run in runs]
@@ -99,17 +148,24 @@ class DetectedAdaptive(Adaptive):
         # nothing (a stage opened inside a running one would advance it).
         with progress.reporting(None):
             choices = self._choices(runs, models, seeds, channel, context.reset)
-        for run, choice in zip(runs, choices, strict=True):
-            predictive[run] = choice == "predictive"
-        state.switches += int(np.sum(predictive != state.predictive))
+            for run, name in zip(runs, choices, strict=True):
+                choice[run] = self._index(name)
+                state.own.pop(run, None)
+                candidate = self.candidates[choice[run]]
+                if getattr(candidate, "shape_from_model", False):
+                    known = dataclasses.replace(
+                        context.knowing(models(run)),
+                        channel=() if channel is None else ((0, channel),))
+                    state.own[run] = candidate.init(known)
+        state.switches += int(np.sum(choice != state.choice))
         state.evaluations += len(runs)
-        state.predictive = predictive
+        state.choice = choice
         return state
 
     def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
                  reset: str) -> list[str]:
         """The criterion's choice for each run in ``runs`` on its models."""
-        if self.criterion == "simulation":
+        if self.criterion == "simulation" and self.default_candidates:
             # One simulation for all these runs' models (each with its own noise).
             return [choice for choice, _ in simulation_criterion_batch(
                 [models(run) for run in runs], self.delta, self.round_robin.slots,
@@ -124,13 +180,27 @@ class DetectedAdaptive(Adaptive):
                 "re-identified (its criterion runs in Python between steps)")
 
     def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
-        """The first decision, the re-evaluations and the share of runs on predictive
-        triggering, for the summary."""
-        share = np.asarray(state.share)
-        return {"criterion": self.criterion, "changes": "detected",
-                "decisions": [state.first],
-                "reevaluations": state.evaluations, "switches": state.switches,
-                "predictive_share": {"first_step": float(share[0]) if share.size else None,
-                                     "last_step": float(share[-1]) if share.size else None,
-                                     "mean": float(share.mean()) if share.size else None},
-                "predictive_share_per_step": share.tolist()}
+        """The first decision, the re-evaluations and the share of runs on each
+        candidate (predictive triggering's, for the paper's two), for the summary."""
+        share = np.asarray(state.share).reshape(-1, len(self.candidates))
+        names = [c.name for c in self.candidates]
+
+        def summary(column: np.ndarray) -> dict[str, float | None]:
+            return {"first_step": float(column[0]) if column.size else None,
+                    "last_step": float(column[-1]) if column.size else None,
+                    "mean": float(column.mean()) if column.size else None}
+
+        out: dict[str, Any] = {"criterion": self.criterion, "changes": "detected"}
+        if not self.default_candidates:
+            out["candidates"] = names
+        out.update({"decisions": [state.first], "reevaluations": state.evaluations,
+                    "switches": state.switches})
+        if self.default_candidates:
+            predictive = share[:, names.index(self.predictive.name)]
+            out["predictive_share"] = summary(predictive)
+            out["predictive_share_per_step"] = predictive.tolist()
+        else:
+            out["shares"] = {name: summary(share[:, j]) for j, name in enumerate(names)}
+            out["share_per_step"] = {name: share[:, j].tolist()
+                                     for j, name in enumerate(names)}
+        return out

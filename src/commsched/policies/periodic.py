@@ -756,6 +756,7 @@ class OptimisedPeriodic(SlottedPolicy):
     """
 
     default_name = "optimised-periodic"
+    shape_from_model = True
 
     def __init__(self, slots: int, delta: float, name: str | None = None,
                  cycle: int | None = None, objective: str = "mean") -> None:
