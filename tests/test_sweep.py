@@ -14,15 +14,17 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+import commsched as cs
 from commsched.cli import main
-from commsched.errors import CommschedError, ConfigError
-from commsched.experiments.scenario import build_plant
+from commsched.errors import CommschedError, ConfigError, DetectionWarning
+from commsched.experiments.scenario import build_plant, build_policies, engine_options
 from commsched.policies.adaptive import simulation_criterion
 from commsched.sweeps import Sweep, SweepStore, compute_runs, load_sweep, run_sweep
 
@@ -526,3 +528,38 @@ def test_sweep_in_a_pipe_reports_lines_not_carriage_returns(tmp_path, capsys):
     assert "\r" not in err
     assert re.search(r"^sweep: 100% \(\d+/\d+ tasks, \d+ s, about 0 s left\)$", err,
                      re.MULTILINE), err
+
+
+def test_a_sweep_records_the_sensors_detection_per_point(tmp_path):
+    """With a detecting policy the summary has the detection of the change at each
+    phase's start and the false alarms: those of one simulation of the same runs."""
+    text = sweep_text(systems=6, runs=8, runs_per_task=8, steps=60, adaptive=False,
+                      axes='"detection.false_alarm_rate" = [0.001, 0.02]')
+    text = text.replace('[[policy]]\nkind = "predictive"\n',
+                        '[[policy]]\nkind = "predictive"\nchanges = "detected"\n')
+    text = text.replace("variance = 0.5\n", "variance = 5.0\n") + \
+        "[detection]\nwindow = 10\n[sweep.plot]\nshow = \"best\"\n"
+    sweep = load_sweep(write(tmp_path, text))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DetectionWarning)
+        outcome = run_sweep(sweep, tmp_path / "out", workers=1, progress=False, plot=False)
+        summary = outcome.summary.set_index(["point", "phase"])
+        first = sweep.points[0]
+        direct = cs.simulate(build_plant(first), build_policies(first), runs=8, steps=60,
+                             seed=sweep.runs_seed(0, 0), **engine_options(first))
+    block = direct.detection["predictive-detected"]
+    change = block["changes"][0]
+    row = summary.loc[(0, 1)]
+    assert row["detected_fraction"] == pytest.approx(change["detected_fraction"])
+    assert row["detection_delay"] == pytest.approx(change["delay"]["mean"])
+    assert row["detection_delay_ci_low"] == pytest.approx(change["delay"]["ci95"][0])
+    alarms = block["false_alarms_per_1000_system_steps"]
+    assert row["false_alarms_per_1000_system_steps"] == pytest.approx(alarms["mean"])
+    assert row["false_alarms_ci_high"] == pytest.approx(alarms["ci95"][1])
+    assert np.isnan(summary.loc[(0, 0), "detected_fraction"])     # no change at step 0
+    assert (summary.xs(1, level="phase")["detected_fraction"] >= 0.75).all()
+    rates = summary.xs(0, level="phase")["false_alarms_per_1000_system_steps"]
+    assert rates[1] > rates[0]
+    runs = pd.read_parquet(tmp_path / "out" / "runs")
+    assert runs.loc[runs["policy"] == "round-robin",
+                    "false_alarms_per_1000_system_steps"].isna().all()

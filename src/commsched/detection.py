@@ -1662,6 +1662,17 @@ class DetectionRun:
             out[names[p]] = {**shared, "announcements": self._announcements(int(p))}
         return out
 
+    def per_run(self) -> dict[str, Any]:
+        """Per run, the detection delays of every declared change and the false alarms
+        (:func:`detection_delays`): ``{"changes": [{"step", "systems", "delays" (R, M)}],
+        "false_alarms_per_1000_system_steps": (R,)}``, what a sweep stores per run."""
+        changes = declared_changes(self.plant)
+        delays, false = detection_delays(self, changes)
+        return {"changes": [{"step": int(step), "systems": [int(i) for i in members],
+                             "delays": values}
+                            for (step, members), values in zip(changes, delays, strict=True)],
+                "false_alarms_per_1000_system_steps": false}
+
     def _announcements(self, policy: int) -> dict[str, Any]:
         messages, delays = [], []
         for step, pq, _, _, since, count in self._completions:
@@ -1690,23 +1701,23 @@ def _mean_ci(values: np.ndarray) -> dict[str, Any]:
     return {"mean": mean, "ci95": [float(low), float(high)]}
 
 
-def detection_statistics(run: DetectionRun,
-                         changes: Sequence[tuple[int, tuple[int, ...]]]) -> dict[str, Any]:
-    """Detection of each change, false alarms and re-identifications of one simulation.
+@dataclass(frozen=True, eq=False)
+class _AlarmAnalysis:
+    """Every alarm of a simulation classified (:func:`detection_statistics`)."""
 
-    An alarm at step ``t`` (raised on the residual of step ``t - 1``) is the *detection*
-    of a change of its system at step ``s`` if it is that system's first alarm after
-    ``s`` (and at or before its next change); the delay is ``t - s >= 1``. A system whose
-    window was collecting at ``s`` (its detector waiting) detects the change when that
-    window re-identifies its model, if no alarm came first. Alarms of a
-    system after its detection and before its sensor's next new model are *repeats* (the
-    old model still in force). Every other alarm is a *false alarm*: those of unchanged
-    systems, of changed ones before their change, and after their model was
-    re-identified. False alarms are counted per 1000 *tested* system-steps: a detector
-    waits while its window collects data. ``..._initial_model`` counts only the sensors
-    still on the model of step 0 before any change of their system: the part the
-    calibration is for (a re-identified model is an estimate).
-    """
+    detection_time: dict      # (run, system, change step) -> step of the detection
+    kind: np.ndarray          # per alarm: 0 false, 1 detection, 2 repeat
+    alarm_time: np.ndarray
+    false_per_run: np.ndarray           # false alarms per 1000 tested system-steps (R,)
+    false_per_run_initial: np.ndarray   # the same, sensors on the model of step 0
+    initial: np.ndarray                 # per alarm: a false alarm on the model of step 0
+    tested: np.ndarray                  # tested system-steps per run (R,)
+    tested_initial: np.ndarray
+
+
+def _analyse_alarms(run: DetectionRun,
+                    changes: Sequence[tuple[int, tuple[int, ...]]]) -> _AlarmAnalysis:
+    """The classification of :func:`detection_statistics` (its docstring defines it)."""
     R, N, T = run.runs, run.systems, run.steps
     if run._alarms:
         a_run = np.concatenate([rows for rows, _, _ in run._alarms])
@@ -1783,6 +1794,58 @@ def detection_statistics(run: DetectionRun,
     initial = false & (a_time <= bound[a_run, a_sys])
     per_run_initial = np.bincount(a_run[initial], minlength=R) \
         / np.maximum(tested_initial, 1) * 1000.0
+    return _AlarmAnalysis(detection_time, kind, a_time, per_run, per_run_initial, initial,
+                          tested, tested_initial)
+
+
+def detection_delays(run: DetectionRun, changes: Sequence[tuple[int, tuple[int, ...]]]
+                     ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Per run: each change's detection delays and the false alarms.
+
+    Returns
+    -------
+    delays : list of ndarray, shape (R, M)
+        Per change of ``changes``, the delay of each of its ``M`` systems in each run (as
+        in :func:`detection_statistics`; NaN where it was not detected).
+    false_alarms : ndarray, shape (R,)
+        False alarms per 1000 tested system-steps, per run.
+    """
+    found = _analyse_alarms(run, changes)
+    delays = []
+    for step, members in changes:
+        out = np.full((run.runs, len(members)), np.nan)
+        for j, i in enumerate(members):
+            for r in range(run.runs):
+                t = found.detection_time.get((r, i, step))
+                if t is not None:
+                    out[r, j] = t - step
+        delays.append(out)
+    return delays, found.false_per_run
+
+
+def detection_statistics(run: DetectionRun,
+                         changes: Sequence[tuple[int, tuple[int, ...]]]) -> dict[str, Any]:
+    """Detection of each change, false alarms and re-identifications of one simulation.
+
+    An alarm at step ``t`` (raised on the residual of step ``t - 1``) is the *detection*
+    of a change of its system at step ``s`` if it is that system's first alarm after
+    ``s`` (and at or before its next change); the delay is ``t - s >= 1``. A system whose
+    window was collecting at ``s`` (its detector waiting) detects the change when that
+    window re-identifies its model, if no alarm came first. Alarms of a
+    system after its detection and before its sensor's next new model are *repeats* (the
+    old model still in force). Every other alarm is a *false alarm*: those of unchanged
+    systems, of changed ones before their change, and after their model was
+    re-identified. False alarms are counted per 1000 *tested* system-steps: a detector
+    waits while its window collects data. ``..._initial_model`` counts only the sensors
+    still on the model of step 0 before any change of their system: the part the
+    calibration is for (a re-identified model is an estimate).
+    """
+    found = _analyse_alarms(run, changes)
+    R = run.runs
+    detection_time, kind, a_time = found.detection_time, found.kind, found.alarm_time
+    per_run, per_run_initial = found.false_per_run, found.false_per_run_initial
+    initial, tested, tested_initial = found.initial, found.tested, found.tested_initial
+    false = kind == 0
     out_changes = []
     for step, members in changes:
         entries, delays_all, hits_all = [], [], []
@@ -1822,7 +1885,7 @@ def detection_statistics(run: DetectionRun,
         "tested_system_steps_initial_model": float(tested_initial.sum()),
         "alarms": int(a_time.size),
         "false_alarms": int(false.sum()),
-        "tested_fraction": float(tested.sum() / (R * N * T)),
+        "tested_fraction": float(tested.sum() / (R * run.systems * run.steps)),
         "repeated_alarms": int(np.sum(kind == 2)),
         "reidentifications": counts["rescaled"] + counts["refitted"] + counts["refined"],
         "windows": counts,

@@ -437,4 +437,5 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         engine=engine,
         engine_note=engine_note,
         detection=None if run_detection is None else run_detection.report(names),
+        detection_per_run=None if run_detection is None else run_detection.per_run(),
     )

@@ -102,6 +102,10 @@ class SimulationResult:
         change, false alarms, re-identifications and announcements
         (:func:`commsched.detection.detection_statistics`): the ``detection`` block of
         ``summary.json``.
+    detection_per_run : dict, optional
+        The sensors' detection per run (:meth:`commsched.detection.DetectionRun.per_run`):
+        each declared change's delays, (R, M) with NaN where a system was not detected,
+        and the false alarms per 1000 tested system-steps, (R,). Not saved.
     """
 
     policies: tuple[str, ...]
@@ -125,6 +129,7 @@ class SimulationResult:
     engine: str | None = None
     engine_note: str | None = None
     detection: dict | None = None
+    detection_per_run: dict | None = None
 
     # -- derived statistics -------------------------------------------------------------
     @property

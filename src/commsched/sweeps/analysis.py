@@ -85,6 +85,49 @@ def _best_columns(table: pd.DataFrame, errors: pd.DataFrame, groups: list[str],
     table["best_significant"] = decided & np.isfinite(low) & (low > 0)
 
 
+def _interval_of(mean: np.ndarray, std: np.ndarray, counts: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Student-t 95% intervals of means over ``counts`` values each (NaN below 2)."""
+    low, high = np.full(len(mean), np.nan), np.full(len(mean), np.nan)
+    for count in np.unique(counts[np.isfinite(counts) & (counts >= 2)]):
+        rows = counts == count
+        low[rows], high[rows] = confidence_interval(mean[rows], std[rows], int(count))
+    return low, high
+
+
+def _detection_columns(table: pd.DataFrame, runs: pd.DataFrame, groups: list[str]) -> None:
+    """The sensors' detection per point and phase, from the rows of one detecting policy
+    (the sensors are common to all): the fraction of the phase's changed systems detected,
+    the mean delay over the detections with its 95% interval, and the false alarms per
+    1000 tested system-steps (mean over runs, 95% interval)."""
+    if "false_alarms_per_1000_system_steps" not in runs:
+        return
+    rows = runs[np.isfinite(runs["false_alarms_per_1000_system_steps"])]
+    if rows.empty:
+        return
+    rows = rows[rows["policy"] == rows["policy"].iloc[0]]
+    grouped = rows.groupby(groups)
+    sums = grouped[["changed_systems", "detections", "detection_delay_sum",
+                    "detection_delay_sum_sq"]].sum().reindex(table.index)
+    count = sums["detections"].to_numpy(dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        table["detected_fraction"] = np.where(sums["changed_systems"] > 0,
+                                              count / sums["changed_systems"], np.nan)
+        mean = np.where(count > 0, sums["detection_delay_sum"] / count, np.nan)
+        spread = np.where(count > 1, (sums["detection_delay_sum_sq"] - count * mean * mean)
+                          / (count - 1), np.nan)
+    std = np.sqrt(np.clip(spread, 0.0, None))
+    table["detection_delay"] = mean
+    table["detection_delay_ci_low"], table["detection_delay_ci_high"] = \
+        _interval_of(mean, std, count)
+    false = grouped["false_alarms_per_1000_system_steps"]
+    mean = false.mean().reindex(table.index).to_numpy()
+    std = false.std(ddof=1).reindex(table.index).to_numpy()
+    table["false_alarms_per_1000_system_steps"] = mean
+    table["false_alarms_ci_low"], table["false_alarms_ci_high"] = _interval_of(
+        mean, std, false.size().reindex(table.index).to_numpy(dtype=float))
+
+
 def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.DataFrame:
     """One row per grid point and phase.
 
@@ -109,8 +152,12 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
         ``"round-robin"``, ``"tie"`` or ``"undecided (diverged)"``); the policy with the
         lowest mean ``best``, the ``runner_up``, the paired margin ``best_margin`` (runner-up
         minus best) with ``best_margin_ci_low``/``_high`` and ``best_significant`` (its 95%
-        interval excludes 0); then the criteria
-        columns (``bound_choice``, ``simulation_choice``, the bounds and simulated means).
+        interval excludes 0); with policies that detect changes, the sensors'
+        ``detected_fraction`` of the change at the phase's start, its mean
+        ``detection_delay`` (``_ci_low``/``_ci_high``) and the
+        ``false_alarms_per_1000_system_steps`` (``false_alarms_ci_low``/``_high``); then the
+        criteria columns (``bound_choice``, ``simulation_choice``, the bounds and simulated
+        means).
     """
     per_run = runs.set_index(["point", "phase", "run", "policy"])
     groups = ["point", "phase"]
@@ -133,6 +180,7 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
     if all(name in policies for name in COMPARED):
         _pair_columns(table, errors, groups)
     _best_columns(table, errors, groups, policies)
+    _detection_columns(table, runs, groups)
     table = table.reset_index()
 
     axes = pd.DataFrame([{"point": i, **{path: _axis_column(v)

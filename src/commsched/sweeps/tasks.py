@@ -10,9 +10,11 @@ Two kinds of task (see :class:`commsched.sweeps.Task`):
     one chunk of Monte-Carlo runs of a grid point, all replicates in one engine call (the
     compiled engine where it applies). Per run, phase and policy: the mean squared error
     over the phase's steps and systems; per chunk, phase and policy the mean number of
-    transmissions per step (the engines count transmissions per step, not per run).
-    Adaptive policies follow the decisions of their point's criteria task (their
-    ``decisions`` option), so every chunk of a point uses the same schedule.
+    transmissions per step (the engines count transmissions per step, not per run); for
+    detecting policies, the sensors' detection of the phase's change and the false alarms
+    (:data:`DETECTION_COLUMNS`). Adaptive policies that know the changes follow the
+    decisions of their point's criteria task (their ``decisions`` option), so every chunk
+    of a point uses the same schedule.
 
 Both return plain columns (``dict`` of arrays or a list of records) that the client writes.
 """
@@ -34,11 +36,15 @@ from ..experiments.scenario import Scenario, build_plant, build_policies, engine
 from ..policies.adaptive import Adaptive
 from ..policies.base import Policy
 
-__all__ = ["CRITERIA_COLUMNS", "RUN_COLUMNS", "compute_criteria", "compute_runs"]
+__all__ = ["CRITERIA_COLUMNS", "DETECTION_COLUMNS", "RUN_COLUMNS", "compute_criteria",
+           "compute_runs"]
 
+#: Of the change at the phase's start (if any) and the run, for detecting policies.
+DETECTION_COLUMNS = ("changed_systems", "detections", "detection_delay_sum",
+                     "detection_delay_sum_sq", "false_alarms_per_1000_system_steps")
 #: Columns of a runs part, one row per (policy, run, phase) in that order.
 RUN_COLUMNS = ("point", "chunk", "run", "phase", "policy", "mean_squared_error",
-               "chunk_transmissions_per_step")
+               "chunk_transmissions_per_step", *DETECTION_COLUMNS)
 #: Columns of a criteria part, one row per phase.
 CRITERIA_COLUMNS = (
     "point", "phase", "start", "bound_choice", "periodic_worst", "predictive_bound",
@@ -202,6 +208,7 @@ def compute_runs(scenario: Scenario, point: int, chunk: int, first_run: int, run
     transmissions = np.array([result.transmissions[:, start:stop].mean(axis=1)
                               for start, stop in result.phases]).T       # (P, J)
     rows = P * R * J
+    detection = _detection_columns(result, R, J)
     return {
         "point": np.full(rows, point, dtype=np.int32),
         "chunk": np.full(rows, chunk, dtype=np.int32),
@@ -211,4 +218,35 @@ def compute_runs(scenario: Scenario, point: int, chunk: int, first_run: int, run
         "mean_squared_error": result.phase_run_mean.reshape(-1),
         "chunk_transmissions_per_step": np.repeat(transmissions[:, None, :], R,
                                                   axis=1).reshape(-1),
+        **detection,
     }
+
+
+def _detection_columns(result: Any, runs: int, phases: int) -> dict[str, np.ndarray]:
+    """The sensors' detection per (policy, run, phase) row: of the change at the phase's
+    start, the systems it changed, how many of them the run detected and the sums of
+    their delays (and squares); the run's false alarms per 1000 tested system-steps.
+    The sensors are common to the detecting policies; the other policies' rows hold NaN."""
+    P = len(result.policies)
+    shape = (P, runs, phases)
+    out = {name: np.full(shape, np.nan) for name in DETECTION_COLUMNS}
+    found = result.detection_per_run
+    if found is None:
+        return {name: values.reshape(-1) for name, values in out.items()}
+    by_step = {change["step"]: change["delays"] for change in found["changes"]}
+    columns = np.zeros((4, runs, phases))
+    for j, (start, _) in enumerate(result.phases):
+        delays = by_step.get(start)
+        if delays is not None:
+            hit = np.isfinite(delays)
+            columns[0, :, j] = delays.shape[1]
+            columns[1, :, j] = hit.sum(axis=1)
+            columns[2, :, j] = np.where(hit, delays, 0.0).sum(axis=1)
+            columns[3, :, j] = np.where(hit, delays * delays, 0.0).sum(axis=1)
+    false = np.repeat(found["false_alarms_per_1000_system_steps"][:, None], phases, axis=1)
+    for p, name in enumerate(result.policies):
+        if name in (result.detection or {}):
+            for k, column in enumerate(DETECTION_COLUMNS[:4]):
+                out[column][p] = columns[k]
+            out["false_alarms_per_1000_system_steps"][p] = false
+    return {name: values.reshape(-1) for name, values in out.items()}
