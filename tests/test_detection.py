@@ -307,17 +307,30 @@ def _variance_change_fleet() -> cs.LinearFleet:
                           changes=[cs.Change(step=40, systems=[9], variance=3.0)])
 
 
-def test_a_detecting_scheduler_never_sees_the_plants_model_after_a_change():
+def test_a_detecting_scheduler_recomputes_its_shape_from_the_announced_models_only():
     # A Whittle index computed from the model: the policy that knows the changes
-    # recomputes it at step 40 and gives the noisier system 9 every step; the detecting one
-    # knows only the model of step 0 and keeps the index of alike systems.
+    # recomputes it at step 40 and gives the noisier system 9 every step from then on; the
+    # detecting one keeps the index of alike systems until its sensors have re-identified
+    # the model (a 10-step window after the alarm), then recomputes it per run.
     fleet = _variance_change_fleet()
     known = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0)
-    result = cs.simulate(fleet, [known, detected(known)], runs=8, steps=200, seed=3,
+    policy = detected(known)
+    assert type(policy).__name__ == "DetectedShapes" and policy.name == "whittle-detected"
+    result = cs.simulate(fleet, [known, policy], runs=8, steps=200, seed=3,
                          detection=DetectionSettings(window=10), traces=True)
-    late = result.transmit[:, :, 120:, 9].mean(axis=(1, 2))
-    assert late[0] == 1.0
-    assert late[1] == pytest.approx(0.3, abs=0.1)         # 3 slots among 10 alike systems
+    assert "re-identified" in cs.simulate(fleet, [policy], runs=2, steps=50).engine_note
+    system9 = result.transmit[:, :, :, 9]
+    assert system9[0, :, 40:50].mean() == 1.0
+    assert system9[1, :, 40:50].mean() == pytest.approx(0.3, abs=0.1)   # 3 of 10 slots
+    assert system9[:, :, 120:].mean() == 1.0
+    details = result.policy_details[1]
+    assert details["runs_recomputed"] == 8 and details["recomputed_shapes"] >= 8
+    late = slice(120, 200)
+    assert result.mean[1, late].mean() == pytest.approx(result.mean[0, late].mean(), rel=0.05)
+    # Configured by changes = "detected" as well.
+    made = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0,
+                          changes="detected")
+    assert type(made).__name__ == "DetectedShapes"
 
 
 def test_adaptive_with_detected_changes_chooses_among_any_candidates():

@@ -1047,8 +1047,11 @@ def declared_changes(plant: Plant) -> list[tuple[int, tuple[int, ...]]]:
 def detected(policy: Any, name: str | None = None) -> Any:
     """A copy of ``policy`` whose estimators learn changes by detection.
 
-    Its schedule is unchanged; its remote estimators predict with the models the sensors
-    re-identify and announce (``changes = "detected"``), instead of the plant's model.
+    Its remote estimators predict with the models the sensors re-identify and announce
+    (``changes = "detected"``), instead of the plant's model. Its scheduler knows the model
+    of step 0 only; one whose shape comes from the model (``shape_from_model``: an
+    optimised periodic table, a Whittle index) recomputes it per run from the announced
+    models (:class:`~commsched.policies.detected.DetectedShapes`).
 
     Parameters
     ----------
@@ -1056,9 +1059,13 @@ def detected(policy: Any, name: str | None = None) -> Any:
     name : str, optional
         Result name; ``"<name>-detected"`` by default.
     """
+    name = name if name is not None else f"{policy.name}-detected"
+    if getattr(policy, "shape_from_model", False):
+        from .policies.detected import DetectedShapes
+        return DetectedShapes(policy, name)
     out = copy.copy(policy)
     out.changes = "detected"
-    out.name = name if name is not None else f"{policy.name}-detected"
+    out.name = name
     return out
 
 

@@ -10,6 +10,10 @@ the model of step 0 at first, then, whenever the estimators of a run take a new 
 criterion's choice for the models that run's network knows then. A candidate whose shapes
 come from the model (an optimised periodic table, a Whittle index) is recomputed for that
 run from the same models: never from the plant's.
+
+:class:`DetectedShapes` does the same for one such scheduler with detected changes
+(``[[policy]] kind = "whittle", changes = "detected"``): its shape is recomputed per run
+whenever that run's estimators take a new model.
 """
 
 from __future__ import annotations
@@ -25,9 +29,9 @@ from .. import progress
 from ..criteria import simulation_criterion_batch
 from ..seeding import child_seed
 from .adaptive import Adaptive
-from .base import PolicyContext
+from .base import Policy, PolicyContext
 
-__all__ = ["DetectedAdaptive", "DetectedAdaptiveState"]
+__all__ = ["DetectedAdaptive", "DetectedAdaptiveState", "DetectedShapes"]
 
 #: Spawn key, below the policy's seed, of the criterion's evaluations at re-identifications.
 _REEVALUATION_STREAM = 0x44455445
@@ -35,8 +39,9 @@ _REEVALUATION_STREAM = 0x44455445
 
 @dataclass(eq=False)
 class DetectedAdaptiveState:
-    """State of a :class:`DetectedAdaptive`: the candidate each run follows, the
-    candidates' states, and a log.
+    """State of a :class:`DetectedAdaptive` (and of :class:`DetectedShapes`, its one
+    candidate the scheduler): the candidate each run follows, the candidates' states, and
+    a log.
 
     ``choice`` (R,) indexes the policy's candidates; it is replaced (not written in
     place) at each re-evaluation. ``states`` holds each candidate's state with its shapes
@@ -60,34 +65,11 @@ class DetectedAdaptiveState:
     share: list = field(default_factory=list)
 
 
-class DetectedAdaptive(Adaptive):
-    """Switch between the candidates per run, at re-identifications.
+class _PerRunStages:
+    """The stages of a policy whose runs each follow one of ``candidates`` (shaped
+    policies), with the state :class:`DetectedAdaptiveState`."""
 
-    Made by ``Adaptive(..., changes="detected")`` (same options as
-    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
-    numpy engine: its criterion runs between steps, for each run whose models changed.
-    """
-
-    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
-        # The first decision's simulations report as the criterion's, like the
-        # known-change policy's.
-        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
-                 else nullcontext())
-        with stage:
-            choice, details = self.decide(context.plant.parameters(0),
-                                          child_seed(context.seed, 0), context.channel_at(0),
-                                          context.reset)
-        states = tuple(candidate.init(context) for candidate in self.candidates)
-        ranks_by_age = any(getattr(s, "age", None) is not None for s in states)
-        return DetectedAdaptiveState(
-            choice=np.full(context.runs, self._index(choice), dtype=np.int64),
-            states=states, context=context,
-            first={"step": 0, "choice": choice, "details": details},
-            age=(np.zeros((context.runs, context.plant.systems), dtype=np.int64)
-                 if ranks_by_age else None))
-
-    def _index(self, name: str) -> int:
-        return [c.name for c in self.candidates].index(name)
+    candidates: tuple
 
     @staticmethod
     def _aged(candidate_state: Any, age: np.ndarray | None) -> Any:
@@ -119,8 +101,6 @@ class DetectedAdaptive(Adaptive):
         def each(candidate, own, rows):
             errors = squared_error if rows is None else squared_error[rows]
             return candidate.transmit(step, errors, own)[0]
-        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
-                           / state.choice.size)
         return self._stage(state, each), state
 
     def contend(self, step: int, transmit: np.ndarray, state: Any) -> np.ndarray:
@@ -132,6 +112,56 @@ class DetectedAdaptive(Adaptive):
         if state.age is not None:
             state.age = np.where(delivered, 1, state.age + 1)
         return state
+
+    def _initial_state(self, context: PolicyContext, choice: int,
+                       first: dict) -> DetectedAdaptiveState:
+        """Every run on candidate ``choice``; the candidates' shapes from the model of step
+        0; ages zero when a candidate ranks by age."""
+        states = tuple(candidate.init(context) for candidate in self.candidates)
+        ranks_by_age = any(getattr(s, "age", None) is not None for s in states)
+        return DetectedAdaptiveState(
+            choice=np.full(context.runs, choice, dtype=np.int64), states=states,
+            context=context, first=first,
+            age=(np.zeros((context.runs, context.plant.systems), dtype=np.int64)
+                 if ranks_by_age else None))
+
+    @staticmethod
+    def _recomputed(candidate: Any, context: PolicyContext, model: Any, channel: Any) -> Any:
+        """``candidate``'s state with its shape computed from ``model`` (a run's announced
+        models) and the channel in force now, from step 0 on."""
+        known = dataclasses.replace(context.knowing(model),
+                                    channel=() if channel is None else ((0, channel),))
+        return candidate.init(known)
+
+
+class DetectedAdaptive(_PerRunStages, Adaptive):
+    """Switch between the candidates per run, at re-identifications.
+
+    Made by ``Adaptive(..., changes="detected")`` (same options as
+    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
+    numpy engine: its criterion runs between steps, for each run whose models changed.
+    """
+
+    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
+        # The first decision's simulations report as the criterion's, like the
+        # known-change policy's.
+        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
+                 else nullcontext())
+        with stage:
+            choice, details = self.decide(context.plant.parameters(0),
+                                          child_seed(context.seed, 0), context.channel_at(0),
+                                          context.reset)
+        return self._initial_state(context, self._index(choice),
+                                   {"step": 0, "choice": choice, "details": details})
+
+    def transmit(self, step: int, squared_error: np.ndarray,
+                 state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
+        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
+                           / state.choice.size)
+        return super().transmit(step, squared_error, state)
+
+    def _index(self, name: str) -> int:
+        return [c.name for c in self.candidates].index(name)
 
     def reidentified(self, step: int, runs: np.ndarray, models: Any,
                      state: DetectedAdaptiveState) -> DetectedAdaptiveState:
@@ -153,10 +183,8 @@ class DetectedAdaptive(Adaptive):
                 state.own.pop(run, None)
                 candidate = self.candidates[choice[run]]
                 if getattr(candidate, "shape_from_model", False):
-                    known = dataclasses.replace(
-                        context.knowing(models(run)),
-                        channel=() if channel is None else ((0, channel),))
-                    state.own[run] = candidate.init(known)
+                    state.own[run] = self._recomputed(candidate, context, models(run),
+                                                      channel)
         state.switches += int(np.sum(choice != state.choice))
         state.evaluations += len(runs)
         state.choice = choice
@@ -204,3 +232,51 @@ class DetectedAdaptive(Adaptive):
             out["share_per_step"] = {name: share[:, j].tolist()
                                      for j, name in enumerate(names)}
         return out
+
+
+class DetectedShapes(_PerRunStages, Policy):
+    """A scheduler whose shape comes from the model, with detected changes: per run, the
+    shape is recomputed from the models the run's estimators take (its sensors'
+    announcements), from the step they take them.
+
+    Made by :func:`commsched.detection.detected` (and ``changes = "detected"``) for a
+    :class:`~commsched.policies.base.ShapedPolicy` with ``shape_from_model = True``
+    (``optimised-periodic``, ``whittle``). At first every run has the shape of the model of
+    step 0. Runs on the numpy engine: the shapes are computed between steps.
+
+    Parameters
+    ----------
+    policy : ShapedPolicy
+        The scheduler (its slots, threshold and options).
+    name : str
+        Result name.
+    """
+
+    changes = "detected"
+
+    def __init__(self, policy: Any, name: str) -> None:
+        self.policy = policy
+        self.candidates = (policy,)
+        self.name, self.slots, self.delta = name, policy.slots, policy.delta
+
+    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
+        return self._initial_state(context, 0, {})
+
+    def reidentified(self, step: int, runs: np.ndarray, models: Any,
+                     state: DetectedAdaptiveState) -> DetectedAdaptiveState:
+        """Recompute the shape of each run in ``runs`` from its models."""
+        channel = state.context.channel_at(step)
+        for run in np.asarray(runs).tolist():
+            state.own[int(run)] = self._recomputed(self.policy, state.context,
+                                                   models(int(run)), channel)
+        state.evaluations += len(runs)
+        return state
+
+    def lower(self, context: PolicyContext, state: Any) -> str:
+        return (f"{self.policy.name} with changes = 'detected' recomputes its shape per run "
+                "from the announced models, in Python between steps")
+
+    def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
+        """How many shapes were recomputed, and in how many runs."""
+        return {"changes": "detected", "recomputed_shapes": state.evaluations,
+                "runs_recomputed": len(state.own)}
