@@ -331,6 +331,7 @@ def test_a_detecting_scheduler_recomputes_its_shape_from_the_announced_models_on
     made = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0,
                           changes="detected")
     assert type(made).__name__ == "DetectedShapes"
+    cs.check_policy(made, cs.PolicyContext(plant=fleet, runs=3, steps=20))
 
 
 def test_adaptive_with_detected_changes_chooses_among_any_candidates():
@@ -374,6 +375,21 @@ def test_adaptive_with_detected_changes_follows_each_runs_candidate_with_its_age
     state = policy.feedback(3, transmit, state)
     np.testing.assert_array_equal(state.age[0], [1, 2, 2, 2, 2, 1])
     cs.check_policy(policy, context)
+    # A run on a contention candidate attempts and collides as that candidate alone.
+    policy = cs.Adaptive(2, 1, 0.0, changes="detected", runs=3, horizon=30,
+                         candidates=[{"kind": "aloha", "access_probability": 0.5},
+                                     "predictive"])
+    aloha = policy.candidates[0]
+    state, alone = policy.init(context), aloha.init(context)
+    state.choice = np.array([0, 1, 0, 0])
+    assert any(type(s.shape).__name__ == "RandomAccess" for s in state.segments)
+    for step in range(5):
+        attempts, state = policy.transmit(step, squared, state)
+        own, _ = aloha.transmit(step, squared, alone)
+        rows = state.choice == 0
+        np.testing.assert_array_equal(attempts[rows], own[rows])
+        np.testing.assert_array_equal(policy.contend(step, attempts, state)[rows],
+                                      aloha.contend(step, own, alone)[rows])
 
 
 def test_adaptive_with_detected_changes_refuses_given_decisions():

@@ -123,7 +123,8 @@ def _detected_shares(summary: dict[str, Any], name: str, start: int, stop: int) 
         return ""
     means = {k: sum(v) / len(v) for k, v in per_step.items() if v}
     ranked = sorted((value, k) for k, value in means.items() if value > 0)[::-1]
-    return ", ".join(f"{k} {100 * value:.0f}%" for value, k in ranked)
+    return ", ".join(f"{k} {100 * value:.0f}%" if value >= 0.005 else f"{k} <1%"
+                     for value, k in ranked)
 
 
 def _systems_text(systems: list[int]) -> str:

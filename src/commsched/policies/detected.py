@@ -64,6 +64,13 @@ class DetectedAdaptiveState:
     switches: int = 0
     share: list = field(default_factory=list)
 
+    @property
+    def segments(self) -> tuple:
+        """Every candidate's segments (what tells the engine whether one contends for
+        the medium, so that collisions are counted)."""
+        return tuple(segment for state in (*self.states, *self.own.values())
+                     for segment in getattr(state, "segments", ()))
+
 
 class _PerRunStages:
     """The stages of a policy whose runs each follow one of ``candidates`` (shaped
