@@ -457,15 +457,17 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
     else:
         per_run, traces = _run_means_numpy(batch, schemes, horizon, channel, reset,
                                            traces=objective == "worst")
+    # Each model's mean and interval per scheme, over its runs (the reductions along the
+    # contiguous last axis give the bits of one model's sample.mean() and .std()).
+    means = per_run.mean(axis=2)
+    stds = per_run.std(axis=2, ddof=1) if runs > 1 else np.full(means.shape, np.nan)
+    lows, highs = confidence_interval(means, stds, runs)
     out = []
     for m in range(len(models)):
         values: dict[str, Any] = {}
         for p, scheme in enumerate(schemes):
-            sample = per_run[p, m]
-            mean = float(sample.mean())
-            std = float(sample.std(ddof=1)) if runs > 1 else float("nan")
-            low, high = confidence_interval(mean, std, runs)
-            entry = {"mean": mean, "ci95": [float(low), float(high)]}
+            entry = {"mean": float(means[p, m]),
+                     "ci95": [float(lows[p, m]), float(highs[p, m])]}
             if objective == "worst":
                 rows = traces[p, m * runs:(m + 1) * runs, burn_in:]
                 entry["worst_system_mean"] = float(rows.mean(axis=(0, 1)).max())
