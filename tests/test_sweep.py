@@ -530,7 +530,7 @@ def test_sweep_in_a_pipe_reports_lines_not_carriage_returns(tmp_path, capsys):
                      re.MULTILINE), err
 
 
-def test_a_sweep_records_the_sensors_detection_per_point(tmp_path):
+def test_a_sweep_records_the_sensors_detection_per_point(tmp_path, capsys):
     """With a detecting policy the summary has the detection of the change at each
     phase's start and the false alarms: those of one simulation of the same runs."""
     text = sweep_text(systems=6, runs=8, runs_per_task=8, steps=60, adaptive=False,
@@ -539,7 +539,8 @@ def test_a_sweep_records_the_sensors_detection_per_point(tmp_path):
                         '[[policy]]\nkind = "predictive"\nchanges = "detected"\n')
     text = text.replace("variance = 0.5\n", "variance = 5.0\n") + \
         "[detection]\nwindow = 10\n[sweep.plot]\nshow = \"best\"\n"
-    sweep = load_sweep(write(tmp_path, text))
+    path = write(tmp_path, text)
+    sweep = load_sweep(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DetectionWarning)
         outcome = run_sweep(sweep, tmp_path / "out", workers=1, progress=False, plot=False)
@@ -563,3 +564,9 @@ def test_a_sweep_records_the_sensors_detection_per_point(tmp_path):
     runs = pd.read_parquet(tmp_path / "out" / "runs")
     assert runs.loc[runs["policy"] == "round-robin",
                     "false_alarms_per_1000_system_steps"].isna().all()
+    # The console gives the range over the cells (the tasks are all finished now).
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 0
+    console = capsys.readouterr().out
+    assert "detection of the change at phase 1's start: detected in" in console
+    assert "false alarms per 1000 system-steps: " in console

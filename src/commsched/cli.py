@@ -556,8 +556,37 @@ def sweep_command(file, out, workers, scheduler, force, quiet, dry_run) -> None:
                    f"{winners.get('tie', 0)}; bound criterion picks predictive in "
                    f"{int((selected['bound_choice'] == 'predictive').sum())}, simulation "
                    f"criterion in {int((selected['simulation_choice'] == 'predictive').sum())}")
+    for line in _sweep_detection_lines(summary):
+        click.echo(line)
     click.echo("  wrote " + ", ".join(p.name for p in outcome.files)
                + ", sweep.json, runs/, criteria/")
+
+
+def _sweep_detection_lines(summary: Any) -> list[str]:
+    """The range over the cells of the sensors' detection of each phase's change and of
+    the false alarms (a sweep with detecting policies), or nothing."""
+    import numpy as np
+    if "false_alarms_per_1000_system_steps" not in summary:
+        return []
+
+    def span(values: Any, form: str) -> str:
+        values = values[np.isfinite(values)]
+        low, high = format(values.min(), form), format(values.max(), form)
+        return low if low == high else f"{low}-{high}"
+
+    lines = []
+    for phase, rows in summary.groupby("phase"):
+        found = rows["detected_fraction"].to_numpy(dtype=float)
+        if not np.isfinite(found).any():
+            continue
+        delay = rows["detection_delay"].to_numpy(dtype=float)
+        lines.append(f"  detection of the change at phase {phase}'s start: detected in "
+                     f"{span(100 * found, '.0f')}% of runs and systems, mean delay "
+                     + (f"{span(delay, '.3g')} steps" if np.isfinite(delay).any() else "-")
+                     + f" over the {len(rows)} cells")
+    alarms = summary["false_alarms_per_1000_system_steps"].to_numpy(dtype=float)
+    lines.append(f"  false alarms per 1000 system-steps: {span(alarms, '.3g')} over the cells")
+    return lines
 
 
 @cli.command("detect-curve")
