@@ -300,6 +300,30 @@ def test_the_estimate_covers_what_the_simulation_allocates():
     assert estimate.system_steps == 2 * 50_000 * 20
 
 
+@pytest.mark.parametrize("policy, engine", [
+    ({"kind": "predictive", "changes": "detected"}, "numba"),
+    ({"kind": "adaptive", "changes": "detected"}, "numpy"),
+    ({"kind": "whittle", "changes": "detected"}, "numpy"),
+])
+def test_the_estimate_takes_the_engine_the_policies_run_on(policy, engine, monkeypatch):
+    # Policies that react to re-identified models run on the numpy engine, at its rate.
+    from commsched._fast import driver
+    from commsched.experiments import Scenario
+    if not driver.available():
+        pytest.skip("numba is not available")
+    monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
+    scenario = Scenario.from_dict({
+        "scenario": {"systems": 20, "state_dim": 2, "steps": 50, "runs": 4, "delta": 0.1},
+        "dynamics": {"kind": "random-uniform", "stable": True},
+        "noise": {"variance": 0.01},
+        "network": {"slots_periodic": 5, "slots_predictive": 2},
+        "policy": [{"kind": "round-robin"}, policy]})
+    assert resources.estimate(scenario, files=False).engine == engine
+    from commsched.experiments.scenario import build_plant, build_policies
+    result = cs.simulate(build_plant(scenario), build_policies(scenario), runs=2, steps=20)
+    assert result.engine == engine
+
+
 def test_rates_are_remembered_for_the_next_estimate(tmp_path, monkeypatch):
     monkeypatch.setenv("COMMSCHED_CACHE_DIR", str(tmp_path))
     assert resources.measured_rate("numba") is None

@@ -272,13 +272,19 @@ def _linear(scenario: Any) -> bool:
     return isinstance(scenario.dynamics, (RandomUniformDynamics, MatricesDynamics))
 
 
-def _engine(scenario: Any, traces: bool) -> str:
+def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
+    """The engine a run of the scenario takes: numpy for traces, other plants, without
+    numba, with ``COMMSCHED_BACKEND=numpy``, and with a policy that reacts to
+    re-identified models between steps (the compiled engine refuses those)."""
     import importlib.util
 
     from .engine import numpy_forced
+    from .policies.base import Policy
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
     if numpy_forced():
+        return "numpy"
+    if any(type(policy).reidentified is not Policy.reidentified for policy in policies):
         return "numpy"
     return "numba"
 
@@ -393,7 +399,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     per_system = settings.per_system if per_system is None else per_system
     policies = build_policies(scenario)
     P = len(policies)
-    engine = _engine(scenario, traces)
+    engine = _engine(scenario, traces, policies)
     linear = _linear(scenario)
     phases = 1 + len(scenario.change_steps)
     ranks_age = any(p.kind in ("max-age", "whittle") for p in scenario.policy)
