@@ -42,6 +42,7 @@ NUMBERS = IMAGES / "numbers.json"
 README = ROOT / "README.md"
 SWEEP_FILE = "examples/sweep-heterogeneity.toml"
 SCHEDULERS_SWEEP_FILE = "examples/sweep-schedulers.toml"
+DETECTION_SWEEP_FILE = "examples/sweep-detection.toml"
 
 __all__ = ["CAPTIONS", "FIGURES", "compute", "render_captions", "sweep_cells"]
 
@@ -240,7 +241,8 @@ def sweep_cells(points: list[int], file: str = SWEEP_FILE) -> list[dict[str, Any
                 scenario, task.point, task.chunk, task.first_run, task.runs,
                 sweep.runs_seed(task.point, task.chunk))))
     summary = summarise(sweep, pd.concat(runs, ignore_index=True), pd.DataFrame(criteria))
-    return (_best_rows if sweep.plot.show == "best" else _cell_rows)(sweep, summary)
+    rows = {"best": _best_rows, "detection": _detection_rows}.get(sweep.plot.show, _cell_rows)
+    return rows(sweep, summary)
 
 
 def _best_rows(sweep, summary) -> list[dict[str, Any]]:
@@ -273,6 +275,50 @@ def sweep_schedulers(directory: Path | None, workers: int | None = None) -> dict
     cells = _best_rows(sweep, outcome.summary)
     return {"settings": {"file": SCHEDULERS_SWEEP_FILE, "phase": sweep.plot.phase},
             **_best_counts(cells), "cell_table": cells}
+
+
+def _detection_rows(sweep, summary) -> list[dict[str, Any]]:
+    """The detection diagram's cells: axes, the share of runs and changed systems
+    detected, the mean delay and the false alarms per 1000 system-steps."""
+    selected = summary[summary["phase"] == sweep.plot.phase]
+    return [{"point": int(row["point"]),
+             **{axis.path: _plain(row[axis.path]) for axis in sweep.axes},
+             "detected_fraction": float(row["detected_fraction"]),
+             "detection_delay": float(row["detection_delay"]),
+             "false_alarms_per_1000_system_steps":
+                 float(row["false_alarms_per_1000_system_steps"])}
+            for _, row in selected.sort_values("point").iterrows()]
+
+
+def _detection_counts(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per window: the delay at the lowest and the highest false-alarm rate and the
+    lowest delay (and its rate); the largest relative gap between the measured false
+    alarms and the configured rate; the cells where some run missed the change."""
+    rate, window = "detection.false_alarm_rate", "detection.window"
+    by_window = {}
+    for w in sorted({c[window] for c in cells}):
+        row = sorted((c for c in cells if c[window] == w), key=lambda c: c[rate])
+        best = min(row, key=lambda c: c["detection_delay"])
+        gap = max(abs(c["false_alarms_per_1000_system_steps"] / (1000 * c[rate]) - 1)
+                  for c in row)
+        by_window[str(w)] = {"lowest_rate": row[0][rate], "highest_rate": row[-1][rate],
+                             "delay_at_lowest_rate": row[0]["detection_delay"],
+                             "delay_at_highest_rate": row[-1]["detection_delay"],
+                             "fastest_rate": best[rate], "fastest_delay": best["detection_delay"],
+                             "false_alarm_gap": gap}
+    return {"cells": len(cells), "by_window": by_window,
+            "cells_missing_a_detection": sum(1 for c in cells if c["detected_fraction"] < 1)}
+
+
+def sweep_detection(directory: Path | None, workers: int | None = None) -> dict[str, Any]:
+    sweep, outcome = _sweep(DETECTION_SWEEP_FILE, "detection_map.png", directory, workers)
+    cells = _detection_rows(sweep, outcome.summary)
+    change = sweep.base.change[0]
+    settings = {"file": DETECTION_SWEEP_FILE, "phase": sweep.plot.phase,
+                "runs": sweep.base.scenario.runs, "change_step": change.step,
+                "changed_systems": list(change.systems),
+                "variance_ratio": change.variance / sweep.base.noise.variance}
+    return {"settings": settings, **_detection_counts(cells), "cell_table": cells}
 
 
 # -- captions --------------------------------------------------------------------------------
@@ -480,6 +526,32 @@ def caption_schedulers(n: dict) -> str:
         f" runner-up): {won}.*")
 
 
+def caption_detection_map(n: dict) -> str:
+    d = n["sweep-detection"]
+    s = d["settings"]
+    windows = list(d["by_window"].items())
+    (short, a), (long, b) = windows[0], windows[-1]
+    missed = d["cells_missing_a_detection"]
+    return (
+        f"*`commsched sweep {s['file']}`: predictive triggering whose sensors detect the"
+        f" change of system {', '.join(map(str, s['changed_systems']))} (its noise variance"
+        f" {s['variance_ratio']:g} times larger from step {s['change_step']}), per"
+        f" false-alarm rate and re-identification window, {s['runs']} runs per cell. Colour"
+        " and first line: the mean detection delay; second line: the false alarms per 1000"
+        " system-steps, within"
+        f" {100 * max(v['false_alarm_gap'] for _, v in windows[1:]):.0f}% of the configured"
+        f" rate with windows of {' and '.join(w for w, _ in windows[1:])} steps and within"
+        f" {100 * a['false_alarm_gap']:.0f}% with {short} (detectors on models re-identified"
+        f" from {short} steps of data raise more). With a {short}-step window the delay falls from"
+        f" {_f(a['delay_at_lowest_rate'])} steps at rate {a['lowest_rate']:g} to"
+        f" {_f(a['delay_at_highest_rate'])} at {a['highest_rate']:g}; with {long} steps it is"
+        f" lowest, {_f(b['fastest_delay'])}, at {b['fastest_rate']:g} and"
+        f" {_f(b['delay_at_highest_rate'])} at {b['highest_rate']:g}: a detector collecting a"
+        " false alarm's window does not test, so it sees the change only after that window."
+        + (" Every run of every cell detected the change.*" if missed == 0 else
+           f" In {missed} of {d['cells']} cells some run missed the change (hatched).*"))
+
+
 @dataclass(frozen=True)
 class Figure:
     """One computation of the script: its numbers, and the image it writes (if any)."""
@@ -497,6 +569,7 @@ FIGURES: dict[str, Figure] = {f.key: f for f in [
     Figure("sweep-heterogeneity", "phase_diagram.png", sweep_heterogeneity),
     Figure("schedulers", "schedulers.png", schedulers),
     Figure("sweep-schedulers", "schedulers_map.png", sweep_schedulers),
+    Figure("sweep-detection", "detection_map.png", sweep_detection),
 ]}
 
 #: README caption blocks: name -> (the computations it quotes, its template).
@@ -506,6 +579,7 @@ CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
                        caption_paper_cartpole),
     "phase-diagram": (("sweep-heterogeneity",), caption_phase_diagram),
     "schedulers": (("schedulers", "sweep-schedulers"), caption_schedulers),
+    "detection-map": (("sweep-detection",), caption_detection_map),
 }
 
 _BLOCK = re.compile(r"<!-- figures:(?P<name>[\w-]+) -->\n(?P<body>.*?)\n"

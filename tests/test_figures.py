@@ -169,3 +169,17 @@ def test_the_paper_experiments_adapt_without_the_oracle(stored):
     after = {name: figures._phase(cartpole, 1, name)
              for name in ("adaptive-detected", "round-robin", "predictive")}
     assert after["adaptive-detected"] < after["round-robin"], after
+
+
+def test_detection_map_counts_follow_from_the_stored_cells_and_cells_recompute(stored):
+    sweep = stored["sweep-detection"]
+    counts = figures._detection_counts(sweep["cell_table"])
+    assert {k: sweep[k] for k in counts} == counts
+    cells = sweep["cell_table"]
+    # The cells of the shortest and of the longest mean delay, simulated again.
+    fastest = min(cells, key=lambda c: c["detection_delay"])["point"]
+    slowest = max(cells, key=lambda c: c["detection_delay"])["point"]
+    points = sorted({fastest, slowest})
+    fresh = figures.sweep_cells(points, figures.DETECTION_SWEEP_FILE)
+    problems = figures.differences([c for c in cells if c["point"] in points], fresh)
+    assert not problems, f"{problems[:5]}: {HINT}"

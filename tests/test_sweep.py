@@ -564,9 +564,34 @@ def test_a_sweep_records_the_sensors_detection_per_point(tmp_path, capsys):
     runs = pd.read_parquet(tmp_path / "out" / "runs")
     assert runs.loc[runs["policy"] == "round-robin",
                     "false_alarms_per_1000_system_steps"].isna().all()
+    # The detection diagram: each cell's mean delay of the change (phase 1, the first with
+    # one, although the plot's phase is 0) and its false alarms.
+    from commsched.sweeps.plot import phase_diagram, plot_detection_diagram
+    artists = plot_detection_diagram(sweep, outcome.summary)
+    phase1 = outcome.summary[outcome.summary["phase"] == 1].sort_values("point")
+    np.testing.assert_allclose(artists["delay"].ravel(), phase1["detection_delay"])
+    np.testing.assert_allclose(artists["false_alarms"].ravel(),
+                               phase1["false_alarms_per_1000_system_steps"])
+    assert len(artists["hatches"]) == int((phase1["detected_fraction"] < 1).sum())
+    figure = phase_diagram(sweep, outcome.summary, show="detection")
+    assert "detect the change at step 20" in figure._suptitle.get_text()
     # The console gives the range over the cells (the tasks are all finished now).
     capsys.readouterr()
     assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 0
     console = capsys.readouterr().out
     assert "detection of the change at phase 1's start: detected in" in console
     assert "false alarms per 1000 system-steps: " in console
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("", ""), r"policy: sweep.plot.show = 'detection' maps the sensors' detection; "
+               r"expected a policy with changes = \"detected\""),
+    (('kind = "predictive"\n', 'kind = "predictive"\nchanges = "detected"\n'),
+     r"change: sweep.plot.show = 'detection' maps the detection of a change"),
+])
+def test_the_detection_diagram_needs_a_detecting_policy_and_a_change(tmp_path, edit, message):
+    text = sweep_text(adaptive=False, change=bool(edit[0] == ""),
+                      axes='"noise.ratio" = [1, 10]').replace(*edit)
+    text += '[sweep.plot]\nshow = "detection"\n'
+    with pytest.raises(ConfigError, match=message):
+        load_sweep(write(tmp_path, text))

@@ -548,7 +548,7 @@ def sweep_command(file, out, workers, scheduler, force, quiet, dry_run) -> None:
         click.echo(f"  phase {sweep.plot.phase}: lowest error in {len(selected)} cells: "
                    + ", ".join(f"{name} {count} ({clear.get(name, 0)} significant)"
                                for name, count in best.items()))
-    else:
+    elif sweep.plot.show == "difference":
         winners = selected["winner"].value_counts()
         click.echo(f"  phase {sweep.plot.phase}: predictive better in "
                    f"{winners.get('predictive', 0)} of {len(selected)} cells, round-robin in "

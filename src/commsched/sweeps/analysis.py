@@ -179,7 +179,8 @@ def summarise(sweep: Sweep, runs: pd.DataFrame, criteria: pd.DataFrame) -> pd.Da
             transmissions[policy].groupby(level=groups).mean()
     if all(name in policies for name in COMPARED):
         _pair_columns(table, errors, groups)
-    _best_columns(table, errors, groups, policies)
+    if len(policies) > 1:        # a sweep of one policy (a detection map) has no best
+        _best_columns(table, errors, groups, policies)
     _detection_columns(table, runs, groups)
     table = table.reset_index()
 

@@ -13,6 +13,11 @@ With ``[sweep.plot] show = "best"`` the diagram is categorical instead: each cel
 colour of the policy with the lowest mean error there, and is hatched where the paired 95%
 interval of the runner-up minus the best contains 0 (the best is not significantly better
 than the runner-up, whose name is written under the best's).
+
+With ``show = "detection"`` it maps the sensors of the detecting policies: the colour is the
+mean delay of the detection of the change at the phase's start (the first phase with a
+change when the chosen one has none), each cell also gives the false alarms per 1000
+system-steps, and cells where a changed system went undetected in some run are hatched.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ import pandas as pd
 from ..plotting import _pyplot
 from .spec import Sweep
 
-__all__ = ["best_diagram", "phase_diagram", "plot_best_diagram", "plot_phase_diagram"]
+__all__ = ["best_diagram", "detection_diagram", "phase_diagram", "plot_best_diagram",
+           "plot_detection_diagram", "plot_phase_diagram"]
 
 #: Readable names of commonly swept fields (the axis label also shows the path).
 LABELS = {
@@ -41,12 +47,17 @@ LABELS = {
     "scenario.state_dim": "state dimension $n$",
     "dynamics.spectral_radius": "spectral radius of $A$",
     "channel.loss": "message loss probability",
+    "detection.false_alarm_rate": "false-alarm rate per system-step",
+    "detection.window": "re-identification window (steps)",
+    "detection.shift": "covariance ratio the CUSUM is tuned to",
 }
 #: Short names for panel titles.
 SYMBOLS = {"noise.fraction": "fraction", "noise.ratio": "ratio", "noise.variance": "variance",
            "network.slots_predictive": "K_pred", "network.slots_periodic": "K_per",
            "scenario.delta": "δ", "scenario.systems": "N", "scenario.state_dim": "n",
-           "dynamics.spectral_radius": "ρ(A)", "channel.loss": "loss"}
+           "dynamics.spectral_radius": "ρ(A)", "channel.loss": "loss",
+           "detection.false_alarm_rate": "false-alarm rate", "detection.window": "window",
+           "detection.shift": "shift"}
 _BOUND_STYLE = {"colors": "black", "linewidths": 2.6, "linestyles": ["solid"]}
 _SIMULATION_STYLE = {"colors": "black", "linewidths": 1.6, "linestyles": [(0, (3, 1.6))]}
 _HATCH = "////"
@@ -94,24 +105,35 @@ def _outline(ax, mask: np.ndarray, inset: float, style: dict[str, Any]):
     return contour
 
 
-def _cells(sweep: Sweep, summary: pd.DataFrame, x: str | None, y: str | None, phase: int,
-           where: dict[str, Any], scale: str) -> dict[str, np.ndarray]:
-    """The panel's arrays, shape (rows = y values, cols = x values)."""
+def _panel_rows(sweep: Sweep, summary: pd.DataFrame, x: str | None, y: str | None,
+                phase: int, where: dict[str, Any] | None
+                ) -> tuple[int, int, list[tuple[tuple[int, int], dict[str, Any]]]]:
+    """A panel's size (``ny``, ``nx``: the y and x axes' values) and its summary rows of
+    ``phase``, each with its cell (row, column): the points whose other axes are at
+    ``where``."""
     paths = [a.path for a in sweep.axes]
     nx = len(sweep.axes[paths.index(x)].values) if x else 1
     ny = len(sweep.axes[paths.index(y)].values) if y else 1
+    out = []
+    for row in summary[summary["phase"] == phase].itertuples(index=False):
+        record = row._asdict()
+        index = (dict(zip(paths, np.unravel_index(int(record["point"]), sweep.shape),
+                          strict=True)) if paths else {})
+        if any(index[p] != i for p, i in (where or {}).items()):
+            continue
+        out.append(((index[y] if y else 0, index[x] if x else 0), record))
+    return ny, nx, out
+
+
+def _cells(sweep: Sweep, summary: pd.DataFrame, x: str | None, y: str | None, phase: int,
+           where: dict[str, Any], scale: str) -> dict[str, np.ndarray]:
+    """The panel's arrays, shape (rows = y values, cols = x values)."""
+    ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     cells = {"value": np.full((ny, nx), np.nan), "significant": np.zeros((ny, nx), bool),
              "bound": np.zeros((ny, nx), bool), "simulation": np.zeros((ny, nx), bool),
              "present": np.zeros((ny, nx), bool)}
-    rows = summary[summary["phase"] == phase]
     column = "relative_difference" if scale == "relative" else "difference"
-    for row in rows.itertuples(index=False):
-        point = int(row.point)
-        index = dict(zip(paths, np.unravel_index(point, sweep.shape), strict=True)) if paths else {}
-        if any(index[p] != i for p, i in where.items()):
-            continue
-        cell = (index[y] if y else 0, index[x] if x else 0)
-        record = row._asdict()
+    for cell, record in rows:
         cells["value"][cell] = record[column]
         cells["significant"][cell] = record["significant"]
         cells["bound"][cell] = record["bound_choice"] == "predictive"
@@ -308,19 +330,11 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
     colours = colours or _policy_colours(_policy_order(summary))
     if ax is None:
         _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
-    paths = [a.path for a in sweep.axes]
-    nx = len(sweep.axes[paths.index(x)].values) if x else 1
-    ny = len(sweep.axes[paths.index(y)].values) if y else 1
+    ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     best = np.full((ny, nx), None, dtype=object)
     runner = np.full((ny, nx), None, dtype=object)
     significant = np.zeros((ny, nx), bool)
-    for row in summary[summary["phase"] == phase].itertuples(index=False):
-        record = row._asdict()
-        index = (dict(zip(paths, np.unravel_index(int(record["point"]), sweep.shape),
-                          strict=True)) if paths else {})
-        if any(index[p] != i for p, i in (where or {}).items()):
-            continue
-        cell = (index[y] if y else 0, index[x] if x else 0)
+    for cell, record in rows:
         best[cell], runner[cell] = record["best"], record["runner_up"]
         significant[cell] = record["best_significant"]
     if annotate is None:
@@ -385,11 +399,136 @@ def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     return fig
 
 
+def _detection_phase(summary: pd.DataFrame, phase: int) -> int:
+    """``phase`` if the detection of a change at its start is in the summary, else the
+    first phase where it is."""
+    if "detected_fraction" not in summary:
+        raise ValueError("the summary has no detection columns (no policy detects changes)")
+    found = summary.loc[np.isfinite(summary["detected_fraction"].to_numpy(dtype=float)),
+                        "phase"]
+    if found.empty:
+        raise ValueError("the summary has no detected change (no phase starts with one)")
+    return phase if phase in set(found) else int(found.min())
+
+
+def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
+                           x: str | None = None, y: str | None = None,
+                           phase: int | None = None, where: dict[str, int] | None = None,
+                           limit: float | None = None, annotate: bool | None = None
+                           ) -> dict[str, Any]:
+    """Draw one panel of the detection diagram: per cell the mean detection delay of the
+    change at the phase's start (colour) and the false alarms per 1000 system-steps.
+
+    Parameters
+    ----------
+    sweep, summary, ax, x, y, where, annotate
+        As for :func:`plot_phase_diagram`.
+    phase : int, optional
+        The phase whose starting change is shown (default: the sweep's, or the first phase
+        with a change).
+    limit : float, optional
+        Colour range ``[0, limit]`` in steps; by default the largest mean delay.
+
+    Returns
+    -------
+    dict
+        ``{"mesh", "hatches", "texts", "delay", "false_alarms"}``: the artists and the
+        (rows, cols) arrays shown.
+    """
+    from matplotlib.colors import Normalize
+    from matplotlib.patches import Rectangle
+    x, y, phase = _defaults(sweep, x, y, phase)
+    phase = _detection_phase(summary, phase)
+    if ax is None:
+        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+    ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
+    delay, alarms, found = (np.full((ny, nx), np.nan) for _ in range(3))
+    for cell, record in rows:
+        delay[cell] = record["detection_delay"]
+        alarms[cell] = record["false_alarms_per_1000_system_steps"]
+        found[cell] = record["detected_fraction"]
+    if limit is None:
+        finite = delay[np.isfinite(delay)]
+        limit = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+    cmap = _pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
+    mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
+                         np.ma.masked_invalid(delay), cmap=cmap, norm=Normalize(0, limit),
+                         edgecolors="white", linewidth=0.5)
+    hatches = []
+    for i, j in zip(*np.nonzero(np.isfinite(found) & (found < 1.0)), strict=True):
+        hatches.append(ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False,
+                                              hatch=_HATCH, edgecolor="0.35", linewidth=0)))
+    texts = []
+    if annotate is None:
+        annotate = nx * ny <= 120
+    if annotate:
+        size = 7.5 if nx <= 8 else 6
+        for i, j in itertools.product(range(ny), range(nx)):
+            if not np.isfinite(found[i, j]):
+                continue
+            if np.isfinite(delay[i, j]):
+                steps = f"{delay[i, j]:.3g}"
+                label = f"{steps} {'step' if steps == '1' else 'steps'}"
+                if found[i, j] < 1.0:
+                    label += f" ({100 * found[i, j]:.0f}%)"
+            else:
+                label = "not detected"
+            label += f"\n{alarms[i, j]:.3g} ‰"
+            dark = np.isfinite(delay[i, j]) and delay[i, j] < 0.45 * limit
+            texts.append(ax.text(j, i, label, ha="center", va="center", fontsize=size,
+                                 color="white" if dark else "black"))
+    _set_ticks(ax, sweep, x, y, nx, ny)
+    return {"mesh": mesh, "hatches": hatches, "texts": texts, "delay": delay,
+            "false_alarms": alarms}
+
+
+def detection_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
+                      y: str | None = None, phase: int | None = None):
+    """The whole detection diagram: one panel per combination of the other axes, a
+    colour bar of the mean delay and a legend.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.patches import Patch
+    x, y, phase = _defaults(sweep, x, y, phase)
+    phase = _detection_phase(summary, phase)
+    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
+    selected = summary[summary["phase"] == phase]
+    delays = selected["detection_delay"].to_numpy(dtype=float)
+    finite = delays[np.isfinite(delays)]
+    limit = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+    artists = None
+    for ax, combo in zip(grid.flat, combos, strict=False):
+        where = {a.path: i for a, i in zip(others, combo, strict=True)}
+        artists = plot_detection_diagram(sweep, summary, ax, x=x, y=y, phase=phase,
+                                         where=where, limit=limit)
+    _label_panels(grid, others, combos, columns)
+    bar = fig.colorbar(artists["mesh"], ax=grid.ravel().tolist(), shrink=0.9, pad=0.02)
+    bar.set_label("mean detection delay (steps)")
+    missed = int((selected["detected_fraction"] < 1.0).sum())
+    handles = [Patch(facecolor="white", edgecolor="0.35", hatch=_HATCH,
+                     label=f"a changed system undetected in some runs ({missed} of "
+                           f"{len(selected)} cells; the share detected in brackets)"),
+               Patch(facecolor="white", edgecolor="white",
+                     label="second line: false alarms per 1000 system-steps (‰)")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=1, fontsize=8,
+               frameon=False)
+    start = int(selected["start"].iloc[0]) if len(selected["start"].unique()) == 1 else None
+    title = "How fast do the sensors detect the change"
+    title += f" at step {start}?" if start is not None else f" at phase {phase}'s start?"
+    fig.suptitle(f"{title}  ({len(selected)} cells)\n{_fixed_description(sweep)}",
+                 fontsize=10)
+    return fig
+
+
 def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
                   y: str | None = None, phase: int | None = None, scale: str | None = None,
                   show: str | None = None):
     """The whole phase diagram: one panel per combination of the other axes, a colour bar
-    and a legend with the cell counts (or, with ``show = "best"``, :func:`best_diagram`).
+    and a legend with the cell counts (or, with ``show = "best"``, :func:`best_diagram`;
+    with ``show = "detection"``, :func:`detection_diagram`).
 
     Parameters
     ----------
@@ -398,7 +537,7 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
         From :func:`commsched.sweeps.summarise`.
     x, y, phase, scale
         As for :func:`plot_phase_diagram`; default to the sweep's ``[sweep.plot]``.
-    show : {"difference", "best"}, optional
+    show : {"difference", "best", "detection"}, optional
         Default: the sweep's ``[sweep.plot] show``.
 
     Returns
@@ -412,6 +551,8 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     show = sweep.plot.show if show is None else show
     if show == "best":
         return best_diagram(sweep, summary, x=x, y=y, phase=phase)
+    if show == "detection":
+        return detection_diagram(sweep, summary, x=x, y=y, phase=phase)
     plt = _pyplot()
     fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
     selected = summary[summary["phase"] == phase]

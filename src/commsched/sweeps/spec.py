@@ -61,8 +61,9 @@ TASK_SYSTEM_STEPS = 8_000_000
 _STREAM_RUNS, _STREAM_CRITERIA = 0, 1
 SCALES = ("relative", "absolute")
 #: What the diagram shows: the paired difference round-robin minus predictive triggering,
-#: or which of the sweep's policies has the lowest error (a categorical map).
-SHOWS = ("difference", "best")
+#: which of the sweep's policies has the lowest error (a categorical map), or how fast the
+#: sensors of detecting policies detect a change (and their false alarms).
+SHOWS = ("difference", "best", "detection")
 
 
 def _canonical(value: Any) -> str:
@@ -95,9 +96,11 @@ class PlotSettings(Record):
         Phase (interval between change steps, 0-based) whose errors are compared.
     scale : {"relative", "absolute"}
         Colour by ``(RR - pred) / max(RR, pred)`` or by the difference itself.
-    show : {"difference", "best"}
-        The round-robin minus predictive difference (needs policies of those names), or
-        which policy has the lowest error in each cell (any two or more policies).
+    show : {"difference", "best", "detection"}
+        The round-robin minus predictive difference (needs policies of those names),
+        which policy has the lowest error in each cell (any two or more policies), or the
+        sensors' mean detection delay of the change at the phase's start and their false
+        alarms (needs a policy with ``changes = "detected"`` and a change).
     """
 
     x: str | None = entry(Text(), None, doc="axis on the horizontal axis (default: the first)")
@@ -106,7 +109,8 @@ class PlotSettings(Record):
     scale: str = entry(Choice(SCALES), "relative",
                        doc="colour by the relative or the absolute difference")
     show: str = entry(Choice(SHOWS), "difference",
-                      doc="the round-robin minus predictive difference, or the best policy")
+                      doc="the round-robin minus predictive difference, the best policy, "
+                          "or the detection of a change")
 
 
 @dataclass(frozen=True)
@@ -201,7 +205,17 @@ def _sweepable(scenario: Scenario, show: str = "difference") -> Scenario:
     if runs < 2:
         raise ConfigError(f"scenario.runs: expected at least 2 runs per grid point (the "
                           f"phase diagram's confidence intervals need them), got {runs}")
-    names = [policy.name for policy in build_policies(scenario)]
+    policies = build_policies(scenario)
+    names = [policy.name for policy in policies]
+    if show == "detection":
+        if not any(getattr(p, "changes", "known") == "detected" for p in policies):
+            raise ConfigError(f"policy: sweep.plot.show = 'detection' maps the sensors' "
+                              f"detection; expected a policy with changes = \"detected\", "
+                              f"got {names}")
+        if not scenario.change_steps:
+            raise ConfigError("change: sweep.plot.show = 'detection' maps the detection of "
+                              "a change; expected at least one [[change]]")
+        return scenario
     if show == "best":
         if len(names) < 2:
             raise ConfigError(f"policy: sweep.plot.show = 'best' compares policies; "
