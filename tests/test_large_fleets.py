@@ -279,7 +279,9 @@ def test_too_many_runs_are_refused_naming_the_runs(tmp_path, capsys):
     assert re.search(r"time [\d.]+ (h|days) at [\d.e+]+ system-steps/s", err), err
 
 
-def test_the_estimate_covers_what_the_simulation_allocates():
+@pytest.mark.parametrize("changes", ["known", "detected"])
+def test_the_estimate_covers_what_the_simulation_allocates(changes):
+    # With detection the sensors' arrays triple the simulation's memory here.
     from commsched.experiments import Scenario
     scenario = Scenario.from_dict({
         "scenario": {"systems": 50_000, "state_dim": 4, "steps": 20, "runs": 1,
@@ -287,7 +289,8 @@ def test_the_estimate_covers_what_the_simulation_allocates():
         "dynamics": {"kind": "random-uniform", "stable": True},
         "noise": {"variance": 0.01},
         "network": {"slots_periodic": 12_500, "slots_predictive": 5_000},
-        "policy": [{"kind": "round-robin"}, {"kind": "predictive"}]})
+        "policy": [{"kind": "round-robin", "changes": changes},
+                   {"kind": "predictive", "changes": changes}]})
     estimate = resources.estimate(scenario, files=False)
     from commsched.experiments.scenario import build_plant, build_policies
     plant, policies = build_plant(scenario), build_policies(scenario)

@@ -361,6 +361,29 @@ def _engine_bytes(engine: str, policies: int, runs: int, systems: int, state_dim
     return int(state), int(per_system_bytes)
 
 
+def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, systems: int,
+                     state_dim: int) -> int:
+    """The arrays of a simulation's change detection (:class:`commsched.detection.
+    DetectionRun`): per sensor its state and CUSUM sums, model, window slot and flags; per
+    policy and sensor the estimator's model and announcement; the windows' sums (the
+    expected share of sensors collecting one, at least a chunk of slots per region of
+    sensors, arrays that double as they grow); and the numpy engine's temporaries of the
+    detectors' step."""
+    from .detection import DetectionSettings
+    from .detection import _CHUNK_SLOTS, _REGION_SYSTEMS
+    settings = (scenario.detection.build() if scenario.detection is not None
+                else DetectionSettings())
+    P, R, N, n = policies, runs, systems, state_dim
+    sensors = R * N * (8 * (n + 2) + 2 * 8 + 3)
+    estimators = P * R * N * (5 * 8 + 1)
+    length = max(settings.window, settings.refine_window)
+    collecting = min(1.0, settings.false_alarm_rate * length) * R * N
+    slots = max(collecting, _CHUNK_SLOTS * R * math.ceil(N / _REGION_SYSTEMS))
+    windows = 2 * slots * 8 * (3 * n * n + 2 * n + 8)
+    scratch = R * N * 8 * (4 * n + 6) if engine == "numpy" else R * N * 10
+    return int(sensors + estimators + windows + scratch)
+
+
 def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None = None,
              traces: bool = False, files: bool = True, simulation: bool = True,
              criterion: bool | None = None, report: bool = False) -> Estimate:
@@ -445,6 +468,10 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     main_state, per_system_bytes = (_engine_bytes(engine, P, R, N, n, T, phases, per_system,
                                                   traces, ranks_age)
                                     if simulation else (0, 0))
+    detecting = any(getattr(p, "changes", "known") == "detected" for p in policies)
+    detection_bytes = (_detection_bytes(scenario, engine, P, R, N, n)
+                       if simulation and detecting else 0)
+    main_state += detection_bytes
     saved = 0
     if files and simulation:
         saved = 8 * P * phases * N * 2           # the result's per-system phase means
@@ -455,6 +482,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     report_bytes = REPORT_ROW_BYTES * N * phases if report else 0
     base = max(BASE_BYTES, _resident())
     parts = {"interpreter": base, "plant": plant, "simulation": main_state,
+             **({"of which detection": detection_bytes} if detection_bytes else {}),
              "per-system statistics": per_system_bytes, "criterion": criterion_peak,
              "bounds": bounds_bytes, "files": saved, "report": report_bytes}
     memory = base + plant + max(criterion_peak, main_state + per_system_bytes + saved,
