@@ -369,8 +369,7 @@ def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, syste
     expected share of sensors collecting one, at least a chunk of slots per region of
     sensors, arrays that double as they grow); and the numpy engine's temporaries of the
     detectors' step."""
-    from .detection import DetectionSettings
-    from .detection import _CHUNK_SLOTS, _REGION_SYSTEMS
+    from .detection import _CHUNK_SLOTS, _REGION_SYSTEMS, DetectionSettings
     settings = (scenario.detection.build() if scenario.detection is not None
                 else DetectionSettings())
     P, R, N, n = policies, runs, systems, state_dim
