@@ -595,3 +595,21 @@ def test_the_detection_diagram_needs_a_detecting_policy_and_a_change(tmp_path, e
     text += '[sweep.plot]\nshow = "detection"\n'
     with pytest.raises(ConfigError, match=message):
         load_sweep(write(tmp_path, text))
+
+
+def test_parts_of_an_older_version_drop_the_columns_they_lack(tmp_path):
+    """A sweep resumed by a newer version: a column that some parts lack is left out
+    for all of them, never filled for some runs only."""
+    import pyarrow.parquet as pq
+    text = sweep_text(systems=6, runs=8, runs_per_task=4, steps=40, adaptive=False,
+                      axes='"noise.ratio" = [1, 10]')
+    sweep = load_sweep(write(tmp_path, text))
+    run_sweep(sweep, tmp_path / "out", workers=1, progress=False, plot=False)
+    store = SweepStore(tmp_path / "out")
+    assert "false_alarms_per_1000_system_steps" in store.read(sweep, "runs")
+    part = sorted((tmp_path / "out" / "runs").glob("*.parquet"))[-1]
+    table = pq.read_table(part)
+    pq.write_table(table.drop(["false_alarms_per_1000_system_steps"]), part)
+    runs = store.read(sweep, "runs")
+    assert "false_alarms_per_1000_system_steps" not in runs
+    assert len(runs) == 2 * 8 * 2 * 2          # points x runs x phases x policies

@@ -403,7 +403,9 @@ def _detection_phase(summary: pd.DataFrame, phase: int) -> int:
     """``phase`` if the detection of a change at its start is in the summary, else the
     first phase where it is."""
     if "detected_fraction" not in summary:
-        raise ValueError("the summary has no detection columns (no policy detects changes)")
+        raise ValueError("the summary has no detection columns: no policy detects changes, "
+                         "or parts of the sweep were written by a version that did not "
+                         "record detection (run it again with --force)")
     found = summary.loc[np.isfinite(summary["detected_fraction"].to_numpy(dtype=float)),
                         "phase"]
     if found.empty:

@@ -234,7 +234,15 @@ class SweepStore:
         if missing:
             raise CommschedError(f"{self.directory}: {len(missing)} {kind} parts missing "
                                  f"(e.g. {missing[0]}); run the sweep to finish it")
-        frame = ds.dataset([str(p) for p in paths], format="parquet").to_table().to_pandas()
+        dataset = ds.dataset([str(p) for p in paths], format="parquet")
+        # Parts written by an older version may lack newer columns (the detection ones):
+        # keep the columns every part has, rather than filling a column for some runs only.
+        common = None
+        for fragment in dataset.get_fragments():
+            names = set(fragment.physical_schema.names)
+            common = names if common is None else common & names
+        columns = [name for name in dataset.schema.names if common is None or name in common]
+        frame = dataset.to_table(columns=columns).to_pandas()
         keys = ["point", "run", "phase", "policy"] if kind == RUNS else ["point", "phase"]
         if frame.duplicated(keys).any():
             raise CommschedError(f"{self.directory}: duplicated rows in the {kind} parts")
