@@ -1208,6 +1208,7 @@ class DetectionRun:
         self._postponed_first: tuple[int, int, int, int] | None = None
         self._paused = np.zeros(runs)       # system-steps without a test (windows), per run
         self._spans: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
+        self._analysis: tuple | None = None    # the alarms classified (_analysed)
         self.null: Any = ChiSquareNull()
         self.calibration_report: dict[str, Any] = {}
         if settings.calibration == "simulation":
@@ -1805,6 +1806,17 @@ def _analyse_alarms(run: DetectionRun,
                           tested, tested_initial)
 
 
+def _analysed(run: DetectionRun, changes: Sequence[tuple[int, tuple[int, ...]]]
+              ) -> _AlarmAnalysis:
+    """:func:`_analyse_alarms` once per finished run and changes (the summary's block and
+    the per-run delays share it)."""
+    key = tuple((int(step), tuple(int(i) for i in members)) for step, members in changes)
+    cached = run._analysis
+    if cached is None or cached[0] != key or cached[1] != len(run._alarms):
+        run._analysis = (key, len(run._alarms), _analyse_alarms(run, changes))
+    return run._analysis[2]
+
+
 def detection_delays(run: DetectionRun, changes: Sequence[tuple[int, tuple[int, ...]]]
                      ) -> tuple[list[np.ndarray], np.ndarray]:
     """Per run: each change's detection delays and the false alarms.
@@ -1817,7 +1829,7 @@ def detection_delays(run: DetectionRun, changes: Sequence[tuple[int, tuple[int, 
     false_alarms : ndarray, shape (R,)
         False alarms per 1000 tested system-steps, per run.
     """
-    found = _analyse_alarms(run, changes)
+    found = _analysed(run, changes)
     delays = []
     for step, members in changes:
         out = np.full((run.runs, len(members)), np.nan)
@@ -1847,7 +1859,7 @@ def detection_statistics(run: DetectionRun,
     still on the model of step 0 before any change of their system: the part the
     calibration is for (a re-identified model is an estimate).
     """
-    found = _analyse_alarms(run, changes)
+    found = _analysed(run, changes)
     R = run.runs
     detection_time, kind, a_time = found.detection_time, found.kind, found.alarm_time
     per_run, per_run_initial = found.false_per_run, found.false_per_run_initial
