@@ -1130,8 +1130,8 @@ class DetectionRun:
         N, n = plant.systems, plant.state_dim
         self.systems, self.state_dim = N, n
         self.plant = plant
-        self.detecting = np.array([getattr(p, "changes", "known") == "detected"
-                                   for p in policies], dtype=bool)
+        from .policies.base import detects_changes
+        self.detecting = np.array([detects_changes(p) for p in policies], dtype=bool)
         self.phase_starts = (0, *plant.change_steps)
         initial = plant.parameters(0)
         self.A0 = _as_stack(initial.A)

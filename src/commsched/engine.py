@@ -49,7 +49,7 @@ import numpy as np
 from . import progress
 from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
-from .policies.base import Policy, PolicyContext
+from .policies.base import Policy, PolicyContext, detects_changes, reacts_to_models
 from .policies.shapes import RandomAccess
 from .results import SimulationResult
 from .seeding import as_seed_sequence, child_seeds, make_rng
@@ -154,7 +154,7 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
         from .detection import state_trajectory
         trajectory = state_trajectory(plant, runs, steps, rng)
         listeners = [p for p, policy in enumerate(policies)
-                     if type(policy).reidentified is not Policy.reidentified]
+                     if reacts_to_models(policy)]
     A = plant.parameters(0).A
     channel, medium = None, None
     with np.errstate(over="ignore", invalid="ignore"):
@@ -365,7 +365,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
                             channel=timeline, reset=reset)
     # A policy that detects changes schedules with what its network knows: the model of
     # step 0, not the plant's model after a change (an optimised table, an index).
-    detecting = [getattr(policy, "changes", "known") == "detected" for policy in policies]
+    detecting = [detects_changes(policy) for policy in policies]
     known = context.knowing(plant.parameters(0)) if any(detecting) else None
     states = [policy.init(known if detects else context)
               for policy, detects in zip(policies, detecting, strict=True)]

@@ -279,12 +279,12 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     import importlib.util
 
     from .engine import numpy_forced
-    from .policies.base import Policy
+    from .policies.base import reacts_to_models
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
     if numpy_forced():
         return "numpy"
-    if any(type(policy).reidentified is not Policy.reidentified for policy in policies):
+    if any(reacts_to_models(policy) for policy in policies):
         return "numpy"
     return "numba"
 
@@ -414,6 +414,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     from .criteria import criterion_runs, reduced_fleet
     from .experiments.scenario import build_policies
     from .policies.adaptive import Adaptive
+    from .policies.base import detects_changes
 
     settings = scenario.scenario
     N, n, T = settings.systems, settings.state_dim, settings.steps
@@ -467,7 +468,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     main_state, per_system_bytes = (_engine_bytes(engine, P, R, N, n, T, phases, per_system,
                                                   traces, ranks_age)
                                     if simulation else (0, 0))
-    detecting = any(getattr(p, "changes", "known") == "detected" for p in policies)
+    detecting = any(detects_changes(p) for p in policies)
     detection_bytes = (_detection_bytes(scenario, engine, P, R, N, n)
                        if simulation and detecting else 0)
     main_state += detection_bytes

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..channels import IndependentLoss, MarkovLoss
 from ..engine import ChannelPhase, Statistics
-from ..policies.base import Policy, PolicyContext, access_keys
+from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
 from ..policies.shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
@@ -97,7 +97,7 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
     for policy in policies:
-        if type(policy).reidentified is not Policy.reidentified:
+        if reacts_to_models(policy):
             return (f"policy {policy.name!r} reacts to re-identified models "
                     "(reidentified()), in Python between steps")
     for policy, state in zip(policies, states, strict=True):

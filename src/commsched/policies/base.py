@@ -174,6 +174,18 @@ ACCESS_STREAM = 0x41434345
 PRIORITY_STREAM = 0x5052494F
 
 
+def detects_changes(policy: Any) -> bool:
+    """Whether ``policy`` learns changes of the dynamics by detection (``changes =
+    "detected"``) rather than being told them."""
+    return getattr(policy, "changes", "known") == "detected"
+
+
+def reacts_to_models(policy: Any) -> bool:
+    """Whether ``policy`` changes its state when its estimators take re-identified models
+    (it overrides :meth:`Policy.reidentified`): that runs in Python between steps."""
+    return type(policy).reidentified is not Policy.reidentified
+
+
 def access_keys(context: PolicyContext) -> np.ndarray:
     """The three hash keys of the shapes' own draws, shape (3,): transmit or not and which
     channel (random access), and the random-priority draws (:func:`.shapes.priority_keys`).

@@ -25,12 +25,14 @@ def _axis_column(value: Any) -> Any:
     return value if isinstance(value, (bool, int, float, str)) else json.dumps(value)
 
 
-def _interval(mean: pd.Series, std: pd.Series, runs: pd.Series) -> tuple[np.ndarray, ...]:
-    low, high = np.empty(len(mean)), np.empty(len(mean))
-    for count in np.unique(runs):  # one t quantile per distinct number of runs
-        rows = np.asarray(runs == count)
-        low[rows], high[rows] = confidence_interval(np.asarray(mean)[rows],
-                                                    np.asarray(std)[rows], int(count))
+def _interval(mean: Any, std: Any, runs: Any) -> tuple[np.ndarray, ...]:
+    """Student-t 95% intervals of means over ``runs`` values each (NaN below 2)."""
+    mean, std = np.asarray(mean, dtype=float), np.asarray(std, dtype=float)
+    runs = np.asarray(runs, dtype=float)
+    low, high = np.full(len(mean), np.nan), np.full(len(mean), np.nan)
+    for count in np.unique(runs[np.isfinite(runs) & (runs >= 2)]):
+        rows = runs == count       # one t quantile per distinct number of runs
+        low[rows], high[rows] = confidence_interval(mean[rows], std[rows], int(count))
     return low, high
 
 
@@ -85,16 +87,6 @@ def _best_columns(table: pd.DataFrame, errors: pd.DataFrame, groups: list[str],
     table["best_significant"] = decided & np.isfinite(low) & (low > 0)
 
 
-def _interval_of(mean: np.ndarray, std: np.ndarray, counts: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Student-t 95% intervals of means over ``counts`` values each (NaN below 2)."""
-    low, high = np.full(len(mean), np.nan), np.full(len(mean), np.nan)
-    for count in np.unique(counts[np.isfinite(counts) & (counts >= 2)]):
-        rows = counts == count
-        low[rows], high[rows] = confidence_interval(mean[rows], std[rows], int(count))
-    return low, high
-
-
 def _detection_columns(table: pd.DataFrame, runs: pd.DataFrame, groups: list[str]) -> None:
     """The sensors' detection per point and phase, from the rows of one detecting policy
     (the sensors are common to all): the fraction of the phase's changed systems detected,
@@ -119,12 +111,12 @@ def _detection_columns(table: pd.DataFrame, runs: pd.DataFrame, groups: list[str
     std = np.sqrt(np.clip(spread, 0.0, None))
     table["detection_delay"] = mean
     table["detection_delay_ci_low"], table["detection_delay_ci_high"] = \
-        _interval_of(mean, std, count)
+        _interval(mean, std, count)
     false = grouped["false_alarms_per_1000_system_steps"]
     mean = false.mean().reindex(table.index).to_numpy()
     std = false.std(ddof=1).reindex(table.index).to_numpy()
     table["false_alarms_per_1000_system_steps"] = mean
-    table["false_alarms_ci_low"], table["false_alarms_ci_high"] = _interval_of(
+    table["false_alarms_ci_low"], table["false_alarms_ci_high"] = _interval(
         mean, std, false.size().reindex(table.index).to_numpy(dtype=float))
 
 

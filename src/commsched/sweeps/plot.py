@@ -182,8 +182,7 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
     value = cells["value"]
     ny, nx = value.shape
     if limit is None:
-        finite = np.abs(value[np.isfinite(value)])
-        limit = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+        limit = _largest(value)
     cmap = _pyplot().get_cmap("RdBu_r").with_extremes(bad="0.6")  # diverged cells
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(value), cmap=cmap,
@@ -270,6 +269,25 @@ def _panel_grid(sweep: Sweep, x: str | None, y: str | None):
                              sharex=True, sharey=True,
                              figsize=(max(7.0, width * columns + 1.8), height * rows + 1.6))
     return fig, grid, others, combos, columns
+
+
+def _panels(sweep: Sweep, x: str | None, y: str | None, draw: Any):
+    """A figure of one panel per combination of the axes other than x and y, each drawn by
+    ``draw(ax, where)``; returns the figure, its axes, their columns and the last panel's
+    artists."""
+    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
+    artists = None
+    for ax, combo in zip(grid.flat, combos, strict=False):
+        artists = draw(ax, {a.path: i for a, i in zip(others, combo, strict=True)})
+    _label_panels(grid, others, combos, columns)
+    return fig, grid, columns, artists
+
+
+def _largest(values: Any) -> float:
+    """The largest finite ``|value|`` (1 when there is none above 0): a colour range."""
+    values = np.abs(np.asarray(values, dtype=float))
+    finite = values[np.isfinite(values)]
+    return float(finite.max()) if finite.size and finite.max() > 0 else 1.0
 
 
 def _label_panels(grid, others, combos, columns) -> None:
@@ -375,12 +393,8 @@ def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     x, y, phase = _defaults(sweep, x, y, phase)
     policies = _policy_order(summary)
     colours = _policy_colours(policies)
-    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
-    for ax, combo in zip(grid.flat, combos, strict=False):
-        where = {a.path: i for a, i in zip(others, combo, strict=True)}
-        plot_best_diagram(sweep, summary, ax, x=x, y=y, phase=phase, where=where,
-                          colours=colours)
-    _label_panels(grid, others, combos, columns)
+    fig, _, columns, _ = _panels(sweep, x, y, lambda ax, where: plot_best_diagram(
+        sweep, summary, ax, x=x, y=y, phase=phase, where=where, colours=colours))
     selected = summary[summary["phase"] == phase]
     counts = selected["best"].value_counts()
     clear = selected[selected["best_significant"]]["best"].value_counts()
@@ -450,8 +464,7 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
         alarms[cell] = record["false_alarms_per_1000_system_steps"]
         found[cell] = record["detected_fraction"]
     if limit is None:
-        finite = delay[np.isfinite(delay)]
-        limit = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+        limit = _largest(delay)
     cmap = _pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(delay), cmap=cmap, norm=Normalize(0, limit),
@@ -496,17 +509,10 @@ def detection_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = No
     from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
-    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
     selected = summary[summary["phase"] == phase]
-    delays = selected["detection_delay"].to_numpy(dtype=float)
-    finite = delays[np.isfinite(delays)]
-    limit = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
-    artists = None
-    for ax, combo in zip(grid.flat, combos, strict=False):
-        where = {a.path: i for a, i in zip(others, combo, strict=True)}
-        artists = plot_detection_diagram(sweep, summary, ax, x=x, y=y, phase=phase,
-                                         where=where, limit=limit)
-    _label_panels(grid, others, combos, columns)
+    limit = _largest(selected["detection_delay"])
+    fig, grid, _, artists = _panels(sweep, x, y, lambda ax, where: plot_detection_diagram(
+        sweep, summary, ax, x=x, y=y, phase=phase, where=where, limit=limit))
     bar = fig.colorbar(artists["mesh"], ax=grid.ravel().tolist(), shrink=0.9, pad=0.02)
     bar.set_label("mean detection delay (steps)")
     missed = int((selected["detected_fraction"] < 1.0).sum())
@@ -556,17 +562,11 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     if show == "detection":
         return detection_diagram(sweep, summary, x=x, y=y, phase=phase)
     plt = _pyplot()
-    fig, grid, others, combos, columns = _panel_grid(sweep, x, y)
     selected = summary[summary["phase"] == phase]
     column = "relative_difference" if scale == "relative" else "difference"
-    finite = np.abs(selected[column][np.isfinite(selected[column])])
-    limit = float(finite.max()) if len(finite) and finite.max() > 0 else 1.0
-    artists = None
-    for ax, combo in zip(grid.flat, combos, strict=False):
-        where = {a.path: i for a, i in zip(others, combo, strict=True)}
-        artists = plot_phase_diagram(sweep, summary, ax, x=x, y=y, phase=phase, scale=scale,
-                                     where=where, limit=limit)
-    _label_panels(grid, others, combos, columns)
+    limit = _largest(selected[column])
+    fig, grid, columns, artists = _panels(sweep, x, y, lambda ax, where: plot_phase_diagram(
+        sweep, summary, ax, x=x, y=y, phase=phase, scale=scale, where=where, limit=limit))
     bar = fig.colorbar(artists["mesh"], ax=grid.ravel().tolist(), shrink=0.9, pad=0.02)
     bar.set_label("round-robin − predictive\n(relative to the larger mean)" if
                   scale == "relative" else "round-robin − predictive\n(mean squared error)")

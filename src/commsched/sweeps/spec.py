@@ -44,6 +44,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..experiments.config import Choice, Integer, Record, Table, Text, Value, entry
 from ..experiments.scenario import Scenario, build_policies, read_toml
+from ..policies.base import detects_changes
 from ..seeding import stream
 
 __all__ = ["Axis", "PlotSettings", "SweepSection", "Sweep", "Task", "load_sweep"]
@@ -208,7 +209,7 @@ def _sweepable(scenario: Scenario, show: str = "difference") -> Scenario:
     policies = build_policies(scenario)
     names = [policy.name for policy in policies]
     if show == "detection":
-        if not any(getattr(p, "changes", "known") == "detected" for p in policies):
+        if not any(detects_changes(p) for p in policies):
             raise ConfigError(f"policy: sweep.plot.show = 'detection' maps the sensors' "
                               f"detection; expected a policy with changes = \"detected\", "
                               f"got {names}")
