@@ -1,10 +1,11 @@
-"""The README's figures and every number quoted beside them, from one script.
+"""The figures of the README and the documentation site, and every number quoted beside
+them, from one script.
 
 Run from the repository root::
 
     python -m docs.figures                 # run everything (a few minutes on 2 cores) and
                                            # write docs/images/*.png, docs/images/numbers.json
-                                           # and the README's figure captions
+                                           # and the figure captions of the pages
     python -m docs.figures --check         # run again, compare with what is written (exit 1
                                            # on a difference); writes nothing
     python -m docs.figures --captions      # only re-render the captions from numbers.json
@@ -12,10 +13,11 @@ Run from the repository root::
 
 Each figure is what its caption's command writes as ``figure.png`` (the sweep's
 ``phase_diagram.png``). The captions are rendered from the numbers, comparisons included
-("lower", "higher", "close"), into the README between ``<!-- figures:NAME -->`` and
-``<!-- /figures:NAME -->``: edit the templates here, not the README. ``tests/test_figures.py``
-checks the README against ``numbers.json`` and ``numbers.json`` against a fresh run of the
-parts that fit in the test suite's time (see there).
+("lower", "higher", "close"), into the pages (the README and ``docs/*.md``) between
+``<!-- figures:NAME -->`` and ``<!-- /figures:NAME -->``, wherever such a block stands: edit
+the templates here, not the pages. ``tests/test_figures.py`` checks the pages against
+``numbers.json`` and ``numbers.json`` against a fresh run of the parts that fit in the test
+suite's time (see there).
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 IMAGES = ROOT / "docs" / "images"
 NUMBERS = IMAGES / "numbers.json"
 README = ROOT / "README.md"
+#: The pages that may hold caption blocks and figures.
+PAGES = (README, *sorted((ROOT / "docs").glob("*.md")))
 SWEEP_FILE = "examples/sweep-heterogeneity.toml"
 SCHEDULERS_SWEEP_FILE = "examples/sweep-schedulers.toml"
 DETECTION_SWEEP_FILE = "examples/sweep-detection.toml"
@@ -403,7 +407,7 @@ def caption_paper_synthetic(n: dict) -> str:
         + _follows(s, "adaptive-simulation")
         + "; with the paper's bound criterion (triangles) it "
         + _follows(s, "adaptive-bound")
-        + ' (see "Bounds" below). '
+        + ' (see "Bounds" in the user guide). '
         + _without_oracle(s, "adaptive-detected", ["system 19's change", "the 15 systems'"])
         + " Adaptive curves are drawn beneath the others, their markers on the curve they"
         " follow.*")
@@ -572,7 +576,7 @@ FIGURES: dict[str, Figure] = {f.key: f for f in [
     Figure("sweep-detection", "detection_map.png", sweep_detection),
 ]}
 
-#: README caption blocks: name -> (the computations it quotes, its template).
+#: Caption blocks: name -> (the computations it quotes, its template).
 CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "paper-synthetic": (("paper-synthetic",), caption_paper_synthetic),
     "paper-cartpole": (("paper-cartpole", "mager-disturbance", "cartpole-sine"),
@@ -587,7 +591,7 @@ _BLOCK = re.compile(r"<!-- figures:(?P<name>[\w-]+) -->\n(?P<body>.*?)\n"
 
 
 def readme_captions(text: str) -> dict[str, str]:
-    """The caption blocks of the README text, by name."""
+    """The caption blocks of a page's text, by name."""
     return {m["name"]: m["body"] for m in _BLOCK.finditer(text)}
 
 
@@ -604,23 +608,45 @@ def _wrap(text: str, width: int = 92) -> str:
 
 
 def render_captions(numbers: dict[str, Any]) -> dict[str, str]:
-    """Every caption block whose computations are in ``numbers``, wrapped as in the README."""
+    """Every caption block whose computations are in ``numbers``, wrapped as in the pages."""
     return {name: _wrap(template(numbers)) for name, (needs, template) in CAPTIONS.items()
             if all(key in numbers for key in needs)}
 
 
-def write_captions(captions: dict[str, str], path: Path = README) -> None:
-    text = path.read_text()
-    found = readme_captions(text)
-    missing = sorted(set(captions) - set(found))
+def page_captions(pages=PAGES) -> dict[Path, dict[str, str]]:
+    """The caption blocks of every page that holds some, by page and name."""
+    found = {path: readme_captions(path.read_text()) for path in pages}
+    return {path: blocks for path, blocks in found.items() if blocks}
+
+
+def caption_problems(expected: dict[str, str], pages=PAGES) -> list[str]:
+    """Where the pages' caption blocks differ from ``expected``, and the captions that no
+    page shows."""
+    held = page_captions(pages)
+    problems = [f"{path.relative_to(ROOT)}: caption {name!r} is not what the numbers give"
+                for path, blocks in held.items() for name, text in blocks.items()
+                if name in expected and text != expected[name]]
+    shown = {name for blocks in held.values() for name in blocks}
+    problems += [f"no page holds a <!-- figures:{name} --> block" for name in expected
+                 if name not in shown]
+    return problems
+
+
+def write_captions(captions: dict[str, str], pages=PAGES) -> list[Path]:
+    """Render ``captions`` into every page's blocks of those names; returns the pages
+    written."""
+    held = page_captions(pages)
+    missing = sorted(set(captions) - {name for blocks in held.values() for name in blocks})
     if missing:
-        raise SystemExit(f"{path}: no <!-- figures:{missing[0]} --> block to write into")
+        raise SystemExit(f"no page has a <!-- figures:{missing[0]} --> block to write into")
 
     def replace(match: re.Match) -> str:
         body = captions.get(match["name"], match["body"])
         return f"<!-- figures:{match['name']} -->\n{body}\n<!-- /figures:{match['name']} -->"
 
-    path.write_text(_BLOCK.sub(replace, text))
+    for path in held:
+        path.write_text(_BLOCK.sub(replace, path.read_text()))
+    return list(held)
 
 
 # -- comparing -------------------------------------------------------------------------------
@@ -663,38 +689,39 @@ def compute(keys: list[str], directory: Path | None, workers: int | None = None,
     return numbers
 
 
+def _names(paths: list[Path]) -> str:
+    return ", ".join(str(path.relative_to(ROOT)) for path in paths)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m docs.figures", description=(
-        "Regenerate the README's figures (docs/images/*.png), the numbers quoted beside "
-        "them (docs/images/numbers.json) and the README's captions."))
+        "Regenerate the figures (docs/images/*.png), the numbers quoted beside them "
+        "(docs/images/numbers.json) and the captions of the README and docs/*.md."))
     parser.add_argument("--only", action="append", choices=sorted(FIGURES),
                         help="run only this computation (repeatable)")
     parser.add_argument("--check", action="store_true",
-                        help="compare a fresh run with numbers.json and the README; write "
+                        help="compare a fresh run with numbers.json and the pages; write "
                              "nothing; exit 1 on a difference")
     parser.add_argument("--captions", action="store_true",
-                        help="only re-render the README captions from numbers.json")
+                        help="only re-render the pages' captions from numbers.json")
     parser.add_argument("--workers", type=int, default=None,
                         help="worker processes for the sweep (default: as commsched sweep)")
     args = parser.parse_args(argv)
     stored = json.loads(NUMBERS.read_text()) if NUMBERS.exists() else {}
     stored.pop("about", None)
     if args.captions:
-        write_captions(render_captions(stored))
-        print(f"wrote the captions of {README.name} from {NUMBERS.relative_to(ROOT)}")
+        written = write_captions(render_captions(stored))
+        print(f"wrote the captions of {_names(written)} from {NUMBERS.relative_to(ROOT)}")
         return 0
     keys = args.only or list(FIGURES)
     if args.check:
         fresh = compute(keys, None, args.workers)
         problems = [d for key in keys
                     for d in differences(stored.get(key), fresh[key], f"{key}.")]
-        expected = render_captions({**stored, **fresh})
-        quoted = readme_captions(README.read_text())
-        problems += [f"README caption {name!r} is not what the numbers give"
-                     for name, text in expected.items() if quoted.get(name) != text]
+        problems += caption_problems(render_captions({**stored, **fresh}))
         for problem in problems:
             print(problem)
-        print("numbers.json and the README captions match a fresh run" if not problems
+        print("numbers.json and the pages' captions match a fresh run" if not problems
               else f"{len(problems)} difference(s)")
         return 1 if problems else 0
     import matplotlib
@@ -705,12 +732,13 @@ def main(argv: list[str] | None = None) -> int:
     import commsched
     numbers = {**stored, **fresh}
     about = {"generated_by": "python -m docs.figures", "commsched": commsched.__version__,
-             "note": "every number quoted in the README's figure captions; the captions "
+             "note": "every number quoted in the figure captions of the README and the "
+                     "documentation pages; the captions "
                      "are rendered from these"}
     NUMBERS.write_text(json.dumps({"about": about, **{k: numbers[k] for k in FIGURES
                                                       if k in numbers}}, indent=1) + "\n")
-    write_captions(render_captions(numbers))
-    print(f"wrote {NUMBERS.relative_to(ROOT)} and the captions of {README.name}")
+    written = write_captions(render_captions(numbers))
+    print(f"wrote {NUMBERS.relative_to(ROOT)} and the captions of {_names(written)}")
     return 0
 
 

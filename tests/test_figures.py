@@ -1,11 +1,13 @@
-"""The README's figure captions quote what the current code computes.
+"""The figure captions of the README and the documentation pages quote what the current
+code computes.
 
 ``python -m docs.figures`` runs every figure's computation (a few minutes), writes
 ``docs/images/*.png`` and ``docs/images/numbers.json`` and renders the captions into the
-README. These tests check, in about 15 s:
+pages. These tests check, in about 15 s:
 
-* the README's caption blocks are exactly what ``numbers.json`` renders to (every quoted
-  number, and every "lower"/"higher"/"close", comes from ``numbers.json``);
+* the caption blocks of the README and of the documentation pages (``docs/*.md``) are
+  exactly what ``numbers.json`` renders to (every quoted number, and every
+  "lower"/"higher"/"close", comes from ``numbers.json``);
 * ``numbers.json`` matches a fresh run at the same settings for paper-synthetic (all its
   numbers) and for the cart-pole run with the sine fitted (20 runs); for the sweep, the
   quoted counts follow from the stored cell table, and three cells of it are recomputed
@@ -50,19 +52,24 @@ def stored() -> dict:
     return numbers
 
 
-def test_readme_captions_are_what_the_stored_numbers_render_to(stored):
-    quoted = figures.readme_captions(figures.README.read_text())
+def test_captions_are_what_the_stored_numbers_render_to(stored):
+    """Every caption block of the README and of docs/*.md, wherever it stands."""
     rendered = figures.render_captions(stored)
     assert set(rendered) == set(figures.CAPTIONS), "numbers.json lacks a computation"
-    for name, text in rendered.items():
-        assert quoted.get(name) == text, f"README caption {name!r} differs: {HINT}"
+    problems = figures.caption_problems(rendered)
+    assert not problems, f"{problems}: {HINT}"
+    assert "paper-synthetic" in figures.readme_captions(figures.README.read_text())
 
 
-def test_every_image_comes_from_the_script_and_the_readme_shows_only_those():
+def test_every_image_comes_from_the_script_and_the_pages_show_only_those():
     made = {f.image for f in figures.FIGURES.values() if f.image}
     assert {p.name for p in figures.IMAGES.glob("*.png")} == made
     shown = set(re.findall(r"\(docs/images/([\w.-]+\.png)\)", figures.README.read_text()))
+    for page in figures.PAGES[1:]:
+        shown |= set(re.findall(r"\(images/([\w.-]+\.png)\)", page.read_text()))
     assert shown <= made
+    # Every figure is shown somewhere, its caption beside it.
+    assert shown == made
 
 
 def test_paper_synthetic_numbers_match_a_fresh_run(stored):

@@ -228,7 +228,7 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
 
 
 def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
-    """``f_i(h) = Tr sum_{m<h} A_i^m Sigma_i A_i^m'`` for ``h = 0 .. horizon``.
+    """``f_i(h) = Tr sum_{m<h} A_i^m Sigma_i A_i^m'`` for ``h = 0, ..., horizon``.
 
     The expected squared error at age ``h`` (steps since the last delivery) under the
     model with zero-mean noise: what age-based schedulers rank by and what

@@ -21,7 +21,7 @@ output function applied to ``key + c * golden`` with ``c`` the triple's linear i
 same message slot therefore sees the same outcome under every policy, whichever of them
 transmits, and the engines need to draw numbers only for the messages actually sent.
 
-Add a channel of a known shape by subclassing :class:`Channel` (implement :meth:`lower`)
+Add a channel of a known shape by subclassing :class:`Channel` (implement :meth:`Channel.lower`)
 and registering a factory with :func:`register_channel`; see ``docs/extending.md``.
 """
 
@@ -217,7 +217,8 @@ Shape = IndependentLoss | MarkovLoss
 # -- channels ------------------------------------------------------------------------------
 
 class Channel(ABC):
-    """Base class of channels: immutable configuration that lowers to a :data:`Shape`.
+    """Base class of channels: immutable configuration that lowers to a
+    :data:`~commsched.channels.Shape`.
 
     Subclasses implement :meth:`lower`; both engines then follow the shape. ``kind`` is the
     name in scenario files and summaries.

@@ -1,0 +1,113 @@
+"""Sphinx configuration of the commsched documentation site.
+
+Build it from the repository root (warnings are errors)::
+
+    python -m sphinx -W -b html docs docs/_build/html
+
+The API reference is generated from the packages' ``__all__`` lists and numpydoc
+docstrings (``docs/apiref.py`` writes one page per public module into ``docs/api/generated``
+before autosummary runs); the gallery runs every ``examples/gallery/plot_*.py`` script and
+shows its output and figures. ``-D plot_gallery=0`` builds the site without running the
+gallery.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # docs/apiref.py
+
+import commsched  # noqa: E402
+from apiref import type_aliases, write_api_pages  # noqa: E402
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+project = "commsched"
+author = "commsched developers"
+copyright = "commsched developers"
+release = version = commsched.__version__
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.mathjax",
+    "numpydoc",
+    "myst_parser",
+    "sphinx_gallery.gen_gallery",
+    "sphinx-mathjax-offline",
+    "apiref",
+]
+
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
+root_doc = "index"
+exclude_patterns = ["_build", "**/__pycache__", "gallery/*.md5", "gallery/*.py",
+                    "gallery/*.zip", "gallery/*.ipynb"]
+templates_path = ["_templates"]
+
+# -- cross-references: every reference to commsched must resolve --------------------------
+nitpicky = True
+# Names outside commsched (no intersphinx: the build runs offline) and the types numpydoc
+# reads from "Parameters" sections are not checked.
+_OUTSIDE = (r"(python|numpy|np|pandas|pd|matplotlib|mpl|scipy|dask|distributed|mujoco|"
+            r"pyarrow|control|numba|collections|typing|pathlib|os|io|concurrent|"
+            r"dataclasses|enum|abc|tqdm|click|json)([.:].*)?")
+nitpick_ignore_regex = [(r"py:.*", _OUTSIDE), (r"std:term", _OUTSIDE)]
+
+# -- autodoc and numpydoc -------------------------------------------------------------------
+autosummary_generate = True
+autosummary_ignore_module_all = False
+autodoc_default_options = {"member-order": "bysource"}
+autodoc_typehints = "none"  # numpydoc sections give the types
+autoclass_content = "class"
+numpydoc_show_class_members = False
+numpydoc_class_members_toctree = False
+numpydoc_xref_param_type = True
+numpydoc_xref_ignore = "all"  # keeps plain words of type descriptions unlinked
+# Class names in "Parameters" and "Returns" types link to their pages.
+numpydoc_xref_aliases = {
+    **type_aliases(),
+    # numpydoc's defaults name labels of the Python and numpy inventories, which an
+    # offline build does not have: plain names instead.
+    "bool": "bool", "boolean": "bool", "scalar": "numpy.generic",
+}
+write_api_pages(HERE / "api" / "generated")
+
+# -- Markdown pages -------------------------------------------------------------------------
+myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence", "deflist"]
+myst_heading_anchors = 3
+myst_dmath_double_inline = True
+
+# -- the gallery ----------------------------------------------------------------------------
+sphinx_gallery_conf = {
+    "examples_dirs": str(HERE.parent / "examples" / "gallery"),
+    "gallery_dirs": str(HERE / "gallery"),
+    "filename_pattern": r"/plot_",
+    "ignore_pattern": r"__init__\.py",
+    "within_subsection_order": "FileNameSortKey",
+    "download_all_examples": False,
+    "remove_config_comments": True,
+    "reset_modules": ("matplotlib",),
+    "min_reported_time": 1,
+    "doc_module": ("commsched",),
+    "backreferences_dir": str(HERE / "api" / "generated" / "backreferences"),
+    "copyfile_regex": r".*\.toml$",
+}
+
+# -- HTML -----------------------------------------------------------------------------------
+html_theme = "pydata_sphinx_theme"
+html_title = f"commsched {release}"
+html_static_path = ["_static"]
+html_css_files = ["commsched.css"]
+html_theme_options = {
+    "navbar_align": "left",
+    "show_toc_level": 2,
+    "navigation_with_keys": False,
+    "secondary_sidebar_items": ["page-toc"],
+    "footer_start": ["copyright"],
+    "footer_end": ["sphinx-version"],
+}
+html_sidebars = {"index": [], "getting-started": []}
+html_show_sourcelink = False
