@@ -41,6 +41,13 @@ SECTIONS = {
 
 TOP = "commsched"
 
+#: Type words of numpydoc sections that name no object of ours (numpydoc's default aliases
+#: point them at the Python and numpy inventories): shown as plain text.
+PLAIN_TYPES = ("None", "True", "False", "bool", "boolean", "int", "float", "complex", "str",
+               "string", "list", "tuple", "dict", "set", "object", "callable", "iterable",
+               "sequence", "mapping", "generator", "contextmanager", "namedtuple", "scalar",
+               "array", "ndarray", "array_like", "array-like", "np.ndarray", "numpy")
+
 
 def _kind(obj) -> str:
     if isinstance(obj, types.ModuleType):
@@ -257,7 +264,7 @@ def resolve_reference(app, env, node, contnode):
     if node.get("refdomain") != "py":
         return None
     target = node["reftarget"]
-    if target.split(".")[0] in dir(builtins):
+    if target in PLAIN_TYPES or target.split(".")[0] in dir(builtins):
         return contnode
     module, klass = node.get("py:module"), node.get("py:class")
     source = node.get("refdoc", "")

@@ -21,9 +21,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # docs/apiref.py
 
 import commsched  # noqa: E402
-from apiref import type_aliases, write_api_pages  # noqa: E402
+from apiref import PLAIN_TYPES, type_aliases, write_api_pages  # noqa: E402
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The gallery runs on the numpy engine, the reference that the compiled engine reproduces
+# number for number (same seed, same errors and decisions: the test suite checks it). Its
+# small runs take seconds there, where compiling the kernels into a cold cache would take
+# minutes. COMMSCHED_BACKEND=auto before the build runs the gallery compiled.
+os.environ.setdefault("COMMSCHED_BACKEND", "numpy")
 
 project = "commsched"
 author = "commsched developers"
@@ -67,11 +72,12 @@ numpydoc_class_members_toctree = False
 numpydoc_xref_param_type = True
 numpydoc_xref_ignore = "all"  # keeps plain words of type descriptions unlinked
 # Class names in "Parameters" and "Returns" types link to their pages.
+# numpydoc's default aliases name entries of the Python and numpy inventories, which an
+# offline build does not have: those words stay plain text (``apiref`` keeps a reference to
+# a builtin or to one of ``PLAIN_TYPES`` unlinked).
 numpydoc_xref_aliases = {
+    **{word: word for word in PLAIN_TYPES},
     **type_aliases(),
-    # numpydoc's defaults name labels of the Python and numpy inventories, which an
-    # offline build does not have: plain names instead.
-    "bool": "bool", "boolean": "bool", "scalar": "numpy.generic",
 }
 write_api_pages(HERE / "api" / "generated")
 
