@@ -32,7 +32,8 @@ from commsched.policies import Aloha, Whittle
 from commsched.policies.base import ShapedPolicy
 from commsched.policies.shapes import CyclicTable, TopK
 
-PEERS = Path(__file__).resolve().parents[2] / "shared" / "peers"
+#: Numbers computed by other projects' own code (tests/data/README.md says which).
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def _window_mean(result, policy: int = 0, phase: int = 1):
@@ -227,7 +228,7 @@ def test_round_robin_orders_and_the_zero_reset_at_delta_zero(helpers):
 def test_zero_reset_reproduces_the_peer_periodic_schedule_cost(helpers):
     """demirelbu/periodic-schedules' exact cost of the schedule {0,1}, {2,3} for four
     unstable systems on two channels, with that code's convention (zero reset)."""
-    peer = json.loads((PEERS / "periodic_schedules_D2.json").read_text())
+    peer = json.loads((DATA / "periodic_schedules_D2.json").read_text())
     A, covariance = np.array(peer["A"]), np.array(peer["covariance"])
     rows = [sorted(row) for row in peer["schedule"]]
     policy = cs.RoundRobin(peer["slots"], 0.0)
