@@ -38,10 +38,8 @@ means (P x T) unless ``per_system`` or ``traces`` is asked for.
 from __future__ import annotations
 
 import logging
-import os
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -49,6 +47,15 @@ import numpy as np
 from . import progress
 from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
+from .pipeline import (
+    BACKEND_VARIABLE,
+    BACKENDS,
+    RESETS,
+    ChannelPhase,
+    Statistics,
+    lower_channels,
+    numpy_forced,
+)
 from .policies.base import Policy, PolicyContext, detects_changes, reacts_to_models
 from .policies.shapes import RandomAccess
 from .results import SimulationResult
@@ -56,36 +63,6 @@ from .seeding import as_seed_sequence, child_seeds, make_rng
 from .systems.base import Plant
 
 __all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
-
-#: Values of ``simulate(..., backend=...)``.
-BACKENDS = ("auto", "numpy", "numba")
-#: Environment variable that turns the compiled engine off for ``backend="auto"``.
-BACKEND_VARIABLE = "COMMSCHED_BACKEND"
-#: Values of ``simulate(..., reset=...)``: what a delivered message does to the error.
-RESETS = ("noise", "zero")
-
-
-def numpy_forced() -> bool:
-    """Whether :data:`BACKEND_VARIABLE` turns the compiled engine off (``"numpy"``)."""
-    return os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy"
-
-
-@dataclass
-class Statistics:
-    """The sums a step loop accumulates; :func:`simulate` turns them into a
-    :class:`~commsched.SimulationResult` (shapes as there; sums, not means). Both the
-    numpy loop and the compiled one (:mod:`commsched._fast`) return one."""
-
-    step_sum: np.ndarray          # (P, T) sum over runs of the run's mean over systems
-    step_sum_sq: np.ndarray       # (P, T) sum over runs of its square
-    transmit_count: np.ndarray    # (P, T) transmissions summed over runs and systems
-    delivered_count: np.ndarray   # (P, T) deliveries summed over runs and systems
-    collision_count: np.ndarray   # (P, T) messages lost to contention (random access)
-    phase_run: np.ndarray         # (P, R, phases) sum over the phase's steps of run means
-    phase_system: np.ndarray      # (P, phases, N) sum over runs and the phase's steps
-    system_sum: np.ndarray | None  # (P, T, N) sum over runs
-    diverged_step: np.ndarray     # (P,) first step with a non-finite run mean, else -1
-
 
 def _propagate(A: np.ndarray, error: np.ndarray, out: np.ndarray, term: np.ndarray) -> None:
     """``out = A e`` for errors of shape (n, P, R, N) and A of shape (n, n) or (N, n, n).
@@ -100,22 +77,6 @@ def _propagate(A: np.ndarray, error: np.ndarray, out: np.ndarray, term: np.ndarr
         for j in range(1, n):
             np.multiply(A[..., i, j], error[j], out=term)
             out[i] += term
-
-
-@dataclass(frozen=True)
-class ChannelPhase:
-    """The channel in force from ``start`` on, lowered for the fleet (None: ideal)."""
-
-    start: int
-    channel: Channel
-    shape: object
-
-
-def lower_channels(timeline: tuple[tuple[int, Channel], ...],
-                   systems: int) -> tuple[ChannelPhase, ...]:
-    """The channel timeline with each channel lowered to its shape."""
-    return tuple(ChannelPhase(start, channel, channel.lower(systems))
-                 for start, channel in timeline)
 
 
 def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, runs: int,

@@ -369,7 +369,7 @@ def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, syste
     expected share of sensors collecting one, at least a chunk of slots per region of
     sensors, arrays that double as they grow); and the numpy engine's temporaries of the
     detectors' step."""
-    from .detection import _CHUNK_SLOTS, _REGION_SYSTEMS, DetectionSettings
+    from .detection import CHUNK_SLOTS, REGION_SYSTEMS, DetectionSettings
     settings = (scenario.detection.build() if scenario.detection is not None
                 else DetectionSettings())
     P, R, N, n = policies, runs, systems, state_dim
@@ -377,7 +377,7 @@ def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, syste
     estimators = P * R * N * (5 * 8 + 1)
     length = max(settings.window, settings.refine_window)
     collecting = min(1.0, settings.false_alarm_rate * length) * R * N
-    slots = max(collecting, _CHUNK_SLOTS * R * math.ceil(N / _REGION_SYSTEMS))
+    slots = max(collecting, CHUNK_SLOTS * R * math.ceil(N / REGION_SYSTEMS))
     windows = 2 * slots * 8 * (3 * n * n + 2 * n + 8)
     scratch = R * N * 8 * (4 * n + 6) if engine == "numpy" else R * N * 10
     return int(sensors + estimators + windows + scratch)

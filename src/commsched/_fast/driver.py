@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..channels import IndependentLoss, MarkovLoss
-from ..engine import ChannelPhase, Statistics
+from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
 from ..policies.shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant

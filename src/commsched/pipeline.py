@@ -1,0 +1,60 @@
+"""The step pipeline's records: what the engines' options mean, the channel phases a loop
+runs through, and the sums a step loop accumulates. Both engines, the numpy one
+(:mod:`commsched.engine`) and the compiled one (:mod:`commsched._fast`), use them."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .channels import Channel
+
+__all__ = ["BACKENDS", "BACKEND_VARIABLE", "RESETS", "ChannelPhase", "Statistics",
+           "lower_channels", "numpy_forced"]
+
+#: Values of ``simulate(..., backend=...)``.
+BACKENDS = ("auto", "numpy", "numba")
+#: Environment variable that turns the compiled engine off for ``backend="auto"``.
+BACKEND_VARIABLE = "COMMSCHED_BACKEND"
+#: Values of ``simulate(..., reset=...)``: what a delivered message does to the error.
+RESETS = ("noise", "zero")
+
+
+def numpy_forced() -> bool:
+    """Whether :data:`BACKEND_VARIABLE` turns the compiled engine off (``"numpy"``)."""
+    return os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy"
+
+
+@dataclass
+class Statistics:
+    """The sums a step loop accumulates; :func:`simulate` turns them into a
+    :class:`~commsched.SimulationResult` (shapes as there; sums, not means). Both the
+    numpy loop and the compiled one (:mod:`commsched._fast`) return one."""
+
+    step_sum: np.ndarray          # (P, T) sum over runs of the run's mean over systems
+    step_sum_sq: np.ndarray       # (P, T) sum over runs of its square
+    transmit_count: np.ndarray    # (P, T) transmissions summed over runs and systems
+    delivered_count: np.ndarray   # (P, T) deliveries summed over runs and systems
+    collision_count: np.ndarray   # (P, T) messages lost to contention (random access)
+    phase_run: np.ndarray         # (P, R, phases) sum over the phase's steps of run means
+    phase_system: np.ndarray      # (P, phases, N) sum over runs and the phase's steps
+    system_sum: np.ndarray | None  # (P, T, N) sum over runs
+    diverged_step: np.ndarray     # (P,) first step with a non-finite run mean, else -1
+
+
+@dataclass(frozen=True)
+class ChannelPhase:
+    """The channel in force from ``start`` on, lowered for the fleet (None: ideal)."""
+
+    start: int
+    channel: Channel
+    shape: object
+
+
+def lower_channels(timeline: tuple[tuple[int, Channel], ...],
+                   systems: int) -> tuple[ChannelPhase, ...]:
+    """The channel timeline with each channel lowered to its shape."""
+    return tuple(ChannelPhase(start, channel, channel.lower(systems))
+                 for start, channel in timeline)
