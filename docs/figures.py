@@ -21,6 +21,7 @@ parts that fit in the test suite's time (see there).
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import math
 import re
@@ -625,28 +626,65 @@ def write_captions(captions: dict[str, str], path: Path = README) -> None:
 
 # -- comparing -------------------------------------------------------------------------------
 
-def differences(stored: Any, fresh: Any, path: str = "", rtol: float = 1e-9) -> list[str]:
-    """Where two numbers records differ (floats to ``rtol``), as "path: stored != fresh"."""
+#: Computations whose detection numbers depend on the CPU. The cart-poles' models are
+#: fitted by least squares on long simulated logs; the linear algebra library picks its
+#: kernels by the CPU, so the fitted matrices differ in their last bits from one x86-64 CPU
+#: to another, and the detectors' few borderline alarms (a statistic within rounding of its
+#: threshold) go the other way, and with them the re-identifications that follow. Measured:
+#: an AMD EPYC against the machine that wrote numbers.json (20 runs of cartpole-sine): 157
+#: against 160 re-identifications, 2.0055 against 2.0310 false alarms per 1000
+#: system-steps (1.3% to 1.9%), the detecting policy's error 0.060986 against 0.060980
+#: (1e-4). Every other number agreed to 1e-9.
+CPU_DEPENDENT = ("paper-cartpole", "mager-disturbance", "cartpole-sine")
+#: Relative tolerances for those (path patterns, fnmatch): 5% for the detection's rates
+#: and counts (a fresh Monte-Carlo sample of 20 runs differs by about 12%, so a real change
+#: of the detector still shows), 1e-3 for the errors of the detecting policy (its 95%
+#: interval is about 6e-3 wide, relative).
+CPU_TOLERANCES = (("*detection.*.false_alarms_per_1000_system_steps*", 0.05),
+                  ("*detection.*.reidentifications", 0.05),
+                  ("*detection.*.mean_delay", 0.05),
+                  ("*detection.*.min_detected_fraction", 0.05),
+                  ("*phases.*.adaptive-detected*", 1e-3))
+
+
+def tolerances(key: str) -> tuple[tuple[str, float], ...]:
+    """The path tolerances of computation ``key`` (:data:`CPU_TOLERANCES` for the
+    cart-poles' computations, none for the others)."""
+    return CPU_TOLERANCES if key in CPU_DEPENDENT else ()
+
+
+def differences(stored: Any, fresh: Any, path: str = "", rtol: float = 1e-9,
+                tolerant: tuple[tuple[str, float], ...] = ()) -> list[str]:
+    """Where two numbers records differ (floats to ``rtol``, numbers on a path that matches
+    a pattern of ``tolerant`` to its tolerance), as "path: stored != fresh"."""
     if isinstance(stored, dict) and isinstance(fresh, dict):
         out = []
         for key in sorted(set(stored) | set(fresh)):
             if key not in stored or key not in fresh:
                 out.append(f"{path}{key}: only in {'fresh' if key in fresh else 'stored'}")
             else:
-                out.extend(differences(stored[key], fresh[key], f"{path}{key}.", rtol))
+                out.extend(differences(stored[key], fresh[key], f"{path}{key}.", rtol,
+                                       tolerant))
         return out
     if isinstance(stored, list) and isinstance(fresh, list):
         if len(stored) != len(fresh):
             return [f"{path.rstrip('.')}: {len(stored)} entries != {len(fresh)}"]
         return [d for j, (a, b) in enumerate(zip(stored, fresh))
-                for d in differences(a, b, f"{path}{j}.", rtol)]
-    if isinstance(stored, float) or isinstance(fresh, float):
-        if (isinstance(stored, (int, float)) and isinstance(fresh, (int, float))
-                and math.isclose(stored, fresh, rel_tol=rtol, abs_tol=1e-300)):
+                for d in differences(a, b, f"{path}{j}.", rtol, tolerant)]
+    where = path.rstrip(".")
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                  for v in (stored, fresh))
+    allowed = [tolerance for pattern, tolerance in tolerant
+               if fnmatch.fnmatchcase(where, pattern)]
+    if numbers and allowed:
+        if math.isclose(stored, fresh, rel_tol=max(allowed), abs_tol=1e-300):
+            return []
+    elif isinstance(stored, float) or isinstance(fresh, float):
+        if numbers and math.isclose(stored, fresh, rel_tol=rtol, abs_tol=1e-300):
             return []
     elif stored == fresh:
         return []
-    return [f"{path.rstrip('.')}: stored {stored!r} != fresh {fresh!r}"]
+    return [f"{where}: stored {stored!r} != fresh {fresh!r}"]
 
 
 def compute(keys: list[str], directory: Path | None, workers: int | None = None,
@@ -687,7 +725,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         fresh = compute(keys, None, args.workers)
         problems = [d for key in keys
-                    for d in differences(stored.get(key), fresh[key], f"{key}.")]
+                    for d in differences(stored.get(key), fresh[key], f"{key}.",
+                                         tolerant=tolerances(key))]
         expected = render_captions({**stored, **fresh})
         quoted = readme_captions(README.read_text())
         problems += [f"README caption {name!r} is not what the numbers give"

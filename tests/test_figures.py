@@ -75,7 +75,10 @@ def test_cartpole_with_the_sine_fitted_matches_a_fresh_run(stored):
     """20 runs: predictive lower before the change, higher after it (the caption says
     what the numbers say)."""
     fresh = figures.compute(["cartpole-sine"], None, log=lambda message: None)
-    problems = figures.differences(stored["cartpole-sine"], fresh["cartpole-sine"])
+    # The detection's numbers depend on the CPU (figures.CPU_TOLERANCES says why and how
+    # much); everything else is compared to 1e-9.
+    problems = figures.differences(stored["cartpole-sine"], fresh["cartpole-sine"],
+                                   tolerant=figures.tolerances("cartpole-sine"))
     assert not problems, f"{problems[:5]}: {HINT}"
 
 
@@ -85,7 +88,7 @@ def test_cartpole_with_the_sine_fitted_matches_a_fresh_run(stored):
 @pytest.mark.parametrize("key", ["paper-cartpole", "mager-disturbance"])
 def test_cartpole_figures_match_a_fresh_run(stored, key):
     fresh = figures.compute([key], None, log=lambda message: None)
-    problems = figures.differences(stored[key], fresh[key])
+    problems = figures.differences(stored[key], fresh[key], tolerant=figures.tolerances(key))
     assert not problems, f"{problems[:5]}: {HINT}"
 
 
@@ -146,6 +149,11 @@ def test_differences_name_what_changed():
     assert figures.differences({"a": [1.0]}, {"a": [1.1]}) == [
         "a.0: stored 1.0 != fresh 1.1"]
     assert figures.differences({"a": 1}, {"b": 1}) == ["a: only in stored", "b: only in fresh"]
+    tolerant = (("*.rate", 0.05),)
+    assert figures.differences({"x": {"rate": 2.0, "n": 160}}, {"x": {"rate": 2.06, "n": 157}},
+                               tolerant=tolerant) == ["x.n: stored 160 != fresh 157"]
+    assert figures.differences({"x": {"rate": 2.0}}, {"x": {"rate": 2.2}},
+                               tolerant=tolerant) == ["x.rate: stored 2.0 != fresh 2.2"]
 
 
 def test_the_paper_experiments_adapt_without_the_oracle(stored):
