@@ -97,3 +97,50 @@ def test_the_gallery_has_at_least_eight_examples_each_with_a_title_and_its_run_c
         assert len(lines) > 2 and set(lines[1]) == {"="}, f"{script.name}: no title"
         assert re.search(r"\*\*[\d,]+ (Monte-Carlo )?runs", doc), \
             f"{script.name}: say (in bold) how many runs it simulates"
+
+
+def _documented_objects():
+    """The objects of the API reference's pages (docs/apiref.py's modules and the top
+    level), with the methods and properties their class pages show."""
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        from apiref import MODULES
+    finally:
+        sys.path.remove(str(ROOT / "docs"))
+    import inspect
+    seen: dict[int, tuple[str, object]] = {}
+    for module_name in ["commsched", *MODULES]:
+        module = importlib.import_module(module_name)
+        for name in module.__all__:
+            obj = getattr(module, name)
+            if isinstance(obj, types.ModuleType) or not (inspect.isclass(obj)
+                                                         or inspect.isfunction(obj)):
+                continue
+            seen.setdefault(id(obj), (f"{module_name}.{name}", obj))
+            if inspect.isclass(obj):
+                for member, value in vars(obj).items():
+                    if not member.startswith("_") and (inspect.isfunction(value)
+                                                       or isinstance(value, property)):
+                        seen.setdefault(id(value), (f"{module_name}.{name}.{member}", value))
+    return sorted(seen.values(), key=lambda item: item[0])
+
+
+def test_numpydoc_reads_every_section_of_the_documented_docstrings():
+    """numpydoc leaves a section out of the page when it does not know its heading (or
+    the underline is not as long as the heading), saying so only in a Python warning
+    that the ``-W`` build does not see."""
+    pytest.importorskip("numpydoc")
+    import inspect
+    import warnings
+
+    from numpydoc.docscrape import NumpyDocString
+    problems = []
+    for name, obj in _documented_objects():
+        doc = inspect.getdoc(obj)
+        if not doc:
+            continue
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            NumpyDocString(doc)
+        problems += [f"{name}: {str(w.message).splitlines()[0]}" for w in caught]
+    assert not problems, problems

@@ -58,8 +58,9 @@ class DetectionRun:
     (:class:`~.announcements.Announcements`: each policy's estimator models), and the
     record of what happened, ``log`` (:class:`~.analysis.DetectionLog`).
 
-    Attributes (shapes with ``R`` runs, ``N`` systems, ``P`` policies)
-    -------------------------------------------------------------------
+    Notes
+    -----
+    The arrays, with their shapes for ``R`` runs, ``N`` systems and ``P`` policies:
     sensor : (n + 2, R, N) the states ``x(k)`` (``x``, the first ``n``, an (R, N, n) view)
     and the CUSUM sums (``g``, upper and lower, an (R, N, 2) view); alarm : (R, N) uint8,
     set by the stage; det_id, det_status : (R, N) the detector's model (-1: the model of
