@@ -97,6 +97,13 @@ def test_the_gallery_has_at_least_eight_examples_each_with_a_title_and_its_run_c
         assert len(lines) > 2 and set(lines[1]) == {"="}, f"{script.name}: no title"
         assert re.search(r"\*\*[\d,]+ (Monte-Carlo )?runs", doc), \
             f"{script.name}: say (in bold) how many runs it simulates"
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        from galleryconf import READING_ORDER
+    finally:
+        sys.path.remove(str(ROOT / "docs"))
+    stale = set(READING_ORDER) - {script.name for script in scripts}
+    assert not stale, f"docs/galleryconf.py READING_ORDER names no script: {sorted(stale)}"
 
 
 def _documented_objects():
