@@ -87,6 +87,13 @@ myst_heading_anchors = 3
 myst_dmath_double_inline = True
 
 # -- the gallery ----------------------------------------------------------------------------
+# An example is one file, examples/gallery/plot_NAME.py: a docstring with a title
+# (underlined with "="), what it shows, and in bold how many runs it simulates
+# ("**20 Monte-Carlo runs**"); then code, with "# %%" comment blocks as text between the
+# figures. It is found by its name, runs on the numpy engine at every build, and its page,
+# thumbnail and the "Examples using" lists of the API pages follow. It should run in
+# seconds: the whole gallery is held to 3 minutes on two cores. Its place in the gallery:
+# after docs/galleryconf.py's READING_ORDER, by file name, unless it is listed there.
 sphinx_gallery_conf = {
     "examples_dirs": str(HERE.parent / "examples" / "gallery"),
     "gallery_dirs": str(HERE / "gallery"),
