@@ -4,15 +4,12 @@ Implements and extends Baumann and Schön, "On the trade-off between event-based
 periodic state estimation under bandwidth constraints" (IFAC World Congress 2023).
 """
 
-__version__ = "0.1.0"
-
 from . import bounds, channels
 from .channels import Bernoulli, Channel, GilbertElliott, Ideal
 from .engine import simulate
 from .errors import CommschedError, ConfigError, DivergenceWarning
 from .experiments import Scenario, get_experiment, load_scenario, run
 from .policies import (
-                       Adaptive,
                        Policy,
                        PolicyContext,
                        Predictive,
@@ -22,8 +19,10 @@ from .policies import (
                        make_policy,
                        register_policy,
 )
+from .policies.adaptive import Adaptive
 from .results import SimulationResult, load
 from .systems import Change, LinearFleet, Plant, SystemParameters
+from .version import __version__
 
 __all__ = [
     "Adaptive",

@@ -17,6 +17,8 @@ from typing import Any
 
 import click
 
+from .errors import CommschedError, ConfigError
+
 __all__ = ["cli", "format_detection", "format_summary", "main"]
 
 
@@ -176,6 +178,7 @@ def format_detection(detection: dict[str, Any]) -> list[str]:
 
 
 def _load(name: str | None, config: str | None):
+    # Loaded when the command runs, so that the command line starts fast.
     from .experiments import get_experiment, load_scenario
     if name is None and config is None:
         raise click.UsageError("give an experiment NAME (see 'commsched list') or "
@@ -189,6 +192,7 @@ def _load(name: str | None, config: str | None):
 def _estimate(scenario, per_system: bool, dry_run: bool, quiet: bool, **options):
     """The run's resource estimate: printed for ``dry_run`` (or a long run), refused when
     it cannot fit in memory (exit 2, before anything is allocated or written)."""
+    # Loaded when the command runs, so that the command line starts fast.
     from . import resources
     estimate = resources.estimate(scenario, per_system=per_system or None, **options)
     if dry_run:
@@ -209,6 +213,7 @@ def _estimate(scenario, per_system: bool, dry_run: bool, quiet: bool, **options)
 
 def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
                   estimate=None):
+    # Loaded when the command runs, so that the command line starts fast.
     from . import progress, resources
     from .experiments import run
     from .experiments.runner import resolve
@@ -218,6 +223,7 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
         if not quiet:
             click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
         estimate = _estimate(scenario, per_system, False, quiet)
+    # Loaded when the command runs, so that the command line starts fast.
     from ._fast.driver import compile_seconds
     reporter = progress.Reporter(enabled=not quiet)
     compiled = compile_seconds()
@@ -253,6 +259,7 @@ def cli() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
 def list_command(as_json: bool) -> None:
     """List the named experiments."""
+    # Loaded when the command runs, so that the command line starts fast.
     from .experiments import list_experiments
     specs = list_experiments()
     if as_json:
@@ -303,6 +310,7 @@ def run_command(name, config, runs, seed, out, per_system, no_figure, quiet,
     in memory is refused before it starts."""
     scenario = _load(name, config)
     if runs is not None or seed is not None:
+        # Loaded when the command runs, so that the command line starts fast.
         from .experiments.runner import resolve
         scenario = resolve(scenario, runs, seed)  # validate before anything is written
     settings = scenario.scenario
@@ -326,6 +334,7 @@ def run_command(name, config, runs, seed, out, per_system, no_figure, quiet,
 def reproduce_command(out, runs, seed, only, dry_run) -> None:
     """Run every paper experiment and write their outputs and a summary table
     (reproduction.md, reproduction.csv)."""
+    # Loaded when the command runs, so that the command line starts fast.
     from .experiments import experiment_names, get_experiment
     from .experiments.runner import resolve
     names = list(only) or list(experiment_names(paper_only=True))
@@ -337,6 +346,7 @@ def reproduce_command(out, runs, seed, only, dry_run) -> None:
             click.echo(_header(scenario.name, settings.runs, settings.steps, settings.seed))
             _estimate(scenario, False, True, False)
         return
+    # Loaded when the command runs, so that the command line starts fast.
     from . import resources
     for scenario in scenarios:  # refuse before the first experiment runs
         resources.check(resources.estimate(scenario), what=f"the run of {scenario.name}")
@@ -386,6 +396,7 @@ def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None
 def advise_command(file, as_json, no_simulation) -> None:
     """Which scheme to deploy for the fleet in scenario FILE: bounds, exact periodic
     expectations, simulated means and the verdict of each criterion, per phase."""
+    # Loaded when the command runs, so that the command line starts fast.
     from . import progress, resources
     from .channels import channel_timeline
     from .experiments import analyse_model, build_plant, load_scenario
@@ -425,6 +436,7 @@ def advise_command(file, as_json, no_simulation) -> None:
     if len(phases) > 1:
         report["phases"] = phases
     if as_json:
+        # Loaded when the command runs, so that the command line starts fast.
         from .results import _clean
         click.echo(json.dumps(_clean(report), indent=2))
         return
@@ -511,6 +523,7 @@ def sweep_command(file, out, workers, scheduler, force, quiet, dry_run) -> None:
     """Run the parameter sweep in FILE (a scenario plus a [sweep] table) and write
     runs/ and criteria/ (Parquet), sweep.json, summary.csv/.parquet and
     phase_diagram.png/.pdf. Interrupted sweeps resume where they stopped."""
+    # Loaded when the command runs, so that the command line starts fast.
     from .sweeps import load_sweep, run_sweep
     from .sweeps.execute import size_sweep
     sweep = load_sweep(file)  # every grid point is validated before anything runs
@@ -603,8 +616,8 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
     sweep [detection] false_alarm_rate and plot each change's mean detection delay
     against the measured false alarms per 1000 system-steps. Writes detect_curve.json,
     detect_curve.csv, detect_curve.png and detect_curve.pdf."""
+    # Loaded when the command runs, so that the command line starts fast.
     from .detect_curve import DEFAULT_RATES, detection_curve, save_detection_curve
-    from .errors import ConfigError
     from .experiments import experiment_names, get_experiment, load_scenario
     if Path(file).exists():
         scenario = load_scenario(file)
@@ -621,6 +634,7 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
         except ValueError:
             raise ConfigError(f"--rates: expected comma-separated numbers, got "
                               f"{rates!r}") from None
+    # Loaded when the command runs, so that the command line starts fast.
     from .experiments.runner import resolve
     scenario = resolve(scenario, runs, seed)
     out_dir = Path(out) if out else Path("results") / f"{scenario.name}-detect-curve"
@@ -644,7 +658,6 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default: ``sys.argv[1:]``) and return the exit code."""
-    from .errors import CommschedError, ConfigError
     try:
         # Not standalone, click returns an Exit's code instead of raising it.
         code = cli.main(args=list(sys.argv[1:] if argv is None else argv),

@@ -41,8 +41,16 @@ from typing import Any
 import numpy as np
 
 from . import bounds
+from ._fast import driver
+from ._fast.driver import _prepare
+from .channels import IndependentLoss, MarkovLoss, channel_timeline
+from .engine import RESETS, numpy_forced, simulate, warn_divergence
 from .errors import check_choice, check_int, is_uniform
-from .systems.base import SystemParameters
+from .policies.schedulers import Predictive, RoundRobin
+from .results import confidence_interval
+from .seeding import make_rng
+from .systems.base import SystemParameters, noise_factor
+from .systems.linear import Change, LinearFleet
 
 __all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "criterion_fleet", "criterion_runs",
            "phase_bounds", "reduced_fleet", "simulation_criterion",
@@ -120,7 +128,6 @@ def _alike(parameters: SystemParameters, channel: Any) -> bool:
         return False
     if channel is None:
         return True
-    from .channels import IndependentLoss, MarkovLoss
     try:
         shape = channel.lower(1)
     except Exception:  # noqa: BLE001 -- per-system parameters: a width check refuses 1
@@ -234,9 +241,6 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
         The compared values with 95% confidence intervals, the horizon and the runs (and,
         for a reduced fleet, the ``systems`` and slots simulated).
     """
-    from .engine import simulate
-    from .policies.schedulers import Predictive, RoundRobin
-    from .systems.linear import Change, LinearFleet
 
     check_choice("objective", objective, OBJECTIVES)
     systems, periodic, predictive = criterion_fleet(parameters, slots_periodic,
@@ -290,7 +294,6 @@ class _ModelBatch:
 
     def __init__(self, models: list[SystemParameters], replicates: int, burn_in: int,
                  seeds: list[np.random.SeedSequence]) -> None:
-        from .systems.base import noise_factor
         self.models, self.replicates, self.seeds = models, replicates, seeds
         self.systems, self.state_dim = models[0].systems, models[0].state_dim
         self.change_steps = (burn_in,)
@@ -314,7 +317,6 @@ class _ModelBatch:
     def noise(self, model: int, steps: int) -> np.ndarray:
         """The residuals of model ``model``, shape (steps, replicates, N, n): standard
         normals from its seed, times its noise factor, plus its mean."""
-        from .seeding import make_rng
         factor, scale = self.factors[model]
         shape = (steps, self.replicates, self.systems, self.state_dim)
         z = make_rng(self.seeds[model]).standard_normal(shape)
@@ -337,8 +339,6 @@ class _ModelBatch:
 def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
     """Whether :func:`simulation_criterion_batch` runs compiled: for the mean objective over
     the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``."""
-    from .channels import channel_timeline
-    from .engine import numpy_forced
     if objective != "mean":
         return False
     timeline = channel_timeline(channel)
@@ -346,7 +346,6 @@ def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
         return False
     if numpy_forced():
         return False
-    from ._fast import driver
     return driver.available()
 
 
@@ -354,7 +353,6 @@ def _run_means_numpy(batch: _ModelBatch, schemes: list[Any], horizon: int, chann
                      reset: str, traces: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """The batch on the numpy engine: each run's mean over the measured phase, shape
     (2, models, replicates), and with ``traces`` the squared errors (2, runs, T, N)."""
-    from .engine import simulate
     result = simulate(batch, schemes, runs=batch.replicates * len(batch.models),
                       steps=horizon, backend="numpy", channel=channel, reset=reset,
                       traces=traces)
@@ -367,10 +365,8 @@ def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
     """The batch on the criterion's kernel (:mod:`commsched._fast.criterion`): each run's
     mean over the measured phase, shape (2, models, replicates), as
     :func:`_run_means_numpy` gives it (to the order of the sums over systems)."""
+    # numba: the criterion's kernel loads (and compiles) when it first runs compiled.
     from ._fast.criterion import check_linked_sources, phase_means
-    from ._fast.driver import _prepare
-    from .engine import RESETS, warn_divergence
-    from .seeding import make_rng
     reset = check_choice("reset", reset, RESETS)
     M, N, n = len(batch.models), batch.systems, batch.state_dim
     A = np.empty((M, N, n, n))
@@ -439,8 +435,6 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
     -------
     list of (choice, details)
     """
-    from .policies.schedulers import Predictive, RoundRobin
-    from .results import confidence_interval
 
     check_choice("objective", objective, OBJECTIVES)
     if not models:

@@ -20,6 +20,10 @@ import numpy as np
 
 from .detection import DetectionSettings, run_detectors
 from .errors import ConfigError, check_int, check_real
+from .experiments.runner import resolve
+from .experiments.scenario import build_plant, scenario_seed
+from .plotting import _pyplot
+from .results import _clean
 
 __all__ = ["DEFAULT_RATES", "detection_curve", "plot_detection_curve", "save_detection_curve"]
 
@@ -49,8 +53,6 @@ def detection_curve(scenario: Any, rates: Sequence[float] = DEFAULT_RATES, *,
         (mean, 95% CI) and per change its step, systems, detected fraction and delay
         (mean, 95% CI).
     """
-    from .experiments.runner import resolve
-    from .experiments.scenario import build_plant, scenario_seed
     scenario = resolve(scenario, runs, seed)
     if not rates:
         raise ConfigError("rates: expected at least one false-alarm rate, got none")
@@ -105,7 +107,6 @@ def plot_detection_curve(curve: dict[str, Any], ax=None) -> dict[str, list]:
     dict
         ``{"lines": [...], "labels": [...]}`` of matplotlib artists.
     """
-    from .plotting import _pyplot
     if ax is None:
         plt = _pyplot()
         _, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
@@ -140,8 +141,6 @@ def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[P
     """Write ``detect_curve.json``, ``detect_curve.csv`` and ``detect_curve.png/.pdf``."""
     import pandas as pd
 
-    from .plotting import _pyplot
-    from .results import _clean
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = [directory / "detect_curve.json", directory / "detect_curve.csv",

@@ -45,7 +45,10 @@ from typing import Any
 import numpy as np
 
 from . import progress
+from ._fast import driver
+from ._fast.driver import simulate_compiled
 from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
+from .detection import DetectionRun, DetectionSettings, state_trajectory
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .pipeline import (
     BACKEND_VARIABLE,
@@ -112,7 +115,6 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     if detection is None:
         residuals = plant.residuals(runs, steps, rng)
     else:
-        from .detection import state_trajectory
         trajectory = state_trajectory(plant, runs, steps, rng)
         listeners = [p for p, policy in enumerate(policies)
                      if reacts_to_models(policy)]
@@ -222,7 +224,6 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], stat
     check_choice("backend", backend, BACKENDS)
     if backend == "numpy":
         return "numpy", "backend='numpy' was asked for"
-    from ._fast import driver
     reason = driver.not_applicable(plant, policies, states, context, channels, traces)
     if backend == "numba":
         if reason is not None:
@@ -332,7 +333,6 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
               for policy, detects in zip(policies, detecting, strict=True)]
     run_detection = None
     if any(detecting):
-        from .detection import DetectionRun, DetectionSettings
         if detection is None:
             detection = DetectionSettings()
         elif not isinstance(detection, DetectionSettings):
@@ -348,7 +348,6 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     with progress.task("simulation", steps) as advance:
         reported = advance if progress.active() else None
         if engine == "numba":
-            from ._fast.driver import simulate_compiled
             statistics = simulate_compiled(plant, policies, states, context, channels,
                                            channel_context, runs=runs, steps=steps, rng=rng,
                                            per_system=per_system, reset=reset,

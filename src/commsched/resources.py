@@ -26,7 +26,16 @@ from typing import Any
 
 import numpy as np
 
+from ._fast.driver import _GROUP_BYTES, _MAX_GROUPS
+from ._fast.layout import CHUNK_SYSTEMS, SMALL_FLEET
+from .criteria import criterion_runs, reduced_fleet
+from .detection import CHUNK_SLOTS, REGION_SYSTEMS, DetectionSettings
+from .engine import numpy_forced
 from .errors import ConfigError
+from .experiments.config import GaussianNoise, MatricesDynamics, RandomUniformDynamics
+from .experiments.scenario import build_policies
+from .policies.adaptive import Adaptive
+from .policies.base import detects_changes, reacts_to_models
 
 __all__ = ["Estimate", "ResourceError", "available_memory", "check", "estimate",
            "format_bytes", "measured_rate", "rate_key", "record_rate"]
@@ -268,7 +277,6 @@ def rate_key(scenario: Any, engine: str) -> str:
 
 def _linear(scenario: Any) -> bool:
     """Whether the scenario's plant is a linear fleet (the built-in dynamics kinds)."""
-    from .experiments.config import MatricesDynamics, RandomUniformDynamics
     return isinstance(scenario.dynamics, (RandomUniformDynamics, MatricesDynamics))
 
 
@@ -278,8 +286,6 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     re-identified models between steps (the compiled engine refuses those)."""
     import importlib.util
 
-    from .engine import numpy_forced
-    from .policies.base import reacts_to_models
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
     if numpy_forced():
@@ -292,7 +298,6 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
 def _makeup(scenario: Any) -> list[dict[str, bool]]:
     """Per phase of a linear fleet: which parts of its model are per system, and which are
     new arrays in that phase (``new_A``, ``new_covariance``, ``new_mean``)."""
-    from .experiments.config import GaussianNoise, MatricesDynamics
     dynamics, noise = scenario.dynamics, scenario.noise
     settings = scenario.scenario
     shared = (np.ndim(dynamics.A) == 2) if isinstance(dynamics, MatricesDynamics) \
@@ -341,8 +346,6 @@ def _engine_bytes(engine: str, policies: int, runs: int, systems: int, state_dim
     cells = P * R * N
     per_system_bytes = 8 * P * T * N * (3 if per_system else 0)  # sums, their total, mean
     if engine == "numba":
-        from ._fast.driver import _GROUP_BYTES, _MAX_GROUPS
-        from ._fast.layout import CHUNK_SYSTEMS, SMALL_FLEET
         state = 8 * cells * (n + 1) + (16 * cells if ranks_age else 0)
         if N <= SMALL_FLEET:
             chunks = math.ceil(R / max(1, CHUNK_SYSTEMS // N))
@@ -369,7 +372,6 @@ def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, syste
     expected share of sensors collecting one, at least a chunk of slots per region of
     sensors, arrays that double as they grow); and the numpy engine's temporaries of the
     detectors' step."""
-    from .detection import CHUNK_SLOTS, REGION_SYSTEMS, DetectionSettings
     settings = (scenario.detection.build() if scenario.detection is not None
                 else DetectionSettings())
     P, R, N, n = policies, runs, systems, state_dim
@@ -411,10 +413,6 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     report : bool
         Count a per-system report (``advise``: one record per system and phase).
     """
-    from .criteria import criterion_runs, reduced_fleet
-    from .experiments.scenario import build_policies
-    from .policies.adaptive import Adaptive
-    from .policies.base import detects_changes
 
     settings = scenario.scenario
     N, n, T = settings.systems, settings.state_dim, settings.steps

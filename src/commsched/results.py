@@ -14,6 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from . import progress
+from .plotting import plot_mean_squared_error, save_figure
+from .version import __version__
+
 __all__ = ["SimulationResult", "confidence_interval", "load"]
 
 SUMMARY_FILE = "summary.json"
@@ -214,7 +218,6 @@ class SimulationResult:
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``, JSON-ready."""
-        from . import __version__
         meta = dict(self.metadata)
         phase_extras = meta.pop("phases", None) or [{} for _ in self.phases]
         phases = [{**stats, **extra}
@@ -292,7 +295,6 @@ class SimulationResult:
         ``system`` and ``system_mean_squared_error``). The arrays are compressed while
         they are small (large per-system arrays of floats compress poorly and slowly).
         """
-        from . import progress
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         with progress.task("saving", 4 if figure else 3, unit="file") as advance:
@@ -316,7 +318,6 @@ class SimulationResult:
             (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
             advance(1)
             if figure:
-                from .plotting import save_figure
                 save_figure(self, directory)
                 advance(1)
         return directory
@@ -324,7 +325,6 @@ class SimulationResult:
     def plot(self, ax=None, **kwargs):
         """Plot the mean squared error per step with 95% bands (see
         :func:`commsched.plotting.plot_mean_squared_error`)."""
-        from .plotting import plot_mean_squared_error
         return plot_mean_squared_error(self, ax=ax, **kwargs)
 
 

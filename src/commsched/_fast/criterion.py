@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from . import refuse_stale, source_digest
+from . import driver, kernels, refuse_stale, source_digest
 from .detection import matrix4
 from .kernels import (
     _INSERTION_SLOTS,
@@ -60,7 +60,6 @@ def linked_sources_digest() -> str:
 def check_linked_sources() -> None:
     """Refuse a stale kernel: one that numba's cache may hold from an older ``kernels.py``
     or ``detection.py``."""
-    from . import driver, kernels
     driver._check_linked_sources(kernels)        # detection.py against kernels.py's record
     if not _linked_checked[0]:
         refuse_stale("criterion.py", "kernels.py", LINKED_SOURCES_DIGEST)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import progress
 from ..channels import IndependentLoss, MarkovLoss
 from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
@@ -69,7 +70,7 @@ def available() -> bool:
         # Read by the OpenMP runtime when numba first starts it; a user's setting wins.
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from . import kernels
+            from . import kernels  # numba: compiled on the first run that needs it
         except Exception as exc:  # ImportError, or numba failing on this platform
             _import_error = exc
         else:
@@ -275,7 +276,6 @@ def _prepare(kernel: Any, arguments: tuple) -> None:
     and tell the user, once, when that means compiling and how long it took."""
     if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
         return
-    from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
     global _announced
     cached = _cached(kernel, signature)

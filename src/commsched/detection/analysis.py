@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ..results import confidence_interval
 from ..systems.base import Plant
 from .windows import OUTCOMES, RESCALED
 
@@ -80,7 +81,6 @@ def declared_changes(plant: Plant) -> list[tuple[int, tuple[int, ...]]]:
 
 
 def mean_ci(values: np.ndarray) -> dict[str, Any]:
-    from ..results import confidence_interval
     values = np.asarray(values, dtype=float)
     if values.size == 0:
         return {"mean": None, "ci95": None}

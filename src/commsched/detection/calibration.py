@@ -10,7 +10,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..seeding import make_rng
 from ..systems.base import Plant
+from ..systems.linear import LinearFleet
 from .cusum import CusumDesign, cusum_design
 from .settings import DetectionSettings
 from .trajectory import state_trajectory
@@ -41,7 +43,6 @@ def changeless_plant(plant: Plant) -> Plant:
     """
     import dataclasses
 
-    from ..systems.linear import LinearFleet
     if isinstance(plant, LinearFleet):
         return dataclasses.replace(plant, changes=())
     if hasattr(plant, "mass_changes") and hasattr(plant, "holds"):
@@ -112,7 +113,6 @@ def _calibration_size(plant: Plant, rate: float) -> tuple[int, int]:
 def _calibration_trajectory(plant: Plant, runs: int, steps: int
                             ) -> tuple[np.ndarray, np.ndarray]:
     """States (R, T + 1, N, n) and residuals (R, T, N, n) of the changeless plant."""
-    from ..seeding import make_rng
     rng = make_rng(np.random.SeedSequence(_CALIBRATION_SEED[0],
                                           spawn_key=(_CALIBRATION_SEED[1],)))
     states, residuals = [], []

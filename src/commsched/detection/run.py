@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import DetectionWarning, check_int
 from ..policies.base import detects_changes
+from ..seeding import as_seed_sequence, child_seeds, make_rng
 from ..systems.base import Plant, SystemParameters
 from .analysis import DetectionLog, declared_changes, detection_delays, detection_statistics
 from .announcements import Announcements
@@ -415,7 +416,6 @@ def run_detectors(plant: Plant, settings: Sequence[DetectionSettings], *, runs: 
     runs, steps : int
     seed : int or SeedSequence
     """
-    from ..seeding import as_seed_sequence, child_seeds, make_rng
     runs = check_int("runs", runs, minimum=1)
     steps = check_int("steps", steps, minimum=1)
     noise_seed = child_seeds(as_seed_sequence(seed), 3)[0]

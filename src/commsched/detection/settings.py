@@ -1,18 +1,18 @@
-"""The ``[detection]`` settings, and what a policy's ``changes`` option means."""
+"""The ``[detection]`` settings; a policy's ``changes`` option (:data:`CHANGES`) and
+:func:`detected`, which makes a policy detect, come from :mod:`commsched.policies`."""
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Any
 
 from ..errors import ConfigError, check_choice, check_int, check_real
+from ..policies.base import CHANGES
+from ..policies.detected import detected
 
 __all__ = ["CALIBRATIONS", "CHANGES", "DETECTION_METHODS", "RATE_RANGE", "DetectionSettings",
            "detected"]
 
-#: Values of a policy's ``changes`` option: how its estimators learn of a change.
-CHANGES = ("known", "detected")
 #: Values of ``[detection] method``.
 DETECTION_METHODS = ("cusum",)
 #: Values of ``[detection] calibration``.
@@ -111,30 +111,3 @@ class DetectionSettings:
                 "window": self.window, "shift": self.shift, "test_level": self.test_level,
                 "announcement": self.announcement, "refine_window": self.refine_window,
                 "calibration": self.calibration}
-
-
-
-def detected(policy: Any, name: str | None = None) -> Any:
-    """A copy of ``policy`` whose estimators learn changes by detection.
-
-    Its remote estimators predict with the models the sensors re-identify and announce
-    (``changes = "detected"``), instead of the plant's model. Its scheduler knows the model
-    of step 0 only; one whose shape comes from the model (``shape_from_model``: an
-    optimised periodic table, a Whittle index) recomputes it per run from the announced
-    models (:class:`~commsched.policies.detected.DetectedShapes`).
-
-    Parameters
-    ----------
-    policy : Policy
-    name : str, optional
-        Result name; ``"<name>-detected"`` by default.
-    """
-    name = name if name is not None else f"{policy.name}-detected"
-    if getattr(policy, "shape_from_model", False):
-        from ..policies.detected import DetectedShapes
-        return DetectedShapes(policy, name)
-    out = copy.copy(policy)
-    out.changes = "detected"
-    out.name = name
-    return out
-

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..identification import WINDOW_CONDITION_LIMIT
+from ..identification import WINDOW_CONDITION_LIMIT, fit_sums, window_sums
 
 __all__ = ["DISMISSED", "OUTCOMES", "POSTPONED", "REFINED", "REFITTED", "RESCALED",
            "ChiSquareNull", "SimulatedNull", "WindowOutcome", "dismissal_limits", "dismissals",
@@ -114,7 +114,6 @@ def _window_statistics(sums: np.ndarray, length: int, A: np.ndarray, mean: np.nd
                        whitening: np.ndarray) -> _WindowStatistics:
     """The tests' statistics from the windows' sufficient statistics
     (:func:`commsched.identification.window_sums`)."""
-    from ..identification import fit_sums
     M = sums.shape[0]
     n, L = A.shape[-1], length
     fit = fit_sums(sums, L, n)
@@ -468,7 +467,6 @@ class SimulatedNull:
             if blocks < 1:
                 raise ConfigError(f"detection.window: {length} steps are longer than the "
                                   f"simulated calibration runs ({T1 - 1} steps)")
-            from ..identification import window_sums
             windows = np.stack([self._states[:, b * length:(b + 1) * length + 1]
                                 for b in range(blocks)], axis=1)   # (R, B, L+1, N, n)
             windows = np.moveaxis(windows, 3, 2).reshape(-1, length + 1, n)

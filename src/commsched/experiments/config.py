@@ -52,6 +52,7 @@ from ..errors import (
     check_mean,
     check_real,
 )
+from ..policies import base
 from ..policies.base import policy_kinds
 
 __all__ = [
@@ -1004,7 +1005,6 @@ class ChannelSection(Record):
 
 def _factory(kind: str) -> Callable[..., Any]:
     # The policy registry has no public accessor for its factories (only make_policy).
-    from ..policies import base
     return base._REGISTRY[kind]
 
 

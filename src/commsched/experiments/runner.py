@@ -9,10 +9,13 @@ from typing import Any
 import numpy as np
 
 from .. import bounds
+from ..channels import IndependentLoss
 from ..criteria import bound_verdict, phase_bounds, simulation_criterion
 from ..engine import simulate
 from ..errors import check_int
 from ..policies.adaptive import Adaptive
+from ..policies.periodic import OptimisedPeriodic
+from ..policies.schedulers import RoundRobin
 from ..results import SimulationResult, confidence_interval, with_metadata
 from ..systems.base import Plant, SystemParameters
 from .config import ExpectSection
@@ -170,9 +173,6 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         Options of the optimised periodic schedule (``slots``, ``cycle``, ``objective``;
         default: ``K_per`` slots and the defaults).
     """
-    from ..channels import IndependentLoss
-    from ..policies.periodic import OptimisedPeriodic
-    from ..policies.schedulers import RoundRobin
     A, covariance = parameters.A, parameters.covariance
     bound_values = phase_bounds(parameters, delta, slots_periodic, slots_predictive)
     systems: list[dict[str, Any]] = []

@@ -33,7 +33,8 @@ import numpy as np
 
 from ..channels import Channel
 from ..errors import ConfigError, check_choice, check_int
-from ..policies.base import Policy, make_policy
+from ..policies.base import Policy
+from ..policies.factory import make_policy
 from ..seeding import stream
 from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet

@@ -41,6 +41,7 @@ from .config import (
     policy_options,
 )
 from .scenario import SECTIONS, plant_kind, plant_kinds
+from .sweep_table import PlotSettings, SweepSection
 
 __all__ = ["DEFAULT_PATH", "main", "scenario_schema", "schema_text"]
 
@@ -175,7 +176,6 @@ def scenario_schema() -> dict[str, Any]:
     dict
         JSON-ready; deterministic for the same registries.
     """
-    from ..sweeps.spec import PlotSettings, SweepSection  # sweeps import experiments
 
     plants = {kind: plant_kind(kind) for kind in plant_kinds()}
     builtin = {kind: plant.record for kind, plant in plants.items() if plant.record}

@@ -3,9 +3,15 @@
 A scheduler lowers itself to a shape both engines implement (:mod:`.shapes`): subclass
 :class:`ShapedPolicy` and return a :class:`CyclicTable` or a :class:`TopK` (see
 ``docs/extending.md``), or subclass :class:`Policy` for a numpy-only scheduler.
+
+The adaptive policy, which simulates its candidates to choose among them, sits above the
+engine and the criteria: :mod:`commsched.policies.adaptive` (and ``commsched.Adaptive``).
 """
 
-from .adaptive import Adaptive, AdaptiveState, simulation_criterion
+# The paper's two kinds register first (the order of policy_kinds()).
+from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
+
+# isort: split
 from .age import MaxAge, Whittle, age_costs, whittle_index
 from .base import (
     Policy,
@@ -14,15 +20,16 @@ from .base import (
     ShapedState,
     check_policy,
     check_slots,
-    make_policy,
+    policy_budget,
     policy_kinds,
     policy_options,
     register_policy,
 )
 from .contention import Aloha
+from .detected import detected
+from .factory import make_policy
 from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
 from .priority import RandomPriority
-from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
 from .shapes import (
     SCORES,
     CyclicTable,
@@ -37,12 +44,10 @@ from .shapes import (
 __all__ = [
     "ORDERS",
     "SCORES",
-    "Adaptive",
     "MaxAge",
     "OptimisedPeriodic",
     "PeriodicSchedule",
     "Whittle",
-    "AdaptiveState",
     "Aloha",
     "CyclicTable",
     "Policy",
@@ -58,15 +63,16 @@ __all__ = [
     "age_costs",
     "check_policy",
     "check_slots",
+    "detected",
     "exponentials",
     "make_policy",
     "optimise_schedule",
+    "policy_budget",
     "policy_kinds",
     "policy_options",
     "priority_keys",
     "register_policy",
     "round_robin_block",
-    "simulation_criterion",
     "top_k_mask",
     "whittle_index",
 ]

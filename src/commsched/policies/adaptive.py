@@ -26,30 +26,34 @@ import numpy as np
 
 from .. import progress
 from ..bounds import LEMMA_VARIANTS, bound_criterion
-from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
+from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion, simulation_criterion_batch
 from ..errors import CommschedError, ConfigError, check_choice, check_int
 from ..seeding import child_seed
 from ..systems.base import SystemParameters
 from .base import (
+    CHANGES,
     Policy,
     PolicyContext,
+    SegmentedState,
     ShapedPolicy,
-    _SegmentedState,
     access_keys,
     initial_age,
-    make_policy,
+    policy_kinds,
     register_policy,
 )
+from .detected import DetectedAdaptiveState, PerRunStages
+from .factory import make_policy
 from .schedulers import Predictive, RoundRobin  # noqa: F401 (the paper's kinds register first)
 from .shapes import Segment
 
-__all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "simulation_criterion"]
+__all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "DetectedAdaptive",
+           "simulation_criterion"]
 
 #: The candidates of an adaptive policy by default: the paper's two schemes.
 DEFAULT_CANDIDATES = ("round-robin", "predictive")
 
 @dataclass(frozen=True, eq=False)
-class AdaptiveState(_SegmentedState):
+class AdaptiveState(SegmentedState):
     """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``.
 
     ``segments`` are the chosen candidates' shapes from each decision step on (what both
@@ -113,7 +117,6 @@ class Adaptive(ShapedPolicy):
     def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
         # Detection makes another policy of the same options (decisions per run).
         if cls is Adaptive and changes == "detected":
-            from .detected import DetectedAdaptive
             return super().__new__(DetectedAdaptive)
         return super().__new__(cls)
 
@@ -123,7 +126,6 @@ class Adaptive(ShapedPolicy):
                  objective: str = "mean", decisions: Sequence[str] | None = None,
                  candidates: Sequence[str | Mapping[str, Any]] | None = None,
                  changes: str = "known") -> None:
-        from ..detection import CHANGES
         self.changes = check_choice("policy.changes", changes, CHANGES)
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
@@ -323,7 +325,6 @@ def _hashable(value: Any) -> Any:
 
 def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
                      slots_predictive: int, delta: float) -> ShapedPolicy:
-    from .base import policy_kinds
     field = f"policy.candidates[{index}]"
     kinds = tuple(k for k in policy_kinds() if k != "adaptive")
     if kind == "adaptive":
@@ -349,3 +350,107 @@ def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
                           f"policy; expected one of {sorted(allowed | {'changes'})}")
     return Adaptive(slots_periodic, slots_predictive, delta, changes=changes, **options)
+
+
+#: Spawn key, below the policy's seed, of the criterion's evaluations at re-identifications.
+_REEVALUATION_STREAM = 0x44455445
+
+
+class DetectedAdaptive(PerRunStages, Adaptive):
+    """Switch between the candidates per run, at re-identifications.
+
+    Made by ``Adaptive(..., changes="detected")`` (same options as
+    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
+    numpy engine: its criterion runs between steps, for each run whose models changed.
+    """
+
+    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
+        # The first decision's simulations report as the criterion's, like the
+        # known-change policy's.
+        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
+                 else nullcontext())
+        with stage:
+            choice, details = self.decide(context.plant.parameters(0),
+                                          child_seed(context.seed, 0), context.channel_at(0),
+                                          context.reset)
+        return self._initial_state(context, self._index(choice),
+                                   {"step": 0, "choice": choice, "details": details})
+
+    def transmit(self, step: int, squared_error: np.ndarray,
+                 state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
+        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
+                           / state.choice.size)
+        return super().transmit(step, squared_error, state)
+
+    def _index(self, name: str) -> int:
+        return [c.name for c in self.candidates].index(name)
+
+    def reidentified(self, step: int, runs: np.ndarray, models: Any,
+                     state: DetectedAdaptiveState) -> DetectedAdaptiveState:
+        """Re-evaluate the criterion for each run in ``runs`` on the models its network
+        knows from ``step`` on; a chosen candidate whose shapes come from the model is
+        recomputed from them."""
+        context = state.context
+        choice = state.choice.copy()
+        runs = [int(run) for run in np.asarray(runs).tolist()]
+        seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
+                 for run in runs]
+        channel = context.channel_at(step)
+        # The criterion's own simulations are no steps of the running one: they report
+        # nothing (a stage opened inside a running one would advance it).
+        with progress.reporting(None):
+            choices = self._choices(runs, models, seeds, channel, context.reset)
+            for run, name in zip(runs, choices, strict=True):
+                choice[run] = self._index(name)
+                state.own.pop(run, None)
+                candidate = self.candidates[choice[run]]
+                if getattr(candidate, "shape_from_model", False):
+                    state.own[run] = self._recomputed(candidate, context, models(run),
+                                                      channel)
+        state.switches += int(np.sum(choice != state.choice))
+        state.evaluations += len(runs)
+        state.choice = choice
+        return state
+
+    def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
+                 reset: str) -> list[str]:
+        """The criterion's choice for each run in ``runs`` on its models."""
+        if self.criterion == "simulation" and self.default_candidates:
+            # One simulation for all these runs' models (each with its own noise).
+            return [choice for choice, _ in simulation_criterion_batch(
+                [models(run) for run in runs], self.delta, self.round_robin.slots,
+                self.predictive.slots, seeds=seeds, horizon=self.horizon,
+                runs=self.criterion_runs, objective=self.objective, channel=channel,
+                reset=reset)]
+        return [self.decide(models(run), seed, channel, reset)[0]
+                for run, seed in zip(runs, seeds, strict=True)]
+
+    def lower(self, context: PolicyContext, state: Any) -> str:
+        return ("adaptive with changes = 'detected' decides per run whenever a model is "
+                "re-identified (its criterion runs in Python between steps)")
+
+    def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
+        """The first decision, the re-evaluations and the share of runs on each
+        candidate (predictive triggering's, for the paper's two), for the summary."""
+        share = np.asarray(state.share).reshape(-1, len(self.candidates))
+        names = [c.name for c in self.candidates]
+
+        def summary(column: np.ndarray) -> dict[str, float | None]:
+            return {"first_step": float(column[0]) if column.size else None,
+                    "last_step": float(column[-1]) if column.size else None,
+                    "mean": float(column.mean()) if column.size else None}
+
+        out: dict[str, Any] = {"criterion": self.criterion, "changes": "detected"}
+        if not self.default_candidates:
+            out["candidates"] = names
+        out.update({"decisions": [state.first], "reevaluations": state.evaluations,
+                    "switches": state.switches})
+        if self.default_candidates:
+            predictive = share[:, names.index(self.predictive.name)]
+            out["predictive_share"] = summary(predictive)
+            out["predictive_share_per_step"] = predictive.tolist()
+        else:
+            out["shares"] = {name: summary(share[:, j]) for j, name in enumerate(names)}
+            out["share_per_step"] = {name: share[:, j].tolist()
+                                     for j, name in enumerate(names)}
+        return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..bounds import _age_table, age_costs
+from ..channels import Bernoulli, GilbertElliott
 from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import Segment, TopK
 
@@ -95,7 +96,6 @@ def channel_loss_rate(channel, systems: int) -> tuple[np.ndarray, str | None]:
     (the index has no closed form for correlated losses: a stated approximation); other
     channels as ideal, with a note.
     """
-    from ..channels import Bernoulli, GilbertElliott
     if channel is None or getattr(channel, "kind", "ideal") == "ideal":
         return np.zeros(1), None
     if isinstance(channel, Bernoulli):
@@ -123,9 +123,10 @@ class MaxAge(SlottedPolicy):
     """
 
     default_name = "max-age"
+    ranks_by = "age"
 
     def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, "age")
+        return TopK(self.slots, self.ranks_by)
 
 
 class Whittle(SlottedPolicy):
@@ -147,6 +148,7 @@ class Whittle(SlottedPolicy):
     """
 
     default_name = "whittle"
+    ranks_by = "age_lookup"
     shape_from_model = True
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
@@ -173,7 +175,7 @@ class Whittle(SlottedPolicy):
                 costs = _age_table(A, covariance,
                                    context.steps + 1 + min(terms, 4 * (context.steps + 1)))
             index = whittle_index(costs, loss)[..., :context.steps + 1]
-            out.append(Segment(start, TopK(self.slots, "age_lookup", index), self.delta))
+            out.append(Segment(start, TopK(self.slots, self.ranks_by, index), self.delta))
         return tuple(out)
 
 

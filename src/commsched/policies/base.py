@@ -25,13 +25,15 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, check_choice
+from ..errors import ConfigError, check_int, check_real
+from ..registry import POLICIES
+from ..seeding import child_seed
 from ..systems.base import Plant
-from .shapes import CyclicTable, RandomAccess, Segment, TopK
+from .shapes import CyclicTable, RandomAccess, Segment, TopK, score_memory
 
 __all__ = ["KnownModel", "Policy", "PolicyContext", "ShapedPolicy", "ShapedState",
            "SlottedPolicy", "check_policy",
-           "make_policy", "policy_kinds", "policy_options", "register_policy"]
+           "CHANGES", "policy_budget", "policy_kinds", "policy_options", "register_policy"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,10 @@ class KnownModel:
         return self.model
 
 
+#: Values of a policy's ``changes`` option: how its estimators learn of a change.
+CHANGES = ("known", "detected")
+
+
 class Policy(ABC):
     """Base class of schedulers with a threshold trigger.
 
@@ -123,6 +129,21 @@ class Policy(ABC):
     #: (the plant's model at every step, the paper's assumption) or ``"detected"`` (the
     #: sensors detect and re-identify, :mod:`commsched.detection`).
     changes: str = "known"
+    #: The ``[network]`` slot counts the policy draws on: ``("slots_periodic",)`` (no
+    #: priority exchange), ``("slots_predictive",)`` (the squared errors are exchanged, as
+    #: for predictive triggering, which costs bandwidth: ``K_pred <= K_per``), or both (the
+    #: adaptive policy, whose candidates draw on either). A class attribute, so that a
+    #: scenario is checked before its policies are built.
+    budget: tuple[str, ...] = ("slots_periodic",)
+    #: The score the policy's top-K ranks by (one of :data:`.shapes.SCORES`), or None
+    #: where it ranks none (a cyclic table, random access).
+    ranks_by: str | None = None
+
+    @property
+    def memory(self) -> int:
+        """Bytes per run and system that the compiled engine keeps for the policy besides
+        its errors (its score and the ages it follows, :func:`.shapes.score_memory`)."""
+        return score_memory(self.ranks_by)
 
     def init(self, context: PolicyContext) -> Any:
         """Return the initial state (``None`` for stateless policies)."""
@@ -190,7 +211,6 @@ def access_keys(context: PolicyContext) -> np.ndarray:
     """The three hash keys of the shapes' own draws, shape (3,): transmit or not and which
     channel (random access), and the random-priority draws (:func:`.shapes.priority_keys`).
     """
-    from ..seeding import child_seed
     access = child_seed(context.seed, ACCESS_STREAM).generate_state(2, np.uint64)
     priority = child_seed(context.seed, PRIORITY_STREAM).generate_state(1, np.uint64)
     return np.concatenate([access, priority])
@@ -222,7 +242,7 @@ def initial_age(segments: tuple[Segment, ...], context: PolicyContext) -> np.nda
     return None
 
 
-class _SegmentedState:
+class SegmentedState:
     """Marker base of states that carry segments besides :class:`ShapedState`."""
 
 
@@ -277,7 +297,7 @@ class ShapedPolicy(Policy):
 
     def contend(self, step: int, transmit: np.ndarray, state: ShapedState) -> np.ndarray:
         # A subclass with a state of its own (its own init) keeps the default stages.
-        if not isinstance(state, (ShapedState, _SegmentedState)):
+        if not isinstance(state, (ShapedState, SegmentedState)):
             return transmit
         shape = state.segment_at(step).shape
         if isinstance(shape, RandomAccess):
@@ -317,21 +337,25 @@ class SlottedPolicy(ShapedPolicy):
         Result name; the class's ``default_name`` when omitted.
     """
 
+    #: The network field the slots come from (the policy's :attr:`~Policy.budget`).
     slots_field = "slots_periodic"
     default_name = "policy"
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "budget" not in cls.__dict__:
+            cls.budget = (cls.slots_field,)
+
     def __init__(self, slots: int, delta: float, name: str | None = None) -> None:
         self.slots = check_slots(self.slots_field, slots)
-        from ..errors import check_real
         self.delta = check_real("delta", delta, minimum=0.0)
         self.name = self.default_name if name is None else name
 
 
-_REGISTRY: dict[str, Callable[..., Policy]] = {}
-
-
 def register_policy(kind: str) -> Callable[[Callable[..., Policy]], Callable[..., Policy]]:
-    """Register a policy factory under ``kind`` for scenario files and :func:`make_policy`.
+    """Register a policy factory under ``kind`` for scenario files and :func:`make_policy`
+    (:data:`commsched.registry.POLICIES`; another package registers through the
+    ``commsched.policies`` entry-point group instead).
 
     Parameters
     ----------
@@ -342,7 +366,9 @@ def register_policy(kind: str) -> Callable[[Callable[..., Policy]], Callable[...
     -----
     The factory is called with the keyword arguments ``slots_periodic``,
     ``slots_predictive`` and ``delta`` from the scenario, plus the options given in the
-    ``[[policy]]`` table. Unknown options must raise :class:`ConfigError`.
+    ``[[policy]]`` table. Unknown options must raise :class:`ConfigError`. Where its return
+    annotation names the policy's class, that class's :attr:`Policy.budget` says which
+    slot counts the policy draws on before it is built.
 
     Examples
     --------
@@ -350,15 +376,13 @@ def register_policy(kind: str) -> Callable[[Callable[..., Policy]], Callable[...
     ... def _make(*, slots_periodic, slots_predictive, delta, **options):
     ...     return MyScheduler(slots_periodic, delta, **options)
     """
-    def decorate(factory: Callable[..., Policy]) -> Callable[..., Policy]:
-        _REGISTRY[kind] = factory
-        return factory
-    return decorate
+    return POLICIES.decorator(kind)
 
 
 def policy_kinds() -> tuple[str, ...]:
-    """Registered policy kinds, in registration order."""
-    return tuple(_REGISTRY)
+    """Registered policy kinds, in registration order (then those of installed packages'
+    entry points)."""
+    return POLICIES.kinds()
 
 
 def policy_options(kind: str) -> tuple[str, ...] | None:
@@ -370,68 +394,14 @@ def policy_options(kind: str) -> tuple[str, ...] | None:
     kind : str
         A registered kind (:func:`policy_kinds`).
     """
-    import inspect
-    factory = _REGISTRY[kind]
-    parameters = inspect.signature(factory).parameters.values()
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
-        return None
-    return tuple(p.name for p in parameters
-                 if p.name not in ("slots_periodic", "slots_predictive", "changes"))
+    options = POLICIES.options(kind)
+    return None if options is None else tuple(o for o in options if o != "changes")
 
 
-def make_policy(kind: str, *, slots_periodic: int, slots_predictive: int, delta: float,
-                field_name: str = "policy.kind", **options: Any) -> Policy:
-    """Build a registered policy from scenario values and its own options.
-
-    An option named like a scenario value (``delta``; ``slots`` for the policy's own slot
-    count) overrides it for this policy. ``changes = "detected"`` works for every kind:
-    a kind whose factory takes ``changes`` (the adaptive policy) handles it; any other
-    policy is wrapped by :func:`commsched.detection.detected` (its estimators learn
-    changes by detection; ``"<name>-detected"`` unless a ``name`` is given).
-
-    Parameters
-    ----------
-    kind : str
-        A registered kind (:func:`policy_kinds`).
-    slots_periodic, slots_predictive : int
-        The network's ``K_per`` and ``K_pred``.
-    delta : float
-        Trigger threshold.
-    field_name : str
-        Dotted path named in error messages.
-    **options
-        The policy's own options from its ``[[policy]]`` table.
-
-    Raises
-    ------
-    ConfigError
-        For an unknown kind, an unknown option (the message lists the valid ones) or an
-        invalid value.
-    """
-    check_choice(field_name, kind, policy_kinds())
-    table = field_name.rsplit(".", 1)[0]
-    from ..detection import CHANGES, detected
-    changes = check_choice(f"{table}.changes", options.pop("changes", "known"), CHANGES)
-    import inspect
-    if "changes" in inspect.signature(_REGISTRY[kind]).parameters:
-        options["changes"] = changes
-    allowed = policy_options(kind)
-    if allowed is not None:
-        for key in options:
-            if key not in allowed:
-                raise ConfigError(f"{table}.{key}: unknown option of a {kind!r} policy; "
-                                  f"expected one of: kind, {', '.join(allowed)}")
-    if "delta" in options:
-        from ..errors import check_real
-        delta = check_real(f"{table}.delta", options.pop("delta"), minimum=0.0)
-    try:
-        policy = _REGISTRY[kind](slots_periodic=slots_periodic,
-                                 slots_predictive=slots_predictive, delta=delta, **options)
-    except TypeError as exc:  # an option the factory does not take
-        raise ConfigError(f"{table}: invalid options for a {kind!r} policy ({exc})") from None
-    if changes == "detected" and getattr(policy, "changes", "known") != "detected":
-        policy = detected(policy, name=options.get("name"))
-    return policy
+def policy_budget(kind: str) -> tuple[str, ...]:
+    """The ``[network]`` slot counts a policy of ``kind`` draws on (:attr:`Policy.budget`
+    of the class its factory builds; ``("slots_periodic",)`` where that is not known)."""
+    return tuple(POLICIES.fact(kind, "budget", ("slots_periodic",)))
 
 
 def check_policy(policy: Policy, context: PolicyContext, *, steps: int = 50,
@@ -498,7 +468,6 @@ def check_slots(field_name: str, slots: Any, systems: int | None = None) -> int:
     systems : int, optional
         ``N``, when known.
     """
-    from ..errors import check_int
     slots = check_int(field_name, slots, minimum=1)
     if systems is not None and slots >= systems:
         raise ConfigError(f"{field_name}: expected fewer slots than systems (K < N = "

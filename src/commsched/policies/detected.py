@@ -13,28 +13,23 @@ run from the same models: never from the plant's.
 
 :class:`DetectedShapes` does the same for one such scheduler with detected changes
 (``[[policy]] kind = "whittle", changes = "detected"``): its shape is recomputed per run
-whenever that run's estimators take a new model.
+whenever that run's estimators take a new model; :func:`detected` makes either from a
+policy. The adaptive policy's own, :class:`~commsched.policies.adaptive.DetectedAdaptive`,
+lives with it (its criterion simulates).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .. import progress
-from ..criteria import simulation_criterion_batch
-from ..seeding import child_seed
-from .adaptive import Adaptive
 from .base import Policy, PolicyContext
 
-__all__ = ["DetectedAdaptive", "DetectedAdaptiveState", "DetectedShapes"]
-
-#: Spawn key, below the policy's seed, of the criterion's evaluations at re-identifications.
-_REEVALUATION_STREAM = 0x44455445
+__all__ = ["DetectedAdaptiveState", "DetectedShapes", "PerRunStages", "detected"]
 
 
 @dataclass(eq=False)
@@ -72,7 +67,7 @@ class DetectedAdaptiveState:
                      for segment in getattr(state, "segments", ()))
 
 
-class _PerRunStages:
+class PerRunStages:
     """The stages of a policy whose runs each follow one of ``candidates`` (shaped
     policies), with the state :class:`DetectedAdaptiveState`."""
 
@@ -141,112 +136,12 @@ class _PerRunStages:
         return candidate.init(known)
 
 
-class DetectedAdaptive(_PerRunStages, Adaptive):
-    """Switch between the candidates per run, at re-identifications.
-
-    Made by ``Adaptive(..., changes="detected")`` (same options as
-    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
-    numpy engine: its criterion runs between steps, for each run whose models changed.
-    """
-
-    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
-        # The first decision's simulations report as the criterion's, like the
-        # known-change policy's.
-        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
-                 else nullcontext())
-        with stage:
-            choice, details = self.decide(context.plant.parameters(0),
-                                          child_seed(context.seed, 0), context.channel_at(0),
-                                          context.reset)
-        return self._initial_state(context, self._index(choice),
-                                   {"step": 0, "choice": choice, "details": details})
-
-    def transmit(self, step: int, squared_error: np.ndarray,
-                 state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
-        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
-                           / state.choice.size)
-        return super().transmit(step, squared_error, state)
-
-    def _index(self, name: str) -> int:
-        return [c.name for c in self.candidates].index(name)
-
-    def reidentified(self, step: int, runs: np.ndarray, models: Any,
-                     state: DetectedAdaptiveState) -> DetectedAdaptiveState:
-        """Re-evaluate the criterion for each run in ``runs`` on the models its network
-        knows from ``step`` on; a chosen candidate whose shapes come from the model is
-        recomputed from them."""
-        context = state.context
-        choice = state.choice.copy()
-        runs = [int(run) for run in np.asarray(runs).tolist()]
-        seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
-                 for run in runs]
-        channel = context.channel_at(step)
-        # The criterion's own simulations are no steps of the running one: they report
-        # nothing (a stage opened inside a running one would advance it).
-        with progress.reporting(None):
-            choices = self._choices(runs, models, seeds, channel, context.reset)
-            for run, name in zip(runs, choices, strict=True):
-                choice[run] = self._index(name)
-                state.own.pop(run, None)
-                candidate = self.candidates[choice[run]]
-                if getattr(candidate, "shape_from_model", False):
-                    state.own[run] = self._recomputed(candidate, context, models(run),
-                                                      channel)
-        state.switches += int(np.sum(choice != state.choice))
-        state.evaluations += len(runs)
-        state.choice = choice
-        return state
-
-    def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
-                 reset: str) -> list[str]:
-        """The criterion's choice for each run in ``runs`` on its models."""
-        if self.criterion == "simulation" and self.default_candidates:
-            # One simulation for all these runs' models (each with its own noise).
-            return [choice for choice, _ in simulation_criterion_batch(
-                [models(run) for run in runs], self.delta, self.round_robin.slots,
-                self.predictive.slots, seeds=seeds, horizon=self.horizon,
-                runs=self.criterion_runs, objective=self.objective, channel=channel,
-                reset=reset)]
-        return [self.decide(models(run), seed, channel, reset)[0]
-                for run, seed in zip(runs, seeds, strict=True)]
-
-    def lower(self, context: PolicyContext, state: Any) -> str:
-        return ("adaptive with changes = 'detected' decides per run whenever a model is "
-                "re-identified (its criterion runs in Python between steps)")
-
-    def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
-        """The first decision, the re-evaluations and the share of runs on each
-        candidate (predictive triggering's, for the paper's two), for the summary."""
-        share = np.asarray(state.share).reshape(-1, len(self.candidates))
-        names = [c.name for c in self.candidates]
-
-        def summary(column: np.ndarray) -> dict[str, float | None]:
-            return {"first_step": float(column[0]) if column.size else None,
-                    "last_step": float(column[-1]) if column.size else None,
-                    "mean": float(column.mean()) if column.size else None}
-
-        out: dict[str, Any] = {"criterion": self.criterion, "changes": "detected"}
-        if not self.default_candidates:
-            out["candidates"] = names
-        out.update({"decisions": [state.first], "reevaluations": state.evaluations,
-                    "switches": state.switches})
-        if self.default_candidates:
-            predictive = share[:, names.index(self.predictive.name)]
-            out["predictive_share"] = summary(predictive)
-            out["predictive_share_per_step"] = predictive.tolist()
-        else:
-            out["shares"] = {name: summary(share[:, j]) for j, name in enumerate(names)}
-            out["share_per_step"] = {name: share[:, j].tolist()
-                                     for j, name in enumerate(names)}
-        return out
-
-
-class DetectedShapes(_PerRunStages, Policy):
+class DetectedShapes(PerRunStages, Policy):
     """A scheduler whose shape comes from the model, with detected changes: per run, the
     shape is recomputed from the models the run's estimators take (its sensors'
     announcements), from the step they take them.
 
-    Made by :func:`commsched.detection.detected` (and ``changes = "detected"``) for a
+    Made by :func:`detected` (and ``changes = "detected"``) for a
     :class:`~commsched.policies.base.ShapedPolicy` with ``shape_from_model = True``
     (``optimised-periodic``, ``whittle``). At first every run has the shape of the model of
     step 0. Runs on the numpy engine: the shapes are computed between steps.
@@ -287,3 +182,27 @@ class DetectedShapes(_PerRunStages, Policy):
         """How many shapes were recomputed, and in how many runs."""
         return {"changes": "detected", "recomputed_shapes": state.evaluations,
                 "runs_recomputed": len(state.own)}
+
+
+def detected(policy: Any, name: str | None = None) -> Any:
+    """A copy of ``policy`` whose estimators learn changes by detection.
+
+    Its remote estimators predict with the models the sensors re-identify and announce
+    (``changes = "detected"``), instead of the plant's model. Its scheduler knows the model
+    of step 0 only; one whose shape comes from the model (``shape_from_model``: an
+    optimised periodic table, a Whittle index) recomputes it per run from the announced
+    models (:class:`DetectedShapes`).
+
+    Parameters
+    ----------
+    policy : Policy
+    name : str, optional
+        Result name; ``"<name>-detected"`` by default.
+    """
+    name = name if name is not None else f"{policy.name}-detected"
+    if getattr(policy, "shape_from_model", False):
+        return DetectedShapes(policy, name)
+    out = copy.copy(policy)
+    out.changes = "detected"
+    out.name = name
+    return out

@@ -52,6 +52,7 @@ from ..bounds import (
     schedule_expectation,
     stationary_costs,
 )
+from ..channels import IndependentLoss
 from ..errors import CommschedError, check_choice, check_int
 from ..systems.base import SystemParameters
 from .base import PolicyContext, ShapedState, SlottedPolicy, access_keys, register_policy
@@ -778,7 +779,6 @@ class OptimisedPeriodic(SlottedPolicy):
             a channel without a closed form is treated as ideal (noted in the result).
         reset : {"noise", "zero"}
         """
-        from ..channels import IndependentLoss
         systems = parameters.systems
         shape = None if channel is None else channel.lower(systems)
         notes = []

@@ -39,9 +39,10 @@ class RandomPriority(SlottedPolicy):
 
     slots_field = "slots_predictive"
     default_name = "random-priority"
+    ranks_by = "random_priority"
 
     def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, "random_priority")
+        return TopK(self.slots, self.ranks_by)
 
 
 @register_policy("random-priority")

@@ -88,9 +88,10 @@ class Predictive(SlottedPolicy):
 
     slots_field = "slots_predictive"
     default_name = "predictive"
+    ranks_by = "squared_error"
 
     def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, "squared_error")
+        return TopK(self.slots, self.ranks_by)
 
 
 @register_policy("round-robin")

@@ -32,11 +32,22 @@ from typing import Literal
 
 import numpy as np
 
+from ..channels import channel_uniforms
+
 __all__ = ["SCORES", "CyclicTable", "RandomAccess", "Segment", "TopK", "exponentials",
            "priority_keys", "top_k_mask"]
 
 #: Scores a :class:`TopK` shape can rank by.
 SCORES = ("squared_error", "age", "age_lookup", "random_priority")
+
+
+def score_memory(score: str | None) -> int:
+    """Bytes per run and system that the compiled engine keeps for a top-K of ``score``
+    besides the errors: the score itself unless it is the squared error (float64), and
+    the ages where it follows them (int64)."""
+    if score is None or score == "squared_error":
+        return 0
+    return 16 if score in ("age", "age_lookup") else 8
 
 # -ln(1 - u) in basic arithmetic only (+, -, *, / and an exact frexp), which numpy and the
 # compiled kernels round identically; the libraries' own log may differ in the last bit.
@@ -102,7 +113,6 @@ def priority_keys(squared_error: np.ndarray, step: int, key: np.uint64) -> np.nd
     -------
     ndarray, shape (R, N)
     """
-    from ..channels import channel_uniforms
     runs, systems = squared_error.shape
     run, system = np.indices((runs, systems)).reshape(2, -1)
     u = channel_uniforms(key, step, runs, systems, run, system).reshape(runs, systems)
@@ -336,7 +346,6 @@ class RandomAccess:
     def attempts(self, step: int, squared_error: np.ndarray, delta: float,
                  keys: np.ndarray) -> np.ndarray:
         """Boolean mask (R, N) of the messages sent at ``step``."""
-        from ..channels import channel_uniforms
         runs, systems = squared_error.shape
         triggered = np.nonzero(squared_error >= delta)
         sent = np.zeros((runs, systems), dtype=bool)
@@ -347,7 +356,6 @@ class RandomAccess:
 
     def survivors(self, step: int, sent: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """The sent messages that are alone on their channel, shape (R, N)."""
-        from ..channels import channel_uniforms
         runs, systems = sent.shape
         run, system = np.nonzero(sent)
         alone = np.zeros_like(sent)

@@ -20,11 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .. import resources
 from ..errors import ConfigError, check_int
 from ..experiments.scenario import Scenario, build_policies
 from ..policies.adaptive import Adaptive
 from ..progress import Reporter
+from ..resources import USABLE_FRACTION, _format_seconds, available_memory, estimate, format_bytes
 from .analysis import summarise
+from .plot import phase_diagram
 from .spec import Sweep, Task
 from .store import SweepStore
 from .tasks import compute_criteria, compute_runs
@@ -95,7 +98,6 @@ def _task_cost(sweep: Sweep, task: Task) -> float:
     if task.kind == "runs":
         return task.runs * settings.steps * settings.systems * len(point.policy)
     # The simulation criterion: 2 schemes, 200 steps, its runs on its (maybe smaller) fleet.
-    from ..resources import estimate
     return estimate(point, simulation=False, files=False).system_steps
 
 
@@ -124,7 +126,6 @@ class SweepSize:
 
     def describe(self) -> str:
         """Two lines: the largest task's memory, the whole sweep's serial time."""
-        from ..resources import _format_seconds, format_bytes
         task = self.largest
         return (f"largest task (grid point {self.point}): peak memory about "
                 f"{format_bytes(task.memory)}\n  whole sweep: about "
@@ -139,7 +140,6 @@ def size_sweep(sweep: Sweep) -> SweepSize:
     ----------
     sweep : Sweep
     """
-    from .. import resources
     largest, where, steps = None, 0, 0
     for point, scenario in enumerate(sweep.points):
         chunk = resources.estimate(scenario, runs=min(sweep.runs_per_task,
@@ -148,16 +148,15 @@ def size_sweep(sweep: Sweep) -> SweepSize:
         criteria = resources.estimate(scenario, simulation=False, files=False)
         chunks = math.ceil(scenario.scenario.runs / sweep.runs_per_task)
         steps += chunks * chunk.system_steps + criteria.system_steps  # and its criteria
-        for estimate in (chunk, criteria):
-            if largest is None or estimate.memory > largest.memory:
-                largest, where = estimate, point
+        for part in (chunk, criteria):
+            if largest is None or part.memory > largest.memory:
+                largest, where = part, point
     return SweepSize(largest, where, steps)
 
 
 def check_sweep_size(sweep: Sweep) -> SweepSize:
     """Refuse a sweep with a task that cannot fit in this machine's memory, naming the grid
     point (before any folder is created or Dask started); return the sizes."""
-    from .. import resources
     size = size_sweep(sweep)
     values = ", ".join(f"{path} = {value!r}" for path, value in sweep.values(size.point).items())
     resources.check(size.largest, what=f"sweep grid point {size.point}"
@@ -277,7 +276,6 @@ def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler:
         workers = 1 if seconds < IN_PROCESS_SECONDS or cores < 2 else min(cores, len(pending))
         if workers > 1 and size is not None:
             # As many worker processes as the largest task fits into memory side by side.
-            from ..resources import USABLE_FRACTION, available_memory
             room = available_memory()
             if room is not None:
                 fits = int(USABLE_FRACTION * room // max(size.largest.memory, 1))
@@ -414,7 +412,6 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
         summary = summarise(sweep, store.read(sweep, "runs"), store.read(sweep, "criteria"))
         figure = None
         if plot:
-            from .plot import phase_diagram
             figure = phase_diagram(sweep, summary)
         files = store.write_outputs(summary, figure)
         if figure is not None:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..plotting import _pyplot
+from ..plotting import POLICY_STYLES, _pyplot
 from .spec import Sweep
 
 __all__ = ["best_diagram", "detection_diagram", "phase_diagram", "plot_best_diagram",
@@ -245,7 +245,6 @@ def _policy_order(summary: pd.DataFrame) -> list[str]:
 def _policy_colours(policies: list[str]) -> dict[str, Any]:
     """One colour per policy: the built-in styles' colours first, then a qualitative map."""
     plt = _pyplot()
-    from ..plotting import POLICY_STYLES
     # tab20 hues other than the built-in styles' blue, red, green and grey, dark then light.
     palette = [plt.get_cmap("tab20")(i) for i in (8, 2, 18, 10, 12, 16, 9, 3, 19, 11, 13, 17)]
     colours, spare = {}, iter(palette * 3)

@@ -32,7 +32,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import itertools
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -42,8 +41,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..experiments.config import Choice, Integer, Record, Table, Text, Value, entry
 from ..experiments.scenario import Scenario, build_policies, read_toml
+from ..experiments.sweep_table import (
+    Axis,
+    PlotSettings,
+    SweepSection,
+    axis_field,
+    canonical,
+)
 from ..policies.base import detects_changes
 from ..seeding import stream
 
@@ -60,58 +65,6 @@ COMPARED = ("round-robin", "predictive")
 #: near 10% or below, and a sweep still has many tasks to spread over the workers.
 TASK_SYSTEM_STEPS = 8_000_000
 _STREAM_RUNS, _STREAM_CRITERIA = 0, 1
-SCALES = ("relative", "absolute")
-#: What the diagram shows: the paired difference round-robin minus predictive triggering,
-#: which of the sweep's policies has the lowest error (a categorical map), or how fast the
-#: sensors of detecting policies detect a change (and their false alarms).
-SHOWS = ("difference", "best", "detection")
-
-
-def _canonical(value: Any) -> str:
-    """JSON text that is equal exactly when two values are equal (dict order aside)."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"))
-
-
-def _axis_field(path: str) -> str:
-    return f'sweep.axes."{path}"'
-
-
-@dataclass(frozen=True)
-class Axis:
-    """One swept scenario field: a dotted path and its values, in file order."""
-
-    path: str
-    values: tuple[Any, ...]
-
-
-@dataclass(frozen=True, eq=False)
-class PlotSettings(Record):
-    """``[sweep.plot]``: what the phase diagram shows.
-
-    Attributes
-    ----------
-    x, y : str or None
-        Axis paths on the horizontal and vertical axes (``y`` is None for a one-axis sweep,
-        both for a single point). Further axes become one panel per combination.
-    phase : int
-        Phase (interval between change steps, 0-based) whose errors are compared.
-    scale : {"relative", "absolute"}
-        Colour by ``(RR - pred) / max(RR, pred)`` or by the difference itself.
-    show : {"difference", "best", "detection"}
-        The round-robin minus predictive difference (needs policies of those names),
-        which policy has the lowest error in each cell (any two or more policies), or the
-        sensors' mean detection delay of the change at the phase's start and their false
-        alarms (needs a policy with ``changes = "detected"`` and a change).
-    """
-
-    x: str | None = entry(Text(), None, doc="axis on the horizontal axis (default: the first)")
-    y: str | None = entry(Text(), None, doc="axis on the vertical axis (default: the second)")
-    phase: int = entry(Integer(minimum=0), 0, doc="phase whose errors are compared")
-    scale: str = entry(Choice(SCALES), "relative",
-                       doc="colour by the relative or the absolute difference")
-    show: str = entry(Choice(SHOWS), "difference",
-                      doc="the round-robin minus predictive difference, the best policy, "
-                          "or the detection of a change")
 
 
 @dataclass(frozen=True)
@@ -146,58 +99,6 @@ class Task:
         """JSON-ready form for the manifest."""
         return {"id": self.id, "kind": self.kind, "point": self.point, "chunk": self.chunk,
                 "first_run": self.first_run, "runs": self.runs}
-
-
-class Axes(Value):
-    """``[sweep.axes]``: dotted scenario paths to non-empty lists of distinct values."""
-
-    def check(self, field: str, value: Any) -> tuple[Axis, ...]:
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{field}: expected a table of dotted scenario paths to value "
-                              f"lists, got {type(value).__name__}")
-        axes = []
-        for path, values in value.items():
-            name = _axis_field(path)
-            if not isinstance(values, list):
-                raise ConfigError(f"{name}: expected a list of values, got {values!r}")
-            if not values:
-                raise ConfigError(f"{name}: expected a non-empty list of values, got []")
-            seen: set[str] = set()
-            for item in values:
-                key = _canonical(item)
-                if key in seen:
-                    raise ConfigError(f"{name}: expected distinct values, got {item!r} twice")
-                seen.add(key)
-            axes.append(Axis(str(path), tuple(values)))
-        return tuple(axes)
-
-    def schema(self) -> dict[str, Any]:
-        return {"type": "object",
-                "propertyNames": {"pattern": r"^[a-z_]+(\.[A-Za-z0-9_]+)+$"},
-                "additionalProperties": {"type": "array", "minItems": 1}}
-
-
-@dataclass(frozen=True, kw_only=True, eq=False)
-class SweepSection(Record):
-    """``[sweep]``: the grid over scenario fields, its seed, its task size and its plot.
-
-    Attributes
-    ----------
-    seed : int, optional
-        Monte-Carlo seed of the whole sweep (default: ``scenario.seed``).
-    runs_per_task : int, optional
-        Replicates simulated together in one task (default: sized).
-    axes : tuple of Axis
-    plot : PlotSettings, optional
-    """
-
-    seed: int | None = entry(Integer(minimum=0), None,
-                             doc="Monte-Carlo seed of the sweep (default: scenario.seed)")
-    runs_per_task: int | None = entry(Integer(minimum=1), None,
-                                      doc="replicates per task (default: sized to the work)")
-    axes: tuple[Axis, ...] = entry(Axes(), (), doc="dotted scenario paths -> values; the "
-                                                   "grid is their product")
-    plot: Any = entry(Table(PlotSettings.schema), None, doc="what the phase diagram shows")
 
 
 def _sweepable(scenario: Scenario, show: str = "difference") -> Scenario:
@@ -245,7 +146,7 @@ def _check_point(base: Scenario, assignment: dict[str, Any], point: int,
             try:
                 _sweepable(base.replace({path: value}), show)
             except ConfigError as alone:
-                raise ConfigError(f"{_axis_field(path)} = {value!r}: makes the scenario "
+                raise ConfigError(f"{axis_field(path)} = {value!r}: makes the scenario "
                                   f"invalid: {alone}") from None
         combination = ", ".join(f"{p} = {v!r}" for p, v in assignment.items())
         raise ConfigError(f"sweep.axes: grid point {point} ({combination}) makes the "
@@ -397,7 +298,7 @@ class Sweep:
     @functools.cached_property
     def digest(self) -> str:
         """SHA-256 of :meth:`resolved` (canonical JSON): equal exactly for equal sweeps."""
-        return hashlib.sha256(_canonical(self.resolved()).encode()).hexdigest()
+        return hashlib.sha256(canonical(self.resolved()).encode()).hexdigest()
 
 
 def load_sweep(path: str | Path) -> Sweep:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CommschedError, ConfigError
+from ..version import __version__
 from .spec import Sweep, Task
 
 __all__ = ["SweepStore"]
@@ -162,7 +163,6 @@ class SweepStore:
             (self.directory / name).unlink(missing_ok=True)
 
     def _write_manifest(self, sweep: Sweep) -> None:
-        from .. import __version__
         manifest = {
             "format": sweep.resolved()["format"],
             "commsched_version": __version__,

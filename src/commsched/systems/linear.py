@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from .._fast.layout import chunk_generators, draw_phase_noise, noise_layout
 from ..errors import ConfigError, as_matrix_stack, check_covariance, check_int, check_mean
 from .base import SystemParameters, noise_factor
 
@@ -246,7 +247,6 @@ class LinearFleet:
         ``commsched._fast.layout``); ``v = L z + mu`` is computed in a fixed order for the
         same reason.
         """
-        from .._fast.layout import chunk_generators, draw_phase_noise, noise_layout
         layout = noise_layout(runs, self.systems)
         generators = chunk_generators(rng, layout)
         bounds = [*self._phase_starts, steps]

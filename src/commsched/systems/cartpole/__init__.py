@@ -10,24 +10,25 @@ identified matrices, estimation errors):
 
 The estimation error ``||e||^2`` is computed on this state as it is, without scaling.
 
-Three modules, as in dm_control's split of physics and task:
+Four modules, as in dm_control's split of physics and task:
 
 :mod:`~commsched.systems.cartpole.model`
     the MuJoCo model: :class:`CartPoleConstants` (the physical constants of one
     cart-pole), the MJCF of one model holding many cart-poles (no contacts between them)
     and :class:`CartPolePhysics`, its wrapper with named accessors and stepping; every
     MuJoCo call of the package lives there;
+:mod:`~commsched.systems.cartpole.report`
+    what a simulation reports: :class:`BalanceReport` and :class:`PoleFellWarning`;
+:mod:`~commsched.systems.cartpole.simulation`
+    the simulation of a fleet's timeline
+    (:class:`~commsched.systems.cartpole.simulation.Rollout`) and the least-squares
+    identification of the closed loop of every phase
+    (:func:`~commsched.systems.cartpole.simulation.identify_phase`, with its JSON report);
 :mod:`~commsched.systems.cartpole.fleet`
     the controlled fleet, :class:`CartPoleFleet`, the
     :class:`~commsched.systems.base.Plant`: local LQR control with a sine added to the
-    input, input noise, mass changes, the held-cart load disturbance, the simulation
-    (:class:`~commsched.systems.cartpole.fleet.Rollout`) and the least-squares
-    identification of the closed loop of every phase
-    (:func:`~commsched.systems.cartpole.fleet.identify_phase`);
-:mod:`~commsched.systems.cartpole.report`
-    its report: :class:`BalanceReport`, :class:`PoleFellWarning` and the JSON-ready
-    identification and balance sections that :meth:`CartPoleFleet.report` returns for
-    ``summary.json``.
+    input, input noise, mass changes, the held-cart load disturbance, and the ``plant``
+    section of ``summary.json`` that :meth:`CartPoleFleet.report` returns.
 
 Why the estimators use an autonomous model: in the paper's setting (Fig. 1) the network
 carries only states; the remote estimator predicts with ``xhat(k+1) = A xhat(k)`` (paper

@@ -1,0 +1,219 @@
+"""The package's layers (``pyproject.toml``, ``[tool.commsched.layers]``; drawn in
+``docs/architecture.md``): a module imports only from layers below its own, imports inside
+functions included, and no import of the package's own modules hides in a function except
+the command line's lazy loading and modules that load numba, dask or MuJoCo (each
+commented). The check reads every module's syntax tree, so it needs nothing installed.
+"""
+
+from __future__ import annotations
+
+import ast
+import shutil
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCE = ROOT / "src"
+#: Third-party packages whose import is heavy enough to load lazily.
+HEAVY = ("numba", "dask", "distributed", "mujoco")
+#: Modules that load the package's other modules lazily (the command line).
+LAZY_LOADERS = ("commsched.cli",)
+
+
+@dataclass(frozen=True)
+class Import:
+    """One import statement's target among the package's modules."""
+
+    module: str          # the importing module
+    target: str          # the imported module
+    line: int
+    in_function: bool
+    commented: bool      # a comment on the line or the line above
+
+
+def modules(source: Path) -> dict[str, Path]:
+    """Every module of the package under ``source``, by dotted name."""
+    out = {}
+    for path in sorted((source / "commsched").rglob("*.py")):
+        parts = list(path.relative_to(source).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
+    return out
+
+
+def _resolve(name: str, known: dict[str, Path]) -> str | None:
+    while name not in known and "." in name:
+        name = name.rsplit(".", 1)[0]
+    return name if name in known else None
+
+
+def imports(source: Path) -> list[Import]:
+    """Every import of one of the package's modules by another, as the interpreter resolves
+    it (``from . import x`` imports the module ``x`` where there is one)."""
+    known = modules(source)
+    out = []
+    for module, path in known.items():
+        text = path.read_text()
+        lines = text.splitlines()
+        tree = ast.parse(text)
+        import_lines = {line for node in ast.walk(tree)
+                        if isinstance(node, (ast.Import, ast.ImportFrom))
+                        for line in range(node.lineno, node.end_lineno + 1)}
+        package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+
+        def visit(node: ast.AST, in_function: bool) -> None:
+            for child in ast.iter_child_nodes(node):
+                inner = in_function or isinstance(child, (ast.FunctionDef,
+                                                          ast.AsyncFunctionDef, ast.Lambda))
+                if isinstance(child, (ast.Import, ast.ImportFrom)):
+                    targets = []
+                    if isinstance(child, ast.Import):
+                        targets = [alias.name for alias in child.names]
+                    else:
+                        if child.level:
+                            base = package[:len(package) - child.level + 1]
+                            origin = ".".join(base + ([child.module] if child.module else []))
+                        else:
+                            origin = child.module or ""
+                        targets = [f"{origin}.{alias.name}" if f"{origin}.{alias.name}" in known
+                                   else origin for alias in child.names]
+                    line = child.lineno
+                    # A comment on the statement, or above the imports it stands among.
+                    above = line - 1
+                    while above in import_lines:
+                        above -= 1
+                    commented = any("#" in lines[j - 1]
+                                    for j in range(line, child.end_lineno + 1)) or (
+                        above >= 1 and lines[above - 1].strip().startswith("#"))
+                    for target in dict.fromkeys(targets):
+                        resolved = _resolve(target, known) if target.startswith(
+                            "commsched") else None
+                        if resolved is not None and resolved != module:
+                            out.append(Import(module, resolved, line, inner, commented))
+                visit(child, inner)
+
+        visit(tree, False)
+    return out
+
+
+def layers(pyproject: Path = ROOT / "pyproject.toml") -> list[list[str]]:
+    """The layers, lowest first, each a list of entries (``=name``: that module alone)."""
+    table = tomllib.loads(pyproject.read_text())["tool"]["commsched"]["layers"]
+    return [[entry.strip() for entry in row.split("|")] for row in reversed(table["order"])]
+
+
+def layer_of(module: str, order: list[list[str]]) -> int | None:
+    """The layer of ``module``: that of the longest entry naming it or a package above it."""
+    best, found = -1, None
+    for level, row in enumerate(order):
+        for entry in row:
+            exact = entry.startswith("=")
+            name = entry.lstrip("=")
+            if module == name or (not exact and module.startswith(name + ".")):
+                if len(name) > best:
+                    best, found = len(name), level
+    return found
+
+
+def heavy_modules(source: Path) -> set[str]:
+    """The package's modules that import numba, dask or MuJoCo at module level."""
+    out = set()
+    for module, path in modules(source).items():
+        for node in ast.parse(path.read_text()).body:
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            if any(name.split(".")[0] in HEAVY for name in names):
+                out.add(module)
+    return out
+
+
+def violations(source: Path = SOURCE, pyproject: Path = ROOT / "pyproject.toml"
+               ) -> list[str]:
+    """What breaks the layers under ``source``: modules in no layer, imports of a layer
+    above, and imports hidden in functions."""
+    order = layers(pyproject)
+    heavy = heavy_modules(source)
+    out = [f"{module}: in no layer of pyproject.toml" for module in modules(source)
+           if layer_of(module, order) is None]
+    for found in imports(source):
+        own, theirs = layer_of(found.module, order), layer_of(found.target, order)
+        if own is not None and theirs is not None and theirs > own:
+            out.append(f"{found.module}:{found.line} imports {found.target}, a layer above")
+        if found.in_function:
+            allowed = found.module in LAZY_LOADERS or found.target in heavy
+            if not allowed:
+                out.append(f"{found.module}:{found.line} imports {found.target} inside a "
+                           f"function")
+            elif not found.commented:
+                out.append(f"{found.module}:{found.line} imports {found.target} lazily "
+                           f"without a comment saying why")
+    return out
+
+
+def cycles(source: Path = SOURCE) -> list[list[str]]:
+    """Groups of modules that import each other in a circle (strongly connected)."""
+    graph: dict[str, set[str]] = {module: set() for module in modules(source)}
+    for found in imports(source):
+        graph[found.module].add(found.target)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out = []
+
+    def connect(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for other in graph[node]:
+            if other not in index:
+                connect(other)
+                low[node] = min(low[node], low[other])
+            elif other in stack:
+                low[node] = min(low[node], index[other])
+        if low[node] == index[node]:
+            group = []
+            while True:
+                member = stack.pop()
+                group.append(member)
+                if member == node:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group))
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 10_000))
+    try:
+        for node in sorted(graph):
+            if node not in index:
+                connect(node)
+    finally:
+        sys.setrecursionlimit(limit)
+    return out
+
+
+def test_every_module_imports_only_from_layers_below():
+    assert violations() == []
+
+
+def test_no_modules_import_each_other_in_a_circle():
+    assert cycles() == []
+
+
+def test_a_planted_upward_import_fails_the_check(tmp_path):
+    shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
+    errors = tmp_path / "commsched" / "errors.py"
+    errors.write_text(errors.read_text() + "\n\ndef _planted():\n    from .engine import simulate\n"
+                      "    return simulate\n")
+    found = violations(tmp_path)
+    assert any("commsched.errors:" in v and "imports commsched.engine, a layer above" in v
+               for v in found), found
+    assert any("commsched.errors:" in v and "inside a function" in v for v in found), found
+    assert cycles(tmp_path), "the planted import closes a circle"
+
+
+def test_a_module_outside_the_layers_fails_the_check(tmp_path):
+    shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
+    (tmp_path / "commsched" / "stray.py").write_text("")
+    assert "commsched.stray: in no layer of pyproject.toml" in violations(tmp_path)
