@@ -114,6 +114,9 @@ class Adaptive(ShapedPolicy):
         ``"adaptive-bound-detected"``.
     """
 
+    #: Its candidates draw on either slot count (predictive triggering on ``K_pred``).
+    budget = ("slots_periodic", "slots_predictive")
+
     def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
         # Detection makes another policy of the same options (decisions per run).
         if cls is Adaptive and changes == "detected":

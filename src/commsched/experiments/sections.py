@@ -1,0 +1,451 @@
+"""The records of the scenario's sections that describe the plant, the horizon and the
+network: ``[scenario]``, ``[dynamics]``, ``[noise]``, ``[[change]]``, ``[network]`` and
+``[expect]``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..channels import channel_kinds, channel_options
+from ..errors import (
+    ConfigError,
+    as_matrix_stack,
+    check_choice,
+    check_covariance,
+    check_mean,
+)
+from ..pipeline import RESETS
+from .records import (
+    Boolean,
+    Choice,
+    Fraction,
+    Frozen,
+    Indices,
+    Integer,
+    ListOf,
+    Numbers,
+    Real,
+    Record,
+    Table,
+    Text,
+    as_table,
+    entry,
+    freeze,
+)
+
+__all__ = ["EXPECT_WINNERS", "ChangeSection", "ExpectSection", "GaussianNoise", "MatricesDynamics",
+           "RandomUniformDynamics", "ScenarioSection", "TwoLevelNoise", "parse_noise"]
+
+#: ``expect.winners`` entries.
+EXPECT_WINNERS = ("tie", "round-robin", "predictive")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ScenarioSection(Record):
+    """``[scenario]``: the fleet's size, the horizon, the Monte-Carlo settings, the threshold.
+
+    Attributes
+    ----------
+    name, description : str
+    systems : int
+        ``N`` (at least 2).
+    state_dim : int
+        ``n``.
+    steps, runs, seed : int
+        Horizon ``T``, Monte-Carlo replicates ``R``, seed of everything random.
+    delta : float
+        Trigger threshold (paper eq. 4) of every policy without its own ``delta``.
+    per_system : bool
+        Keep per-system statistics.
+    reset : {"noise", "zero"}
+        What a delivered message resets the error to: the noise ``v(k)`` (the paper) or zero
+        (the message carries the state at reception); see docs/semantics.md.
+    """
+
+    name: str | None = entry(Text(), None, doc="name of the scenario (output folder, titles)")
+    description: str = entry(Text(), "", doc="free text, copied into summary.json")
+    systems: int = entry(Integer(minimum=2), doc="number of systems N")
+    state_dim: int = entry(Integer(minimum=1), doc="state dimension n")
+    steps: int = entry(Integer(minimum=1), 300, doc="horizon T (steps per run)")
+    runs: int = entry(Integer(minimum=1), 200, doc="Monte-Carlo runs")
+    seed: int = entry(Integer(minimum=0), 1, doc="seed of everything random")
+    delta: float = entry(Real(minimum=0.0), doc="trigger threshold on the squared error")
+    per_system: bool = entry(Boolean(), False, doc="keep per-system statistics")
+    reset: str = entry(Choice(RESETS), "noise",
+                       doc="a delivered message resets the error to the noise v(k) (paper) "
+                           "or to zero")
+
+    @classmethod
+    def parse(cls, field: str, table: Any) -> ScenarioSection:
+        """Read and check the ``[scenario]`` table.
+
+        Parameters
+        ----------
+        field : str
+            Its dotted path, ``"scenario"``.
+        table : any
+        """
+        return cls(**cls.read(field, table))
+
+
+# -- dynamics --------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class RandomUniformDynamics(Record):
+    """``[dynamics] kind = "random-uniform"``: entries of A drawn i.i.d. from U[low, high].
+
+    Attributes
+    ----------
+    kind : str
+    low, high : float
+        Range of the entries.
+    shared : bool
+        One matrix for all systems, or one per system.
+    stable : bool
+        Redraw until the spectral radius is below 1.
+    spectral_radius : float, optional
+        Rescale each drawn matrix to this spectral radius.
+    """
+
+    kind: str = entry(Choice(("random-uniform",)), "random-uniform", doc="plant kind")
+    low: float = entry(Real(), -1.0, doc="lower end of the entries' range")
+    high: float = entry(Real(), 1.0, doc="upper end of the entries' range (> low)")
+    shared: bool = entry(Boolean(), True, doc="one matrix shared by all systems")
+    stable: bool = entry(Boolean(), False,
+                         doc="redraw until the spectral radius is below 1")
+    spectral_radius: float | None = entry(Real(minimum=0.0, strict=True), None,
+                                          doc="rescale A to exactly this spectral radius")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
+              ) -> RandomUniformDynamics:
+        """Read and check the table.
+
+        Parameters
+        ----------
+        field : str
+            ``"dynamics"``.
+        table : any
+        systems, state_dim : int
+            ``N`` and ``n`` (unused: the draw has the right shape by construction).
+        """
+        record = cls(**cls.read(field, table))
+        if not record.high > record.low:
+            raise ConfigError(f"{field}.high: expected a number > {field}.low = {record.low}, "
+                              f"got {record.high}")
+        return record
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MatricesDynamics(Record):
+    """``[dynamics] kind = "matrices"``: A given, one matrix (shared) or one per system.
+
+    Attributes
+    ----------
+    kind : str
+    A : ndarray, shape (n, n) or (N, n, n)
+    """
+
+    kind: str = entry(Choice(("matrices",)), doc="plant kind")
+    A: np.ndarray = entry(Numbers(), doc="one n x n matrix (shared) or a list of N matrices",
+                          missing="dynamics.A: expected a matrix or a list of N matrices, "
+                                  "got nothing")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
+              ) -> MatricesDynamics:
+        """Read and check the table (square matrices of size ``n``, ``N`` of them if a list).
+
+        Parameters
+        ----------
+        field : str
+            ``"dynamics"``.
+        table : any
+        systems, state_dim : int
+            ``N`` and ``n``.
+        """
+        values = cls.read(field, table)
+        A = as_matrix_stack(f"{field}.A", values["A"], systems=systems, state_dim=state_dim)
+        return cls(kind="matrices", A=freeze(A))
+
+
+# -- noise -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GaussianNoise(Record):
+    """``[noise] kind = "gaussian"``: v_i(k) ~ N(mean_i, Sigma_i).
+
+    Attributes
+    ----------
+    kind : str
+    variance : float or ndarray, optional
+        ``Sigma = variance I``: one variance, a list of ``N``, an (n, n) matrix or ``N`` of
+        them (as given; 1.0 when neither this nor ``covariance`` is given).
+    covariance : ndarray, shape (n, n) or (N, n, n), optional
+        One covariance shared by all systems or ``N`` of them, as given (exclusive with
+        ``variance``).
+    mean : float or ndarray, optional
+        A scalar, an ``n``-vector or an (N, n) array (as given).
+    """
+
+    kind: str = entry(Choice(("gaussian",)), "gaussian", doc="noise kind")
+    variance: float | np.ndarray | None = entry(
+        Numbers(), None, doc="variance (Sigma = variance I): a number, a list of N, an n x n "
+                             "matrix or N of them (default 1)")
+    covariance: np.ndarray | None = entry(
+        Numbers(), None, doc="covariance: an n x n matrix or N of them (instead of variance)")
+    mean: float | np.ndarray | None = entry(
+        Numbers(), None, doc="noise mean: a number, a vector of n or an N x n array")
+
+    @classmethod
+    def parse(cls, field: str, table: Mapping, *, systems: int, state_dim: int
+              ) -> GaussianNoise:
+        """Read and check the table against the fleet's ``N`` and ``n``.
+
+        Parameters
+        ----------
+        field : str
+            ``"noise"``.
+        table : mapping
+        systems, state_dim : int
+            ``N`` and ``n``.
+        """
+        values = cls.read(field, table)
+        if "variance" in values and "covariance" in values:
+            raise ConfigError(f"{field}: expected one of {field}.variance or "
+                              f"{field}.covariance, got both")
+        if "covariance" in values:
+            check_covariance(f"{field}.covariance", values["covariance"], systems=systems,
+                             state_dim=state_dim)
+            # Kept as given (one shared matrix stays one): the fleet resolves it.
+            values["covariance"] = freeze(np.asarray(values["covariance"], dtype=float))
+        else:
+            values.setdefault("variance", 1.0)
+            check_covariance(f"{field}.variance", values["variance"], systems=systems,
+                             state_dim=state_dim)
+        if "mean" in values:
+            check_mean(f"{field}.mean", values["mean"], systems=systems, state_dim=state_dim)
+        return cls(**values)
+
+    def covariance_argument(self, systems: int) -> float | np.ndarray:
+        """What :class:`~commsched.LinearFleet` takes as ``covariance``.
+
+        Parameters
+        ----------
+        systems : int
+            ``N`` (unused; the same signature as :meth:`TwoLevelNoise.covariance_argument`).
+        """
+        return np.array(self.covariance) if self.covariance is not None else \
+            np.asarray(self.variance, dtype=float)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TwoLevelNoise(Record):
+    """``[noise] kind = "two-level"``: the last ``round(fraction N)`` systems have their
+    variance multiplied by ``ratio``.
+
+    Attributes
+    ----------
+    kind : str
+    variance : float
+        Variance of the nominal systems.
+    ratio : float
+        Factor of the disturbed systems' variance.
+    fraction : float
+        Fraction of disturbed systems, in [0, 1].
+    mean : float or ndarray, optional
+    """
+
+    kind: str = entry(Choice(("two-level",)), doc="noise kind")
+    variance: float = entry(Real(minimum=0.0), 0.01, doc="variance of the nominal systems")
+    ratio: float = entry(Real(minimum=0.0), 10.0,
+                         doc="factor on the variance of the disturbed systems")
+    fraction: float = entry(Fraction(), 0.1,
+                            doc="fraction of disturbed systems (the last round(fraction N))")
+    mean: float | np.ndarray | None = entry(
+        Numbers(), None, doc="noise mean: a number, a vector of n or an N x n array")
+
+    @classmethod
+    def parse(cls, field: str, table: Mapping, *, systems: int, state_dim: int
+              ) -> TwoLevelNoise:
+        """Read and check the table.
+
+        Parameters
+        ----------
+        field : str
+            ``"noise"``.
+        table : mapping
+        systems, state_dim : int
+            ``N`` and ``n``.
+        """
+        record = cls(**cls.read(field, table))
+        if record.mean is not None:
+            check_mean(f"{field}.mean", record.mean, systems=systems, state_dim=state_dim)
+        return record
+
+    def covariance_argument(self, systems: int) -> np.ndarray:
+        """The ``N`` variances, for :class:`~commsched.LinearFleet`'s ``covariance``.
+
+        Parameters
+        ----------
+        systems : int
+            ``N``.
+        """
+        variances = np.full(systems, self.variance)
+        disturbed = int(round(self.fraction * systems))
+        variances[systems - disturbed:] *= self.ratio
+        return variances
+
+
+NOISE_KINDS: dict[str, type[GaussianNoise] | type[TwoLevelNoise]] = {
+    "gaussian": GaussianNoise, "two-level": TwoLevelNoise}
+
+
+def parse_noise(field: str, table: Any, *, systems: int, state_dim: int
+                ) -> GaussianNoise | TwoLevelNoise:
+    """The ``[noise]`` record of a linear fleet, by its ``kind`` (default ``"gaussian"``).
+
+    Parameters
+    ----------
+    field : str
+        ``"noise"``.
+    table : any
+    systems, state_dim : int
+        ``N`` and ``n``.
+    """
+    table = as_table(field, table)
+    kind = check_choice(f"{field}.kind", table.get("kind", "gaussian"), tuple(NOISE_KINDS))
+    return NOISE_KINDS[kind].parse(field, {**table, "kind": kind}, systems=systems,
+                                   state_dim=state_dim)
+
+
+# -- changes ---------------------------------------------------------------------------------
+
+def _channel_update_schema() -> dict[str, Any]:
+    options: list[str] = []
+    for kind in channel_kinds():
+        options += [o for o in channel_options(kind) if o not in options]
+    properties: dict[str, Any] = {"kind": {"enum": list(channel_kinds()),
+                                           "description": "channel kind from this step on"}}
+    properties.update({o: {"$ref": "#/definitions/probabilities"} for o in options})
+    return {"type": "object", "properties": properties, "additionalProperties": False,
+            "description": "fields of [channel] that change (a new kind starts afresh)"}
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ChangeSection(Record):
+    """``[[change]]`` of a linear fleet: new values from ``step`` on, for some or all systems.
+
+    Attributes
+    ----------
+    step : int
+        In ``1 .. steps - 1``.
+    systems : tuple of int, optional
+        The systems that change (all when omitted).
+    variance, covariance, mean, A : float or ndarray, optional
+        New values, as for :class:`~commsched.Change`.
+    channel : Frozen, optional
+        Fields of ``[channel]`` that change from ``step`` on (for every system).
+    """
+
+    step: int = entry(Integer(), doc="first step with the new values, in 1..steps-1")
+    systems: tuple[int, ...] | None = entry(Indices(), None,
+                                            doc="0-based indices of the changing systems "
+                                                "(default: all)")
+    variance: float | np.ndarray | None = entry(Numbers(), None,
+                                                doc="new variance (one, or one per changing "
+                                                    "system)")
+    covariance: np.ndarray | None = entry(Numbers(), None, doc="new covariance")
+    mean: float | np.ndarray | None = entry(Numbers(), None, doc="new noise mean")
+    A: np.ndarray | None = entry(Numbers(), None,
+                                 doc="new A: one matrix or one per changing system")
+    channel: Frozen | None = entry(Table(_channel_update_schema), None,
+                                   doc="channel fields that change from this step on")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int, steps: int
+              ) -> ChangeSection:
+        """Read and check one change table.
+
+        Parameters
+        ----------
+        field : str
+            ``"change[j]"``.
+        table : any
+        systems, state_dim, steps : int
+            ``N``, ``n`` and ``T``.
+        """
+        values = cls.read(field, table)
+        step = values["step"]
+        if not 0 < step < steps:
+            raise ConfigError(f"{field}.step: expected a step in 1..{steps - 1} (inside the "
+                              f"horizon scenario.steps = {steps}), got {step}")
+        indices = values.get("systems")
+        if indices is not None:
+            bad = [i for i in indices if not 0 <= i < systems]
+            if bad:
+                raise ConfigError(f"{field}.systems: expected indices in 0..{systems - 1}, "
+                                  f"got {bad[0]}")
+        count = systems if indices is None else len(indices)
+        if "variance" in values and "covariance" in values:
+            raise ConfigError(f"{field}: expected one of variance or covariance, got both")
+        for key in ("variance", "covariance"):
+            if key in values:
+                check_covariance(f"{field}.{key}", values[key], systems=count,
+                                 state_dim=state_dim)
+        if "mean" in values:
+            check_mean(f"{field}.mean", values["mean"], systems=count, state_dim=state_dim)
+        if "A" in values:
+            A = as_matrix_stack(f"{field}.A", values["A"], state_dim=state_dim)
+            if A.ndim == 3 and A.shape[0] != count:
+                raise ConfigError(f"{field}.A: expected {count} matrices, one per changed "
+                                  f"system, got {A.shape[0]}")
+        return cls(**values)
+
+
+# -- expectations ----------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ExpectSection(Record):
+    """``[expect]``: the paper's claim about the scenario, checked after a run.
+
+    Attributes
+    ----------
+    winners : tuple of str
+        Per phase ``"tie"``, ``"round-robin"`` or ``"predictive"``.
+    tie_tolerance : float
+        Relative difference below which the schemes count as close.
+    claim : str
+        The claim in words.
+    """
+
+    winners: tuple[str, ...] = entry(ListOf(Choice(EXPECT_WINNERS)),
+                                     doc="expected winner per phase")
+    tie_tolerance: float = entry(Real(minimum=0.0), 0.1,
+                                 doc="relative difference below which the schemes tie")
+    claim: str = entry(Text(), "", doc="the claim in words")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, phases: int) -> ExpectSection | None:
+        """Read the table (``None`` for an empty one); one winner per phase.
+
+        Parameters
+        ----------
+        field : str
+            ``"expect"``.
+        table : any
+        phases : int
+            Number of phases of the scenario.
+        """
+        table = as_table(field, table)
+        if not table:
+            return None
+        if not isinstance(table.get("winners"), (list, tuple)) or \
+                len(table["winners"]) != phases:
+            raise ConfigError(f"{field}.winners: expected a list of {phases} entries (one per "
+                              f"phase), got {table.get('winners')!r}")
+        return cls(**cls.read(field, table))
