@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, check_choice, check_real
+from .registry import CHANNELS
 
 __all__ = ["Bernoulli", "Channel", "ChannelContext", "GilbertElliott", "Ideal",
            "IndependentLoss", "MarkovLoss", "channel_kinds", "channel_uniforms",
@@ -320,35 +321,40 @@ class GilbertElliott(Channel):
 
 # -- registry ------------------------------------------------------------------------------
 
-_REGISTRY: dict[str, tuple[Callable[..., Channel], tuple[str, ...]]] = {}
-
-
-def register_channel(kind: str, options: Sequence[str]
+def register_channel(kind: str, options: Sequence[str] | None = None
                      ) -> Callable[[Callable[..., Channel]], Callable[..., Channel]]:
-    """Register a channel factory under ``kind`` for ``[channel]`` tables.
+    """Register a channel factory under ``kind`` for ``[channel]`` tables
+    (:data:`commsched.registry.CHANNELS`; another package registers through the
+    ``commsched.channels`` entry-point group instead).
+
+    The factory's keyword arguments are the channel's options; any other is refused with
+    the list of these.
 
     Parameters
     ----------
     kind : str
         Value of ``channel.kind``.
-    options : sequence of str
-        The options the factory takes (keyword arguments); any other is refused with the
-        list of these.
+    options : sequence of str, optional
+        The options, if spelled out: they must be the factory's keyword arguments.
     """
     def decorate(factory: Callable[..., Channel]) -> Callable[..., Channel]:
-        _REGISTRY[kind] = (factory, tuple(options))
+        CHANNELS.register(kind, factory)
+        if options is not None and tuple(options) != CHANNELS.options(kind):
+            raise TypeError(f"register_channel({kind!r}): options {tuple(options)} are not "
+                            f"the factory's keyword arguments {CHANNELS.options(kind)}")
         return factory
     return decorate
 
 
 def channel_kinds() -> tuple[str, ...]:
-    """Registered channel kinds, in registration order."""
-    return tuple(_REGISTRY)
+    """Registered channel kinds, in registration order (then those of installed packages'
+    entry points)."""
+    return CHANNELS.kinds()
 
 
 def channel_options(kind: str) -> tuple[str, ...]:
-    """The options of a registered channel kind."""
-    return _REGISTRY[kind][1]
+    """The options of a registered channel kind (its factory's keyword arguments)."""
+    return CHANNELS.options(kind) or ()
 
 
 def make_channel(kind: str = "ideal", *, field_name: str = "channel",
@@ -371,7 +377,7 @@ def make_channel(kind: str = "ideal", *, field_name: str = "channel",
         invalid value.
     """
     check_choice(f"{field_name}.kind", kind, channel_kinds())
-    factory, allowed = _REGISTRY[kind]
+    factory, allowed = CHANNELS.factory(kind), channel_options(kind)
     for key in options:
         if key not in allowed:
             listed = ", ".join(allowed) if allowed else "none"
@@ -390,12 +396,12 @@ def make_channel(kind: str = "ideal", *, field_name: str = "channel",
                           f"expected: {', '.join(allowed)}") from None
 
 
-@register_channel("ideal", ())
+@register_channel("ideal")
 def _make_ideal() -> Ideal:
     return Ideal()
 
 
-@register_channel("bernoulli", ("loss",))
+@register_channel("bernoulli")
 def _make_bernoulli(loss: Any = None) -> Bernoulli:
     if loss is None:
         raise ConfigError("channel.loss: required field is missing (a probability or a list "
@@ -403,7 +409,7 @@ def _make_bernoulli(loss: Any = None) -> Bernoulli:
     return Bernoulli(loss)
 
 
-@register_channel("gilbert-elliott", ("good_to_bad", "bad_to_good", "loss_good", "loss_bad"))
+@register_channel("gilbert-elliott")
 def _make_gilbert_elliott(good_to_bad: Any = None, bad_to_good: Any = None,
                           loss_good: Any = 0.0, loss_bad: Any = 1.0) -> GilbertElliott:
     for name, value in (("good_to_bad", good_to_bad), ("bad_to_good", bad_to_good)):

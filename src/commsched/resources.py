@@ -340,13 +340,13 @@ def _makeup(scenario: Any) -> list[dict[str, bool]]:
 
 def _engine_bytes(engine: str, policies: int, runs: int, systems: int, state_dim: int,
                   steps: int, phases: int, per_system: bool, traces: bool,
-                  ranks_age: bool) -> tuple[int, int]:
+                  score_bytes: int) -> tuple[int, int]:
     """``(state, per-system statistics)`` bytes of one simulation."""
     P, R, N, n, T = policies, runs, systems, state_dim, steps
     cells = P * R * N
     per_system_bytes = 8 * P * T * N * (3 if per_system else 0)  # sums, their total, mean
     if engine == "numba":
-        state = 8 * cells * (n + 1) + (16 * cells if ranks_age else 0)
+        state = 8 * cells * (n + 1) + score_bytes * cells
         if N <= SMALL_FLEET:
             chunks = math.ceil(R / max(1, CHUNK_SYSTEMS // N))
             group = 8 * P * (4 * T + phases * N + (T * N if per_system else 0))
@@ -423,7 +423,9 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     engine = _engine(scenario, traces, policies)
     linear = _linear(scenario)
     phases = 1 + len(scenario.change_steps)
-    ranks_age = any(p.kind in ("max-age", "whittle") for p in scenario.policy)
+    # What the policies' scores keep per run and system (Policy.memory): the compiled engine
+    # holds one array for all policies when any of them needs it.
+    score_bytes = max((policy.memory for policy in policies), default=0)
 
     # The plant's model: per phase, the per-system parts (a shared part is one copy).
     plant = 0
@@ -458,13 +460,13 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
                          if alike else (N, 0, 0))
         criterion_r = criterion_runs(systems, given_runs)
         state, _ = _engine_bytes(engine, 2, criterion_r, systems, n, horizon, 2,
-                                 False, False, False)
+                                 False, False, 0)
         own_plant = 0 if alike else 3 * matrix + vector
         criterion_peak = max(criterion_peak, state + own_plant)
         criterion_steps += decisions * 2 * criterion_r * systems * horizon
 
     main_state, per_system_bytes = (_engine_bytes(engine, P, R, N, n, T, phases, per_system,
-                                                  traces, ranks_age)
+                                                  traces, score_bytes)
                                     if simulation else (0, 0))
     detecting = any(detects_changes(p) for p in policies)
     detection_bytes = (_detection_bytes(scenario, engine, P, R, N, n)

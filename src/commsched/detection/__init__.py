@@ -39,19 +39,27 @@ for every policy of a simulation (common random numbers); only the announcements
 the policy. Both engines run this module's stages with the same floating-point operations
 in the same order (the compiled one in :mod:`commsched._fast.detection`).
 
-The package's modules, lowest first: :mod:`.settings` (the ``[detection]`` table),
-:mod:`.cusum` (the CUSUM's design and average run length), :mod:`.windows` (the window
-tests and their distributions), :mod:`.trajectory` (the plant's states),
-:mod:`.calibration` (calibration by simulation), :mod:`.analysis` (alarms classified, the
-summary's block), :mod:`.bank`, :mod:`.pool` and :mod:`.announcements` (the sensors, their
-windows, the estimators' models), and :mod:`.run` (:class:`DetectionRun`, one
-simulation's detection, a facade over those three).
+The package's modules, lowest first: :mod:`.cusum` (the CUSUM's design and the
+calibration of its thresholds), :mod:`.methods` (detection methods: the registered
+component that designs the detector), :mod:`.settings` (the ``[detection]`` table),
+:mod:`.windows` (the window tests and their distributions), :mod:`.trajectory` (the plant's
+states), :mod:`.calibration` (calibration by simulation), :mod:`.analysis` (alarms
+classified, the summary's block), :mod:`.bank`, :mod:`.pool` and :mod:`.announcements` (the
+sensors, their windows, the estimators' models), and :mod:`.run` (:class:`DetectionRun`,
+one simulation's detection, a facade over those three).
 """
 
 from .analysis import DetectionLog, declared_changes, detection_delays, detection_statistics
 from .bank import FLAG, POOLED, WINDOW, ModelPool, SensorBank
 from .calibration import calibrate_by_simulation, changeless_plant
 from .cusum import CusumDesign, cusum_design, cusum_run_length
+from .methods import (
+    Cusum,
+    DetectionMethod,
+    detection_methods,
+    make_detector,
+    register_detector,
+)
 from .pool import CHUNK_SLOTS, REGION_SYSTEMS, WindowPool
 from .run import DetectionRun, run_detectors
 from .settings import (
@@ -79,9 +87,10 @@ from .windows import (
 
 __all__ = ["CALIBRATIONS", "CHANGES", "CHUNK_SLOTS", "DETECTION_METHODS", "DISMISSED", "FLAG",
            "OUTCOMES", "POOLED", "POSTPONED", "RATE_RANGE", "REFINED", "REFITTED",
-           "REGION_SYSTEMS", "RESCALED", "WINDOW", "ChiSquareNull", "CusumDesign",
-           "DetectionLog", "DetectionRun", "DetectionSettings", "ModelPool", "SensorBank",
-           "SimulatedNull", "WindowOutcome", "WindowPool", "calibrate_by_simulation",
-           "changeless_plant", "cusum_design", "cusum_run_length", "declared_changes",
-           "detected", "detection_delays", "detection_statistics", "dismissals",
-           "run_detectors", "select_models", "state_trajectory"]
+           "REGION_SYSTEMS", "RESCALED", "WINDOW", "ChiSquareNull", "Cusum", "CusumDesign",
+           "DetectionLog", "DetectionMethod", "DetectionRun", "DetectionSettings", "ModelPool",
+           "SensorBank", "SimulatedNull", "WindowOutcome", "WindowPool", "calibrate_by_simulation",
+           "changeless_plant", "cusum_design", "cusum_run_length", "declared_changes", "detected",
+           "detection_delays", "detection_methods", "detection_statistics", "dismissals",
+           "make_detector", "register_detector", "run_detectors", "select_models",
+           "state_trajectory"]

@@ -13,7 +13,8 @@ from ..errors import ConfigError
 from ..seeding import make_rng
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
-from .cusum import CusumDesign, cusum_design
+from .cusum import COUNTED_ALARMS, CusumDesign
+from .methods import DetectionMethod
 from .settings import DetectionSettings
 from .trajectory import state_trajectory
 from .windows import SimulatedNull
@@ -26,9 +27,6 @@ _CALIBRATION_SEED = (2023, 0x43414C)
 #: Steps of each simulated calibration run, and the most system-steps simulated.
 _CALIBRATION_STEPS = 1000
 _CALIBRATION_BUDGET = 1_000_000
-#: Alarms below which the CUSUM's rate is extrapolated rather than counted.
-_COUNTED_ALARMS = 30
-
 
 def changeless_plant(plant: Plant) -> Plant:
     """The plant without its changes: what its model of step 0 describes.
@@ -53,48 +51,6 @@ def changeless_plant(plant: Plant) -> Plant:
                       f"{type(plant).__name__}; use 'chi-square'")
 
 
-def _cusum_alarm_rate(increments: np.ndarray, threshold: float) -> float:
-    """Alarms per step of a CUSUM (restarted at each alarm) over ``increments`` (T, C)."""
-    g = np.zeros(increments.shape[1])
-    count = 0
-    for row in increments:
-        g += row
-        np.maximum(g, 0.0, out=g)
-        alarm = g > threshold
-        count += int(alarm.sum())
-        g[alarm] = 0.0
-    return count / increments.size
-
-
-def _empirical_threshold(increments: np.ndarray, rate: float) -> float:
-    """The CUSUM threshold whose alarm rate on ``increments`` is ``rate``: counted where
-    the simulation gives at least a few dozen alarms, else extrapolated from two counted
-    rates on the logarithm of the rate, which is nearly linear in the threshold (the run
-    length grows exponentially with it)."""
-    def solve(target: float) -> float:
-        low, high = 0.0, 1.0
-        while _cusum_alarm_rate(increments, high) > target:
-            low, high = high, 2.0 * high
-        for _ in range(40):
-            middle = 0.5 * (low + high)
-            if _cusum_alarm_rate(increments, middle) > target:
-                low = middle
-            else:
-                high = middle
-            if high - low < 1e-4 * high:
-                break
-        return 0.5 * (low + high)
-
-    counted = _COUNTED_ALARMS / increments.size
-    if rate >= counted:
-        return solve(rate)
-    near, far = min(10 * counted, 0.5), counted
-    h_near, h_far = solve(near), solve(far)
-    slope = (math.log(far) - math.log(near)) / (h_far - h_near)
-    return h_far + (math.log(rate) - math.log(far)) / slope
-
-
-
 def _calibration_size(plant: Plant, rate: float) -> tuple[int, int]:
     """Runs and steps of the simulated calibration. A plant that identifies its models
     from simulated logs (the cart-poles) is simulated as long as those logs, which is what
@@ -104,7 +60,7 @@ def _calibration_size(plant: Plant, rate: float) -> tuple[int, int]:
         getattr(plant, "identification_steps", None)
     if isinstance(runs, int) and isinstance(steps, int):
         return runs, steps
-    wanted = min(10 * _COUNTED_ALARMS / (rate / 2), _CALIBRATION_BUDGET)
+    wanted = min(10 * COUNTED_ALARMS / (rate / 2), _CALIBRATION_BUDGET)
     return int(np.clip(math.ceil(wanted / (plant.systems * _CALIBRATION_STEPS)), 1, 256)), \
         _CALIBRATION_STEPS
 
@@ -125,7 +81,8 @@ def _calibration_trajectory(plant: Plant, runs: int, steps: int
 
 
 def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.ndarray,
-                            mean: np.ndarray, whitening: np.ndarray
+                            mean: np.ndarray, whitening: np.ndarray,
+                            method: DetectionMethod | None = None
                             ) -> tuple[CusumDesign, SimulatedNull, dict[str, Any]]:
     """The CUSUM's thresholds and the window tests' distributions from simulated runs.
 
@@ -133,9 +90,11 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     seed: as long as its identification logs for a plant that has them (the cart-poles),
     else for runs of 1000 steps, enough for about 300 alarms per side at the target rate
     (at most 1e6 system-steps). The normalised squared residuals under the model of step
-    0 give each side of the CUSUM the threshold at which it alarms at half the target
-    rate (counted, or extrapolated on the logarithm of the rate where the simulation is
-    too short to count it); windows of the same runs give the tests' distributions.
+    0 give each side of the CUSUM the threshold at which it alarms at its share of the
+    target rate, half for the two-sided CUSUM (counted, or extrapolated on the logarithm
+    of the rate where the simulation is too short to count it:
+    :meth:`~commsched.detection.methods.DetectionMethod.calibrated`); windows of the same
+    runs give the tests' distributions.
 
     Parameters
     ----------
@@ -143,6 +102,8 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     settings : DetectionSettings
     A, mean, whitening : ndarray
         The per-system model of step 0: (N, n, n), (N, n), (N, n, n).
+    method : DetectionMethod, optional
+        The settings' method (built from them when omitted).
 
     Returns
     -------
@@ -159,13 +120,9 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     z = np.einsum("nij,rtnj->rtni", whitening, u)
     s = np.einsum("rtni,rtni->rtn", z, z)
     series = np.moveaxis(s, 1, 0).reshape(s.shape[1], -1)          # (T, R N)
-    chi = cusum_design(n, settings.shift, rate)
-    k_up, k_low = chi.reference_up, chi.reference_low
-    h_up = _empirical_threshold(series - k_up, rate / 2)
-    h_low = _empirical_threshold(k_low - series, rate / 2)
-    design = CusumDesign(state_dim=n, shift=settings.shift, false_alarm_rate=rate,
-                         reference_up=k_up, threshold_up=h_up, reference_low=k_low,
-                         threshold_low=h_low)
+    method = settings.detector() if method is None else method
+    chi = method.design(n, rate)
+    design = method.calibrated(series, n, rate)
     report = {"runs": runs, "steps": steps,
               "mean_normalised_squared_residual": float(s.mean()),
               "chi_square_threshold_up": chi.threshold_up,

@@ -11,7 +11,8 @@ import numpy as np
 
 from ..errors import ConfigError, check_choice
 
-__all__ = ["CusumDesign", "cusum_design", "cusum_run_length"]
+__all__ = ["CusumDesign", "calibrate_threshold", "cusum_alarm_rate", "cusum_design",
+           "cusum_references", "cusum_run_length", "empirical_threshold"]
 
 #: States of the Markov chain that evaluates a CUSUM's average run length.
 _ARL_STATES = 200
@@ -106,7 +107,7 @@ def _solve_dominant(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return x
 
 
-def _calibrate(target: float, reference: float, state_dim: int, side: str) -> float:
+def calibrate_threshold(target: float, reference: float, state_dim: int, side: str) -> float:
     """The threshold whose average run length is ``target``: bracket by doubling, then
     regula falsi (Illinois) on the logarithm of the run length, which is increasing and
     nearly linear in the threshold."""
@@ -143,6 +144,15 @@ def _calibrate(target: float, reference: float, state_dim: int, side: str) -> fl
     return float(middle)
 
 
+def cusum_references(state_dim: int, shift: float) -> tuple[float, float]:
+    """``(reference_up, reference_low)`` of the CUSUM tuned to a covariance ratio ``shift``:
+    where the log-likelihood ratio of ``shift * Sigma`` (upper) or ``Sigma / shift`` (lower)
+    against ``Sigma`` changes sign, ``n log c / (1 - 1 / c)`` and ``n log c / (c - 1)``."""
+    log_shift = math.log(shift)
+    return (state_dim * log_shift / (1.0 - 1.0 / shift),
+            state_dim * log_shift / (shift - 1.0))
+
+
 @functools.lru_cache(maxsize=64)
 def cusum_design(state_dim: int, shift: float, false_alarm_rate: float) -> CusumDesign:
     """The CUSUM of ``n`` dimensions calibrated to ``false_alarm_rate``.
@@ -161,13 +171,58 @@ def cusum_design(state_dim: int, shift: float, false_alarm_rate: float) -> Cusum
     false_alarm_rate : float
         Per system per step.
     """
-    log_shift = math.log(shift)
-    reference_up = state_dim * log_shift / (1.0 - 1.0 / shift)
-    reference_low = state_dim * log_shift / (shift - 1.0)
+    reference_up, reference_low = cusum_references(state_dim, shift)
     target = 2.0 / false_alarm_rate
     return CusumDesign(
         state_dim=state_dim, shift=shift, false_alarm_rate=false_alarm_rate,
         reference_up=reference_up,
-        threshold_up=_calibrate(target, reference_up, state_dim, "upper"),
+        threshold_up=calibrate_threshold(target, reference_up, state_dim, "upper"),
         reference_low=reference_low,
-        threshold_low=_calibrate(target, reference_low, state_dim, "lower"))
+        threshold_low=calibrate_threshold(target, reference_low, state_dim, "lower"))
+
+
+# -- calibration on simulated statistics -------------------------------------------------
+
+#: Alarms below which the CUSUM's rate is extrapolated rather than counted.
+COUNTED_ALARMS = 30
+
+
+def cusum_alarm_rate(increments: np.ndarray, threshold: float) -> float:
+    """Alarms per step of a CUSUM (restarted at each alarm) over ``increments`` (T, C)."""
+    g = np.zeros(increments.shape[1])
+    count = 0
+    for row in increments:
+        g += row
+        np.maximum(g, 0.0, out=g)
+        alarm = g > threshold
+        count += int(alarm.sum())
+        g[alarm] = 0.0
+    return count / increments.size
+
+
+def empirical_threshold(increments: np.ndarray, rate: float) -> float:
+    """The CUSUM threshold whose alarm rate on ``increments`` is ``rate``: counted where
+    the simulation gives at least a few dozen alarms, else extrapolated from two counted
+    rates on the logarithm of the rate, which is nearly linear in the threshold (the run
+    length grows exponentially with it)."""
+    def solve(target: float) -> float:
+        low, high = 0.0, 1.0
+        while cusum_alarm_rate(increments, high) > target:
+            low, high = high, 2.0 * high
+        for _ in range(40):
+            middle = 0.5 * (low + high)
+            if cusum_alarm_rate(increments, middle) > target:
+                low = middle
+            else:
+                high = middle
+            if high - low < 1e-4 * high:
+                break
+        return 0.5 * (low + high)
+
+    counted = COUNTED_ALARMS / increments.size
+    if rate >= counted:
+        return solve(rate)
+    near, far = min(10 * counted, 0.5), counted
+    h_near, h_far = solve(near), solve(far)
+    slope = (math.log(far) - math.log(near)) / (h_far - h_near)
+    return h_far + (math.log(rate) - math.log(far)) / slope

@@ -19,7 +19,6 @@ from .analysis import DetectionLog, declared_changes, detection_delays, detectio
 from .announcements import Announcements
 from .bank import FLAG, WINDOW, SensorBank
 from .calibration import calibrate_by_simulation
-from .cusum import cusum_design
 from .pool import WindowPool
 from .settings import DetectionSettings
 from .trajectory import propagate_states, state_trajectory
@@ -113,13 +112,15 @@ class DetectionRun:
         self.log = DetectionLog(runs)
         self.null: Any = ChiSquareNull()
         self.calibration_report: dict[str, Any] = {}
+        self.method = settings.detector()
         if settings.calibration == "simulation":
             systems = np.arange(N)
             _, _, mean, whitening = self.bank.models(np.full(N, -1), systems)
             self.design, self.null, self.calibration_report = calibrate_by_simulation(
-                plant, settings, self.bank.model_A(np.full(N, -1), systems), mean, whitening)
+                plant, settings, self.bank.model_A(np.full(N, -1), systems), mean, whitening,
+                self.method)
         else:
-            self.design = cusum_design(n, settings.shift, settings.false_alarm_rate)
+            self.design = self.method.design(n, settings.false_alarm_rate)
         self.thresholds = self.design.array
         self.limits = dismissal_limits(self.null, settings.window, n, settings.test_level)
         self.notify: dict[int, np.ndarray] = {}

@@ -3,17 +3,20 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from ..errors import ConfigError, check_choice, check_int, check_real
 from ..policies.base import CHANGES
 from ..policies.detected import detected
+from .methods import DetectionMethod, detection_methods, make_detector
 
 __all__ = ["CALIBRATIONS", "CHANGES", "DETECTION_METHODS", "RATE_RANGE", "DetectionSettings",
            "detected"]
 
-#: Values of ``[detection] method``.
+#: The built-in values of ``[detection] method`` (all: :func:`.methods.detection_methods`).
 DETECTION_METHODS = ("cusum",)
 #: Values of ``[detection] calibration``.
 CALIBRATIONS = ("chi-square", "simulation")
@@ -27,15 +30,17 @@ class DetectionSettings:
 
     Parameters
     ----------
-    method : {"cusum"}
-        The detector: a two-sided CUSUM on the normalised squared residual.
+    method : str
+        The detection method (:mod:`commsched.detection.methods`): ``"cusum"``, a
+        two-sided CUSUM on the normalised squared residual, or another registered one.
     false_alarm_rate : float
         Alarms per system per step while the model holds (the inverse of the average
         run length to a false alarm), in ``[1e-7, 0.1]``.
     window : int
         Transitions of data after an alarm from which the model is re-identified.
     shift : float
-        The covariance ratio the CUSUM is tuned to (up and down), > 1.
+        The covariance ratio the CUSUM is tuned to (up and down), > 1 (given to a method
+        whose factory takes it).
     test_level : float
         Level of the tests that decide, from the window, whether the model changed (shared
         by the three: each at a third of it).
@@ -55,6 +60,8 @@ class DetectionSettings:
         default), or from simulated runs of the plant without its changes (for residuals
         that are not white or not Gaussian, such as the cart-poles' identified models):
         see :func:`calibrate_by_simulation`.
+    options : mapping
+        The method's own options (its factory's keyword arguments besides ``shift``).
     """
 
     method: str = "cusum"
@@ -65,11 +72,12 @@ class DetectionSettings:
     announcement: int | str = "auto"
     refine_window: int = 0
     calibration: str = "chi-square"
+    options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "method", check_choice("detection.method", self.method,
-                                          DETECTION_METHODS))
+                                          detection_methods()))
         rate = check_real("detection.false_alarm_rate", self.false_alarm_rate, minimum=0.0,
                           strict=True)
         if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
@@ -96,6 +104,8 @@ class DetectionSettings:
         set_(self, "refine_window", refine)
         set_(self, "calibration", check_choice("detection.calibration", self.calibration,
                                                CALIBRATIONS))
+        set_(self, "options", dict(self.options))
+        self.detector()        # the method's options, checked once
 
     def messages(self, numbers: int, state_dim: int) -> int:
         """Messages that announcing ``numbers`` numbers takes in place of states (``n``
@@ -105,9 +115,13 @@ class DetectionSettings:
             return -1 if numbers <= 1 else -(-numbers // state_dim)
         return int(self.announcement)
 
+    def detector(self) -> DetectionMethod:
+        """The detection method with its options."""
+        return make_detector(self.method, self.shift, self.options)
+
     def to_dict(self) -> dict[str, Any]:
         """The settings as plain data (the resolved ``[detection]`` table)."""
         return {"method": self.method, "false_alarm_rate": self.false_alarm_rate,
                 "window": self.window, "shift": self.shift, "test_level": self.test_level,
                 "announcement": self.announcement, "refine_window": self.refine_window,
-                "calibration": self.calibration}
+                "calibration": self.calibration, **self.options}

@@ -14,9 +14,9 @@ from ..channels import Channel, make_channel
 from ..detection import (
     CALIBRATIONS,
     CHANGES,
-    DETECTION_METHODS,
     RATE_RANGE,
     DetectionSettings,
+    detection_methods,
 )
 from ..errors import (
     ConfigError,
@@ -24,7 +24,7 @@ from ..errors import (
     check_int,
 )
 from ..policies.base import policy_budget, policy_kinds
-from ..registry import POLICIES
+from ..registry import DETECTORS, POLICIES
 from .records import (
     Choice,
     Frozen,
@@ -327,43 +327,56 @@ class AutoOrCount(Value):
         return {"anyOf": [{"const": "auto"}, {"type": "integer", "minimum": 0}]}
 
 
+#: The defaults of ``[detection]``: those of the settings it builds.
+_DETECTION = {f.name: f.default for f in dataclasses.fields(DetectionSettings)
+              if f.default is not dataclasses.MISSING}
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class DetectionSection(Record):
     """``[detection]``: how the sensors of policies with ``changes = "detected"`` detect
     changes and re-identify their models (docs/semantics.md).
 
-    Attributes: those of :class:`~commsched.detection.DetectionSettings`.
+    Attributes: those of :class:`~commsched.detection.DetectionSettings` (and its
+    defaults); a method's own options sit in the table beside them.
     """
 
-    method: str = entry(Choice(DETECTION_METHODS), "cusum",
-                        doc="the detector: a two-sided CUSUM on the normalised squared "
-                            "residual of the sensor's model")
+    method: str = entry(Choice(detection_methods), _DETECTION["method"],
+                        doc="the detection method (cusum: a two-sided CUSUM on the "
+                            "normalised squared residual of the sensor's model)")
     false_alarm_rate: float = entry(
-        Real(minimum=0.0, strict=True), 1e-3,
+        Real(minimum=0.0, strict=True), _DETECTION["false_alarm_rate"],
         doc=f"alarms per system per step while the model holds, in [{RATE_RANGE[0]:g}, "
             f"{RATE_RANGE[1]:g}] (calibrated by the chi-square distribution)")
-    window: int = entry(Integer(minimum=1), 50,
+    window: int = entry(Integer(minimum=1), _DETECTION["window"],
                         doc="transitions of data after an alarm for the re-identification")
-    shift: float = entry(Real(minimum=1.0, strict=True), 2.0,
+    shift: float = entry(Real(minimum=1.0, strict=True), _DETECTION["shift"],
                          doc="covariance ratio (up and down) the CUSUM is tuned to")
-    test_level: float = entry(Real(minimum=0.0, strict=True), 0.01,
+    test_level: float = entry(Real(minimum=0.0, strict=True), _DETECTION["test_level"],
                               doc="level of each test that decides whether the model "
                                   "changed (Wilks' test of A, scale, mean)")
     announcement: str | int = entry(
-        AutoOrCount(), "auto",
+        AutoOrCount(), _DETECTION["announcement"],
         doc="messages a new model takes in place of states: auto (n numbers a message; "
             "a new scale rides on a state message) or a fixed count (0: free)")
-    refine_window: int = entry(Integer(minimum=0), 0,
+    refine_window: int = entry(Integer(minimum=0), _DETECTION["refine_window"],
                                doc="0, or the steps after an alarm from which a "
                                    "re-identified model is estimated once more (> window)")
-    calibration: str = entry(Choice(CALIBRATIONS), "chi-square",
+    calibration: str = entry(Choice(CALIBRATIONS), _DETECTION["calibration"],
                              doc="thresholds and test distributions from the chi-square "
                                  "distribution, or from simulated runs of the plant "
                                  "without its changes")
+    options: Frozen = dataclasses.field(default_factory=Frozen)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(name for name in super().field_names() if name != "options")
 
     @classmethod
     def parse(cls, field: str, table: Any) -> DetectionSection:
-        """Read the table; relations between the fields are checked by the settings.
+        """Read the table (the method's own options are the keys besides the fields);
+        relations between the fields, and the method's options, are checked by the
+        settings.
 
         Parameters
         ----------
@@ -371,10 +384,41 @@ class DetectionSection(Record):
             ``"detection"``.
         table : any
         """
-        record = cls(**cls.read(field, table))
+        table = as_table(field, table)
+        method = table.get("method", _DETECTION["method"])
+        own = {key: table.pop(key) for key in list(table) if key not in cls.field_names()}
+        if own:
+            check_choice(f"{field}.method", method, detection_methods())
+            options = DETECTORS.options(method)
+            if options is not None:
+                refuse_unknown(field, own, [*cls.field_names(),
+                                            *(o for o in options if o != "shift")])
+        record = cls(**cls.read(field, table), options=Frozen(own))
         record.build()
         return record
 
     def build(self) -> DetectionSettings:
         """The :class:`~commsched.detection.DetectionSettings`."""
-        return DetectionSettings(**self.to_dict())
+        fixed = {name: getattr(self, name) for name in self.field_names()}
+        return DetectionSettings(**fixed, options=plain(self.options))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**{name: plain(getattr(self, name)) for name in self.field_names()},
+                **plain(self.options)}
+
+    def lookup(self, key: str) -> Any:
+        if key in self.field_names():
+            return getattr(self, key)
+        return self.options[key]
+
+    @classmethod
+    def schema(cls) -> dict[str, Any]:
+        out = {**super().schema()}
+        properties = {k: v for k, v in out["properties"].items() if k != "options"}
+        # The registered methods' own options (any value: the method checks it).
+        for kind in detection_methods():
+            for option in DETECTORS.options(kind) or ():
+                properties.setdefault(option, {"description": f"an option of the {kind!r} "
+                                                              f"detection method"})
+        out["properties"] = properties
+        return out

@@ -369,6 +369,12 @@ class Record:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
+    def _entries(cls) -> list[dataclasses.Field]:
+        """The fields that are the section's keys (each declared by :func:`entry`)."""
+        names = cls.field_names()
+        return [f for f in dataclasses.fields(cls) if f.name in names]
+
+    @classmethod
     def read(cls, field: str, table: Any) -> dict[str, Any]:
         """Type-check one table: unknown keys, required keys, each value's type.
 
@@ -387,7 +393,7 @@ class Record:
         table = as_table(field, table)
         refuse_unknown(field, table, cls.field_names())
         values: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
+        for f in cls._entries():
             if f.name not in table or (table[f.name] is None and f.default is None):
                 if f.default is MISSING:
                     raise ConfigError(f.metadata.get("missing")
@@ -411,7 +417,7 @@ class Record:
     def schema(cls) -> dict[str, Any]:
         """The JSON Schema of the section's table."""
         properties, required = {}, []
-        for f in dataclasses.fields(cls):
+        for f in cls._entries():
             prop = dict(f.metadata["value"].schema())
             prop["description"] = f.metadata["doc"]
             if f.default is MISSING:

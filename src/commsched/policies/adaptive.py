@@ -117,6 +117,11 @@ class Adaptive(ShapedPolicy):
     #: Its candidates draw on either slot count (predictive triggering on ``K_pred``).
     budget = ("slots_periodic", "slots_predictive")
 
+    @property
+    def memory(self) -> int:
+        """The largest of its candidates' :attr:`~commsched.Policy.memory`."""
+        return max(candidate.memory for candidate in self.candidates)
+
     def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
         # Detection makes another policy of the same options (decisions per run).
         if cls is Adaptive and changes == "detected":

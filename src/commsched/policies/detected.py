@@ -73,6 +73,11 @@ class PerRunStages:
 
     candidates: tuple
 
+    @property
+    def memory(self) -> int:
+        """The largest of its candidates' :attr:`~commsched.Policy.memory`."""
+        return max(candidate.memory for candidate in self.candidates)
+
     @staticmethod
     def _aged(candidate_state: Any, age: np.ndarray | None) -> Any:
         """A candidate's state with the network's ages (ages do not depend on who
