@@ -1,4 +1,5 @@
-"""Shared helpers of the test suite: random systems and Monte-Carlo tolerances.
+"""Shared helpers of the test suite: random systems, Monte-Carlo tolerances and the
+scenario files the tests share.
 
 Monte-Carlo checks use ``K_SIGMA`` standard errors. Every simulation has a fixed seed, so a
 check that passes passes every time; the tolerance says how far the numbers may drift when
@@ -7,7 +8,9 @@ an implementation changes its random stream (e.g. a faster engine) while staying
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +19,61 @@ from commsched.systems import SystemParameters
 
 #: Width of the Monte-Carlo tolerances, in standard errors.
 K_SIGMA = 4.0
+
+
+# -- scenario files ------------------------------------------------------------------------
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value)
+
+
+def scenario_text(sections: dict[str, Any]) -> str:
+    """A scenario file: each section a table (``{"scenario": {...}}``) or, for arrays of
+    tables, a list of them (``{"policy": [{...}, ...]}``), one ``key = value`` line each, in
+    the order given, without blank lines (so that tests can edit it by replacing lines)."""
+    lines = []
+    for name, body in sections.items():
+        for table in body if isinstance(body, list) else [body]:
+            lines.append(f"[[{name}]]" if isinstance(body, list) else f"[{name}]")
+            lines += [f"{key} = {_toml(value)}" for key, value in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+#: The small fleet many tests simulate: 6 systems of one stable 2 x 2 matrix.
+SMALL_DYNAMICS = {"kind": "matrices", "A": [[0.9, 0.1], [0.0, 0.8]]}
+#: The change most of them use: system 5's noise variance from 0.1 to 1.0 at step 30.
+SMALL_CHANGE = {"step": 30, "systems": [5], "variance": 1.0}
+
+
+def small_scenario(*, dynamics: dict = SMALL_DYNAMICS, noise: dict | None = None,
+                   changes: list[dict] | None = None, slots: tuple[int, int] = (2, 1),
+                   policies: tuple[str | dict, ...] = (), after: dict | None = None,
+                   **settings: Any) -> str:
+    """The small fleet's scenario file: ``[scenario]`` (6 systems, n = 2, 60 steps, 20
+    runs, delta = 0.1, overridden by ``settings``; a ``name`` first), ``dynamics``,
+    ``noise`` (variance 0.1), ``changes`` (default ``[SMALL_CHANGE]``), ``[network]`` of
+    ``slots``, then the policies (kinds or tables) and the sections of ``after``."""
+    scenario = {"name": settings.pop("name")} if "name" in settings else {}
+    scenario.update({"systems": 6, "state_dim": 2, "steps": 60, "runs": 20, "delta": 0.1,
+                     **settings})
+    sections: dict[str, Any] = {"scenario": scenario, "dynamics": dynamics,
+                                "noise": {"variance": 0.1} if noise is None else noise}
+    changes = [SMALL_CHANGE] if changes is None else changes
+    if changes:
+        sections["change"] = list(changes)
+    sections["network"] = {"slots_periodic": slots[0], "slots_predictive": slots[1]}
+    if policies:
+        sections["policy"] = [{"kind": p} if isinstance(p, str) else p for p in policies]
+    sections.update(after or {})
+    return scenario_text(sections)
 
 
 def random_matrices(rng: np.random.Generator, count: int, n: int,
@@ -143,7 +201,8 @@ def helpers() -> SimpleNamespace:
         stable_uniform_matrix=stable_uniform_matrix,
         squared_error_moments=squared_error_moments, ScriptedPlant=ScriptedPlant,
         assert_within=assert_within, assert_at_most=assert_at_most,
-        assert_at_least=assert_at_least, K_SIGMA=K_SIGMA)
+        assert_at_least=assert_at_least, K_SIGMA=K_SIGMA, scenario_text=scenario_text,
+        small_scenario=small_scenario)
 
 
 @pytest.fixture(autouse=True)

@@ -9,16 +9,12 @@ import warnings
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import scenario_text
 
 from commsched import ConfigError, Plant
-from commsched.systems.cartpole import (
-    CartHold,
-    CartPoleConstants,
-    CartPoleFleet,
-    CartPolePhysics,
-    MassChange,
-    PoleFellWarning,
-)
+from commsched.systems.cartpole import CartHold, CartPoleConstants, CartPoleFleet, MassChange
+from commsched.systems.cartpole.model import CartPolePhysics
+from commsched.systems.cartpole.report import PoleFellWarning
 
 #: Small identification logs: these tests check behaviour, not identification accuracy.
 SMALL = {"identification_runs": 2, "identification_steps": 200, "settle_steps": 50}
@@ -278,37 +274,15 @@ def test_paper_cartpole_runs_end_to_end():
 def test_mager_disturbance_runs_from_a_scenario_file(tmp_path):
     from commsched.cli import main
     config = tmp_path / "held.toml"
-    config.write_text("""
-[scenario]
-name = "held-small"
-systems = 6
-state_dim = 4
-steps = 40
-runs = 2
-delta = 0.01
-
-[dynamics]
-kind = "cartpole"
-identification_runs = 2
-identification_steps = 200
-settle_steps = 50
-
-[[dynamics.hold]]
-system = 5
-position = 1.0
-
-[noise]
-input_std = 0.3
-
-[network]
-slots_periodic = 3
-slots_predictive = 2
-
-[[policy]]
-kind = "round-robin"
-[[policy]]
-kind = "predictive"
-""")
+    config.write_text(scenario_text({
+        "scenario": {"name": "held-small", "systems": 6, "state_dim": 4, "steps": 40,
+                     "runs": 2, "delta": 0.01},
+        "dynamics": {"kind": "cartpole", "identification_runs": 2,
+                     "identification_steps": 200, "settle_steps": 50,
+                     "hold": [{"system": 5, "position": 1.0}]},
+        "noise": {"input_std": 0.3},
+        "network": {"slots_periodic": 3, "slots_predictive": 2},
+        "policy": [{"kind": "round-robin"}, {"kind": "predictive"}]}))
     out = tmp_path / "out"
     assert main(["run", "--config", str(config), "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())

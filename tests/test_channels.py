@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 
 import commsched as cs
 from commsched import bounds
@@ -373,35 +374,11 @@ def test_advise_and_run_report_the_channel(tmp_path, capsys):
     run's summary and time series carry the deliveries."""
     from commsched.cli import main
     config = tmp_path / "lossy.toml"
-    config.write_text("""
-[scenario]
-name = "lossy"
-systems = 6
-state_dim = 2
-steps = 60
-runs = 20
-delta = 0.0
-reset = "zero"
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-[noise]
-variance = 0.1
-[channel]
-kind = "bernoulli"
-loss = 0.25
-[[change]]
-step = 30
-channel = {loss = 0.5}
-[network]
-slots_periodic = 2
-slots_predictive = 1
-[[policy]]
-kind = "round-robin"
-order = "circular"
-[[policy]]
-kind = "predictive"
-""")
+    config.write_text(small_scenario(
+        name="lossy", delta=0.0, reset="zero",
+        after={"channel": {"kind": "bernoulli", "loss": 0.25}},
+        changes=[{"step": 30, "channel": {"loss": 0.5}}],
+        policies=({"kind": "round-robin", "order": "circular"}, "predictive")))
     assert main(["advise", str(config), "--json", "--no-simulation"]) == 0
     report = json.loads(capsys.readouterr().out)
     A = np.array([[0.9, 0.1], [0.0, 0.8]])

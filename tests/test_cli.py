@@ -7,34 +7,11 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import small_scenario
 
 from commsched.cli import main
 
-BASE = """\
-[scenario]
-name = "small"
-systems = 6
-state_dim = 2
-steps = 60
-runs = 20
-delta = 0.1
-
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-
-[noise]
-variance = 0.1
-
-[[change]]
-step = 30
-systems = [5]
-variance = 1.0
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-"""
+BASE = small_scenario(name="small")
 
 
 @pytest.fixture

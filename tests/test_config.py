@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMALL_CHANGE, scenario_text, small_scenario
 
 import commsched
 from commsched import ConfigError, Scenario
@@ -55,52 +56,13 @@ needs_order = pytest.mark.skipif(
     "order" not in inspect.signature(commsched.RoundRobin).parameters,
     reason="RoundRobin has no order= yet")
 
-BASE = """\
-[scenario]
-name = "cfg"
-systems = 6
-state_dim = 2
-steps = 40
-runs = 4
-delta = 0.1
-
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-
-[noise]
-variance = 0.1
-
-[[change]]
-step = 20
-systems = [5]
-variance = 1.0
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-
-[[policy]]
-kind = "round-robin"
-[[policy]]
-kind = "predictive"
-"""
+BASE = small_scenario(name="cfg", steps=40, runs=4, changes=[{**SMALL_CHANGE, "step": 20}],
+                      policies=("round-robin", "predictive"))
 DYNAMICS = '[dynamics]\nkind = "matrices"\nA = [[0.9, 0.1], [0.0, 0.8]]\n'
-CARTPOLE = """\
-[scenario]
-systems = 6
-state_dim = 4
-steps = 40
-runs = 2
-delta = 0.01
-
-[dynamics]
-kind = "cartpole"
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-"""
+CARTPOLE = scenario_text({
+    "scenario": {"systems": 6, "state_dim": 4, "steps": 40, "runs": 2, "delta": 0.01},
+    "dynamics": {"kind": "cartpole"},
+    "network": {"slots_periodic": 2, "slots_predictive": 1}})
 
 
 def scenario(text: str = BASE) -> Scenario:
@@ -125,6 +87,16 @@ def refused(tmp_path: Path, capsys, text: str, pattern: str, command: str = "run
     assert err.startswith("error: ") and re.search(pattern, err), err
     assert not out.exists(), "bad input must write no partial results"
     return err
+
+
+def run_config(tmp_path: Path, text: str) -> dict:
+    """Run the scenario file ``text`` by the CLI; the resolved ``config`` of its summary."""
+    out = tmp_path / "out"
+    path = tmp_path / "ok.toml"
+    path.write_text(text)
+    assert main(["run", "--config", str(path), "--out", str(out), "--quiet",
+                 "--no-figure"]) == 0
+    return json.loads((out / "summary.json").read_text())["config"]
 
 
 def listing(names) -> str:
@@ -243,12 +215,7 @@ def test_policy_delta_is_the_policy_threshold(tmp_path):
     text = edit('kind = "predictive"\n', 'kind = "predictive"\ndelta = 0.5\n')
     policies = build_policies(scenario(text))
     assert [p.delta for p in policies] == [0.1, 0.5]
-    out = tmp_path / "out"
-    path = tmp_path / "ok.toml"
-    path.write_text(text)
-    assert main(["run", "--config", str(path), "--out", str(out), "--quiet",
-                 "--no-figure"]) == 0
-    config = json.loads((out / "summary.json").read_text())["config"]
+    config = run_config(tmp_path, text)
     assert config["policy"][1] == {"kind": "predictive", "delta": 0.5}
     # An adaptive policy takes its own delta for both of its schemes.
     adaptive = scenario(BASE + '[[policy]]\nkind = "adaptive"\ndelta = 0.3\n')
@@ -394,12 +361,7 @@ def test_reset_and_order_fields(tmp_path, capsys):
 
 
 def test_summary_config_holds_channel_and_reset(tmp_path):
-    out = tmp_path / "out"
-    path = tmp_path / "ok.toml"
-    path.write_text(BASE)
-    assert main(["run", "--config", str(path), "--out", str(out), "--quiet",
-                 "--no-figure"]) == 0
-    config = json.loads((out / "summary.json").read_text())["config"]
+    config = run_config(tmp_path, BASE)
     assert config["channel"] == {"kind": "ideal"} and config["scenario"]["reset"] == "noise"
 
 

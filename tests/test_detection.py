@@ -14,10 +14,11 @@ import io
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import K_SIGMA
+from conftest import K_SIGMA, small_scenario
 
 import commsched as cs
 from commsched._fast import driver
@@ -399,46 +400,13 @@ def test_adaptive_with_detected_changes_refuses_given_decisions():
 
 # -- configuration, summary, console, figure, CLI ----------------------------------------------
 
-SCENARIO = """
-[scenario]
-name = "detect-small"
-systems = 6
-state_dim = 2
-steps = 120
-runs = 10
-delta = 0.05
-
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.2], [0.0, 0.7]]
-
-[noise]
-variance = 0.01
-
-[[change]]
-step = 50
-systems = [5]
-variance = 0.5
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-
-[[policy]]
-kind = "round-robin"
-[[policy]]
-kind = "predictive"
-changes = "detected"
-[[policy]]
-kind = "adaptive"
-changes = "detected"
-runs = 4
-horizon = 40
-
-[detection]
-false_alarm_rate = 0.002
-window = 10
-"""
+SCENARIO = small_scenario(
+    name="detect-small", steps=120, runs=10, delta=0.05,
+    dynamics={"kind": "matrices", "A": [[0.9, 0.2], [0.0, 0.7]]}, noise={"variance": 0.01},
+    changes=[{"step": 50, "systems": [5], "variance": 0.5}],
+    policies=("round-robin", {"kind": "predictive", "changes": "detected"},
+              {"kind": "adaptive", "changes": "detected", "runs": 4, "horizon": 40}),
+    after={"detection": {"false_alarm_rate": 0.002, "window": 10}})
 
 
 @pytest.mark.parametrize("field, value, pattern", [
@@ -480,13 +448,20 @@ def test_policy_changes_option_is_checked_and_names_the_policy():
                                                           'changes = "guessed"\n[[', 1)))
 
 
-def test_run_writes_the_detection_block_and_the_console_prints_it(tmp_path, capsys):
+def _command(tmp_path, *argv: str) -> Path:
+    """Run the CLI on SCENARIO (``{path}`` in ``argv``), postponed re-identifications not
+    warned about; the scenario file's path."""
     path = tmp_path / "scenario.toml"
     path.write_text(SCENARIO)
-    out = tmp_path / "out"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DetectionWarning)
-        assert main(["run", "--config", str(path), "--out", str(out)]) == 0
+        assert main([a.format(path=path) for a in argv]) == 0
+    return path
+
+
+def test_run_writes_the_detection_block_and_the_console_prints_it(tmp_path, capsys):
+    out = tmp_path / "out"
+    _command(tmp_path, "run", "--config", "{path}", "--out", str(out))
     console = capsys.readouterr().out
     assert "detection (predictive-detected, adaptive-detected): cusum" in console
     assert "change at step 50 (systems 5): detected in" in console
@@ -511,13 +486,9 @@ def test_run_writes_the_detection_block_and_the_console_prints_it(tmp_path, caps
 
 
 def test_detect_curve_writes_its_files_and_refuses_bad_rates(tmp_path, capsys):
-    path = tmp_path / "scenario.toml"
-    path.write_text(SCENARIO)
     out = tmp_path / "curve"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DetectionWarning)
-        assert main(["detect-curve", str(path), "--rates", "1e-3,1e-2", "--runs", "20",
-                     "--out", str(out)]) == 0
+    path = _command(tmp_path, "detect-curve", "{path}", "--rates", "1e-3,1e-2", "--runs", "20",
+             "--out", str(out))
     console = capsys.readouterr().out
     assert "rate 0.001" in console and "rate 0.01" in console
     curve = json.loads((out / "detect_curve.json").read_text())

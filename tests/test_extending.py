@@ -19,19 +19,18 @@ GUIDE = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 def guide():
     """The namespace left by running the guide's Python blocks in order; the kinds they
     register are removed again afterwards, so other tests see the built-in registries."""
-    from commsched import channels
-    from commsched.policies import base
-    policies, links = dict(base._REGISTRY), dict(channels._REGISTRY)
+    from commsched.registry import CHANNELS, DETECTORS, POLICIES
+    registries = (POLICIES, CHANNELS, DETECTORS)
+    before = [set(registry.kinds()) for registry in registries]
     namespace: dict = {}
     blocks = re.findall(r"```python\n(.*?)```", GUIDE.read_text(), flags=re.S)
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     for block in blocks:
         exec(compile(block, str(GUIDE), "exec"), namespace)     # noqa: S102
     yield namespace
-    base._REGISTRY.clear()
-    base._REGISTRY.update(policies)
-    channels._REGISTRY.clear()
-    channels._REGISTRY.update(links)
+    for registry, kinds in zip(registries, before, strict=True):
+        for kind in set(registry.kinds()) - kinds:
+            registry.unregister(kind)
 
 
 def test_guide_runs_in_both_engines(guide):
@@ -78,3 +77,22 @@ def test_oldest_first_equals_round_robin_on_identical_systems(guide, helpers):
     helpers.assert_within(difference.mean(), 0.0,
                           difference.std(ddof=1) / np.sqrt(difference.size),
                           "round-robin minus oldest-first")
+
+
+def test_guide_detection_method_runs_in_both_engines(guide):
+    """The one-sided CUSUM of the guide: its lower side never alarms, and both engines
+    raise the same alarms with it."""
+    from commsched.detection import DetectionSettings
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.05, systems=10,
+                           changes=[cs.Change(step=60, systems=[2], variance=0.4)])
+    settings = DetectionSettings(method="upper-only", false_alarm_rate=0.01, window=20)
+    policies = [cs.policies.detected(cs.RoundRobin(3, 0.0))]
+    fast, reference = (cs.simulate(fleet, policies, runs=30, steps=150, seed=2,
+                                   detection=settings, backend=backend)
+                       for backend in ("numba", "numpy"))
+    assert fast.engine == "numba" and reference.engine == "numpy"
+    np.testing.assert_array_equal(fast.transmissions, reference.transmissions)
+    block = fast.summary()["detection"]["round-robin-detected"]
+    assert block == reference.summary()["detection"]["round-robin-detected"]
+    assert block["calibration"]["threshold_low"] is None           # never alarms
+    assert block["changes"][0]["detected_fraction"] > 0.8

@@ -18,32 +18,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import small_scenario
 
 import commsched as cs
 from commsched import criteria, progress, resources
 from commsched.cli import main
 from commsched.criteria import criterion_fleet, reduced_fleet, simulation_criterion
 
-SMALL = """\
-[scenario]
-name = "small"
-systems = 6
-state_dim = 2
-steps = 60
-runs = 20
-delta = 0.1
-
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-
-[noise]
-variance = 0.1
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-"""
+SMALL = small_scenario(name="small", changes=[])
 
 HUGE = """\
 [scenario]

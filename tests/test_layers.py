@@ -54,48 +54,51 @@ def imports(source: Path) -> list[Import]:
     """Every import of one of the package's modules by another, as the interpreter resolves
     it (``from . import x`` imports the module ``x`` where there is one)."""
     known = modules(source)
+    return [found for module, path in known.items()
+            for found in _module_imports(module, path, known)]
+
+
+def _module_imports(module: str, path: Path, known: dict[str, Path]) -> list[Import]:
+    text = path.read_text()
+    lines = text.splitlines()
+    tree = ast.parse(text)
+    import_lines = {line for node in ast.walk(tree)
+                    if isinstance(node, (ast.Import, ast.ImportFrom))
+                    for line in range(node.lineno, node.end_lineno + 1)}
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     out = []
-    for module, path in known.items():
-        text = path.read_text()
-        lines = text.splitlines()
-        tree = ast.parse(text)
-        import_lines = {line for node in ast.walk(tree)
-                        if isinstance(node, (ast.Import, ast.ImportFrom))
-                        for line in range(node.lineno, node.end_lineno + 1)}
-        package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
 
-        def visit(node: ast.AST, in_function: bool) -> None:
-            for child in ast.iter_child_nodes(node):
-                inner = in_function or isinstance(child, (ast.FunctionDef,
-                                                          ast.AsyncFunctionDef, ast.Lambda))
-                if isinstance(child, (ast.Import, ast.ImportFrom)):
-                    targets = []
-                    if isinstance(child, ast.Import):
-                        targets = [alias.name for alias in child.names]
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef,
+                                                      ast.Lambda))
+            if isinstance(child, (ast.Import, ast.ImportFrom)):
+                if isinstance(child, ast.Import):
+                    targets = [alias.name for alias in child.names]
+                else:
+                    if child.level:
+                        base = package[:len(package) - child.level + 1]
+                        origin = ".".join(base + ([child.module] if child.module else []))
                     else:
-                        if child.level:
-                            base = package[:len(package) - child.level + 1]
-                            origin = ".".join(base + ([child.module] if child.module else []))
-                        else:
-                            origin = child.module or ""
-                        targets = [f"{origin}.{alias.name}" if f"{origin}.{alias.name}" in known
-                                   else origin for alias in child.names]
-                    line = child.lineno
-                    # A comment on the statement, or above the imports it stands among.
-                    above = line - 1
-                    while above in import_lines:
-                        above -= 1
-                    commented = any("#" in lines[j - 1]
-                                    for j in range(line, child.end_lineno + 1)) or (
-                        above >= 1 and lines[above - 1].strip().startswith("#"))
-                    for target in dict.fromkeys(targets):
-                        resolved = _resolve(target, known) if target.startswith(
-                            "commsched") else None
-                        if resolved is not None and resolved != module:
-                            out.append(Import(module, resolved, line, inner, commented))
-                visit(child, inner)
+                        origin = child.module or ""
+                    targets = [f"{origin}.{alias.name}" if f"{origin}.{alias.name}" in known
+                               else origin for alias in child.names]
+                line = child.lineno
+                # A comment on the statement, or above the imports it stands among.
+                above = line - 1
+                while above in import_lines:
+                    above -= 1
+                commented = any("#" in lines[j - 1]
+                                for j in range(line, child.end_lineno + 1)) or (
+                    above >= 1 and lines[above - 1].strip().startswith("#"))
+                for target in dict.fromkeys(targets):
+                    resolved = _resolve(target, known) if target.startswith(
+                        "commsched") else None
+                    if resolved is not None and resolved != module:
+                        out.append(Import(module, resolved, line, inner, commented))
+            visit(child, inner)
 
-        visit(tree, False)
+    visit(tree, False)
     return out
 
 

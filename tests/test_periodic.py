@@ -14,6 +14,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 from scipy.linalg import solve_discrete_lyapunov
 
 import commsched as cs
@@ -261,27 +262,10 @@ def test_default_cycle_and_bad_options():
         make_policy("optimised-periodic", cycle=2.5, **common)
 
 
-_SCENARIO = """
-[scenario]
-systems = 8
-state_dim = 2
-steps = 60
-runs = 20
-seed = 3
-delta = 0.0
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-[noise]
-variance = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 1.0]
-[[change]]
-step = 30
-systems = [0]
-variance = 1.0
-[network]
-slots_periodic = 2
-slots_predictive = 1
-"""
+_SCENARIO = small_scenario(
+    systems=8, seed=3, delta=0.0,
+    noise={"variance": [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 1.0]},
+    changes=[{"step": 30, "systems": [0], "variance": 1.0}])
 
 
 def test_run_and_advise_report_the_schedule(tmp_path, capsys):

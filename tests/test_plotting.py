@@ -14,6 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from conftest import small_scenario
 
 import commsched as cs  # noqa: E402
 from commsched import DivergenceWarning  # noqa: E402
@@ -22,43 +23,9 @@ from commsched.experiments.scenario import Scenario  # noqa: E402
 from commsched.plotting import OFF_SCALE_RATIO, figure_title, plot_mean_squared_error  # noqa: E402
 from commsched.results import SimulationResult  # noqa: E402
 
-SCENARIO = """\
-[scenario]
-systems = 6
-state_dim = 2
-steps = 60
-runs = 20
-delta = 0.1
-
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-
-[noise]
-variance = 0.1
-
-[[change]]
-step = 30
-systems = [5]
-variance = 1.0
-
-[network]
-slots_periodic = 2
-slots_predictive = 1
-
-[[policy]]
-kind = "round-robin"
-[[policy]]
-kind = "predictive"
-[[policy]]
-kind = "adaptive"
-criterion = "bound"
-[[policy]]
-kind = "adaptive"
-criterion = "simulation"
-horizon = 30
-runs = 10
-"""
+SCENARIO = small_scenario(policies=(
+    "round-robin", "predictive", {"kind": "adaptive", "criterion": "bound"},
+    {"kind": "adaptive", "criterion": "simulation", "horizon": 30, "runs": 10}))
 
 
 @pytest.fixture

@@ -14,6 +14,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 
 import commsched as cs
 from commsched._fast import driver
@@ -137,28 +138,9 @@ def test_registered_kind_takes_the_predictive_slots_in_scenarios():
     policy = make_policy("random-priority", slots_periodic=4, slots_predictive=2, delta=0.1)
     assert isinstance(policy, RandomPriority) and policy.slots == 2
     assert policy.name == "random-priority" and policy.delta == 0.1
-    text = """\
-[scenario]
-systems = 6
-state_dim = 2
-steps = 30
-runs = 4
-delta = 0.1
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-[noise]
-variance = 0.1
-[network]
-slots_periodic = 3
-slots_predictive = 2
-[[policy]]
-kind = "random-priority"
-[[policy]]
-kind = "random-priority"
-name = "rp-1"
-slots = 1
-"""
+    text = small_scenario(
+        steps=30, runs=4, changes=[], slots=(3, 2),
+        policies=("random-priority", {"kind": "random-priority", "name": "rp-1", "slots": 1}))
     scenario = cs.Scenario.from_dict(tomllib.loads(text))
     assert [p.slots for p in build_policies(scenario)] == [2, 1]
     summary = cs.run(scenario, runs=4).summary()

@@ -50,6 +50,7 @@ class Registry:
         self.group, self.what, self.reserved = group, what, reserved
         self._factories: dict[str, Callable[..., Any]] = {}
         self._points: dict[str, EntryPoint] | None = None
+        self._loaded: set[str] = set()          # kinds whose factory came from an entry point
 
     def register(self, kind: str, factory: Callable[..., Any]) -> Callable[..., Any]:
         """Register ``factory`` under ``kind`` (a kind registered again is replaced)."""
@@ -61,6 +62,19 @@ class Registry:
         def decorate(factory: Callable[..., Any]) -> Callable[..., Any]:
             return self.register(kind, factory)
         return decorate
+
+    def unregister(self, kind: str) -> None:
+        """Forget ``kind`` (registered or loaded from an entry point)."""
+        self._factories.pop(kind, None)
+        self._loaded.discard(kind)
+
+    def reload_entry_points(self) -> None:
+        """Read the entry points again (after a package was installed in a running
+        interpreter, or a path added), forgetting the factories loaded from the old ones."""
+        for kind in self._loaded:
+            self._factories.pop(kind, None)
+        self._loaded.clear()
+        self._points = None
 
     def _entry_points(self) -> dict[str, EntryPoint]:
         if self._points is None:
@@ -101,6 +115,7 @@ class Registry:
                 raise ConfigError(f"{self.what} kind {kind!r}: its entry point "
                                   f"{point.value!r} is not a factory")
             self._factories[kind] = loaded
+            self._loaded.add(kind)
         return self._factories[kind]
 
     def options(self, kind: str) -> tuple[str, ...] | None:

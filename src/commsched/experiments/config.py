@@ -25,87 +25,9 @@ constructor when the scenario is loaded.
 """
 
 from ..pipeline import RESETS
-from .components import (
-    COMMON_POLICY_OPTIONS,
-    AutoOrCount,
-    ChannelSection,
-    DetectionSection,
-    NetworkSection,
-    PolicySection,
-    policy_options,
-)
-from .records import (
-    Boolean,
-    Choice,
-    Fraction,
-    Frozen,
-    Indices,
-    Integer,
-    ListOf,
-    Numbers,
-    PluginSection,
-    Real,
-    Record,
-    Table,
-    Text,
-    Value,
-    article,
-    as_table,
-    as_tables,
-    entry,
-    freeze,
-    plain,
-    refuse_unknown,
-)
-from .sections import (
-    EXPECT_WINNERS,
-    ChangeSection,
-    ExpectSection,
-    GaussianNoise,
-    MatricesDynamics,
-    RandomUniformDynamics,
-    ScenarioSection,
-    TwoLevelNoise,
-    parse_noise,
-)
+from . import components, records, sections
+from .components import *  # noqa: F403 (this module gathers the three)
+from .records import *  # noqa: F403
+from .sections import *  # noqa: F403
 
-__all__ = [
-    "COMMON_POLICY_OPTIONS",
-    "EXPECT_WINNERS",
-    "RESETS",
-    "AutoOrCount",
-    "Boolean",
-    "ChangeSection",
-    "ChannelSection",
-    "Choice",
-    "DetectionSection",
-    "ExpectSection",
-    "Fraction",
-    "Frozen",
-    "GaussianNoise",
-    "Indices",
-    "Integer",
-    "ListOf",
-    "MatricesDynamics",
-    "NetworkSection",
-    "Numbers",
-    "PluginSection",
-    "PolicySection",
-    "RandomUniformDynamics",
-    "Real",
-    "Record",
-    "ScenarioSection",
-    "Table",
-    "Text",
-    "TwoLevelNoise",
-    "Value",
-    "article",
-    "as_table",
-    "as_tables",
-    "entry",
-    "freeze",
-    "parse_noise",
-    "plain",
-    "policy_options",
-    "refuse_unknown",
-]
+__all__ = ["RESETS", *records.__all__, *sections.__all__, *components.__all__]

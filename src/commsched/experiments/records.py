@@ -53,7 +53,7 @@ class Frozen(Mapping):
         raise AttributeError("a Frozen mapping is read-only")
 
     def __reduce__(self):
-        return (Frozen, (self._items,))
+        return (type(self), (self._items,))
 
     def __repr__(self) -> str:
         return f"Frozen({self._items!r})"
@@ -433,32 +433,22 @@ class Record:
         return out
 
 
-@dataclass(frozen=True, eq=False)
-class PluginSection(Mapping):
+class PluginSection(Frozen):
     """A section resolved by a plant kind registered with its own ``validate`` (e.g. the
     cart-poles): read-only, indexed like the file's table.
 
-    Attributes
+    Parameters
     ----------
-    data : Frozen
+    items : mapping
         The resolved table.
     """
 
-    data: Frozen
-
-    def __getitem__(self, key: str) -> Any:
-        return self.data[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.data)
-
-    def __len__(self) -> int:
-        return len(self.data)
+    __slots__ = ()
 
     def lookup(self, key: str) -> Any:
         """The value of ``key``; ``KeyError`` if absent."""
-        return self.data[key]
+        return self[key]
 
     def to_dict(self) -> dict[str, Any]:
         """The table as plain data."""
-        return plain(self.data)
+        return {key: plain(value) for key, value in self.items()}

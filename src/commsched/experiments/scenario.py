@@ -393,10 +393,10 @@ class Scenario:
                 "noise": noise.to_dict() if plant.linear_noise else noise_table,
                 "change": ([c.to_dict() for c in changes] if plant.linear_noise
                            else change_tables)}
-            dynamics = PluginSection(Frozen(plain(plant.validate(data))))
+            dynamics = PluginSection(plain(plant.validate(data)))
             if not plant.linear_noise:
-                noise = PluginSection(Frozen(plain(data["noise"])))
-                changes = tuple(PluginSection(Frozen(plain(c))) for c in data["change"])
+                noise = PluginSection(plain(data["noise"]))
+                changes = tuple(PluginSection(plain(c)) for c in data["change"])
         network = NetworkSection.parse("network", raw.get("network", {}), systems=N,
                                        policies=policies)
         for index, policy in enumerate(policies):

@@ -114,19 +114,13 @@ class MaxAge(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_per``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"max-age"`` by default.
+    slots, delta, name : int, float, str
+        ``K_per``, the trigger threshold (paper eq. 3) and the result name
+        (``"max-age"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "max-age"
     ranks_by = "age"
-
-    def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, self.ranks_by)
 
 
 class Whittle(SlottedPolicy):
@@ -139,12 +133,9 @@ class Whittle(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_per``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"whittle"`` by default.
+    slots, delta, name : int, float, str
+        ``K_per``, the trigger threshold (paper eq. 3) and the result name
+        (``"whittle"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "whittle"

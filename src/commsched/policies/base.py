@@ -346,6 +346,13 @@ class SlottedPolicy(ShapedPolicy):
         if "budget" not in cls.__dict__:
             cls.budget = (cls.slots_field,)
 
+    def shape(self, context: PolicyContext) -> CyclicTable | TopK:
+        """A top-K of the class's :attr:`~Policy.ranks_by` score (a subclass that ranks
+        nothing, or needs a lookup table, gives its own shape)."""
+        if self.ranks_by is None:
+            raise NotImplementedError(f"{type(self).__name__} gives no shape")
+        return TopK(self.slots, self.ranks_by)
+
     def __init__(self, slots: int, delta: float, name: str | None = None) -> None:
         self.slots = check_slots(self.slots_field, slots)
         self.delta = check_real("delta", delta, minimum=0.0)

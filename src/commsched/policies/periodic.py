@@ -743,12 +743,9 @@ class OptimisedPeriodic(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_per``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"optimised-periodic"`` by default.
+    slots, delta, name : int, float, str
+        ``K_per``, the trigger threshold (paper eq. 3) and the result name
+        (``"optimised-periodic"`` by default).
     cycle : int, optional
         Longest table (default :func:`default_cycle`, ``max(4 T_per, 32)``).
     objective : {"mean", "worst"}

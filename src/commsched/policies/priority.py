@@ -4,8 +4,7 @@ scheduler of josem93/resource_constrained_predictive_triggering)."""
 
 from __future__ import annotations
 
-from .base import PolicyContext, SlottedPolicy, register_policy
-from .shapes import TopK
+from .base import SlottedPolicy, register_policy
 
 __all__ = ["RandomPriority"]
 
@@ -29,20 +28,14 @@ class RandomPriority(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_pred``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"random-priority"`` by default.
+    slots, delta, name : int, float, str
+        ``K_pred``, the trigger threshold (paper eq. 3) and the result name
+        (``"random-priority"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     slots_field = "slots_predictive"
     default_name = "random-priority"
     ranks_by = "random_priority"
-
-    def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, self.ranks_by)
 
 
 @register_policy("random-priority")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..errors import check_choice
 from .base import PolicyContext, SlottedPolicy, register_policy
-from .shapes import CyclicTable, TopK, top_k_mask
+from .shapes import CyclicTable, top_k_mask
 
 __all__ = ["ORDERS", "Predictive", "RoundRobin", "round_robin_block", "top_k_mask"]
 
@@ -78,20 +78,14 @@ class Predictive(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_pred``, slots per step left after the priority exchange.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"predictive"`` by default.
+    slots, delta, name : int, float, str
+        ``K_pred`` (the slots per step left after the priority exchange), the trigger
+        threshold (paper eq. 3) and the result name (``"predictive"`` by default).
     """
 
     slots_field = "slots_predictive"
     default_name = "predictive"
     ranks_by = "squared_error"
-
-    def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, self.ranks_by)
 
 
 @register_policy("round-robin")

@@ -3,13 +3,9 @@
 Every MuJoCo call of :mod:`commsched.systems.cartpole` lives in this module; ``mujoco``
 itself is imported only when a :class:`CartPolePhysics` is built.
 
-The state of one cart-pole, in SI units, in this order everywhere (logs, residuals,
-identified matrices, estimation errors):
-
-0. cart position, m, along the rail (+x), 0 at the controller's set point;
-1. pole angle, rad, 0 upright, positive when the pole leans toward +x;
-2. cart velocity, m/s;
-3. pole angular velocity, rad/s.
+The state of one cart-pole, in SI units, is ordered as :data:`STATE_LABELS` says (cart
+position, pole angle, cart velocity, pole angular velocity; see
+:mod:`commsched.systems.cartpole`).
 """
 
 from __future__ import annotations
