@@ -175,7 +175,7 @@ def test_unstable_systems_get_slots_and_a_quiet_one_may_get_none():
     covariance = np.stack([np.eye(2), np.eye(2), 1e-4 * np.eye(2), np.eye(2)])
     schedule = optimise_schedule(A, covariance, 1, cycle=8)
     assert np.all(np.isfinite(schedule.system_costs))
-    slots = np.bincount(bounds._table_slots(schedule.table)[0], minlength=4)
+    slots = np.bincount(bounds.table_slots(schedule.table)[0], minlength=4)
     assert slots[0] >= slots[1] >= 1 and slots[3] >= 1
     assert slots[2] == 0                # its stationary error is below one step of the others
     # With too short a cycle for every unstable system, the cost is infinite, not an error.

@@ -256,7 +256,7 @@ def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray
     return costs
 
 
-def _age_table(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
+def age_table(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray:
     """:func:`age_costs` for long horizons: the sums stop where every one has settled (its
     last increment below 1e-18 of it, a stable system) or overflowed, and the rest is filled
     with the settled value (``inf`` after an overflow)."""
@@ -278,7 +278,7 @@ def _age_table(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarra
     return costs
 
 
-def _distinct_models(A: np.ndarray, covariance: np.ndarray,
+def distinct_models(A: np.ndarray, covariance: np.ndarray,
                     *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Group systems with identical models: alike systems are computed once.
 
@@ -340,7 +340,7 @@ def stationary_costs(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(value) & converged, value, np.inf)
 
 
-def _table_slots(table) -> tuple[np.ndarray, np.ndarray]:
+def table_slots(table) -> tuple[np.ndarray, np.ndarray]:
     """The slots of a cyclic table as ``(systems, steps)``, sorted by system, then step.
 
     Parameters
@@ -356,7 +356,7 @@ def _table_slots(table) -> tuple[np.ndarray, np.ndarray]:
     return systems[order], steps[order]
 
 
-def _cumulative_costs(costs: np.ndarray, reset: str = "noise") -> np.ndarray:
+def cumulative_costs(costs: np.ndarray, reset: str = "noise") -> np.ndarray:
     """``F(x)``: the expected squared error summed over the ``x`` steps after a delivery,
     ``sum_{a=1}^{x} f(a)`` (``sum_{a=1}^{x} f(a - 1)`` under the zero reset).
 
@@ -381,7 +381,7 @@ def _cumulative_costs(costs: np.ndarray, reset: str = "noise") -> np.ndarray:
     return np.nan_to_num(summed, nan=np.inf)
 
 
-def _loss_terms(loss: float, tolerance: float = 1e-15) -> int:
+def loss_terms(loss: float, tolerance: float = 1e-15) -> int:
     """How many previous slots the series of a loss probability keeps: ``p^(m - 1) <=
     tolerance`` for the last (1 for a lossless channel)."""
     if loss <= 0.0:
@@ -389,11 +389,11 @@ def _loss_terms(loss: float, tolerance: float = 1e-15) -> int:
     return int(np.ceil(np.log(tolerance) / np.log(loss))) + 1
 
 
-#: Entries (slots times series terms) handled at once by :func:`_slot_costs`.
+#: Entries (slots times series terms) handled at once by :func:`slot_costs`.
 _SLOT_CHUNK = 1 << 21
 
 
-def _slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
+def slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
                systems: np.ndarray, steps: np.ndarray, cycle: int, count: int,
                terms: int) -> tuple[np.ndarray, np.ndarray]:
     r"""The long-run mean of ``E||e_i||^2`` of systems with slots in a cyclic schedule.
@@ -406,20 +406,20 @@ def _slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
     Parameters
     ----------
     cumulative : ndarray, shape (C, H + 1)
-        :func:`_cumulative_costs` of each model class, ``H >= terms * cycle``.
+        :func:`cumulative_costs` of each model class, ``H >= terms * cycle``.
     model : ndarray of int, shape (count,)
         The class of each system.
     loss : ndarray, shape (count,)
         Loss probability of each system (below 1).
     systems, steps : ndarray of int, shape (M,)
-        The slots, sorted by system, then step (:func:`_table_slots`); a system's slots
+        The slots, sorted by system, then step (:func:`table_slots`); a system's slots
         all appear.
     cycle : int
         ``L``.
     count : int
         Number of systems (length of the outputs).
     terms : int
-        Previous slots kept in the series (:func:`_loss_terms` of the largest loss).
+        Previous slots kept in the series (:func:`loss_terms` of the largest loss).
 
     Returns
     -------
@@ -473,7 +473,7 @@ def _patterns(model: np.ndarray, loss: np.ndarray, systems: np.ndarray, gap: np.
 def _pattern_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
                    systems: np.ndarray, gap: np.ndarray, cycle: int, count: int,
                    terms: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_slot_costs` from each system's gaps (sorted by system, in slot order)."""
+    """:func:`slot_costs` from each system's gaps (sorted by system, in slot order)."""
     out = np.zeros(count)
     tail = np.zeros(count)
     slots = systems.shape[0]
@@ -552,17 +552,17 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
     A = np.asarray(A, dtype=float)
     systems = covariance.shape[0]
     loss = np.broadcast_to(np.asarray(loss, dtype=float), (systems,))
-    first, model = _distinct_models(A, covariance)
+    first, model = distinct_models(A, covariance)
     A_model = A if A.ndim == 2 else A[first]
     covariance_model = covariance[first]
-    slot_system, slot_step = _table_slots(table)
+    slot_system, slot_step = table_slots(table)
     served = (np.bincount(slot_system, minlength=systems) > 0) & (loss < 1.0)
     keep = served[slot_system]
     slot_system, slot_step = slot_system[keep], slot_step[keep]
     out = stationary_costs(A_model, covariance_model)[model]
     if not served.any():
         return out
-    terms = _loss_terms(float(loss[served].max()), tolerance)
+    terms = loss_terms(float(loss[served].max()), tolerance)
     cycle = table.cycle
     classes = first.shape[0]
     # Age costs per model class up to the longest distance the series reaches, a block of
@@ -575,9 +575,9 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
             hi = min(classes, lo + block)
             inside = (model[slot_system] >= lo) & (model[slot_system] < hi)
             A_block = A_model if A.ndim == 2 else A_model[lo:hi]
-            cumulative = _cumulative_costs(_age_table(A_block, covariance_model[lo:hi],
+            cumulative = cumulative_costs(age_table(A_block, covariance_model[lo:hi],
                                                       terms * cycle), reset)
-            part, ok = _slot_costs(cumulative, model - lo, loss, slot_system[inside],
+            part, ok = slot_costs(cumulative, model - lo, loss, slot_system[inside],
                                   slot_step[inside], cycle, systems, terms)
             mine = (model >= lo) & (model < hi)
             costs[mine] = part[mine]

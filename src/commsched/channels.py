@@ -43,9 +43,9 @@ __all__ = ["Bernoulli", "Channel", "ChannelContext", "GilbertElliott", "Ideal",
 
 #: Offsets of the hash streams of one channel key (loss draws, medium moves, medium start).
 LOSS_STREAM, MOVE_STREAM, START_STREAM = 0, 1, 2
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
+GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+MIX2 = np.uint64(0x94D049BB133111EB)
 
 
 def channel_uniforms(key: np.uint64, step: int, runs: int, systems: int,
@@ -70,9 +70,9 @@ def channel_uniforms(key: np.uint64, step: int, runs: int, systems: int,
     with np.errstate(over="ignore"):
         index = ((np.uint64(step + 1) * np.uint64(runs) + run.astype(np.uint64))
                  * np.uint64(systems) + system.astype(np.uint64))
-        z = np.uint64(key) + index * _GOLDEN
-        z = (z ^ (z >> np.uint64(30))) * _MIX1
-        z = (z ^ (z >> np.uint64(27))) * _MIX2
+        z = np.uint64(key) + index * GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * MIX1
+        z = (z ^ (z >> np.uint64(27))) * MIX2
         z = z ^ (z >> np.uint64(31))
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 

@@ -437,8 +437,8 @@ def advise_command(file, as_json, no_simulation) -> None:
         report["phases"] = phases
     if as_json:
         # Loaded when the command runs, so that the command line starts fast.
-        from .results import _clean
-        click.echo(json.dumps(_clean(report), indent=2))
+        from .results import jsonable
+        click.echo(json.dumps(jsonable(report), indent=2))
         return
     click.echo(_format_advice(report, phases))
 

@@ -22,8 +22,8 @@ from .detection import DetectionSettings, run_detectors
 from .errors import ConfigError, check_int, check_real
 from .experiments.runner import resolve
 from .experiments.scenario import build_plant, scenario_seed
-from .plotting import _pyplot
-from .results import _clean
+from .plotting import pyplot
+from .results import jsonable
 
 __all__ = ["DEFAULT_RATES", "detection_curve", "plot_detection_curve", "save_detection_curve"]
 
@@ -108,7 +108,7 @@ def plot_detection_curve(curve: dict[str, Any], ax=None) -> dict[str, list]:
         ``{"lines": [...], "labels": [...]}`` of matplotlib artists.
     """
     if ax is None:
-        plt = _pyplot()
+        plt = pyplot()
         _, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
     artists: dict[str, list] = {"lines": [], "labels": []}
     points = curve["points"]
@@ -145,7 +145,7 @@ def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[P
     directory.mkdir(parents=True, exist_ok=True)
     paths = [directory / "detect_curve.json", directory / "detect_curve.csv",
              directory / "detect_curve.png", directory / "detect_curve.pdf"]
-    paths[0].write_text(json.dumps(_clean(curve), indent=2) + "\n")
+    paths[0].write_text(json.dumps(jsonable(curve), indent=2) + "\n")
     rows = []
     for point in curve["points"]:
         alarms = point["false_alarms_per_1000_system_steps"]
@@ -157,7 +157,7 @@ def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[P
                          "min_detected_fraction": change["min_detected_fraction"],
                          "mean_delay": change["delay"]["mean"]})
     pd.DataFrame(rows).to_csv(paths[1], index=False)
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
     plot_detection_curve(curve, ax=ax)
     fig.savefig(paths[2], dpi=150)

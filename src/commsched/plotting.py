@@ -28,7 +28,9 @@ _FOLLOWER_MARKERS = ["s", "D", "^", "P", "X"]
 OFF_SCALE_RATIO = 1e3
 
 
-def _pyplot():
+def pyplot():
+    """``matplotlib.pyplot``, imported on first use, on the Agg backend unless a session
+    chose its own (figures are written to files, never shown)."""
     import matplotlib
     if matplotlib.get_backend().lower() not in {"agg", "pdf", "svg"}:
         try:
@@ -166,7 +168,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
         time (change step plus mean delay) is marked by a dotted line.
     """
     if ax is None:
-        plt = _pyplot()
+        plt = pyplot()
         _, ax = plt.subplots(figsize=(8.5, 3.6), layout="constrained")
     names = list(result.policies if policies is None else policies)
     steps = np.arange(result.steps)
@@ -262,7 +264,7 @@ def plot_mean_squared_error(result, ax=None, *, policies=None, bands: bool = Tru
 
 def save_figure(result, directory: str | Path, stem: str = "figure") -> list[Path]:
     """Write ``figure.png`` and ``figure.pdf`` of :func:`plot_mean_squared_error`."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.5, 3.6), layout="constrained")
     plot_mean_squared_error(result, ax=ax)
     paths = [Path(directory) / f"{stem}.png", Path(directory) / f"{stem}.pdf"]

@@ -73,7 +73,8 @@ def format_bytes(count: float) -> str:
     return f"{count / 1024:.3g} KiB"
 
 
-def _format_seconds(seconds: float) -> str:
+def format_seconds(seconds: float) -> str:
+    """A duration in words (``"under 1 s"``, ``"40 s"``, ``"3 min"``, ...)."""
     if seconds < 1:
         return "under 1 s"
     if seconds < 90:
@@ -238,7 +239,7 @@ class Estimate:
         """One line: memory and time with where the rate comes from."""
         source = (f"measured here on {self.rate_measured}" if self.rate_measured
                   else "a cautious default until a run measures this machine")
-        time_ = _format_seconds(self.seconds)
+        time_ = format_seconds(self.seconds)
         time_ = time_ if time_.startswith("under") else f"about {time_}"
         return (f"estimated peak memory {format_bytes(self.memory)}, time {time_} "
                 f"({self.system_steps:.3g} system-steps at "
@@ -540,5 +541,5 @@ def check(estimate: Estimate, *, available: int | None = None, what: str = "the 
     raise ResourceError(
         f"{what} needs about {format_bytes(estimate.memory)} of memory, but "
         f"{format_bytes(available)} are available (estimated before allocating anything; "
-        f"time {_format_seconds(estimate.seconds)} at {estimate.rate:.2g} system-steps/s); "
+        f"time {format_seconds(estimate.seconds)} at {estimate.rate:.2g} system-steps/s); "
         f"reduce {listed}")

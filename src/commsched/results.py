@@ -40,14 +40,14 @@ def confidence_interval(mean: np.ndarray, std: np.ndarray,
     return mean - half, mean + half
 
 
-def _clean(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Make ``value`` JSON-serialisable: numpy scalars and arrays, NaN/inf as null."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer,)):
@@ -245,7 +245,7 @@ class SimulationResult:
         }
         if self.detection:
             summary["detection"] = self.detection
-        return _clean(summary)
+        return jsonable(summary)
 
     # -- tables ---------------------------------------------------------------------------
     def to_frame(self, per_system: bool = False):

@@ -48,7 +48,7 @@ __all__ = ["LINKED_SOURCES_DIGEST", "check_linked_sources", "linked_sources_dige
 #: SHA-256 of ``kernels.py``, whose stages :func:`phase_means` inlines (``kernels.py``
 #: records in turn the digest of ``detection.py``; :func:`commsched._fast.source_digest`
 #: says why).
-LINKED_SOURCES_DIGEST = "cd164f7449aea4288316759cdd985aa88c69993bc2f2134b2a13bcead8d56781"
+LINKED_SOURCES_DIGEST = "fa35483469c88a37e692355bdc503628b79d303a4bcf5c9bbdb2c51dbe7bbeab"
 _linked_checked = [False]
 
 

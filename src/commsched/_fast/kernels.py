@@ -49,8 +49,12 @@ from numba.np.random._constants import (
     ziggurat_nor_r,
 )
 
-from ..channels import _GOLDEN, _MIX1, _MIX2  # the hash of the channels' numpy form
-from ..policies.shapes import _LG, _LN2, _SQRT_HALF  # -ln(1 - u) of the numpy form
+from ..channels import GOLDEN as _GOLDEN  # the hash of the channels' numpy form
+from ..channels import MIX1 as _MIX1
+from ..channels import MIX2 as _MIX2
+from ..policies.shapes import LG as _LG  # -ln(1 - u) of the numpy form
+from ..policies.shapes import LN2 as _LN2
+from ..policies.shapes import SQRT_HALF as _SQRT_HALF
 from . import source_digest
 from .detection import (
     apply_correction,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..bounds import _age_table, age_costs
+from ..bounds import age_costs, age_table
 from ..channels import Bernoulli, GilbertElliott
 from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import Segment, TopK
@@ -163,7 +163,7 @@ class Whittle(SlottedPolicy):
                 worst = float(lossy.max()) if lossy.size else 0.0
                 terms = (int(np.ceil(np.log(_SERIES_TOLERANCE) / np.log(worst)))
                          if worst > 0 else 1)
-                costs = _age_table(A, covariance,
+                costs = age_table(A, covariance,
                                    context.steps + 1 + min(terms, 4 * (context.steps + 1)))
             index = whittle_index(costs, loss)[..., :context.steps + 1]
             out.append(Segment(start, TopK(self.slots, self.ranks_by, index), self.delta))

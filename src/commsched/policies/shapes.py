@@ -52,9 +52,9 @@ def score_memory(score: str | None) -> int:
 # -ln(1 - u) in basic arithmetic only (+, -, *, / and an exact frexp), which numpy and the
 # compiled kernels round identically; the libraries' own log may differ in the last bit.
 # The polynomial is fdlibm's for ln on [sqrt(1/2), sqrt(2)) (error below one ulp).
-_LN2 = 0.6931471805599453
-_SQRT_HALF = 0.7071067811865476
-_LG = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01,
+LN2 = 0.6931471805599453
+SQRT_HALF = 0.7071067811865476
+LG = (6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01,
        2.222219843214978396e-01, 1.818357216161805012e-01, 1.531383769920937332e-01,
        1.479819860511658591e-01)
 
@@ -76,7 +76,7 @@ def exponentials(uniform: np.ndarray) -> np.ndarray:
     ndarray of float64, same shape, in [0, 53 ln 2].
     """
     mantissa, exponent = np.frexp(1.0 - np.asarray(uniform, dtype=np.float64))
-    low = mantissa < _SQRT_HALF
+    low = mantissa < SQRT_HALF
     mantissa = np.where(low, mantissa * 2.0, mantissa)
     exponent = np.where(low, exponent - 1, exponent)
     t = mantissa - 1.0
@@ -84,11 +84,11 @@ def exponentials(uniform: np.ndarray) -> np.ndarray:
     z = s * s
     w = z * z
     # fdlibm's split into even and odd terms (two short chains instead of one long one).
-    r = z * (_LG[0] + w * (_LG[2] + w * (_LG[4] + w * _LG[6]))) \
-        + w * (_LG[1] + w * (_LG[3] + w * _LG[5]))
+    r = z * (LG[0] + w * (LG[2] + w * (LG[4] + w * LG[6]))) \
+        + w * (LG[1] + w * (LG[3] + w * LG[5]))
     half = 0.5 * t * t
     log_mantissa = t - (half - s * (half + r))
-    return (-exponent).astype(np.float64) * _LN2 - log_mantissa
+    return (-exponent).astype(np.float64) * LN2 - log_mantissa
 
 
 def priority_keys(squared_error: np.ndarray, step: int, key: np.uint64) -> np.ndarray:

@@ -25,7 +25,7 @@ from ..errors import ConfigError, check_int
 from ..experiments.scenario import Scenario, build_policies
 from ..policies.adaptive import Adaptive
 from ..progress import Reporter
-from ..resources import USABLE_FRACTION, _format_seconds, available_memory, estimate, format_bytes
+from ..resources import USABLE_FRACTION, available_memory, estimate, format_bytes, format_seconds
 from .analysis import summarise
 from .plot import phase_diagram
 from .spec import Sweep, Task
@@ -129,7 +129,7 @@ class SweepSize:
         task = self.largest
         return (f"largest task (grid point {self.point}): peak memory about "
                 f"{format_bytes(task.memory)}\n  whole sweep: about "
-                f"{_format_seconds(self.seconds)} serially ({self.system_steps:.3g} "
+                f"{format_seconds(self.seconds)} serially ({self.system_steps:.3g} "
                 f"system-steps at {task.rate:.2g}/s with the {task.engine} engine)")
 
 

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..plotting import POLICY_STYLES, _pyplot
+from ..plotting import POLICY_STYLES, pyplot
 from .spec import Sweep
 
 __all__ = ["best_diagram", "detection_diagram", "phase_diagram", "plot_best_diagram",
@@ -176,14 +176,14 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
     x, y, phase = _defaults(sweep, x, y, phase)
     scale = sweep.plot.scale if scale is None else scale
     if ax is None:
-        plt = _pyplot()
+        plt = pyplot()
         _, ax = plt.subplots(figsize=(7, 5), layout="constrained")
     cells = _cells(sweep, summary, x, y, phase, where or {}, scale)
     value = cells["value"]
     ny, nx = value.shape
     if limit is None:
         limit = _largest(value)
-    cmap = _pyplot().get_cmap("RdBu_r").with_extremes(bad="0.6")  # diverged cells
+    cmap = pyplot().get_cmap("RdBu_r").with_extremes(bad="0.6")  # diverged cells
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(value), cmap=cmap,
                          norm=Normalize(-limit, limit), edgecolors="white", linewidth=0.5)
@@ -244,7 +244,7 @@ def _policy_order(summary: pd.DataFrame) -> list[str]:
 
 def _policy_colours(policies: list[str]) -> dict[str, Any]:
     """One colour per policy: the built-in styles' colours first, then a qualitative map."""
-    plt = _pyplot()
+    plt = pyplot()
     # tab20 hues other than the built-in styles' blue, red, green and grey, dark then light.
     palette = [plt.get_cmap("tab20")(i) for i in (8, 2, 18, 10, 12, 16, 9, 3, 19, 11, 13, 17)]
     colours, spare = {}, iter(palette * 3)
@@ -255,7 +255,7 @@ def _policy_colours(policies: list[str]) -> dict[str, Any]:
 
 def _panel_grid(sweep: Sweep, x: str | None, y: str | None):
     """The figure and axes of one panel per combination of the axes other than x and y."""
-    plt = _pyplot()
+    plt = pyplot()
     others = [a for a in sweep.axes if a.path not in (x, y)]
     combos = list(itertools.product(*(range(len(a.values)) for a in others)))
     columns = len(combos) if len(combos) <= 3 else math.ceil(math.sqrt(len(combos)))
@@ -346,7 +346,7 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
     x, y, phase = _defaults(sweep, x, y, phase)
     colours = colours or _policy_colours(_policy_order(summary))
     if ax is None:
-        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+        _, ax = pyplot().subplots(figsize=(7, 5), layout="constrained")
     ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     best = np.full((ny, nx), None, dtype=object)
     runner = np.full((ny, nx), None, dtype=object)
@@ -455,7 +455,7 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
     if ax is None:
-        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+        _, ax = pyplot().subplots(figsize=(7, 5), layout="constrained")
     ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     delay, alarms, found = (np.full((ny, nx), np.nan) for _ in range(3))
     for cell, record in rows:
@@ -464,7 +464,7 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
         found[cell] = record["detected_fraction"]
     if limit is None:
         limit = _largest(delay)
-    cmap = _pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
+    cmap = pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(delay), cmap=cmap, norm=Normalize(0, limit),
                          edgecolors="white", linewidth=0.5)
@@ -560,7 +560,7 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
         return best_diagram(sweep, summary, x=x, y=y, phase=phase)
     if show == "detection":
         return detection_diagram(sweep, summary, x=x, y=y, phase=phase)
-    plt = _pyplot()
+    plt = pyplot()
     selected = summary[summary["phase"] == phase]
     column = "relative_difference" if scale == "relative" else "difference"
     limit = _largest(selected[column])
