@@ -22,13 +22,13 @@ from commsched import bounds
 from commsched.cli import main
 from commsched.errors import ConfigError
 from commsched.policies import (
-    Adaptive,
     CyclicTable,
     OptimisedPeriodic,
     RoundRobin,
     make_policy,
     optimise_schedule,
 )
+from commsched.policies.adaptive import Adaptive
 from commsched.policies.periodic import default_cycle
 
 

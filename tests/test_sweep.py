@@ -253,7 +253,8 @@ def test_adaptive_policy_follows_the_point_decision(reference):
 
 def test_adaptive_policy_with_given_decisions(reference):
     """The ``decisions`` option a sweep uses: no criterion is evaluated, wrong lengths fail."""
-    from commsched.policies import Adaptive, PolicyContext
+    from commsched.policies import PolicyContext
+    from commsched.policies.adaptive import Adaptive
     sweep, _ = reference
     plant = build_plant(sweep.points[0])                      # change at step 20
     context = PolicyContext(plant=plant, runs=2, steps=40)
