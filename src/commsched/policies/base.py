@@ -316,8 +316,12 @@ class ShapedPolicy(Policy):
                 return (f"{cls.__name__} overrides {method}(), so its shapes may not say "
                         "what it does")
         # A subclass may change the rules through any method its parent's shape relies on:
-        # only a class that states its own shape is taken at its word.
-        if not any(name in vars(cls) for name in ("shape", "segments", "init")):
+        # only a class that states its own shape is taken at its word, or the score its
+        # top-K ranks by where the shape is the slotted policies' top-K of that score.
+        own = vars(cls)
+        from_score = ("ranks_by" in own and cls.shape is SlottedPolicy.shape
+                      and cls.segments is ShapedPolicy.segments)
+        if not from_score and not any(name in own for name in ("shape", "segments", "init")):
             return (f"{cls.__name__} inherits its shape from {cls.__mro__[1].__name__}; "
                     f"define shape() or segments() in {cls.__name__} to run it compiled")
         return state.segments
