@@ -22,9 +22,12 @@ MODULES = [
     "commsched.bounds",
     "commsched.criteria",
     "commsched.detection",
+    "commsched.detection.cusum",
+    "commsched.detect_curve",
     "commsched.sweeps",
     "commsched.experiments",
     "commsched.results",
+    "commsched.registry",
     "commsched.errors",
 ]
 
@@ -138,14 +141,19 @@ def module_page(module_name: str, pages: dict[int, str]) -> str:
 
 
 def write_api_pages(folder: Path) -> list[Path]:
-    """Write ``commsched.rst`` and one page per module of :data:`MODULES` into ``folder``
-    (only files whose text changed, so that Sphinx rebuilds only what moved)."""
+    """Write ``commsched.rst`` and one page per module of :data:`MODULES` into ``folder``,
+    and ``modules.inc``, the table of contents of those pages that the reference's index
+    includes (only files whose text changed, so that Sphinx rebuilds only what moved)."""
     folder.mkdir(parents=True, exist_ok=True)
     pages = canonical_names()
     written = []
-    for module_name in [TOP, *MODULES]:
-        path = folder / f"{module_name}.rst"
-        text = module_page(module_name, pages) + "\n"
+    texts = {f"{module_name}.rst": module_page(module_name, pages) + "\n"
+             for module_name in [TOP, *MODULES]}
+    texts["modules.inc"] = "\n".join(
+        [".. toctree::", "   :maxdepth: 1", ""]
+        + [f"   generated/{module_name}" for module_name in [TOP, *MODULES]]) + "\n"
+    for name, text in texts.items():
+        path = folder / name
         if not path.exists() or path.read_text() != text:
             path.write_text(text)
         written.append(path)
@@ -277,6 +285,12 @@ def resolve_reference(app, env, node, contnode):
     candidates = _candidates(target, module, klass)
     if defined:
         candidates += _candidates(target, defined, None)
+        if target.lstrip("~").startswith("."):
+            # ``.shapes.SCORES`` in a module of commsched.policies: relative to its package,
+            # as an import would read it.
+            package = getattr(_lookup(defined), "__package__", None)
+            if package:
+                candidates.append(f"{package}.{target.lstrip('~.')}")
     if "." not in target.lstrip("~."):
         # A short name that no namespace above holds: the one object of that name in the
         # package, if there is exactly one.

@@ -60,10 +60,27 @@ def test_every_name_of_commsched_all_is_in_the_api_reference(inventory):
     assert not missing, f"not in the API reference: {missing}"
 
 
-@pytest.mark.parametrize("module", ["commsched.systems", "commsched.policies",
-                                    "commsched.channels", "commsched.bounds",
-                                    "commsched.criteria", "commsched.detection",
-                                    "commsched.sweeps"])
+def _reference_modules() -> list[str]:
+    """The modules of the API reference (docs/apiref.py's ``MODULES``)."""
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        from apiref import MODULES
+    finally:
+        sys.path.remove(str(ROOT / "docs"))
+    return list(MODULES)
+
+
+PUBLIC_MODULES = ["commsched.systems", "commsched.policies", "commsched.channels",
+                  "commsched.bounds", "commsched.criteria", "commsched.detection",
+                  "commsched.sweeps", "commsched.registry"]
+
+
+def test_the_reference_lists_the_public_modules():
+    missing = [m for m in PUBLIC_MODULES if m not in _reference_modules()]
+    assert not missing, f"docs/apiref.py MODULES lacks {missing}"
+
+
+@pytest.mark.parametrize("module", _reference_modules())
 def test_public_modules_have_their_pages_and_names(inventory, module):
     """Each public module is documented, and each name of its ``__all__`` has a page: under
     the module, or (a name that another documented module or the top level exports too)
@@ -109,14 +126,9 @@ def test_the_gallery_has_at_least_eight_examples_each_with_a_title_and_its_run_c
 def _documented_objects():
     """The objects of the API reference's pages (docs/apiref.py's modules and the top
     level), with the methods and properties their class pages show."""
-    sys.path.insert(0, str(ROOT / "docs"))
-    try:
-        from apiref import MODULES
-    finally:
-        sys.path.remove(str(ROOT / "docs"))
     import inspect
     seen: dict[int, tuple[str, object]] = {}
-    for module_name in ["commsched", *MODULES]:
+    for module_name in ["commsched", *_reference_modules()]:
         module = importlib.import_module(module_name)
         for name in module.__all__:
             obj = getattr(module, name)

@@ -20,6 +20,10 @@ import numpy as np
 
 from .detection import DetectionSettings, run_detectors
 from .errors import ConfigError, check_int, check_real
+from .experiments.runner import resolve
+from .experiments.scenario import build_plant, scenario_seed
+from .plotting import pyplot
+from .results import jsonable
 
 __all__ = ["DEFAULT_RATES", "detection_curve", "plot_detection_curve", "save_detection_curve"]
 
@@ -49,8 +53,6 @@ def detection_curve(scenario: Any, rates: Sequence[float] = DEFAULT_RATES, *,
         (mean, 95% CI) and per change its step, systems, detected fraction and delay
         (mean, 95% CI).
     """
-    from .experiments.runner import resolve
-    from .experiments.scenario import build_plant, scenario_seed
     scenario = resolve(scenario, runs, seed)
     if not rates:
         raise ConfigError("rates: expected at least one false-alarm rate, got none")
@@ -105,9 +107,8 @@ def plot_detection_curve(curve: dict[str, Any], ax=None) -> dict[str, list]:
     dict
         ``{"lines": [...], "labels": [...]}`` of matplotlib artists.
     """
-    from .plotting import _pyplot
     if ax is None:
-        plt = _pyplot()
+        plt = pyplot()
         _, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
     artists: dict[str, list] = {"lines": [], "labels": []}
     points = curve["points"]
@@ -138,15 +139,14 @@ def plot_detection_curve(curve: dict[str, Any], ax=None) -> dict[str, list]:
 
 def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[Path]:
     """Write ``detect_curve.json``, ``detect_curve.csv`` and ``detect_curve.png/.pdf``."""
+    # pandas loads only when the curve is saved.
     import pandas as pd
 
-    from .plotting import _pyplot
-    from .results import _clean
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = [directory / "detect_curve.json", directory / "detect_curve.csv",
              directory / "detect_curve.png", directory / "detect_curve.pdf"]
-    paths[0].write_text(json.dumps(_clean(curve), indent=2) + "\n")
+    paths[0].write_text(json.dumps(jsonable(curve), indent=2) + "\n")
     rows = []
     for point in curve["points"]:
         alarms = point["false_alarms_per_1000_system_steps"]
@@ -158,7 +158,7 @@ def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[P
                          "min_detected_fraction": change["min_detected_fraction"],
                          "mean_delay": change["delay"]["mean"]})
     pd.DataFrame(rows).to_csv(paths[1], index=False)
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
     plot_detection_curve(curve, ax=ax)
     fig.savefig(paths[2], dpi=150)

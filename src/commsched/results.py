@@ -14,6 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from . import progress
+from .plotting import plot_mean_squared_error, save_figure
+from .version import __version__
+
 __all__ = ["SimulationResult", "confidence_interval", "load"]
 
 SUMMARY_FILE = "summary.json"
@@ -24,7 +28,8 @@ _COMPRESS_BYTES = 8 << 20
 
 
 def _t_quantile(runs: int) -> float:
-    # scipy.special is a third of scipy.stats's import time, and this is all we need of it.
+    # scipy.special loads on the first interval (``import commsched`` does not load scipy);
+    # it is a third of scipy.stats's import time, and this is all we need of it.
     from scipy.special import stdtrit
     return float(stdtrit(runs - 1, 0.975)) if runs > 1 else math.nan
 
@@ -36,14 +41,14 @@ def confidence_interval(mean: np.ndarray, std: np.ndarray,
     return mean - half, mean + half
 
 
-def _clean(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Make ``value`` JSON-serialisable: numpy scalars and arrays, NaN/inf as null."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer,)):
@@ -214,7 +219,6 @@ class SimulationResult:
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``, JSON-ready."""
-        from . import __version__
         meta = dict(self.metadata)
         phase_extras = meta.pop("phases", None) or [{} for _ in self.phases]
         phases = [{**stats, **extra}
@@ -242,7 +246,7 @@ class SimulationResult:
         }
         if self.detection:
             summary["detection"] = self.detection
-        return _clean(summary)
+        return jsonable(summary)
 
     # -- tables ---------------------------------------------------------------------------
     def to_frame(self, per_system: bool = False):
@@ -255,6 +259,7 @@ class SimulationResult:
         the same meaning (the fleet's, repeated on each system's row), plus ``system`` and
         ``system_mean_squared_error`` (that system's mean over runs).
         """
+        # pandas loads only for a frame (``import commsched`` does not load it).
         import pandas as pd
         return pd.DataFrame(self._columns(per_system))
 
@@ -292,7 +297,6 @@ class SimulationResult:
         ``system`` and ``system_mean_squared_error``). The arrays are compressed while
         they are small (large per-system arrays of floats compress poorly and slowly).
         """
-        from . import progress
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         with progress.task("saving", 4 if figure else 3, unit="file") as advance:
@@ -316,7 +320,6 @@ class SimulationResult:
             (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
             advance(1)
             if figure:
-                from .plotting import save_figure
                 save_figure(self, directory)
                 advance(1)
         return directory
@@ -324,7 +327,6 @@ class SimulationResult:
     def plot(self, ax=None, **kwargs):
         """Plot the mean squared error per step with 95% bands (see
         :func:`commsched.plotting.plot_mean_squared_error`)."""
-        from .plotting import plot_mean_squared_error
         return plot_mean_squared_error(self, ax=ax, **kwargs)
 
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from . import refuse_stale, source_digest
+from . import driver, kernels, refuse_stale, source_digest
 from .detection import matrix4
 from .kernels import (
     _INSERTION_SLOTS,
@@ -48,7 +48,7 @@ __all__ = ["LINKED_SOURCES_DIGEST", "check_linked_sources", "linked_sources_dige
 #: SHA-256 of ``kernels.py``, whose stages :func:`phase_means` inlines (``kernels.py``
 #: records in turn the digest of ``detection.py``; :func:`commsched._fast.source_digest`
 #: says why).
-LINKED_SOURCES_DIGEST = "cd164f7449aea4288316759cdd985aa88c69993bc2f2134b2a13bcead8d56781"
+LINKED_SOURCES_DIGEST = "fa35483469c88a37e692355bdc503628b79d303a4bcf5c9bbdb2c51dbe7bbeab"
 _linked_checked = [False]
 
 
@@ -60,7 +60,6 @@ def linked_sources_digest() -> str:
 def check_linked_sources() -> None:
     """Refuse a stale kernel: one that numba's cache may hold from an older ``kernels.py``
     or ``detection.py``."""
-    from . import driver, kernels
     driver._check_linked_sources(kernels)        # detection.py against kernels.py's record
     if not _linked_checked[0]:
         refuse_stale("criterion.py", "kernels.py", LINKED_SOURCES_DIGEST)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..identification import WINDOW_CONDITION_LIMIT
+from ..identification import WINDOW_CONDITION_LIMIT, fit_sums, window_sums
 
 __all__ = ["DISMISSED", "OUTCOMES", "POSTPONED", "REFINED", "REFITTED", "RESCALED",
            "ChiSquareNull", "SimulatedNull", "WindowOutcome", "dismissal_limits", "dismissals",
@@ -52,6 +52,7 @@ class WindowOutcome:
 
 
 def _two_sided(dof: float, statistic: np.ndarray) -> np.ndarray:
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import chdtr, chdtrc
     return np.minimum(1.0, 2.0 * np.minimum(chdtr(dof, statistic), chdtrc(dof, statistic)))
 
@@ -68,6 +69,7 @@ def _wilks_p_value(log_ratio: np.ndarray, responses: int, regressors: int,
     """Upper tail of Wilks' ``Lambda(p, nu, q)`` at ``ln Lambda = log_ratio`` by Rao's F
     approximation (exact for ``p`` or ``q`` at most 2; measured sizes 1.2-1.4% at a
     nominal 1% on autoregressive windows of 10 to 50 steps)."""
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import fdtrc
     p, q, nu = responses, regressors, error_dof
     product = p * q
@@ -114,7 +116,6 @@ def _window_statistics(sums: np.ndarray, length: int, A: np.ndarray, mean: np.nd
                        whitening: np.ndarray) -> _WindowStatistics:
     """The tests' statistics from the windows' sufficient statistics
     (:func:`commsched.identification.window_sums`)."""
-    from ..identification import fit_sums
     M = sums.shape[0]
     n, L = A.shape[-1], length
     fit = fit_sums(sums, L, n)
@@ -154,6 +155,7 @@ class ChiSquareNull:
 
     def p_values(self, statistics: _WindowStatistics, length: int, state_dim: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
         from scipy.special import fdtrc
         n, L = state_dim, length
         p_transition = np.where(statistics.usable, _wilks_p_value(
@@ -304,6 +306,7 @@ def dismissal_limits(null: Any, length: int, state_dim: int, level: float) -> np
                          float(np.quantile(scale, 1 - each / 2)),
                          float(np.quantile(mean_ratio, 1 - each)), float(L),
                          1.0 / WINDOW_CONDITION_LIMIT])
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import chdtri, fdtri
     low, high = -1.0, 0.0
     while _wilks_p_value(np.array([low]), n, n, L - n)[0] >= each:
@@ -468,7 +471,6 @@ class SimulatedNull:
             if blocks < 1:
                 raise ConfigError(f"detection.window: {length} steps are longer than the "
                                   f"simulated calibration runs ({T1 - 1} steps)")
-            from ..identification import window_sums
             windows = np.stack([self._states[:, b * length:(b + 1) * length + 1]
                                 for b in range(blocks)], axis=1)   # (R, B, L+1, N, n)
             windows = np.moveaxis(windows, 3, 2).reshape(-1, length + 1, n)

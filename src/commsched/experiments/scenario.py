@@ -33,7 +33,8 @@ import numpy as np
 
 from ..channels import Channel
 from ..errors import ConfigError, check_choice, check_int
-from ..policies.base import Policy, make_policy
+from ..policies.base import Policy
+from ..policies.factory import make_policy
 from ..seeding import stream
 from ..systems.base import Plant
 from ..systems.linear import Change, LinearFleet
@@ -392,10 +393,10 @@ class Scenario:
                 "noise": noise.to_dict() if plant.linear_noise else noise_table,
                 "change": ([c.to_dict() for c in changes] if plant.linear_noise
                            else change_tables)}
-            dynamics = PluginSection(Frozen(plain(plant.validate(data))))
+            dynamics = PluginSection(plain(plant.validate(data)))
             if not plant.linear_noise:
-                noise = PluginSection(Frozen(plain(data["noise"])))
-                changes = tuple(PluginSection(Frozen(plain(c))) for c in data["change"])
+                noise = PluginSection(plain(data["noise"]))
+                changes = tuple(PluginSection(plain(c)) for c in data["change"])
         network = NetworkSection.parse("network", raw.get("network", {}), systems=N,
                                        policies=policies)
         for index, policy in enumerate(policies):

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..bounds import _age_table, age_costs
+from ..bounds import age_costs, age_table
+from ..channels import Bernoulli, GilbertElliott
 from .base import PolicyContext, SlottedPolicy, register_policy
 from .shapes import Segment, TopK
 
@@ -95,7 +96,6 @@ def channel_loss_rate(channel, systems: int) -> tuple[np.ndarray, str | None]:
     (the index has no closed form for correlated losses: a stated approximation); other
     channels as ideal, with a note.
     """
-    from ..channels import Bernoulli, GilbertElliott
     if channel is None or getattr(channel, "kind", "ideal") == "ideal":
         return np.zeros(1), None
     if isinstance(channel, Bernoulli):
@@ -114,18 +114,13 @@ class MaxAge(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_per``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"max-age"`` by default.
+    slots, delta, name : int, float, str
+        ``K_per``, the trigger threshold (paper eq. 3) and the result name
+        (``"max-age"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "max-age"
-
-    def shape(self, context: PolicyContext) -> TopK:
-        return TopK(self.slots, "age")
+    ranks_by = "age"
 
 
 class Whittle(SlottedPolicy):
@@ -138,15 +133,13 @@ class Whittle(SlottedPolicy):
 
     Parameters
     ----------
-    slots : int
-        ``K_per``.
-    delta : float
-        Trigger threshold (paper eq. 3).
-    name : str
-        Result name, ``"whittle"`` by default.
+    slots, delta, name : int, float, str
+        ``K_per``, the trigger threshold (paper eq. 3) and the result name
+        (``"whittle"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "whittle"
+    ranks_by = "age_lookup"
     shape_from_model = True
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
@@ -170,10 +163,10 @@ class Whittle(SlottedPolicy):
                 worst = float(lossy.max()) if lossy.size else 0.0
                 terms = (int(np.ceil(np.log(_SERIES_TOLERANCE) / np.log(worst)))
                          if worst > 0 else 1)
-                costs = _age_table(A, covariance,
+                costs = age_table(A, covariance,
                                    context.steps + 1 + min(terms, 4 * (context.steps + 1)))
             index = whittle_index(costs, loss)[..., :context.steps + 1]
-            out.append(Segment(start, TopK(self.slots, "age_lookup", index), self.delta))
+            out.append(Segment(start, TopK(self.slots, self.ranks_by, index), self.delta))
         return tuple(out)
 
 

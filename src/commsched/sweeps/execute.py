@@ -9,6 +9,7 @@ whatever the executor, the number of workers or the order in which tasks finish.
 
 from __future__ import annotations
 
+import importlib.metadata
 import logging
 import math
 import os
@@ -20,11 +21,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm.auto import tqdm
+
+from .. import resources
 from ..errors import ConfigError, check_int
 from ..experiments.scenario import Scenario, build_policies
+from ..plotting import pyplot
 from ..policies.adaptive import Adaptive
 from ..progress import Reporter
+from ..resources import USABLE_FRACTION, available_memory, estimate, format_bytes, format_seconds
 from .analysis import summarise
+from .plot import phase_diagram
 from .spec import Sweep, Task
 from .store import SweepStore
 from .tasks import compute_criteria, compute_runs
@@ -95,7 +102,6 @@ def _task_cost(sweep: Sweep, task: Task) -> float:
     if task.kind == "runs":
         return task.runs * settings.steps * settings.systems * len(point.policy)
     # The simulation criterion: 2 schemes, 200 steps, its runs on its (maybe smaller) fleet.
-    from ..resources import estimate
     return estimate(point, simulation=False, files=False).system_steps
 
 
@@ -124,11 +130,10 @@ class SweepSize:
 
     def describe(self) -> str:
         """Two lines: the largest task's memory, the whole sweep's serial time."""
-        from ..resources import _format_seconds, format_bytes
         task = self.largest
         return (f"largest task (grid point {self.point}): peak memory about "
                 f"{format_bytes(task.memory)}\n  whole sweep: about "
-                f"{_format_seconds(self.seconds)} serially ({self.system_steps:.3g} "
+                f"{format_seconds(self.seconds)} serially ({self.system_steps:.3g} "
                 f"system-steps at {task.rate:.2g}/s with the {task.engine} engine)")
 
 
@@ -139,7 +144,6 @@ def size_sweep(sweep: Sweep) -> SweepSize:
     ----------
     sweep : Sweep
     """
-    from .. import resources
     largest, where, steps = None, 0, 0
     for point, scenario in enumerate(sweep.points):
         chunk = resources.estimate(scenario, runs=min(sweep.runs_per_task,
@@ -148,16 +152,15 @@ def size_sweep(sweep: Sweep) -> SweepSize:
         criteria = resources.estimate(scenario, simulation=False, files=False)
         chunks = math.ceil(scenario.scenario.runs / sweep.runs_per_task)
         steps += chunks * chunk.system_steps + criteria.system_steps  # and its criteria
-        for estimate in (chunk, criteria):
-            if largest is None or estimate.memory > largest.memory:
-                largest, where = estimate, point
+        for part in (chunk, criteria):
+            if largest is None or part.memory > largest.memory:
+                largest, where = part, point
     return SweepSize(largest, where, steps)
 
 
 def check_sweep_size(sweep: Sweep) -> SweepSize:
     """Refuse a sweep with a task that cannot fit in this machine's memory, naming the grid
     point (before any folder is created or Dask started); return the sizes."""
-    from .. import resources
     size = size_sweep(sweep)
     values = ", ".join(f"{path} = {value!r}" for path, value in sweep.values(size.point).items())
     resources.check(size.largest, what=f"sweep grid point {size.point}"
@@ -199,6 +202,7 @@ class _Distributed:
 
     def run(self, sweep: Sweep, pending: list[Task],
             stored_criteria: Callable[[int], Any]) -> Iterator[tuple[Task, Any]]:
+        # dask loads only for a sweep on a cluster (its import takes seconds).
         from distributed import as_completed
         prefix = f"commsched-{sweep.digest[:12]}"
         futures: dict[Any, Task] = {}
@@ -232,7 +236,6 @@ class _Distributed:
 
 def _check_workers(client, address: str, log: Callable[[str], None]) -> int:
     """Wait for workers and check that each has commsched (and the same numpy)."""
-    import importlib.metadata
     try:
         client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
     except TimeoutError:
@@ -258,6 +261,7 @@ def _check_workers(client, address: str, log: Callable[[str], None]) -> int:
 def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler: str | None,
               log: Callable[[str], None], size: SweepSize | None = None):
     if scheduler is not None:
+        # dask loads only for a sweep on a cluster (its import takes seconds).
         from distributed import Client
         try:
             client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -277,7 +281,6 @@ def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler:
         workers = 1 if seconds < IN_PROCESS_SECONDS or cores < 2 else min(cores, len(pending))
         if workers > 1 and size is not None:
             # As many worker processes as the largest task fits into memory side by side.
-            from ..resources import USABLE_FRACTION, available_memory
             room = available_memory()
             if room is not None:
                 fits = int(USABLE_FRACTION * room // max(size.largest.memory, 1))
@@ -285,6 +288,7 @@ def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler:
     if workers == 1:
         yield _InProcess()
         return
+    # dask loads only for a sweep on a cluster (its import takes seconds).
     from distributed import Client, LocalCluster
     # One thread per worker process: the step loop holds the GIL between numpy calls, so
     # processes scale with cores and threads would not; and the compiled engine's own
@@ -347,7 +351,6 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
     KeyboardInterrupt
         Re-raised after the finished parts are safely written; run again to resume.
     """
-    from tqdm.auto import tqdm
     log = log or (lambda message: None)
     started = time.perf_counter()
     if scheduler is not None and workers is not None:
@@ -414,12 +417,10 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
         summary = summarise(sweep, store.read(sweep, "runs"), store.read(sweep, "criteria"))
         figure = None
         if plot:
-            from .plot import phase_diagram
             figure = phase_diagram(sweep, summary)
         files = store.write_outputs(summary, figure)
         if figure is not None:
-            import matplotlib.pyplot as plt
-            plt.close(figure)
+            pyplot().close(figure)
     finally:
         store.close()
     return SweepOutcome(Path(out), len(tasks), len(finished), len(pending), description,

@@ -28,8 +28,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib import patheffects
+from matplotlib.colors import Normalize
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Rectangle
 
-from ..plotting import _pyplot
+from ..plotting import POLICY_STYLES, pyplot
 from .spec import Sweep
 
 __all__ = ["best_diagram", "detection_diagram", "phase_diagram", "plot_best_diagram",
@@ -88,7 +92,6 @@ def _outline(ax, mask: np.ndarray, inset: float, style: dict[str, Any]):
     contour of that: lines along cell edges (an inset keeps a second outline visible where
     both regions share an edge), closed at the border of the grid.
     """
-    from matplotlib import patheffects
     fine = 20
     grid = np.pad(np.kron(mask, np.ones((fine, fine), dtype=bool)), 1)
     for _ in range(round(inset * fine)):
@@ -171,19 +174,17 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
         ``{"mesh", "hatches", "texts", "bound", "simulation"}``: the matplotlib artists
         (the outlines are contour sets, None where the criterion never picks predictive).
     """
-    from matplotlib.colors import Normalize
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     scale = sweep.plot.scale if scale is None else scale
     if ax is None:
-        plt = _pyplot()
+        plt = pyplot()
         _, ax = plt.subplots(figsize=(7, 5), layout="constrained")
     cells = _cells(sweep, summary, x, y, phase, where or {}, scale)
     value = cells["value"]
     ny, nx = value.shape
     if limit is None:
         limit = _largest(value)
-    cmap = _pyplot().get_cmap("RdBu_r").with_extremes(bad="0.6")  # diverged cells
+    cmap = pyplot().get_cmap("RdBu_r").with_extremes(bad="0.6")  # diverged cells
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(value), cmap=cmap,
                          norm=Normalize(-limit, limit), edgecolors="white", linewidth=0.5)
@@ -244,8 +245,7 @@ def _policy_order(summary: pd.DataFrame) -> list[str]:
 
 def _policy_colours(policies: list[str]) -> dict[str, Any]:
     """One colour per policy: the built-in styles' colours first, then a qualitative map."""
-    plt = _pyplot()
-    from ..plotting import POLICY_STYLES
+    plt = pyplot()
     # tab20 hues other than the built-in styles' blue, red, green and grey, dark then light.
     palette = [plt.get_cmap("tab20")(i) for i in (8, 2, 18, 10, 12, 16, 9, 3, 19, 11, 13, 17)]
     colours, spare = {}, iter(palette * 3)
@@ -256,7 +256,7 @@ def _policy_colours(policies: list[str]) -> dict[str, Any]:
 
 def _panel_grid(sweep: Sweep, x: str | None, y: str | None):
     """The figure and axes of one panel per combination of the axes other than x and y."""
-    plt = _pyplot()
+    plt = pyplot()
     others = [a for a in sweep.axes if a.path not in (x, y)]
     combos = list(itertools.product(*(range(len(a.values)) for a in others)))
     columns = len(combos) if len(combos) <= 3 else math.ceil(math.sqrt(len(combos)))
@@ -343,11 +343,10 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
         cells where the best is not significantly better than the runner-up, the labels,
         and the (rows, cols) array of best policy names (None where there is no cell).
     """
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     colours = colours or _policy_colours(_policy_order(summary))
     if ax is None:
-        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+        _, ax = pyplot().subplots(figsize=(7, 5), layout="constrained")
     ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     best = np.full((ny, nx), None, dtype=object)
     runner = np.full((ny, nx), None, dtype=object)
@@ -389,7 +388,6 @@ def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     policies = _policy_order(summary)
     colours = _policy_colours(policies)
@@ -451,12 +449,10 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
         ``{"mesh", "hatches", "texts", "delay", "false_alarms"}``: the artists and the
         (rows, cols) arrays shown.
     """
-    from matplotlib.colors import Normalize
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
     if ax is None:
-        _, ax = _pyplot().subplots(figsize=(7, 5), layout="constrained")
+        _, ax = pyplot().subplots(figsize=(7, 5), layout="constrained")
     ny, nx, rows = _panel_rows(sweep, summary, x, y, phase, where)
     delay, alarms, found = (np.full((ny, nx), np.nan) for _ in range(3))
     for cell, record in rows:
@@ -465,7 +461,7 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
         found[cell] = record["detected_fraction"]
     if limit is None:
         limit = _largest(delay)
-    cmap = _pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
+    cmap = pyplot().get_cmap("cividis").with_extremes(bad="0.6")   # nothing detected
     mesh = ax.pcolormesh(np.arange(nx + 1) - 0.5, np.arange(ny + 1) - 0.5,
                          np.ma.masked_invalid(delay), cmap=cmap, norm=Normalize(0, limit),
                          edgecolors="white", linewidth=0.5)
@@ -506,7 +502,6 @@ def detection_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = No
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
     selected = summary[summary["phase"] == phase]
@@ -552,8 +547,6 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     scale = sweep.plot.scale if scale is None else scale
     show = sweep.plot.show if show is None else show
@@ -561,7 +554,7 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
         return best_diagram(sweep, summary, x=x, y=y, phase=phase)
     if show == "detection":
         return detection_diagram(sweep, summary, x=x, y=y, phase=phase)
-    plt = _pyplot()
+    plt = pyplot()
     selected = summary[summary["phase"] == phase]
     column = "relative_difference" if scale == "relative" else "difference"
     limit = _largest(selected[column])
