@@ -285,9 +285,10 @@ def resolve_reference(app, env, node, contnode):
     candidates = _candidates(target, module, klass)
     if defined:
         candidates += _candidates(target, defined, None)
-        if target.lstrip("~").startswith("."):
-            # ``.shapes.SCORES`` in a module of commsched.policies: relative to its package,
-            # as an import would read it.
+        if node.get("refspecific") or target.lstrip("~").startswith("."):
+            # ``.shapes.SCORES`` in a module of commsched.policies (Sphinx strips the dot
+            # and marks the reference "specific"): relative to its package, as an import
+            # would read it.
             package = getattr(_lookup(defined), "__package__", None)
             if package:
                 candidates.append(f"{package}.{target.lstrip('~.')}")
