@@ -8,7 +8,9 @@ commented). The check reads every module's syntax tree, so it needs nothing inst
 from __future__ import annotations
 
 import ast
+import os
 import shutil
+import subprocess
 import sys
 import tomllib
 from dataclasses import dataclass
@@ -20,11 +22,15 @@ SOURCE = ROOT / "src"
 HEAVY = ("numba", "dask", "distributed", "mujoco")
 #: Modules that load the package's other modules lazily (the command line).
 LAZY_LOADERS = ("commsched.cli",)
+#: Other packages a function may import, each with a comment why: heavy to import
+#: (``import commsched`` loads none of them) or there on some systems only (POSIX).
+LAZY_PACKAGES = (*HEAVY, "matplotlib", "pandas", "pyarrow", "scipy", "tqdm", "fcntl",
+                 "resource")
 
 
 @dataclass(frozen=True)
 class Import:
-    """One import statement's target among the package's modules."""
+    """One import statement's target (among the package's modules, or another package)."""
 
     module: str          # the importing module
     target: str          # the imported module
@@ -58,7 +64,16 @@ def imports(source: Path) -> list[Import]:
             for found in _module_imports(module, path, known)]
 
 
-def _module_imports(module: str, path: Path, known: dict[str, Path]) -> list[Import]:
+def other_imports_in_functions(source: Path) -> list[Import]:
+    """Every import of another package (its top-level name) inside a function."""
+    known = modules(source)
+    return [found for module, path in known.items()
+            for found in _module_imports(module, path, known, own=False)
+            if found.in_function]
+
+
+def _module_imports(module: str, path: Path, known: dict[str, Path],
+                    own: bool = True) -> list[Import]:
     text = path.read_text()
     lines = text.splitlines()
     tree = ast.parse(text)
@@ -94,8 +109,11 @@ def _module_imports(module: str, path: Path, known: dict[str, Path]) -> list[Imp
                 for target in dict.fromkeys(targets):
                     resolved = _resolve(target, known) if target.startswith(
                         "commsched") else None
-                    if resolved is not None and resolved != module:
+                    if own and resolved is not None and resolved != module:
                         out.append(Import(module, resolved, line, inner, commented))
+                    elif not own and not target.startswith("commsched") and target:
+                        out.append(Import(module, target.split(".")[0], line, inner,
+                                          commented))
             visit(child, inner)
 
     visit(tree, False)
@@ -196,8 +214,44 @@ def cycles(source: Path = SOURCE) -> list[list[str]]:
     return out
 
 
+def lazy_violations(source: Path = SOURCE) -> list[str]:
+    """Imports of other packages inside functions that are not of a lazy package, or
+    carry no comment saying why."""
+    out = []
+    for found in other_imports_in_functions(source):
+        if found.module not in LAZY_LOADERS and found.target not in LAZY_PACKAGES:
+            out.append(f"{found.module}:{found.line} imports {found.target} inside a "
+                       f"function")
+        elif not found.commented:
+            out.append(f"{found.module}:{found.line} imports {found.target} lazily without "
+                       f"a comment saying why")
+    return out
+
+
 def test_every_module_imports_only_from_layers_below():
     assert violations() == []
+
+
+def test_other_packages_load_lazily_only_where_heavy_and_commented():
+    assert lazy_violations() == []
+
+
+def test_importing_the_package_loads_none_of_the_lazy_packages():
+    """What makes the lazy imports worth their place: ``import commsched`` (and the
+    command line's module) loads none of them."""
+    code = ("import sys, commsched, commsched.cli\n"
+            f"print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}} & "
+            f"set({LAZY_PACKAGES!r}))))")
+    env = {**os.environ, "PYTHONPATH": str(SOURCE)}
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            env=env, check=True).stdout.split()
+    assert loaded == []
+
+
+def test_the_ci_script_runs_the_layer_check_before_the_suite():
+    script = (ROOT / ".ci" / "run").read_text().splitlines()
+    commands = [line.strip() for line in script if line.strip().startswith("python -m pytest")]
+    assert commands[0] == "python -m pytest -q tests/test_layers.py"
 
 
 def test_no_modules_import_each_other_in_a_circle():
@@ -214,6 +268,18 @@ def test_a_planted_upward_import_fails_the_check(tmp_path):
                for v in found), found
     assert any("commsched.errors:" in v and "inside a function" in v for v in found), found
     assert cycles(tmp_path), "the planted import closes a circle"
+
+
+def test_a_planted_lazy_import_without_reason_fails_the_check(tmp_path):
+    shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
+    errors = tmp_path / "commsched" / "errors.py"
+    errors.write_text(errors.read_text() + "\n\ndef _planted():\n    import json\n"
+                      "    import pandas\n    return json, pandas\n")
+    found = lazy_violations(tmp_path)
+    assert any("commsched.errors:" in v and "imports json inside a function" in v
+               for v in found), found
+    assert any("commsched.errors:" in v and "imports pandas lazily without a comment" in v
+               for v in found), found
 
 
 def test_a_module_outside_the_layers_fails_the_check(tmp_path):

@@ -370,6 +370,7 @@ def reproduce_command(out, runs, seed, only, dry_run) -> None:
 
 
 def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    # Loaded when the command runs, so that the command line starts fast.
     import pandas as pd
     frame = pd.DataFrame(rows)
     frame.to_csv(out_dir / "reproduction.csv", index=False)
@@ -578,6 +579,7 @@ def sweep_command(file, out, workers, scheduler, force, quiet, dry_run) -> None:
 def _sweep_detection_lines(summary: Any) -> list[str]:
     """The range over the cells of the sensors' detection of each phase's change and of
     the false alarms (a sweep with detecting policies), or nothing."""
+    # Loaded when the command runs, so that the command line starts fast.
     import numpy as np
     if "false_alarms_per_1000_system_steps" not in summary:
         return []

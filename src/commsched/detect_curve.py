@@ -139,6 +139,7 @@ def plot_detection_curve(curve: dict[str, Any], ax=None) -> dict[str, list]:
 
 def save_detection_curve(curve: dict[str, Any], directory: str | Path) -> list[Path]:
     """Write ``detect_curve.json``, ``detect_curve.csv`` and ``detect_curve.png/.pdf``."""
+    # pandas loads only when the curve is saved.
     import pandas as pd
 
     directory = Path(directory)

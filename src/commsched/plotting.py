@@ -31,13 +31,15 @@ OFF_SCALE_RATIO = 1e3
 def pyplot():
     """``matplotlib.pyplot``, imported on first use, on the Agg backend unless a session
     chose its own (figures are written to files, never shown)."""
+    # matplotlib loads on the first figure (``import commsched`` does not load it), and
+    # pyplot only after the backend is chosen.
     import matplotlib
     if matplotlib.get_backend().lower() not in {"agg", "pdf", "svg"}:
         try:
             matplotlib.use("Agg")
         except Exception:  # an interactive session chose its backend already
             pass
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend is chosen
     return plt
 
 

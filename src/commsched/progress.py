@@ -16,6 +16,7 @@ Without a current reporter :func:`task` yields a no-op and costs nothing.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import threading
@@ -63,6 +64,7 @@ class _Stage:
         self.next_tenth = 1
         self.bar = None
         if reporter.bar:
+            # tqdm loads only when a bar is drawn.
             from tqdm.auto import tqdm
             wait = max(0.0, reporter.delay - (self.started - reporter.started))
             self.bar = tqdm(total=self.total, desc=name, unit=unit, file=reporter.stream,
@@ -148,6 +150,7 @@ class Reporter:
             return
         with self._lock:
             if self.bar:
+                # tqdm loads only when a bar is drawn.
                 from tqdm.auto import tqdm
                 tqdm.write(message, file=self.stream)
             else:
@@ -222,7 +225,6 @@ def note(message: str) -> None:
     if reporter is not None and reporter.enabled:
         reporter.write(message)
         return
-    import logging
     logging.getLogger("commsched").info(message)
 
 

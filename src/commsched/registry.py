@@ -32,8 +32,9 @@ __all__ = ["CHANNELS", "DETECTORS", "POLICIES", "Registry"]
 
 
 class Registry:
-    """Factories of one kind of component, by ``kind``: registered in the package (in
-    registration order), then those of the entry-point group (by name).
+    """Factories of one kind of component, by ``kind``: registered in the package (the
+    ``first`` kinds first, then in registration order), then those of the entry-point
+    group (by name).
 
     Parameters
     ----------
@@ -44,10 +45,14 @@ class Registry:
     reserved : tuple of str
         Keyword arguments a factory takes from elsewhere than its table (the network's slot
         counts for a policy): not options.
+    first : tuple of str
+        Kinds listed before the others where registered, in this order (the paper's
+        schemes), wherever their modules sit.
     """
 
-    def __init__(self, group: str, what: str, reserved: tuple[str, ...] = ()) -> None:
-        self.group, self.what, self.reserved = group, what, reserved
+    def __init__(self, group: str, what: str, reserved: tuple[str, ...] = (),
+                 first: tuple[str, ...] = ()) -> None:
+        self.group, self.what, self.reserved, self.first = group, what, reserved, first
         self._factories: dict[str, Callable[..., Any]] = {}
         self._points: dict[str, EntryPoint] | None = None
         self._loaded: set[str] = set()          # kinds whose factory came from an entry point
@@ -82,9 +87,12 @@ class Registry:
         return self._points
 
     def kinds(self) -> tuple[str, ...]:
-        """Every kind: the package's own in registration order, then the entry points'."""
-        extra = sorted(k for k in self._entry_points() if k not in self._factories)
-        return (*self._factories, *extra)
+        """Every kind: the package's own (the ``first`` ones first, then in registration
+        order), then the entry points' (by name)."""
+        own = [k for k in self._factories if k not in self._loaded]
+        lead = [k for k in self.first if k in own]
+        extra = sorted(k for k in self._entry_points() if k not in own)
+        return (*lead, *(k for k in own if k not in lead), *extra)
 
     def __contains__(self, kind: object) -> bool:
         return kind in self._factories or kind in self._entry_points()
@@ -157,7 +165,8 @@ class Registry:
 #: Schedulers: ``[[policy]] kind``; factories take ``slots_periodic``, ``slots_predictive``
 #: and ``delta`` from the scenario and the table's options.
 POLICIES = Registry("commsched.policies", "policy",
-                    reserved=("slots_periodic", "slots_predictive"))
+                    reserved=("slots_periodic", "slots_predictive"),
+                    first=("round-robin", "predictive", "adaptive"))
 #: Channels: ``[channel] kind``; factories take the table's options.
 CHANNELS = Registry("commsched.channels", "channel")
 #: Detection methods: ``[detection] method``; factories take the method's own options.

@@ -16,6 +16,7 @@ and leaves the plant's own memory out (``plant_estimated`` is False).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -140,7 +141,7 @@ def _resident() -> int:
         pages = int(Path("/proc/self/statm").read_text().split()[1])
         return pages * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
-        import resource
+        import resource  # POSIX only: loaded where /proc is missing
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
@@ -285,7 +286,6 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
     numba, with ``COMMSCHED_BACKEND=numpy``, and with a policy that reacts to
     re-identified models between steps (the compiled engine refuses those)."""
-    import importlib.util
 
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"

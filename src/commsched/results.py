@@ -28,7 +28,8 @@ _COMPRESS_BYTES = 8 << 20
 
 
 def _t_quantile(runs: int) -> float:
-    # scipy.special is a third of scipy.stats's import time, and this is all we need of it.
+    # scipy.special loads on the first interval (``import commsched`` does not load scipy);
+    # it is a third of scipy.stats's import time, and this is all we need of it.
     from scipy.special import stdtrit
     return float(stdtrit(runs - 1, 0.975)) if runs > 1 else math.nan
 
@@ -258,6 +259,7 @@ class SimulationResult:
         the same meaning (the fleet's, repeated on each system's row), plus ``system`` and
         ``system_mean_squared_error`` (that system's mean over runs).
         """
+        # pandas loads only for a frame (``import commsched`` does not load it).
         import pandas as pd
         return pd.DataFrame(self._columns(per_system))
 

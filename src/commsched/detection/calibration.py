@@ -3,6 +3,7 @@ from simulated runs of the plant without its changes."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Any
@@ -39,7 +40,6 @@ def changeless_plant(plant: Plant) -> Plant:
     ConfigError
         For another kind of plant.
     """
-    import dataclasses
 
     if isinstance(plant, LinearFleet):
         return dataclasses.replace(plant, changes=())

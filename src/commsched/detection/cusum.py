@@ -45,6 +45,7 @@ class CusumDesign:
 
 
 def _chi2_cdf(dof: float, x: np.ndarray) -> np.ndarray:
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import chdtr
     return chdtr(dof, np.maximum(x, 0.0))
 

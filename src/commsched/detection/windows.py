@@ -52,6 +52,7 @@ class WindowOutcome:
 
 
 def _two_sided(dof: float, statistic: np.ndarray) -> np.ndarray:
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import chdtr, chdtrc
     return np.minimum(1.0, 2.0 * np.minimum(chdtr(dof, statistic), chdtrc(dof, statistic)))
 
@@ -68,6 +69,7 @@ def _wilks_p_value(log_ratio: np.ndarray, responses: int, regressors: int,
     """Upper tail of Wilks' ``Lambda(p, nu, q)`` at ``ln Lambda = log_ratio`` by Rao's F
     approximation (exact for ``p`` or ``q`` at most 2; measured sizes 1.2-1.4% at a
     nominal 1% on autoregressive windows of 10 to 50 steps)."""
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import fdtrc
     p, q, nu = responses, regressors, error_dof
     product = p * q
@@ -153,6 +155,7 @@ class ChiSquareNull:
 
     def p_values(self, statistics: _WindowStatistics, length: int, state_dim: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
         from scipy.special import fdtrc
         n, L = state_dim, length
         p_transition = np.where(statistics.usable, _wilks_p_value(
@@ -303,6 +306,7 @@ def dismissal_limits(null: Any, length: int, state_dim: int, level: float) -> np
                          float(np.quantile(scale, 1 - each / 2)),
                          float(np.quantile(mean_ratio, 1 - each)), float(L),
                          1.0 / WINDOW_CONDITION_LIMIT])
+    # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
     from scipy.special import chdtri, fdtri
     low, high = -1.0, 0.0
     while _wilks_p_value(np.array([low]), n, n, L - n)[0] >= each:

@@ -8,10 +8,6 @@ The adaptive policy, which simulates its candidates to choose among them, sits a
 engine and the criteria: :mod:`commsched.policies.adaptive` (and ``commsched.Adaptive``).
 """
 
-# The paper's two kinds register first (the order of policy_kinds()).
-from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
-
-# isort: split
 from .age import MaxAge, Whittle, age_costs, whittle_index
 from .base import (
     Policy,
@@ -30,6 +26,7 @@ from .detected import detected
 from .factory import make_policy
 from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
 from .priority import RandomPriority
+from .schedulers import ORDERS, Predictive, RoundRobin, round_robin_block
 from .shapes import (
     SCORES,
     CyclicTable,

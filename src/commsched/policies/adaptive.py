@@ -43,7 +43,6 @@ from .base import (
 )
 from .detected import DetectedAdaptiveState, PerRunStages
 from .factory import make_policy
-from .schedulers import Predictive, RoundRobin  # noqa: F401 (the paper's kinds register first)
 from .shapes import Segment
 
 __all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "DetectedAdaptive",

@@ -391,8 +391,8 @@ def register_policy(kind: str) -> Callable[[Callable[..., Policy]], Callable[...
 
 
 def policy_kinds() -> tuple[str, ...]:
-    """Registered policy kinds, in registration order (then those of installed packages'
-    entry points)."""
+    """Registered policy kinds: the paper's (round-robin, predictive, adaptive), the others
+    in registration order, then those of installed packages' entry points."""
     return POLICIES.kinds()
 
 
@@ -411,7 +411,13 @@ def policy_options(kind: str) -> tuple[str, ...] | None:
 
 def policy_budget(kind: str) -> tuple[str, ...]:
     """The ``[network]`` slot counts a policy of ``kind`` draws on (:attr:`Policy.budget`
-    of the class its factory builds; ``("slots_periodic",)`` where that is not known)."""
+    of the class its factory builds; ``("slots_periodic",)`` where that is not known).
+
+    Parameters
+    ----------
+    kind : str
+        A registered kind (:func:`policy_kinds`).
+    """
     return tuple(POLICIES.fact(kind, "budget", ("slots_periodic",)))
 
 

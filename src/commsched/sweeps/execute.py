@@ -9,6 +9,7 @@ whatever the executor, the number of workers or the order in which tasks finish.
 
 from __future__ import annotations
 
+import importlib.metadata
 import logging
 import math
 import os
@@ -20,9 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm.auto import tqdm
+
 from .. import resources
 from ..errors import ConfigError, check_int
 from ..experiments.scenario import Scenario, build_policies
+from ..plotting import pyplot
 from ..policies.adaptive import Adaptive
 from ..progress import Reporter
 from ..resources import USABLE_FRACTION, available_memory, estimate, format_bytes, format_seconds
@@ -198,6 +202,7 @@ class _Distributed:
 
     def run(self, sweep: Sweep, pending: list[Task],
             stored_criteria: Callable[[int], Any]) -> Iterator[tuple[Task, Any]]:
+        # dask loads only for a sweep on a cluster (its import takes seconds).
         from distributed import as_completed
         prefix = f"commsched-{sweep.digest[:12]}"
         futures: dict[Any, Task] = {}
@@ -231,7 +236,6 @@ class _Distributed:
 
 def _check_workers(client, address: str, log: Callable[[str], None]) -> int:
     """Wait for workers and check that each has commsched (and the same numpy)."""
-    import importlib.metadata
     try:
         client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
     except TimeoutError:
@@ -257,6 +261,7 @@ def _check_workers(client, address: str, log: Callable[[str], None]) -> int:
 def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler: str | None,
               log: Callable[[str], None], size: SweepSize | None = None):
     if scheduler is not None:
+        # dask loads only for a sweep on a cluster (its import takes seconds).
         from distributed import Client
         try:
             client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -283,6 +288,7 @@ def _executor(sweep: Sweep, pending: list[Task], workers: int | None, scheduler:
     if workers == 1:
         yield _InProcess()
         return
+    # dask loads only for a sweep on a cluster (its import takes seconds).
     from distributed import Client, LocalCluster
     # One thread per worker process: the step loop holds the GIL between numpy calls, so
     # processes scale with cores and threads would not; and the compiled engine's own
@@ -345,7 +351,6 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
     KeyboardInterrupt
         Re-raised after the finished parts are safely written; run again to resume.
     """
-    from tqdm.auto import tqdm
     log = log or (lambda message: None)
     started = time.perf_counter()
     if scheduler is not None and workers is not None:
@@ -415,8 +420,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
             figure = phase_diagram(sweep, summary)
         files = store.write_outputs(summary, figure)
         if figure is not None:
-            import matplotlib.pyplot as plt
-            plt.close(figure)
+            pyplot().close(figure)
     finally:
         store.close()
     return SweepOutcome(Path(out), len(tasks), len(finished), len(pending), description,

@@ -28,6 +28,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib import patheffects
+from matplotlib.colors import Normalize
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch, Rectangle
 
 from ..plotting import POLICY_STYLES, pyplot
 from .spec import Sweep
@@ -88,7 +92,6 @@ def _outline(ax, mask: np.ndarray, inset: float, style: dict[str, Any]):
     contour of that: lines along cell edges (an inset keeps a second outline visible where
     both regions share an edge), closed at the border of the grid.
     """
-    from matplotlib import patheffects
     fine = 20
     grid = np.pad(np.kron(mask, np.ones((fine, fine), dtype=bool)), 1)
     for _ in range(round(inset * fine)):
@@ -171,8 +174,6 @@ def plot_phase_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str |
         ``{"mesh", "hatches", "texts", "bound", "simulation"}``: the matplotlib artists
         (the outlines are contour sets, None where the criterion never picks predictive).
     """
-    from matplotlib.colors import Normalize
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     scale = sweep.plot.scale if scale is None else scale
     if ax is None:
@@ -342,7 +343,6 @@ def plot_best_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *, x: str | 
         cells where the best is not significantly better than the runner-up, the labels,
         and the (rows, cols) array of best policy names (None where there is no cell).
     """
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     colours = colours or _policy_colours(_policy_order(summary))
     if ax is None:
@@ -388,7 +388,6 @@ def best_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     policies = _policy_order(summary)
     colours = _policy_colours(policies)
@@ -450,8 +449,6 @@ def plot_detection_diagram(sweep: Sweep, summary: pd.DataFrame, ax=None, *,
         ``{"mesh", "hatches", "texts", "delay", "false_alarms"}``: the artists and the
         (rows, cols) arrays shown.
     """
-    from matplotlib.colors import Normalize
-    from matplotlib.patches import Rectangle
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
     if ax is None:
@@ -505,7 +502,6 @@ def detection_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = No
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     phase = _detection_phase(summary, phase)
     selected = summary[summary["phase"] == phase]
@@ -551,8 +547,6 @@ def phase_diagram(sweep: Sweep, summary: pd.DataFrame, *, x: str | None = None,
     -------
     matplotlib.figure.Figure
     """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
     x, y, phase = _defaults(sweep, x, y, phase)
     scale = sweep.plot.scale if scale is None else scale
     show = sweep.plot.show if show is None else show

@@ -24,6 +24,10 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
 from ..errors import CommschedError, ConfigError
 from ..version import __version__
 from .spec import Sweep, Task
@@ -138,7 +142,7 @@ class SweepStore:
 
     def _acquire_lock(self) -> None:
         try:
-            import fcntl
+            import fcntl  # POSIX only: elsewhere the store is not locked
         except ImportError:  # pragma: no cover - not POSIX: no protection, still correct
             return
         handle = open(self.directory / _LOCK, "w")
@@ -203,8 +207,6 @@ class SweepStore:
               digest: str) -> Path:
         """Write a finished task's part atomically; ``columns`` as from its compute
         function. The part's metadata names the task and the sweep digest."""
-        import pyarrow as pa
-        import pyarrow.parquet as pq
         table = (pa.Table.from_pylist(columns) if isinstance(columns, list)
                  else pa.table(columns))
         table = table.replace_schema_metadata({"commsched.sweep": digest,
@@ -215,7 +217,6 @@ class SweepStore:
 
     def read_criteria_part(self, task: Task) -> list[dict[str, Any]]:
         """The records of a finished criteria task (as :func:`compute_criteria` gave)."""
-        import pyarrow.parquet as pq
         return pq.read_table(self.part_path(task)).to_pylist()
 
     def read(self, sweep: Sweep, kind: str):
@@ -228,7 +229,6 @@ class SweepStore:
         CommschedError
             A task has no part (the sweep is not finished).
         """
-        import pyarrow.dataset as ds
         paths = [self.part_path(t) for t in sweep.tasks() if t.kind == kind]
         missing = [p.name for p in paths if not p.exists()]
         if missing:

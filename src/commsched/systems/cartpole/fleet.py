@@ -462,6 +462,7 @@ class CartPoleFleet:
 
     def _design_gain(self) -> np.ndarray:
         A, B = self.linearised_model()
+        # scipy.linalg loads only for the cart-poles' controller design.
         from scipy.linalg import solve_discrete_are
         Q = np.diag(self.state_cost)
         R = np.array([[self.input_cost]])
@@ -522,6 +523,11 @@ class CartPoleFleet:
     def substeps(self) -> int:
         """Physics steps per controller period."""
         return self._substeps
+
+    @property
+    def configurations(self) -> tuple[Configuration, ...]:
+        """The fleet's configuration in each phase (phase 0 first), as its timeline gives."""
+        return self._configurations
 
     @property
     def change_steps(self) -> tuple[int, ...]:

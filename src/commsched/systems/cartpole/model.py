@@ -148,6 +148,7 @@ class CartPolePhysics:
 
     def __init__(self, count: int, constants: CartPoleConstants, timestep: float,
                  cart_masses: Any = None) -> None:
+        # MuJoCo loads only when a cart-pole is simulated.
         import mujoco
         self._mujoco = mujoco
         self.count = check_int("count", count, minimum=1)

@@ -269,7 +269,7 @@ def identify_phase(fleet: Any, phase: int) -> PhaseIdentification:
     ConfigError
         When a pole falls during the identification logs.
     """
-    configuration = fleet._configurations[phase]
+    configuration = fleet.configurations[phase]
     undisturbed, sine, balance = _identification_log(fleet, configuration.without_holds(),
                                                      (phase, 0))
     fit = fit_transition(undisturbed, sine[..., None] if fleet.identify_with_sine else None)
