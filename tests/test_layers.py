@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCE = ROOT / "src"
+#: The source folder checked: the repository's, or another (the planted copy of a test).
+SOURCE = Path(os.environ.get("COMMSCHED_LAYERS_SOURCE", ROOT / "src"))
 #: Third-party packages whose import is heavy enough to load lazily.
 HEAVY = ("numba", "dask", "distributed", "mujoco")
 #: Modules that load the package's other modules lazily (the command line).
@@ -164,14 +165,19 @@ def violations(source: Path = SOURCE, pyproject: Path = ROOT / "pyproject.toml"
         if own is not None and theirs is not None and theirs > own:
             out.append(f"{found.module}:{found.line} imports {found.target}, a layer above")
         if found.in_function:
-            allowed = found.module in LAZY_LOADERS or found.target in heavy
-            if not allowed:
-                out.append(f"{found.module}:{found.line} imports {found.target} inside a "
-                           f"function")
-            elif not found.commented:
-                out.append(f"{found.module}:{found.line} imports {found.target} lazily "
-                           f"without a comment saying why")
+            out += _lazy_rule(found, found.target in heavy)
     return out
+
+
+def _lazy_rule(found: Import, allowed: bool) -> list[str]:
+    """What is wrong with an import inside a function: none of the command line's and no
+    ``allowed`` one, or no comment saying why."""
+    if not (allowed or found.module in LAZY_LOADERS):
+        return [f"{found.module}:{found.line} imports {found.target} inside a function"]
+    if not found.commented:
+        return [f"{found.module}:{found.line} imports {found.target} lazily without a "
+                f"comment saying why"]
+    return []
 
 
 def cycles(source: Path = SOURCE) -> list[list[str]]:
@@ -217,15 +223,8 @@ def cycles(source: Path = SOURCE) -> list[list[str]]:
 def lazy_violations(source: Path = SOURCE) -> list[str]:
     """Imports of other packages inside functions that are not of a lazy package, or
     carry no comment saying why."""
-    out = []
-    for found in other_imports_in_functions(source):
-        if found.module not in LAZY_LOADERS and found.target not in LAZY_PACKAGES:
-            out.append(f"{found.module}:{found.line} imports {found.target} inside a "
-                       f"function")
-        elif not found.commented:
-            out.append(f"{found.module}:{found.line} imports {found.target} lazily without "
-                       f"a comment saying why")
-    return out
+    return [problem for found in other_imports_in_functions(source)
+            for problem in _lazy_rule(found, found.target in LAZY_PACKAGES)]
 
 
 def test_every_module_imports_only_from_layers_below():
@@ -258,28 +257,40 @@ def test_no_modules_import_each_other_in_a_circle():
     assert cycles() == []
 
 
-def test_a_planted_upward_import_fails_the_check(tmp_path):
+def planted(tmp_path: Path, code: str) -> Path:
+    """A copy of the package under ``tmp_path`` with ``code`` appended to its lowest
+    module (``commsched.errors``); the copy's source folder."""
     shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
     errors = tmp_path / "commsched" / "errors.py"
-    errors.write_text(errors.read_text() + "\n\ndef _planted():\n    from .engine import simulate\n"
-                      "    return simulate\n")
-    found = violations(tmp_path)
-    assert any("commsched.errors:" in v and "imports commsched.engine, a layer above" in v
-               for v in found), found
-    assert any("commsched.errors:" in v and "inside a function" in v for v in found), found
-    assert cycles(tmp_path), "the planted import closes a circle"
+    errors.write_text(errors.read_text() + "\n\n" + code)
+    return tmp_path
 
 
-def test_a_planted_lazy_import_without_reason_fails_the_check(tmp_path):
-    shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
-    errors = tmp_path / "commsched" / "errors.py"
-    errors.write_text(errors.read_text() + "\n\ndef _planted():\n    import json\n"
-                      "    import pandas\n    return json, pandas\n")
-    found = lazy_violations(tmp_path)
-    assert any("commsched.errors:" in v and "imports json inside a function" in v
-               for v in found), found
-    assert any("commsched.errors:" in v and "imports pandas lazily without a comment" in v
-               for v in found), found
+def says(found: list[str], phrase: str) -> bool:
+    """Whether the check's findings blame the planted module with ``phrase``."""
+    return any(v.startswith("commsched.errors:") and phrase in v for v in found)
+
+
+def test_planted_imports_fail_the_check(tmp_path):
+    """An upward import hidden in a function, and lazy imports of other packages (one
+    light, one heavy without a comment), planted in the lowest module."""
+    source = planted(tmp_path, "def _planted():\n    from .engine import simulate\n"
+                               "    import json\n    import pandas\n"
+                               "    return simulate, json, pandas\n")
+    found = violations(source)
+    assert says(found, "imports commsched.engine, a layer above"), found
+    assert says(found, "imports commsched.engine inside a function"), found
+    assert cycles(source), "the planted import closes a circle"
+    lazy = lazy_violations(source)
+    assert says(lazy, "imports json inside a function"), lazy
+    assert says(lazy, "imports pandas lazily without a comment"), lazy
+    # The step of .ci/run itself fails on that tree (and passes on the package's own).
+    step = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+            f"{Path(__file__)}::test_every_module_imports_only_from_layers_below"]
+    failed = subprocess.run(step, capture_output=True, text=True, cwd=ROOT,
+                            env={**os.environ, "COMMSCHED_LAYERS_SOURCE": str(source)})
+    assert failed.returncode == 1, failed.stdout
+    assert "commsched.errors" in failed.stdout and "a layer above" in failed.stdout
 
 
 def test_a_module_outside_the_layers_fails_the_check(tmp_path):
