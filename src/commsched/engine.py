@@ -62,8 +62,9 @@ from .pipeline import (
 from .policies.base import Policy, PolicyContext, detects_changes, reacts_to_models
 from .policies.shapes import RandomAccess
 from .results import SimulationResult
-from .seeding import as_seed_sequence, child_seeds, make_rng
+from .seeding import as_seed_sequence, child_seed, child_seeds, make_rng
 from .systems.base import Plant
+from .systems.gusts import Gust, GustSchedule, check_gusts, draw_gusts, gusted_plant
 
 __all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
 
@@ -86,11 +87,13 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                     steps: int, rng: np.random.Generator, per_system: bool, traces: bool,
                     phase_starts: tuple[int, ...], channels: tuple[ChannelPhase, ...],
                     channel_context: ChannelContext, reset: str,
-                    advance: Callable[[int], None] | None = None, detection=None):
-    """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums and
-    the traces (or None). ``advance(1)`` is called after each step. ``detection`` is the
-    :class:`~commsched.detection.DetectionRun` of the detecting policies (None: there are
-    none)."""
+                    advance: Callable[[int], None] | None = None, detection=None,
+                    gusts: GustSchedule | None = None):
+    """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums,
+    the traces (or None) and the gusts' records (or None). ``advance(1)`` is called after
+    each step. ``detection`` is the :class:`~commsched.detection.DetectionRun` of the
+    detecting policies (None: there are none); ``gusts`` the resolved gusts (None: none),
+    which enter the plant's residuals and add the records :class:`GustRecords` keeps."""
     P, N, n = len(policies), plant.systems, plant.state_dim
     phase_of_step = np.searchsorted(phase_starts, np.arange(steps), side="right") - 1
     channel_starts = {phase.start: phase for phase in channels}
@@ -111,11 +114,13 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     trace_transmit = np.zeros((P, runs, steps, N), dtype=bool) if traces else None
     trace_delivered = np.zeros((P, runs, steps, N), dtype=bool) if traces else None
     diverged_step = np.full(P, -1)
+    records = None if gusts is None else GustRecords(P, runs, steps, N, len(gusts))
+    source = gusted_plant(plant, gusts)
 
     if detection is None:
-        residuals = plant.residuals(runs, steps, rng)
+        residuals = source.residuals(runs, steps, rng)
     else:
-        trajectory = state_trajectory(plant, runs, steps, rng)
+        trajectory = state_trajectory(source, runs, steps, rng)
         listeners = [p for p, policy in enumerate(policies)
                      if reacts_to_models(policy)]
     A = plant.parameters(0).A
@@ -144,6 +149,8 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             if newly.any():
                 diverged_step[newly] = k
             step_sum[:, k] = run_mean.sum(axis=1)
+            if records is not None:
+                records.record(k, run_mean, gusts.active(k))
             step_sum_sq[:, k] = np.einsum("pr,pr->p", run_mean, run_mean)
             phase_run[:, :, phase] += run_mean
             per_system_sum = squared.sum(axis=1)
@@ -165,6 +172,8 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             state = delivered if detection is None else detection.consume(delivered)
             for p, policy in enumerate(policies):
                 states[p] = policy.feedback(k, state[p], states[p])
+            if records is not None:
+                records.deliver(state)
             transmit_count[:, k] = mask.sum(axis=(1, 2))
             delivered_count[:, k] = delivered.sum(axis=(1, 2))
             if traces:
@@ -202,7 +211,50 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                             collision_count=collision_count, phase_run=phase_run,
                             phase_system=phase_system, system_sum=system_sum,
                             diverged_step=diverged_step)
-    return statistics, trace_error, trace_transmit, trace_delivered
+    return statistics, trace_error, trace_transmit, trace_delivered, records
+
+
+class GustRecords:
+    """What the numpy engine keeps for runs with gusts: each run's mean over systems at
+    every step (for windows of any length around the gusts) and, per gust, the histogram
+    of the systems' ages during it (staleness).
+
+    The age of a system's information (``docs/semantics.md``): ``a(0) = 0``, ``a(k+1) = 1``
+    after a delivery at ``k``, else ``a(k) + 1``; the histogram counts the system-steps of
+    the gust, over all runs, by the age at the step (before its message).
+
+    Attributes
+    ----------
+    run_step_mean : ndarray, shape (P, R, T)
+    age_histogram : list of ndarray
+        Per gust, shape (P, A): system-steps of age ``a`` (``a < A``).
+    """
+
+    def __init__(self, policies: int, runs: int, steps: int, systems: int,
+                 gusts: int) -> None:
+        self.run_step_mean = np.zeros((policies, runs, steps))
+        self.age = np.zeros((policies, runs, systems), dtype=np.int64)
+        self.age_histogram = [np.zeros((policies, 1), dtype=np.int64) for _ in range(gusts)]
+
+    def record(self, step: int, run_mean: np.ndarray, gust: int) -> None:
+        """The step's run means (P, R), and the ages if gust ``gust`` (>= 0) is in force."""
+        self.run_step_mean[:, :, step] = run_mean
+        if gust < 0:
+            return
+        largest = int(self.age.max()) + 1
+        histogram = self.age_histogram[gust]
+        if histogram.shape[1] < largest:
+            grown = np.zeros((histogram.shape[0], largest), dtype=np.int64)
+            grown[:, :histogram.shape[1]] = histogram
+            histogram = self.age_histogram[gust] = grown
+        for p in range(histogram.shape[0]):
+            counts = np.bincount(self.age[p].reshape(-1), minlength=largest)
+            histogram[p, :counts.size] += counts
+
+    def deliver(self, delivered: np.ndarray) -> None:
+        """Advance the ages by the step's deliveries (P, R, N)."""
+        self.age += 1
+        self.age[delivered] = 1
 
 
 def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
@@ -218,13 +270,15 @@ def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
 
 def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], states: list,
                     context: PolicyContext, channels: tuple[ChannelPhase, ...],
-                    traces: bool) -> tuple[str, str | None]:
+                    traces: bool, gusts: bool = False) -> tuple[str, str | None]:
     """``("numpy" | "numba", reason)`` for this simulation (see :func:`simulate`); the
     reason says why the compiled engine does not run it (None when it does)."""
     check_choice("backend", backend, BACKENDS)
     if backend == "numpy":
         return "numpy", "backend='numpy' was asked for"
-    reason = driver.not_applicable(plant, policies, states, context, channels, traces)
+    reason = ("gusts run on the numpy engine (the compiled kernels have no gust stage)"
+              if gusts else
+              driver.not_applicable(plant, policies, states, context, channels, traces))
     if backend == "numba":
         if reason is not None:
             raise ConfigError(f"backend: the compiled engine cannot run this simulation: "
@@ -247,7 +301,8 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
              seed: int | np.random.SeedSequence = 0, per_system: bool = False,
              traces: bool = False, backend: str = "auto",
              channel: Channel | Sequence[tuple[int, Channel]] | None = None,
-             reset: str = "noise", detection: Any = None) -> SimulationResult:
+             reset: str = "noise", detection: Any = None,
+             gusts: Sequence[Gust] | None = None) -> SimulationResult:
     """Simulate ``policies`` on ``plant`` with common random numbers.
 
     Parameters
@@ -288,6 +343,13 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         How the sensors of policies with ``changes = "detected"`` detect changes and
         re-identify (:mod:`commsched.detection`); default settings when omitted. Ignored
         when no policy detects.
+    gusts : sequence of Gust, optional
+        Transient disturbances (:class:`~commsched.systems.gusts.Gust`): from its step, for
+        its duration, the noise covariance of the hit systems is multiplied by its scale
+        (and its mean force added); a gust with ``count`` hits systems drawn per run from
+        the seed, the same for every policy. They follow each other in time, hit a linear
+        fleet, and run on the numpy engine (the compiled kernels have no gust stage). The
+        result then has ``gusts`` (per gust and policy: errors, staleness, recovery).
 
     Returns
     -------
@@ -319,7 +381,15 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
             raise ConfigError(f"channel: a channel change at step {start} must be a change "
                               f"step of the plant (phase boundaries: {list(change_steps)})")
     channels = lower_channels(tuple((s, c) for s, c in timeline if s < steps), plant.systems)
-    noise_seed, policy_seed, channel_seed = child_seeds(as_seed_sequence(seed), 3)
+    root = as_seed_sequence(seed)
+    noise_seed, policy_seed, channel_seed = child_seeds(root, 3)
+    gusts = check_gusts(gusts, systems=plant.systems, state_dim=plant.state_dim, steps=steps)
+    if gusts and callable(getattr(plant, "trajectory", None)):
+        raise ConfigError(f"gusts: a {type(plant).__name__} takes no gusts (its residuals "
+                          f"come from its own simulation, not from noise the engine can "
+                          f"scale); gusts need a linear fleet")
+    schedule = draw_gusts(gusts, runs=runs, systems=plant.systems,
+                          seed=child_seed(root, 3)) if gusts else None
     channel_context = ChannelContext(runs, plant.systems,
                                      channel_seed.generate_state(3, np.uint64))
     rng = make_rng(noise_seed)
@@ -340,7 +410,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
                               f"{type(detection).__name__}")
         run_detection = DetectionRun(plant, detection, policies, runs=runs, steps=steps)
     engine, engine_note = _choose_backend(backend, plant, policies, states, context,
-                                          channels, traces)
+                                          channels, traces, bool(gusts))
     phase_starts = (0, *change_steps)
     phase_lengths = np.diff([*phase_starts, steps])
 
@@ -353,11 +423,12 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
                                            per_system=per_system, reset=reset,
                                            advance=reported, detection=run_detection)
         else:
-            statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
+            statistics, trace_error, trace_transmit, trace_delivered, records = \
+                _simulate_numpy(
                 plant, policies, states, runs=runs, steps=steps, rng=rng,
                 per_system=per_system, traces=traces, phase_starts=phase_starts,
                 channels=channels, channel_context=channel_context, reset=reset,
-                advance=reported, detection=run_detection)
+                advance=reported, detection=run_detection, gusts=schedule)
     if run_detection is not None:
         run_detection.finish()
 
@@ -398,4 +469,22 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         engine_note=engine_note,
         detection=None if run_detection is None else run_detection.report(names),
         detection_per_run=None if run_detection is None else run_detection.per_run(),
+        gusts=None if schedule is None else schedule.describe(),
+        run_step_mean=None if schedule is None else records.run_step_mean,
+        gust_ages=None if schedule is None else tuple(records.age_histogram),
+        stale_age=None if schedule is None else _cycle(plant.systems, policies),
     )
+
+
+def _cycle(systems: int, policies: Sequence[Policy]) -> int:
+    """The round-robin cycle ``ceil(N / K_per)`` of the network the policies share:
+    ``K_per`` is an adaptive policy's periodic slot count, else the largest slot count of
+    the policies that draw on it (of all policies, when none does)."""
+    slots = [p.network_slots[0] for p in policies if hasattr(p, "network_slots")]
+    if not slots:
+        slots = [p.slots for p in policies
+                 if tuple(getattr(p, "budget", ())) == ("slots_periodic",)
+                 and getattr(p, "slots", None)]
+    if not slots:
+        slots = [p.slots for p in policies if getattr(p, "slots", None)] or [systems]
+    return -(-systems // max(slots))

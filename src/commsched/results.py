@@ -110,6 +110,19 @@ class SimulationResult:
         The sensors' detection per run (:meth:`commsched.detection.DetectionRun.per_run`):
         each declared change's delays, (R, M) with NaN where a system was not detected,
         and the false alarms per 1000 tested system-steps, (R,). Not saved.
+    gusts : list of dict, optional
+        The simulation's gusts (step, stop, duration, scale, count or systems, mean); None
+        without gusts.
+    run_step_mean : ndarray, shape (P, R, T), optional
+        Per run, the mean over systems of ``||e_i(k)||^2`` at each step (kept with gusts).
+    gust_ages : tuple of ndarray, optional
+        Per gust, shape (P, A): the system-steps of the gust (over all runs) by the age of
+        the system's information at the step. Not saved.
+    stale_age : int, optional
+        The round-robin cycle ``ceil(N / K_per)``: information older than this is stale.
+    gust_report : list of dict, optional
+        The ``gusts`` block of a loaded ``summary.json`` (:meth:`gust_statistics` of the
+        saved result).
     """
 
     policies: tuple[str, ...]
@@ -134,6 +147,11 @@ class SimulationResult:
     engine_note: str | None = None
     detection: dict | None = None
     detection_per_run: dict | None = None
+    gusts: list | None = None
+    run_step_mean: np.ndarray | None = None
+    gust_ages: tuple | None = None
+    stale_age: int | None = None
+    gust_report: list | None = None
 
     # -- derived statistics -------------------------------------------------------------
     @property
@@ -194,6 +212,70 @@ class SimulationResult:
             })
         return out
 
+    def gust_statistics(self, recovery: int | None = None) -> list[dict[str, Any]] | None:
+        """Per gust and policy: the mean squared error during the gust and over it and the
+        ``recovery`` steps after it (default: the gust's duration), each with its 95% CI
+        over runs; the level before it (the mean over the ``duration`` steps before the
+        gust, or fewer after a previous gust); the staleness (the largest age of any
+        system's information during the gust, and the share of system-steps with an age
+        above the round-robin cycle ``ceil(N / K_per)``); and the recovery time: the steps
+        after the gust until the mean error (over systems and runs) is back within 10% of
+        its level before it (None if it is not within the horizon, or there is no level
+        before a gust at step 0). None without gusts.
+
+        Parameters
+        ----------
+        recovery : int, optional
+            Steps after each gust in the second window.
+        """
+        if self.gusts is None:
+            return self.gust_report
+        out = []
+        previous_stop = 0
+        for index, gust in enumerate(self.gusts):
+            start, stop, duration = gust["step"], gust["stop"], gust["duration"]
+            after = duration if recovery is None else int(recovery)
+            end = min(stop + after, self.steps)
+            before_start = max(previous_stop, start - duration)
+            previous_stop = stop
+            entry: dict[str, Any] = {**gust, "recovery_window": end - stop, "policies": {}}
+            for p, name in enumerate(self.policies):
+                level = (float(self.mean[p, before_start:start].mean())
+                         if start > before_start else None)
+                recovered = None
+                if level is not None:
+                    within = np.flatnonzero(self.mean[p, stop:] <= 1.1 * level)
+                    recovered = int(within[0]) if within.size else None
+                stats: dict[str, Any] = {
+                    "mean_squared_error": self._window(p, start, stop),
+                    "with_recovery": self._window(p, start, end),
+                    "before": level,
+                    "recovery_steps": recovered}
+                if self.gust_ages is not None:
+                    histogram = self.gust_ages[index][p]
+                    ages = np.flatnonzero(histogram)
+                    total = histogram.sum()
+                    stats["max_age"] = int(ages[-1]) if ages.size else 0
+                    stats["stale_share"] = (float(histogram[self.stale_age + 1:].sum() / total)
+                                            if total else 0.0)
+                entry["policies"][name] = stats
+            if self.stale_age is not None:
+                entry["stale_age"] = self.stale_age
+            out.append(entry)
+        return out
+
+    def _window(self, policy: int, start: int, stop: int) -> dict[str, Any]:
+        """Mean over runs of each run's mean over steps ``start .. stop - 1`` and all
+        systems, with its 95% CI (from ``run_step_mean``)."""
+        if self.run_step_mean is None or stop <= start:
+            return {"mean": None, "ci95": [None, None]}
+        with np.errstate(invalid="ignore", over="ignore"):
+            per_run = self.run_step_mean[policy, :, start:stop].mean(axis=1)
+            mean = float(per_run.mean())
+            std = float(per_run.std(ddof=1)) if self.runs > 1 else math.nan
+        low, high = confidence_interval(mean, std, self.runs)
+        return {"mean": mean, "ci95": [float(low), float(high)]}
+
     @property
     def delivered_per_step(self) -> np.ndarray:
         """Mean number of delivered messages per step, shape (P, T)."""
@@ -245,6 +327,9 @@ class SimulationResult:
         }
         if self.detection:
             summary["detection"] = self.detection
+        gusts = self.gust_statistics()
+        if gusts is not None:
+            summary["gusts"] = gusts
         return jsonable(summary)
 
     # -- tables ---------------------------------------------------------------------------
@@ -310,7 +395,7 @@ class SimulationResult:
             advance(1)
             arrays = {name: getattr(self, name) for name in (
                 "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
-                "phase_system_mean", "system_mean", "diverged_step")
+                "phase_system_mean", "system_mean", "diverged_step", "run_step_mean")
                 if getattr(self, name) is not None}
             small = sum(a.nbytes for a in arrays.values()) <= _COMPRESS_BYTES
             (np.savez_compressed if small else np.savez)(directory / ARRAYS_FILE, **arrays)
@@ -347,7 +432,7 @@ def load(directory: str | Path) -> SimulationResult:
     metadata = {k: v for k, v in summary.items() if k not in {
         "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step", "diverged",
-        "diverged_step", "policy_details", "detection"}}
+        "diverged_step", "policy_details", "detection", "gusts"}}
     metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
         "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step"}}
@@ -360,7 +445,8 @@ def load(directory: str | Path) -> SimulationResult:
         phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
         system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
         policy_details=tuple(details.get(name, {}) for name in summary["policies"]),
-        metadata=metadata, detection=summary.get("detection"))
+        metadata=metadata, detection=summary.get("detection"),
+        run_step_mean=arrays.get("run_step_mean"), gust_report=summary.get("gusts"))
 
 
 def with_metadata(result: SimulationResult, **metadata: Any) -> SimulationResult:
