@@ -21,7 +21,7 @@ from .policies import (
 )
 from .policies.adaptive import Adaptive
 from .results import SimulationResult, load
-from .systems import Change, LinearFleet, Plant, SystemParameters
+from .systems import Change, Gust, LinearFleet, Plant, SystemParameters
 from .version import __version__
 
 __all__ = [
@@ -33,6 +33,7 @@ __all__ = [
     "ConfigError",
     "DivergenceWarning",
     "GilbertElliott",
+    "Gust",
     "Ideal",
     "LinearFleet",
     "Plant",

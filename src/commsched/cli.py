@@ -19,7 +19,7 @@ import click
 
 from .errors import CommschedError, ConfigError
 
-__all__ = ["cli", "format_detection", "format_summary", "main"]
+__all__ = ["cli", "format_detection", "format_gusts", "format_summary", "main"]
 
 
 def _format_value(entry: dict[str, Any]) -> str:
@@ -92,6 +92,7 @@ def format_summary(summary: dict[str, Any], header: bool = True) -> str:
                              f"{_number(schedule['round_robin_cost'])}, "
                              f"{schedule['channel']} channel)")
     lines.extend(format_detection(summary.get("detection") or {}))
+    lines.extend(format_gusts(summary.get("gusts") or [], width))
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
@@ -133,6 +134,33 @@ def _systems_text(systems: list[int]) -> str:
     if len(systems) > 2 and systems == list(range(systems[0], systems[-1] + 1)):
         return f"{systems[0]}-{systems[-1]}"
     return ", ".join(str(i) for i in systems)
+
+
+def format_gusts(gusts: list[dict[str, Any]], width: int = 12) -> list[str]:
+    """Console lines of a summary's ``gusts`` block (empty when there is none): per gust
+    and policy the error during it and with its recovery window, the staleness and the
+    recovery time."""
+    lines = []
+    for index, gust in enumerate(gusts):
+        hit = (f"{gust['count']} systems drawn per run" if "count" in gust
+               else f"systems {_systems_text(gust['systems'])}")
+        mean = f", mean force {gust['mean']}" if "mean" in gust else ""
+        lines.append(f"  gust {index}: steps {gust['step']}-{gust['stop'] - 1}, noise x "
+                     f"{gust['scale']:g} on {hit}{mean}; stale: age > "
+                     f"{gust.get('stale_age', '?')}")
+        for name, stats in gust["policies"].items():
+            recovered = stats["recovery_steps"]
+            recovery = ("not within the horizon" if recovered is None and
+                        stats["before"] is not None else
+                        "-" if recovered is None else f"{recovered} steps")
+            line = (f"    {name:<{width}} during {_format_value(stats['mean_squared_error'])}"
+                    f"   +{gust['recovery_window']} after "
+                    f"{_format_value(stats['with_recovery'])}   recovery {recovery}")
+            if "max_age" in stats:
+                line += (f"   max age {stats['max_age']}, stale "
+                         f"{100 * stats['stale_share']:.1f}%")
+            lines.append(line)
+    return lines
 
 
 def format_detection(detection: dict[str, Any]) -> list[str]:

@@ -37,6 +37,7 @@ from ..policies.base import Policy
 from ..policies.factory import make_policy
 from ..seeding import stream
 from ..systems.base import Plant
+from ..systems.gusts import Gust, check_gusts
 from ..systems.linear import Change, LinearFleet
 from .config import (
     ChangeSection,
@@ -45,6 +46,7 @@ from .config import (
     ExpectSection,
     Frozen,
     GaussianNoise,
+    GustSection,
     MatricesDynamics,
     NetworkSection,
     PluginSection,
@@ -65,7 +67,7 @@ __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_polic
            "read_toml", "register_plant", "scenario_seed"]
 
 #: The sections of a scenario file, in file order.
-SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "channel", "policy",
+SECTIONS = ("scenario", "dynamics", "noise", "change", "gust", "network", "channel", "policy",
             "detection", "expect")
 #: The policies of a scenario without ``[[policy]]`` tables.
 DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
@@ -324,6 +326,8 @@ class Scenario:
         How the sensors of policies with ``changes = "detected"`` detect and re-identify
         (the defaults when such a policy has no ``[detection]`` table); None when no
         policy detects and there is no table.
+    gust : tuple of GustSection
+        The gusts (``[[gust]]``), in file order, which is their order in time.
     """
 
     scenario: ScenarioSection
@@ -335,6 +339,7 @@ class Scenario:
     policy: tuple[PolicySection, ...]
     expect: ExpectSection | None = None
     detection: DetectionSection | None = None
+    gust: tuple[GustSection, ...] = ()
 
     @classmethod
     def from_dict(cls, mapping: Mapping[str, Any]) -> Scenario:
@@ -407,8 +412,14 @@ class Scenario:
         detection = None
         if raw.get("detection") or any(p.changes == "detected" for p in policies):
             detection = DetectionSection.parse("detection", raw.get("detection", {}))
+        gusts = tuple(GustSection.parse(f"gust[{i}]", table, systems=N, state_dim=n, steps=T)
+                      for i, table in enumerate(as_tables("gust", raw.get("gust", []))))
+        if gusts and not plant.linear_noise:
+            raise ConfigError(f"gust: dynamics.kind = {kind!r} takes no gusts (its residuals "
+                              f"come from its own simulation); gusts need a linear fleet")
         scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
-                       detection)
+                       detection, gusts)
+        scenario.gusts  # noqa: B018 -- their order in time is checked now
         scenario.channels  # noqa: B018 -- channel changes are validated now, not at run time
         # Building the policies checks their own options now, before anything runs.
         build_policies(scenario)
@@ -475,6 +486,7 @@ class Scenario:
         """The resolved scenario as plain JSON/TOML-ready data (a deep copy)."""
         return {"scenario": self.scenario.to_dict(), "dynamics": plain(self.dynamics),
                 "noise": plain(self.noise), "change": [plain(c) for c in self.change],
+                **({"gust": [g.to_dict() for g in self.gust]} if self.gust else {}),
                 "network": self.network.to_dict(), "channel": self.channel.to_dict(),
                 "policy": [p.to_dict() for p in self.policy],
                 **({"detection": self.detection.to_dict()} if self.detection is not None
@@ -490,6 +502,16 @@ class Scenario:
     def change_steps(self) -> tuple[int, ...]:
         """Sorted distinct change steps."""
         return tuple(sorted({_step(c) for c in self.change}))
+
+    @functools.cached_property
+    def gusts(self) -> tuple[Gust, ...]:
+        """The gusts as :func:`commsched.simulate` takes them (validated, in time order)."""
+        settings = self.scenario
+        return check_gusts([g.build(f"gust[{i}]", systems=settings.systems,
+                                    state_dim=settings.state_dim, steps=settings.steps)
+                            for i, g in enumerate(self.gust)],
+                           systems=settings.systems, state_dim=settings.state_dim,
+                           steps=settings.steps, field="gust")
 
     @functools.cached_property
     def channels(self) -> tuple[tuple[int, ChannelSection], ...]:
@@ -641,7 +663,8 @@ def build_channel(scenario: Scenario) -> Channel | list[tuple[int, Channel]] | N
 
 def engine_options(scenario: Scenario) -> dict[str, Any]:
     """The keyword arguments of :func:`commsched.simulate` that the scenario sets beyond
-    the plant, policies, runs, steps and seed: ``channel``, ``reset`` and ``detection``.
+    the plant, policies, runs, steps and seed: ``channel``, ``reset``, ``detection`` and
+    ``gusts``.
 
     Each is left out where it is the engine's default (an ideal channel, ``reset =
     "noise"``), so a scenario without them runs exactly as the engine does by default.
@@ -658,4 +681,6 @@ def engine_options(scenario: Scenario) -> dict[str, Any]:
         options["reset"] = scenario.scenario.reset
     if scenario.detection is not None:
         options["detection"] = scenario.detection.build()
+    if scenario.gust:
+        options["gusts"] = scenario.gusts
     return options

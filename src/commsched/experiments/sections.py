@@ -19,6 +19,7 @@ from ..errors import (
     check_mean,
 )
 from ..pipeline import RESETS
+from ..systems.gusts import Gust, check_gusts
 from .records import (
     Boolean,
     Choice,
@@ -37,7 +38,8 @@ from .records import (
     freeze,
 )
 
-__all__ = ["EXPECT_WINNERS", "ChangeSection", "ExpectSection", "GaussianNoise", "MatricesDynamics",
+__all__ = ["EXPECT_WINNERS", "ChangeSection", "ExpectSection", "GaussianNoise", "GustSection",
+           "MatricesDynamics",
            "RandomUniformDynamics", "ScenarioSection", "TwoLevelNoise", "parse_noise"]
 
 #: ``expect.winners`` entries.
@@ -405,6 +407,72 @@ class ChangeSection(Record):
                 raise ConfigError(f"{field}.A: expected {count} matrices, one per changed "
                                   f"system, got {A.shape[0]}")
         return cls(**values)
+
+
+# -- gusts ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GustSection(Record):
+    """``[[gust]]``: a transient disturbance of some systems (:class:`~commsched.systems.
+    gusts.Gust`): from ``step``, for ``duration`` steps, their noise covariance times
+    ``scale`` and ``mean`` added; ``count`` systems drawn per run (the same for every
+    policy) or a fixed ``systems`` list.
+
+    Attributes
+    ----------
+    step, duration : int
+    scale : float
+    count : int, optional
+    systems : tuple of int, optional
+    mean : float or ndarray, optional
+    """
+
+    step: int = entry(Integer(minimum=0), doc="first disturbed step, in 0..steps-1")
+    duration: int = entry(Integer(minimum=1), doc="number of disturbed steps")
+    scale: float = entry(Real(minimum=0.0), 1.0,
+                         doc="factor on the noise covariance of the hit systems")
+    count: int | None = entry(Integer(minimum=1), None,
+                              doc="number of hit systems, drawn per run (the same for every "
+                                  "policy); exclusive with systems")
+    systems: tuple[int, ...] | None = entry(Indices(), None,
+                                            doc="0-based indices of the hit systems (the "
+                                                "same in every run); exclusive with count")
+    mean: float | np.ndarray | None = entry(Numbers(), None,
+                                            doc="force added to the residual of each hit "
+                                                "system: a number or a vector of n")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int, steps: int
+              ) -> GustSection:
+        """Read and check one gust table (the order of several: :func:`check_gusts`).
+
+        Parameters
+        ----------
+        field : str
+            ``"gust[j]"``.
+        table : any
+        systems, state_dim, steps : int
+            ``N``, ``n`` and ``T``.
+        """
+        record = cls(**cls.read(field, table))
+        record.build(field, systems=systems, state_dim=state_dim, steps=steps)
+        return record
+
+    def build(self, field: str = "gust[0]", *, systems: int, state_dim: int,
+              steps: int) -> Gust:
+        """The :class:`~commsched.systems.gusts.Gust`, checked against the fleet.
+
+        Parameters
+        ----------
+        field : str
+            The table's dotted path, for messages.
+        systems, state_dim, steps : int
+        """
+        gust = Gust(step=self.step, duration=self.duration, scale=self.scale,
+                    count=self.count, systems=self.systems, mean=self.mean)
+        name, _, index = field.rpartition("[")
+        return check_gusts([gust], systems=systems, state_dim=state_dim, steps=steps,
+                           field=name or field, first=int(index.rstrip("]") or 0))[0]
 
 
 # -- expectations ----------------------------------------------------------------------------

@@ -102,7 +102,7 @@ class Gust:
 
 
 def check_gusts(gusts: Sequence[Gust] | None, *, systems: int, state_dim: int, steps: int,
-                field: str = "gusts") -> tuple[Gust, ...]:
+                field: str = "gusts", first: int = 0) -> tuple[Gust, ...]:
     """Validate gusts against a fleet and a horizon; they must follow each other in time.
 
     Parameters
@@ -112,6 +112,8 @@ def check_gusts(gusts: Sequence[Gust] | None, *, systems: int, state_dim: int, s
         ``N``, ``n`` and the horizon ``T``.
     field : str
         How the gusts are named in messages (``"gusts"``; ``"gust"`` in scenario files).
+    first : int
+        The index in messages of the first gust given.
 
     Returns
     -------
@@ -124,7 +126,7 @@ def check_gusts(gusts: Sequence[Gust] | None, *, systems: int, state_dim: int, s
         gusts = (gusts,)
     out: list[Gust] = []
     for index, gust in enumerate(gusts):
-        name = f"{field}[{index}]"
+        name = f"{field}[{first + index}]"
         if not isinstance(gust, Gust):
             raise ConfigError(f"{name}: expected a Gust, got {type(gust).__name__}")
         step = check_int(f"{name}.step", gust.step, minimum=0, maximum=steps - 1)
@@ -168,9 +170,9 @@ def check_gusts(gusts: Sequence[Gust] | None, *, systems: int, state_dim: int, s
                                   f"{state_dim}, got {gust.mean!r}")
             mean.setflags(write=False)
         if out and step < out[-1].stop:
-            raise ConfigError(f"{name}.step: expected a step >= {out[-1].stop} (gusts follow "
-                              f"each other: {field}[{index - 1}] lasts until then), got "
-                              f"{step}")
+            raise ConfigError(f"{name}.step: expected a step >= {out[-1].stop} (gusts "
+                              f"follow each other: {field}[{first + index - 1}] lasts until "
+                              f"then), got {step}")
         out.append(Gust(step, duration, scale, count, chosen, mean))
     return tuple(out)
 
