@@ -1,5 +1,5 @@
 """The ``commsched`` command line: ``list``, ``run``, ``reproduce``, ``advise``, ``sweep``,
-``detect-curve``.
+``detect-curve``, ``robustness``.
 
 ``main(argv) -> int`` runs in-process (tests call it directly). Exit codes: 0 success,
 1 unexpected failure, 2 bad input (the message names the field). Heavy modules are
@@ -19,7 +19,8 @@ import click
 
 from .errors import CommschedError, ConfigError
 
-__all__ = ["cli", "format_detection", "format_gusts", "format_summary", "main"]
+__all__ = ["cli", "format_breadth", "format_detection", "format_gusts", "format_summary",
+           "main"]
 
 
 def _format_value(entry: dict[str, Any]) -> str:
@@ -682,6 +683,94 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
                    f"{_format_value(alarms)}   " + "; ".join(parts))
     click.echo(f"  wrote {out_dir}/detect_curve.json, detect_curve.csv, detect_curve.png, "
                "detect_curve.pdf")
+
+
+def _scenario_or_experiment(file: str):
+    from .experiments import experiment_names, get_experiment, load_scenario
+    if Path(file).exists():
+        return load_scenario(file)
+    if file in experiment_names():
+        return get_experiment(file)
+    raise ConfigError(f"{file}: no such scenario file or experiment (see 'commsched list')")
+
+
+def _numbers(option: str, text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}")
+    return values
+
+
+@cli.command("robustness")
+@click.argument("file")
+@click.option("--scales", default=None, metavar="R1,R2,...",
+              help="Gust scales (factors on the noise covariance), comma-separated "
+                   "[default: 2,5,10].")
+@click.option("--duration", type=int, default=None,
+              help="Steps of the gust [default: the scenario's first gust's, else 20].")
+@click.option("--recovery", type=int, default=None,
+              help="Steps after the gust in the compared window [default: the duration].")
+@_apply(_run_options)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/NAME-robustness].")
+@click.option("--json", "as_json", is_flag=True,
+              help='Print a JSON list of {"scale", "m_star", "bracket"}.')
+@click.option("--no-figure", is_flag=True, help="Skip robustness.png and robustness.pdf.")
+def robustness_command(file, scales, duration, recovery, runs, seed, out, as_json,
+                       no_figure) -> None:
+    """The breadth index m*(r) of scenario FILE (or a named experiment): for each gust
+    scale r, the smallest number of disturbed systems at which the second policy
+    (predictive triggering) is no longer below the first (round-robin) over the gust and
+    its recovery window; by bisection over nested sets, worst first, with common random
+    numbers and paired 95% intervals. Writes robustness.json and robustness.png/.pdf."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from .experiments.robustness import DEFAULT_SCALES, breadth_index
+    from .experiments.runner import resolve
+    from .results import jsonable
+    scenario = resolve(_scenario_or_experiment(file), runs, seed)
+    values = DEFAULT_SCALES if scales is None else _numbers("--scales", scales)
+    report = breadth_index(scenario, values, duration=duration, recovery=recovery)
+    out_dir = Path(out) if out else Path("results") / f"{scenario.name}-robustness"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "robustness.json").write_text(json.dumps(jsonable(report), indent=2) + "\n")
+    if not no_figure:
+        from .plotting import save_breadth
+        save_breadth(report, out_dir)
+    if as_json:
+        click.echo(json.dumps([{"scale": e["scale"], "m_star": e["m_star"],
+                                "bracket": e["bracket"]} for e in report["scales"]]))
+        return
+    click.echo(format_breadth(report))
+    click.echo(f"  wrote {out_dir}/robustness.json"
+               + ("" if no_figure else ", robustness.png, robustness.pdf"))
+
+
+def format_breadth(report: dict[str, Any]) -> str:
+    """A console table of a breadth-index report (:func:`commsched.experiments.robustness.
+    breadth_index`)."""
+    first, second = report["policies"]
+    gust = report["gust"]
+    lines = [f"{report['experiment']}: {second} against {first}, {report['systems']} "
+             f"systems, {report['runs']} runs, seed {report['seed']}",
+             f"  gust from step {gust['step']} for {gust['duration']} steps, window +"
+             f"{gust['recovery']} steps after it; nested sets, worst first; "
+             f"{report['method']}"]
+    if report["exact_first"]:
+        lines.append(f"  {first}: exact (delta = 0, its error is affine in the disturbed "
+                     f"systems' costs); intervals use it with the paired runs")
+    lines.append(f"  {'scale':>7}  {'m*':>5}  {'bracket':>12}  evaluated m")
+    for entry in report["scales"]:
+        m_star = "none" if entry["m_star"] is None else str(entry["m_star"])
+        low, high = entry["bracket"]
+        bracket = f"[{'-' if low is None else low}, {'-' if high is None else high}]"
+        counts = ",".join(str(row["count"]) for row in entry["evaluations"])
+        lines.append(f"  {entry['scale']:>7g}  {m_star:>5}  {bracket:>12}  {counts}")
+    lines.append(f"  m*: the smallest m at which {second} is not significantly below "
+                 f"{first} (none: below up to all {report['systems']})")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -8,7 +8,10 @@ and the adaptive policy.
 ``"simulation"``
     beyond the paper: simulate both schemes on the model in force for a short horizon
     (common random numbers) and take the one with the lower mean (or worst-system) squared
-    error; this is the "average performance measure" the paper's discussion asks for.
+    error; this is the "average performance measure" the paper's discussion asks for;
+``"robust"``
+    the lowest worst case over a family of gusts (:func:`robust_criterion`): the
+    robustness the paper's discussion names next.
 
 Cost of the simulation criterion. It simulates about ``_CRITERION_BUDGET`` = 2e5
 system-replicates per step (``runs = min(100, max(4, 2e5 // N))``) for ``horizon`` steps
@@ -50,13 +53,15 @@ from .policies.schedulers import Predictive, RoundRobin
 from .results import confidence_interval
 from .seeding import make_rng
 from .systems.base import SystemParameters, noise_factor
+from .systems.gusts import Gust, disturbance_order, schedule_expectation_under_gusts
 from .systems.linear import Change, LinearFleet
 
 __all__ = ["CRITERIA", "OBJECTIVES", "bound_verdict", "criterion_fleet", "criterion_runs",
-           "phase_bounds", "reduced_fleet", "simulation_criterion",
+           "gust_counts", "gust_window_means", "periodic_gust_exact", "phase_bounds",
+           "reduced_fleet", "robust_criterion", "simulation_criterion",
            "simulation_criterion_batch"]
 
-CRITERIA = ("bound", "simulation")
+CRITERIA = ("bound", "simulation", "robust")
 OBJECTIVES = ("mean", "worst")
 #: Largest N * T_per for which Prop. 1 is evaluated per system (powers cost N T_per n^3).
 _BOUND_BUDGET = 5_000_000
@@ -472,3 +477,147 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
         out.append((choice, {**values, "objective": objective, "horizon": horizon,
                              "runs": runs, "burn_in": burn_in}))
     return out
+
+
+# -- gusts: windows, the exact periodic side, the robust criterion -----------------------------
+
+def gust_window_means(plant: Any, schemes: Sequence[Any], gust: Gust, *, recovery: int,
+                      runs: int, seed: int | np.random.SeedSequence = 0, channel: Any = None,
+                      reset: str = "noise") -> np.ndarray:
+    """Each run's mean squared error (over systems) over a gust and the ``recovery`` steps
+    after it, shape (P, R): the schemes simulated with common random numbers from zero
+    error up to ``gust.stop + recovery``.
+
+    Parameters
+    ----------
+    plant : Plant
+        A linear fleet (its changes, if any, inside the horizon).
+    schemes : sequence of Policy
+    gust : Gust
+        The one gust (``systems`` or ``count``).
+    recovery : int
+        Steps after the gust in the window.
+    runs : int
+    seed : int or SeedSequence
+        The same seed for every gust gives common random numbers across them too.
+    channel : Channel, optional
+    reset : {"noise", "zero"}
+    """
+    horizon = gust.stop + recovery
+    result = simulate(plant, list(schemes), runs=runs, steps=horizon, seed=seed,
+                      channel=channel, reset=reset, gusts=[gust])
+    return result.run_step_mean[:, :, gust.step:horizon].mean(axis=2)
+
+
+def periodic_gust_exact(plant: Any, table: Any, gust: Gust, *, recovery: int,
+                        reset: str = "noise") -> tuple[float, np.ndarray]:
+    """The exact expected error of a periodic schedule at ``delta = 0`` over a gust window
+    (the gust and ``recovery`` steps after it, mean over steps and systems), as an affine
+    function of the disturbed set: ``(base, excess)`` with the value for a set ``S``
+    equal to ``base + excess[S].sum()``.
+
+    Each system's error evolves on its own at ``delta = 0`` (its slots are fixed), so a
+    gust on ``S`` adds to the fleet's mean the sum of the hit systems' own excess costs
+    (:func:`commsched.systems.gusts.schedule_expectation_under_gusts`, ideal channel).
+
+    Parameters
+    ----------
+    plant : Plant
+    table : CyclicTable
+    gust : Gust
+        Its step, duration, scale and mean (its systems are ignored).
+    recovery : int
+    reset : {"noise", "zero"}
+    """
+    horizon = gust.stop + recovery
+    every = Gust(gust.step, gust.duration, gust.scale, systems=tuple(range(plant.systems)),
+                 mean=gust.mean)
+    quiet = schedule_expectation_under_gusts(plant, table, horizon, (), reset)
+    hit = schedule_expectation_under_gusts(plant, table, horizon, (every,), reset)
+    window = slice(gust.step, horizon)
+    base = float(quiet[window].mean())
+    excess = (hit[window] - quiet[window]).mean(axis=0) / plant.systems
+    return base, excess
+
+
+def gust_counts(count_max: int, points: int = 4) -> list[int]:
+    """The gust sizes the robust criterion tries: about ``points`` sizes from 1 to
+    ``count_max``, evenly on a log scale (``count_max`` always among them)."""
+    return sorted({int(round(v)) for v in np.geomspace(1, count_max, points)} | {count_max})
+
+
+def robust_criterion(parameters: SystemParameters, delta: float, slots_periodic: int,
+                     slots_predictive: int, *, scale: float, duration: int,
+                     count_max: int | None = None, runs: int | None = None,
+                     seed: int | np.random.SeedSequence = 0, channel: Any = None,
+                     reset: str = "noise", schemes: Sequence[Any] | None = None
+                     ) -> tuple[str, dict[str, Any]]:
+    """Choose the scheme with the lowest worst case over a family of gusts.
+
+    The family: gusts of ``m`` systems (``m`` from :func:`gust_counts` up to
+    ``count_max``, default ``N``) whose noise covariance is multiplied by ``scale`` for
+    ``duration`` steps, the ``m`` taken worst first (largest periodic cost,
+    :func:`commsched.systems.gusts.disturbance_order`; nested sets). Each scheme is
+    simulated (common random numbers, the same noise for every ``m``) from zero error; the
+    gust starts after a burn-in of ``max(10, 2 T_pred)`` steps, and its error is the mean
+    over the gust and as many steps after it. A scheme's worst case is its largest such
+    error over the family; the lowest worst case wins (ties: the scheme listed first).
+
+    Parameters
+    ----------
+    parameters : SystemParameters
+    delta : float
+    slots_periodic, slots_predictive : int
+    scale : float
+    duration : int
+    count_max : int, optional
+    runs : int, optional
+        Replicates (default as the simulation criterion's, :func:`criterion_runs`).
+    seed : int or SeedSequence
+    channel : Channel, optional
+    reset : {"noise", "zero"}
+    schemes : sequence of Policy, optional
+        Default: round-robin and predictive triggering.
+
+    Returns
+    -------
+    choice : str
+    details : dict
+        Per scheme the worst case (mean, 95% CI, the gust size where it is reached) and
+        the error at each gust size, with the family.
+    """
+    systems = parameters.systems
+    count_max = systems if count_max is None else check_int("count_max", count_max,
+                                                            minimum=1, maximum=systems)
+    runs = criterion_runs(systems, runs)
+    burn_in = max(10, 2 * bounds.predictive_period(systems, slots_predictive))
+    fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
+                        mean=parameters.mean, systems=systems)
+    if schemes is None:
+        schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
+    order = disturbance_order(parameters.A, parameters.covariance,
+                              RoundRobin(slots_periodic, 0.0).table(systems))
+    names = [scheme.name for scheme in schemes]
+    per_count: dict[int, dict[str, Any]] = {}
+    worst: dict[str, dict[str, Any]] = {}
+    for m in gust_counts(count_max):
+        gust = Gust(burn_in, duration, scale, systems=tuple(int(i) for i in order[:m]))
+        means = gust_window_means(fleet, schemes, gust, recovery=duration, runs=runs,
+                                  seed=seed, channel=channel, reset=reset)
+        per_count[m] = {}
+        for p, name in enumerate(names):
+            mean = float(means[p].mean())
+            std = float(means[p].std(ddof=1)) if runs > 1 else math.nan
+            low, high = confidence_interval(mean, std, runs)
+            entry = {"mean": mean, "ci95": [float(low), float(high)]}
+            per_count[m][name] = entry
+            if name not in worst or mean > worst[name]["mean"]:
+                worst[name] = {**entry, "count": m}
+    choice = names[0]
+    for name in names[1:]:
+        if worst[name]["mean"] < worst[choice]["mean"]:
+            choice = name
+    return choice, {"worst_case": worst, "per_count": per_count,
+                    "family": {"scale": scale, "duration": duration, "count_max": count_max,
+                               "burn_in": burn_in, "recovery": duration},
+                    "runs": runs}

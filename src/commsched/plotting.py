@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["OFF_SCALE_RATIO", "POLICY_STYLES", "figure_title", "plot_mean_squared_error",
-           "save_figure"]
+__all__ = ["OFF_SCALE_RATIO", "POLICY_STYLES", "figure_title", "plot_breadth",
+           "plot_mean_squared_error", "save_breadth", "save_figure"]
 
 #: Colours and line styles of the built-in policy names (the paper's three schemes). The
 #: adaptive policies follow one of the others, so they also carry hollow markers and are
@@ -267,6 +267,65 @@ def save_figure(result, directory: str | Path, stem: str = "figure") -> list[Pat
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.5, 3.6), layout="constrained")
     plot_mean_squared_error(result, ax=ax)
+    paths = [Path(directory) / f"{stem}.png", Path(directory) / f"{stem}.pdf"]
+    fig.savefig(paths[0], dpi=150)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
+
+
+def plot_breadth(report: dict[str, Any], axes=None):
+    """Each policy's mean squared error over the gust window against the number of
+    disturbed systems ``m``, one panel per gust scale, the crossover ``m*`` marked (a
+    :func:`commsched.experiments.robustness.breadth_index` report).
+
+    The second policy's points are the evaluated ``m`` with their 95% intervals; the first
+    policy's line is exact for every ``m`` where the report says so, else its points.
+    Returns the figure.
+    """
+    plt = pyplot()
+    scales = report["scales"]
+    if axes is None:
+        fig, axes = plt.subplots(1, len(scales), figsize=(3.2 * len(scales) + 0.6, 3.2),
+                                 layout="constrained", squeeze=False)
+        axes = axes[0]
+    else:
+        fig = axes[0].figure
+    first, second = report["policies"]
+    for ax, entry in zip(axes, scales):
+        rows = entry["evaluations"]
+        m = np.array([row["count"] for row in rows])
+        for key, name, colour, marker in (("first", first, "C0", "s"),
+                                          ("second", second, "C1", "o")):
+            if key == "first" and "first_exact" in entry:
+                exact = np.asarray(entry["first_exact"])
+                ax.plot(np.arange(exact.size)[1:], exact[1:], color=colour,
+                        label=f"{name} (exact)")
+                continue
+            mean = np.array([row[key]["mean"] for row in rows])
+            low = np.array([row[key]["ci95"][0] for row in rows])
+            high = np.array([row[key]["ci95"][1] for row in rows])
+            ax.errorbar(m, mean, yerr=[mean - low, high - mean], color=colour, fmt=marker,
+                        ms=4, capsize=2, linestyle="-", linewidth=0.8, label=name)
+        if entry["m_star"] is not None:
+            ax.axvline(entry["m_star"], color="0.3", linestyle="--", linewidth=1)
+            ax.annotate(f"m* = {entry['m_star']}", (entry["m_star"], 1.0),
+                        xycoords=("data", "axes fraction"), xytext=(3, -12),
+                        textcoords="offset points", fontsize=8)
+        ax.set_title(f"gust scale {entry['scale']:g}", fontsize=9)
+        ax.set_xlabel("disturbed systems m")
+        ax.set_xlim(0, report["systems"] + 1)
+    axes[0].set_ylabel("mean squared error over the gust window")
+    axes[0].legend(fontsize=8, loc="upper left")
+    return fig
+
+
+def save_breadth(report: dict[str, Any], directory: str | Path,
+                 stem: str = "robustness") -> list[Path]:
+    """Write ``robustness.png`` and ``robustness.pdf`` of :func:`plot_breadth`."""
+    plt = pyplot()
+    fig = plot_breadth(report)
+    Path(directory).mkdir(parents=True, exist_ok=True)
     paths = [Path(directory) / f"{stem}.png", Path(directory) / f"{stem}.pdf"]
     fig.savefig(paths[0], dpi=150)
     fig.savefig(paths[1])

@@ -12,7 +12,11 @@ criteria:
 ``"simulation"``
     beyond the paper (:mod:`commsched.criteria`): simulate every candidate on the current
     model for a short horizon and take the one with the lower mean (or worst-system) squared
-    error.
+    error;
+``"robust"``
+    simulate every candidate under gusts of up to ``count_max`` systems whose noise is
+    ``gust_scale`` times larger for ``gust_duration`` steps, and take the one with the
+    lowest worst case (:func:`commsched.criteria.robust_criterion`).
 """
 
 from __future__ import annotations
@@ -26,8 +30,14 @@ import numpy as np
 
 from .. import progress
 from ..bounds import LEMMA_VARIANTS, bound_criterion
-from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion, simulation_criterion_batch
-from ..errors import CommschedError, ConfigError, check_choice, check_int
+from ..criteria import (
+    CRITERIA,
+    OBJECTIVES,
+    robust_criterion,
+    simulation_criterion,
+    simulation_criterion_batch,
+)
+from ..errors import CommschedError, ConfigError, check_choice, check_int, check_real
 from ..seeding import child_seed
 from ..systems.base import SystemParameters
 from .base import (
@@ -87,7 +97,7 @@ class Adaptive(ShapedPolicy):
         ``K_per`` and ``K_pred``; each candidate takes the slots of its kind.
     delta : float
         Trigger threshold of the candidates.
-    criterion : {"bound", "simulation"}
+    criterion : {"bound", "simulation", "robust"}
     name : str, optional
         Defaults to ``"adaptive-<criterion>"``.
     variant : {"precise", "printed", "group-max"}
@@ -104,6 +114,10 @@ class Adaptive(ShapedPolicy):
         ``kind`` and that kind's options (``{"kind": "optimised-periodic", "objective":
         "worst"}``); at least two, with distinct names. Default: round-robin and
         predictive triggering. Only the simulation criterion takes other candidates.
+    gust_scale, gust_duration, count_max
+        The disturbance family of the robust criterion: gusts of up to ``count_max``
+        systems (default: all) whose noise covariance is multiplied by ``gust_scale``
+        (default 10) for ``gust_duration`` steps (default 20).
     changes : {"known", "detected"}
         How the policy learns of a change: ``"known"`` (the paper's oracle: the change
         steps and the new model are given) or ``"detected"`` (the sensors detect and
@@ -133,12 +147,17 @@ class Adaptive(ShapedPolicy):
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
                  objective: str = "mean", decisions: Sequence[str] | None = None,
                  candidates: Sequence[str | Mapping[str, Any]] | None = None,
-                 changes: str = "known") -> None:
+                 changes: str = "known", gust_scale: float = 10.0, gust_duration: int = 20,
+                 count_max: int | None = None) -> None:
         self.changes = check_choice("policy.changes", changes, CHANGES)
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
         self.horizon = check_int("policy.horizon", horizon, minimum=2)
+        self.gust_scale = check_real("policy.gust_scale", gust_scale, minimum=0.0)
+        self.gust_duration = check_int("policy.gust_duration", gust_duration, minimum=1)
+        self.count_max = None if count_max is None else check_int("policy.count_max",
+                                                                  count_max, minimum=1)
         self.criterion_runs = None if runs is None else check_int("policy.runs", runs,
                                                                   minimum=2)
         self.candidate_specs = _candidate_specs(candidates)
@@ -207,6 +226,16 @@ class Adaptive(ShapedPolicy):
                                            self.variant)
             chosen = self.round_robin if kind == "round-robin" else self.predictive
             return chosen.name, values
+        if self.criterion == "robust":
+            count_max = self.count_max
+            if count_max is not None and count_max > parameters.systems:
+                raise ConfigError(f"policy.count_max: expected at most the fleet's "
+                                  f"{parameters.systems} systems, got {count_max}")
+            return robust_criterion(parameters, self.delta, *self.network_slots,
+                                    scale=self.gust_scale, duration=self.gust_duration,
+                                    count_max=count_max, runs=self.criterion_runs,
+                                    seed=seed, channel=channel, reset=reset,
+                                    schemes=self.candidates)
         return simulation_criterion(parameters, self.delta, *self.network_slots,
                                     horizon=self.horizon, runs=self.criterion_runs,
                                     objective=self.objective, seed=seed, channel=channel,
@@ -352,7 +381,7 @@ def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
                    changes: str = "known", **options: Any) -> Adaptive:
     allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
-               "candidates"}
+               "candidates", "gust_scale", "gust_duration", "count_max"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
