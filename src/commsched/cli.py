@@ -686,6 +686,7 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
 
 
 def _scenario_or_experiment(file: str):
+    # Loaded when the command runs, so that the command line starts fast.
     from .experiments import experiment_names, get_experiment, load_scenario
     if Path(file).exists():
         return load_scenario(file)
@@ -737,6 +738,7 @@ def robustness_command(file, scales, duration, recovery, runs, seed, out, as_jso
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "robustness.json").write_text(json.dumps(jsonable(report), indent=2) + "\n")
     if not no_figure:
+        # Loaded when the command runs, so that the command line starts fast.
         from .plotting import save_breadth
         save_breadth(report, out_dir)
     if as_json:

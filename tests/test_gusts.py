@@ -1,0 +1,203 @@
+"""Gusts: transient disturbances drawn per run, their statistics, and the breadth index."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from commsched import ConfigError, LinearFleet, Predictive, RoundRobin, simulate
+from commsched.cli import main
+from commsched.criteria import periodic_gust_exact
+from commsched.experiments import Scenario
+from commsched.experiments.robustness import breadth_index
+from commsched.systems.gusts import Gust, check_gusts, disturbance_order
+
+
+def _silent(name: str, slots: int = 2) -> RoundRobin:
+    """A policy that never transmits: its errors are the plant's accumulated noise."""
+    return RoundRobin(slots, 1e300, name=name)
+
+
+def test_drawn_gust_hits_the_same_systems_under_every_policy_and_others_across_runs():
+    fleet = LinearFleet(np.zeros((1, 1)), covariance=1.0, systems=10)
+    result = simulate(fleet, [_silent("a"), Predictive(2, 1e300, name="b")], runs=30,
+                      steps=8, seed=4, traces=True,
+                      gusts=[Gust(step=5, duration=1, scale=1e14, count=3)])
+    # e(6) = w(5): the hit systems' errors are ~1e14 times larger.
+    hit = result.squared_error[:, :, 6] > 1e4                         # (P, R, N)
+    assert np.all(hit.sum(axis=2) == 3)
+    assert np.array_equal(hit[0], hit[1])
+    sets = {tuple(np.flatnonzero(row)) for row in hit[0]}
+    assert len(sets) > 10
+    # Before and after the gust nothing is disturbed.
+    assert np.all(result.squared_error[:, :, :6] < 1e4)
+    assert np.all(result.squared_error[:, :, 7] < 1e4)
+
+
+def test_gust_scales_the_covariance_and_adds_its_mean():
+    # A = 0: e(k+1) = w(k), so E||e(k+1)||^2 = tr(scale Sigma) + ||mu + m||^2 on hit systems.
+    mu = np.array([0.3, -0.2])
+    fleet = LinearFleet(np.zeros((2, 2)), covariance=[[0.5, 0.1], [0.1, 0.2]], mean=mu,
+                        systems=4)
+    force = np.array([1.0, 0.5])
+    result = simulate(fleet, [_silent("a")], runs=4000, steps=4, seed=1, per_system=True,
+                      gusts=[Gust(step=1, duration=1, scale=4.0, systems=[2], mean=force)])
+    observed = result.system_mean[0, 2]                                 # (N,)
+    nominal = 0.7 + mu @ mu
+    disturbed = 4.0 * 0.7 + (mu + force) @ (mu + force)
+    # Standard error of a mean of 4000 squared Gaussians of this size: below 2%.
+    assert observed[2] == pytest.approx(disturbed, rel=0.05)
+    np.testing.assert_allclose(observed[[0, 1, 3]], nominal, rtol=0.06)
+    np.testing.assert_allclose(result.system_mean[0, 3], nominal, rtol=0.06)
+
+
+def test_runs_without_gusts_and_steps_before_a_gust_are_unchanged():
+    fleet = LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6)
+    policies = [RoundRobin(2, 0.0), Predictive(1, 0.0)]
+    plain = simulate(fleet, policies, runs=5, steps=30, seed=2, backend="numpy",
+                     traces=True)
+    gusty = simulate(fleet, policies, runs=5, steps=30, seed=2, traces=True,
+                     gusts=[Gust(step=12, duration=5, scale=3.0, count=2)])
+    assert gusty.engine == "numpy" and "gust" in gusty.engine_note
+    assert np.array_equal(plain.squared_error[:, :, :13], gusty.squared_error[:, :, :13])
+    assert not np.array_equal(plain.squared_error, gusty.squared_error)
+    assert plain.gusts is None and "gusts" not in plain.summary()
+
+
+def test_gust_statistics_report_staleness_and_recovery():
+    fleet = LinearFleet(0.8 * np.eye(2), covariance=0.05, systems=8)
+    result = simulate(fleet, [RoundRobin(2, 0.0), Predictive(1, 0.0)], runs=40, steps=80,
+                      seed=3, gusts=[Gust(step=30, duration=10, scale=20.0, count=4)])
+    (gust,) = result.summary()["gusts"]
+    assert gust["stale_age"] == 4 and gust["stop"] == 40
+    rr, pred = gust["policies"]["round-robin"], gust["policies"]["predictive"]
+    # Round-robin's information is never older than its cycle at delta = 0.
+    assert rr["max_age"] == 4 and rr["stale_share"] == 0.0
+    assert pred["max_age"] > 4 and 0 < pred["stale_share"] < 1
+    for stats in (rr, pred):
+        assert stats["mean_squared_error"]["mean"] > 2 * stats["before"]
+        assert stats["recovery_steps"] is not None and stats["recovery_steps"] < 40
+        low, high = stats["with_recovery"]["ci95"]
+        assert low < stats["with_recovery"]["mean"] < high
+
+
+@pytest.mark.parametrize(("gust", "message"), [
+    (Gust(step=5, duration=3, count=11), "gusts[0].count: expected an integer <= 10"),
+    (Gust(step=5, duration=3), "gusts[0]: expected one of count"),
+    (Gust(step=5, duration=3, count=2, systems=[1]), "gusts[0]: expected one of count"),
+    (Gust(step=5, duration=3, systems=[1, 12]), "gusts[0].systems: expected indices"),
+    (Gust(step=5, duration=3, count=2, mean=[1.0, 2.0, 3.0]), "gusts[0].mean"),
+    (Gust(step=5, duration=30, count=2), "gusts[0].duration: expected an integer <= 15"),
+    (Gust(step=5, duration=3, count=2, scale=-1), "gusts[0].scale"),
+])
+def test_bad_gusts_name_their_field(gust, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        check_gusts([gust], systems=10, state_dim=2, steps=20)
+
+
+def test_gusts_must_follow_each_other_and_the_compiled_engine_refuses_them():
+    with pytest.raises(ConfigError, match=r"gusts\[1\].step: expected a step >= 8"):
+        check_gusts([Gust(5, 3, count=1), Gust(7, 2, count=1)], systems=4, state_dim=1,
+                    steps=20)
+    fleet = LinearFleet(0.5 * np.eye(1), covariance=1.0, systems=4)
+    with pytest.raises(ConfigError, match="backend: the compiled engine cannot run this "
+                                          "simulation: gusts run on the numpy engine"):
+        simulate(fleet, [RoundRobin(1, 0.0)], runs=2, steps=10, backend="numba",
+                 gusts=[Gust(2, 2, count=1)])
+
+
+def _scenario(**gust_tables) -> dict:
+    return {"scenario": {"systems": 8, "state_dim": 2, "steps": 40, "runs": 60,
+                         "delta": 0.0, "seed": 5},
+            "dynamics": {"kind": "matrices", "A": [[0.95, 0.2], [0.0, 0.9]]},
+            "noise": {"variance": 0.01},
+            "network": {"slots_periodic": 2, "slots_predictive": 1},
+            "policy": [{"kind": "round-robin"}, {"kind": "predictive"}],
+            **gust_tables}
+
+
+def test_scenario_gust_tables_are_checked_and_run():
+    data = _scenario(gust=[{"step": 10, "duration": 5, "scale": 10, "count": 3},
+                           {"step": 20, "duration": 5, "systems": [0, 1], "mean": 0.1}])
+    scenario = Scenario.from_dict(data)
+    assert [g.step for g in scenario.gusts] == [10, 20]
+    assert scenario.to_dict()["gust"][1] == {"step": 20, "duration": 5, "scale": 1.0,
+                                             "systems": [0, 1], "mean": 0.1}
+    assert scenario.replace({"gust.0.scale": 3.0}).gusts[0].scale == 3.0
+    bad = _scenario(gust=[{"step": 10, "duration": 5, "count": 3},
+                          {"step": 12, "duration": 5, "count": 3}])
+    with pytest.raises(ConfigError, match=r"gust\[1\].step: expected a step >= 15"):
+        Scenario.from_dict(bad)
+    with pytest.raises(ConfigError, match=r"gust\[0\].size: unknown field"):
+        Scenario.from_dict(_scenario(gust=[{"step": 1, "duration": 2, "size": 3}]))
+    with pytest.raises(ConfigError, match=r"gust\[0\].count: expected an integer <= 8"):
+        Scenario.from_dict(_scenario(gust=[{"step": 1, "duration": 2, "count": 9}]))
+
+
+def test_round_robin_exact_error_under_a_gust_matches_simulation():
+    fleet = LinearFleet(np.array([[0.95, 0.2], [0.0, 0.9]]), covariance=0.01, systems=8)
+    table = RoundRobin(2, 0.0).table(8)
+    policy = RoundRobin(2, 0.0)
+    for systems in [(3,), (0, 2, 5), tuple(range(8))]:
+        gust = Gust(step=10, duration=6, scale=8.0, systems=systems, mean=[0.05, 0.0])
+        base, excess = periodic_gust_exact(fleet, table, gust, recovery=6)
+        exact = base + excess[list(systems)].sum()
+        result = simulate(fleet, [policy], runs=3000, steps=22, seed=len(systems),
+                          gusts=[gust])
+        per_run = result.run_step_mean[0, :, 10:22].mean(axis=1)
+        error = per_run.std(ddof=1) / np.sqrt(per_run.size)
+        assert abs(per_run.mean() - exact) < 4 * error, (systems, per_run.mean(), exact)
+
+
+def test_disturbance_order_is_worst_first_and_alike_in_index_order():
+    covariance = np.array([0.1, 0.3, 0.1, 0.2])[:, None, None] * np.eye(2)
+    table = RoundRobin(2, 0.0).table(4)
+    assert disturbance_order(0.9 * np.eye(2), covariance, table).tolist() == [1, 3, 0, 2]
+    alike = np.broadcast_to(0.1 * np.eye(2), (4, 2, 2))
+    assert disturbance_order(0.9 * np.eye(2), alike, table).tolist() == [0, 1, 2, 3]
+
+
+def test_bisection_finds_the_m_star_of_exhaustive_evaluation():
+    scenario = Scenario.from_dict(_scenario(gust=[{"step": 12, "duration": 6, "count": 1}]))
+    scales = [4.0, 30.0]
+    bisected = breadth_index(scenario, scales)
+    every = breadth_index(scenario, scales, exhaustive=True)
+    for fast, full in zip(bisected["scales"], every["scales"], strict=True):
+        assert fast["m_star"] == full["m_star"]
+        assert fast["bracket"] == full["bracket"]
+        assert len(fast["evaluations"]) < len(full["evaluations"]) == 8
+    assert bisected["exact_first"]
+    assert any(entry["m_star"] is not None for entry in every["scales"])
+
+
+def test_robustness_command_prints_json(tmp_path, capsys):
+    path = tmp_path / "fleet.toml"
+    path.write_text("""
+[scenario]
+systems = 8
+state_dim = 2
+steps = 40
+runs = 40
+delta = 0.0
+[dynamics]
+kind = "matrices"
+A = [[0.95, 0.2], [0.0, 0.9]]
+[noise]
+variance = 0.01
+[network]
+slots_periodic = 2
+slots_predictive = 1
+[[gust]]
+step = 12
+duration = 6
+count = 2
+""")
+    code = main(["robustness", str(path), "--scales", "4,30", "--json", "--out",
+                 str(tmp_path / "out"), "--no-figure"])
+    assert code == 0
+    import json
+    report = json.loads(capsys.readouterr().out)
+    assert [entry["scale"] for entry in report] == [4.0, 30.0]
+    assert all(set(entry) == {"scale", "m_star", "bracket"} for entry in report)
+    assert (tmp_path / "out" / "robustness.json").exists()
+    assert main(["robustness", str(path), "--scales", "a,b"]) == 2
