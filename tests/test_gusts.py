@@ -201,3 +201,33 @@ count = 2
     assert all(set(entry) == {"scale", "m_star", "bracket"} for entry in report)
     assert (tmp_path / "out" / "robustness.json").exists()
     assert main(["robustness", str(path), "--scales", "a,b"]) == 2
+
+
+def test_robust_choice_has_the_lower_worst_case_where_it_differs_in_swarm_gust():
+    from commsched import Adaptive
+    from commsched.criteria import robust_criterion, simulation_criterion
+    from commsched.experiments import build_plant, get_experiment
+    scenario = get_experiment("swarm-gust")
+    parameters = build_plant(scenario).parameters(0)
+    delta, network = scenario.scenario.delta, scenario.network
+    slots = (network.slots_periodic, network.slots_predictive)
+    mean_choice, _ = simulation_criterion(parameters, delta, *slots, seed=1)
+    policy = Adaptive(*slots, delta, criterion="robust", gust_scale=10.0, gust_duration=20)
+    robust_choice, details = policy.decide(parameters, np.random.SeedSequence(1))
+    assert details["family"]["count_max"] == 60
+    # In the swarm the two criteria differ: predictive triggering is better on average,
+    # round-robin when a gust hits the whole swarm.
+    assert (mean_choice, robust_choice) == ("predictive", "round-robin")
+    # The worst cases measured again on other noise rank them the same way.
+    _, again = robust_criterion(parameters, delta, *slots, scale=10.0, duration=20,
+                                seed=np.random.SeedSequence(77))
+    worst = again["worst_case"]
+    assert worst[robust_choice]["ci95"][1] < worst[mean_choice]["ci95"][0]
+
+
+def test_swarm_gust_example_file_is_the_experiment():
+    from pathlib import Path
+
+    from commsched.experiments import get_experiment, load_scenario
+    path = Path(__file__).resolve().parents[1] / "examples" / "swarm-gust.toml"
+    assert load_scenario(path).to_dict() == get_experiment("swarm-gust").to_dict()

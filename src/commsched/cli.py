@@ -460,6 +460,13 @@ def advise_command(file, as_json, no_simulation) -> None:
                                      order=orders[0] if orders else "blocks",
                                      periodic=periodic)
             phases.append({"start": start, **analysis})
+        family = _robust_family(scenario)
+        if family is not None and not no_simulation:
+            for j, start in enumerate(starts):
+                phases[j]["robust"] = _robust_advice(scenario, plant.parameters(start),
+                                                     family, seed=scenario_seed(scenario, 3)
+                                                     .spawn(len(starts))[j])
+                phases[j]["verdict"]["robust"] = phases[j]["robust"]["choice"]
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
     if len(phases) > 1:
@@ -470,6 +477,47 @@ def advise_command(file, as_json, no_simulation) -> None:
         click.echo(json.dumps(jsonable(report), indent=2))
         return
     click.echo(_format_advice(report, phases))
+
+
+def _robust_family(scenario) -> dict[str, Any] | None:
+    """The gusts ``advise`` judges robustness against: those of the scenario's first
+    adaptive policy with the robust criterion, else of its first gust (up to every system);
+    None when it has neither."""
+    for spec in scenario.policy:
+        if spec.kind == "adaptive" and spec.options.get("criterion") == "robust":
+            return {"scale": float(spec.options.get("gust_scale", 10.0)),
+                    "duration": int(spec.options.get("gust_duration", 20)),
+                    "count_max": spec.options.get("count_max")}
+    if scenario.gust:
+        gust = scenario.gusts[0]
+        return {"scale": gust.scale, "duration": gust.duration, "count_max": None}
+    return None
+
+
+def _robust_advice(scenario, parameters, family: dict[str, Any], seed) -> dict[str, Any]:
+    """The robust criterion's worst cases and the breadth index at the family's scale, for
+    one model (round-robin against predictive triggering)."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from .criteria import criterion_runs, robust_criterion
+    from .experiments.robustness import breadth_of
+    from .policies import Predictive, RoundRobin
+    delta, network = scenario.scenario.delta, scenario.network
+    choice, details = robust_criterion(parameters, delta, network.slots_periodic,
+                                       network.slots_predictive, scale=family["scale"],
+                                       duration=family["duration"],
+                                       count_max=family["count_max"], seed=seed)
+    N = parameters.systems
+    step = max(20, 4 * -(-N // network.slots_periodic))
+    breadth = breadth_of(parameters, [RoundRobin(network.slots_periodic, delta),
+                                      Predictive(network.slots_predictive, delta)],
+                         [family["scale"]], slots_periodic=network.slots_periodic,
+                         step=step, duration=family["duration"], runs=criterion_runs(N),
+                         seed=seed, reset=scenario.scenario.reset)
+    entry = breadth["scales"][0]
+    return {"choice": choice, "worst_case": details["worst_case"],
+            "family": details["family"], "runs": details["runs"],
+            "m_star": entry["m_star"], "bracket": entry["bracket"],
+            "breadth_exact_first": breadth["exact_first"]}
 
 
 #: Horizon of the simulation criterion that ``advise`` runs (its default).
@@ -528,6 +576,20 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
                 entry = sim[name]
                 lines.append(f"  simulated {name:<12} mean {_format_value(entry)}, worst "
                              f"system {entry['worst_system_mean']:.4g}")
+        robust = phase.get("robust")
+        if robust:
+            family = robust["family"]
+            worst = ", ".join(f"{name} {_format_value(entry)} (m = {entry['count']})"
+                              for name, entry in robust["worst_case"].items())
+            lines.append(f"  robust: worst case over gusts of up to {family['count_max']} "
+                         f"systems, noise x {family['scale']:g} for {family['duration']} "
+                         f"steps: {worst}")
+            low, high = robust["bracket"]
+            m_star = ("none (predictive stays below for every m)" if robust["m_star"] is None
+                      else f"{robust['m_star']} [{'-' if low is None else low}, "
+                           f"{'-' if high is None else high}]")
+            lines.append(f"  breadth index m*({family['scale']:g}) = {m_star}: the fewest "
+                         f"disturbed systems at which predictive is not below round-robin")
         lines.append("  verdict: " + ", ".join(f"{k} criterion -> {v}"
                                                for k, v in phase["verdict"].items()))
     return "\n".join(lines)

@@ -18,7 +18,7 @@ from .scenario import (
     register_plant,
 )
 
-_EXPERIMENT_MODULES = ("synthetic", "cartpole", "schedulers")
+_EXPERIMENT_MODULES = ("synthetic", "cartpole", "schedulers", "swarm")
 
 for _module in _EXPERIMENT_MODULES:
     try:

@@ -39,11 +39,12 @@ from ..criteria import gust_window_means, periodic_gust_exact
 from ..errors import ConfigError, check_int, check_real
 from ..policies.schedulers import RoundRobin
 from ..results import confidence_interval
+from ..systems.base import SystemParameters
 from ..systems.gusts import Gust, disturbance_order
 from ..systems.linear import LinearFleet
 from .scenario import Scenario, build_channel, build_plant, build_policies, scenario_seed
 
-__all__ = ["DEFAULT_SCALES", "breadth_index"]
+__all__ = ["DEFAULT_SCALES", "breadth_index", "breadth_of"]
 
 #: Gust scales of ``commsched robustness`` by default.
 DEFAULT_SCALES = (2.0, 5.0, 10.0)
@@ -99,9 +100,6 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
     """
     settings = scenario.scenario
     N = settings.systems
-    scales = [check_real(f"scales[{i}]", r, minimum=0.0) for i, r in enumerate(scales)]
-    if not scales:
-        raise ConfigError("scales: expected at least one gust scale, got none")
     runs = settings.runs if runs is None else check_int("runs", runs, minimum=2)
     if runs < 2:
         raise ConfigError(f"scenario.runs: the paired intervals need at least 2 runs, got "
@@ -109,28 +107,69 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
     template = scenario.gusts[0] if scenario.gust else None
     duration = (template.duration if template is not None else DEFAULT_DURATION) \
         if duration is None else check_int("duration", duration, minimum=1)
-    recovery = duration if recovery is None else check_int("recovery", recovery, minimum=0)
     slots = scenario.network.slots_periodic
     step = template.step if template is not None else max(20, 4 * -(-N // slots))
-    mean = None if template is None else template.mean
     plant = build_plant(scenario)
-    parameters = plant.parameters(step)
-    fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
-                        mean=parameters.mean, systems=N)
     policies = build_policies(scenario)
     first, second = _pair(scenario, policies)
-    pair = [policies[first], policies[second]]
     channel = build_channel(scenario)
     if isinstance(channel, list):
         channel = [c for s, c in channel if s <= step][-1]
-    reset = settings.reset
-    periodic = pair[0] if isinstance(pair[0], RoundRobin) else RoundRobin(slots, 0.0)
+    known = scenario.policy[first].changes in (None, "known")
+    report = breadth_of(plant.parameters(step), [policies[first], policies[second]],
+                        scales, slots_periodic=slots, step=step, duration=duration,
+                        recovery=recovery, runs=runs, seed=scenario_seed(scenario, 1),
+                        channel=channel, reset=settings.reset,
+                        mean=None if template is None else template.mean,
+                        exhaustive=exhaustive, exact=None if known else False)
+    return {"experiment": scenario.name, "seed": settings.seed, **report}
+
+
+def breadth_of(parameters: SystemParameters, pair: Sequence[Any], scales: Sequence[float],
+               *, slots_periodic: int, step: int, duration: int, recovery: int | None = None,
+               runs: int, seed: int | np.random.SeedSequence = 0, channel: Any = None,
+               reset: str = "noise", mean: Any = None, exhaustive: bool = False,
+               exact: bool | None = None) -> dict[str, Any]:
+    """The breadth index of two policies on one model (:func:`breadth_index`'s work).
+
+    Parameters
+    ----------
+    parameters : SystemParameters
+        The model, simulated from zero error up to ``step + duration + recovery``.
+    pair : sequence of two Policy
+        ``P1`` and ``P2``.
+    scales : sequence of float
+    slots_periodic : int
+        ``K_per``, of the round-robin schedule that orders the systems (``P1``'s when it
+        is round-robin).
+    step, duration, recovery : int
+        The gust and the steps after it in the window (default: the duration).
+    runs : int
+    seed : int or SeedSequence
+    channel : Channel, optional
+    reset : {"noise", "zero"}
+    mean : array_like, optional
+        The gust's mean force.
+    exhaustive : bool
+    exact : bool, optional
+        Whether ``P1``'s side may be computed exactly (default: where it is round-robin at
+        ``delta = 0`` over an ideal channel); False forces simulation.
+    """
+    N = parameters.systems
+    scales = [check_real(f"scales[{i}]", r, minimum=0.0) for i, r in enumerate(scales)]
+    if not scales:
+        raise ConfigError("scales: expected at least one gust scale, got none")
+    recovery = duration if recovery is None else check_int("recovery", recovery, minimum=0)
+    fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
+                        mean=parameters.mean, systems=N)
+    pair = list(pair)
+    periodic = pair[0] if isinstance(pair[0], RoundRobin) else RoundRobin(slots_periodic,
+                                                                         0.0)
     table = periodic.table(N)
     order = disturbance_order(parameters.A, parameters.covariance, table)
-    exact = (isinstance(pair[0], RoundRobin) and pair[0].delta == 0.0
-             and (channel is None or channel.kind == "ideal")
-             and scenario.policy[first].changes in (None, "known"))
-    seed = scenario_seed(scenario, 1)
+    possible = (isinstance(pair[0], RoundRobin) and pair[0].delta == 0.0
+                and (channel is None or channel.kind == "ideal"))
+    exact = possible if exact is None else (exact and possible)
     out_scales = []
     for r in scales:
         base, excess = (periodic_gust_exact(fleet, table, Gust(step, duration, r, mean=mean,
@@ -182,8 +221,7 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
             record["first_exact"] = [base + float(excess[order[:m]].sum())
                                      for m in range(N + 1)]
         out_scales.append(record)
-    return {"experiment": scenario.name, "policies": [p.name for p in pair],
-            "systems": N, "runs": runs, "seed": settings.seed,
+    return {"policies": [p.name for p in pair], "systems": N, "runs": runs,
             "gust": {"step": step, "duration": duration, "recovery": recovery,
                      **({"mean": np.asarray(mean).tolist()} if mean is not None else {})},
             "order": [int(i) for i in order],
