@@ -231,3 +231,28 @@ def test_swarm_gust_example_file_is_the_experiment():
     from commsched.experiments import get_experiment, load_scenario
     path = Path(__file__).resolve().parents[1] / "examples" / "swarm-gust.toml"
     assert load_scenario(path).to_dict() == get_experiment("swarm-gust").to_dict()
+
+
+def test_cart_poles_take_a_gust_as_a_force_on_the_hit_carts():
+    pytest.importorskip("mujoco")
+    from commsched.systems import CartPoleFleet
+    fleet = CartPoleFleet(systems=4, identification_runs=2, identification_steps=200,
+                          settle_steps=50)
+    policies = [RoundRobin(2, 0.0), Predictive(1, 0.0)]
+    quiet = simulate(fleet, policies, runs=6, steps=40, seed=1, traces=True)
+    gusty = simulate(fleet, policies, runs=6, steps=40, seed=1, traces=True,
+                     gusts=[Gust(20, 8, 25.0, systems=[1], mean=1.0)])
+    # The force acts on x(21) first, and only on cart 1: its errors grow, the other
+    # carts' stay under round-robin (they share no physics; predictive triggering gives
+    # cart 1 more of its slots).
+    assert np.array_equal(quiet.squared_error[:, :, :21], gusty.squared_error[:, :, :21])
+    during = slice(21, 29)
+    others = [0, 2, 3]
+    np.testing.assert_allclose(gusty.squared_error[0, :, during][..., others],
+                               quiet.squared_error[0, :, during][..., others], rtol=1e-9,
+                               atol=1e-15)
+    assert (gusty.squared_error[:, :, during, 1].mean()
+            > 5 * quiet.squared_error[:, :, during, 1].mean())
+    with pytest.raises(ConfigError, match=r"gusts\[0\].mean: a CartPoleFleet takes"):
+        simulate(fleet, policies, runs=2, steps=40, seed=1,
+                 gusts=[Gust(20, 8, 2.0, count=1, mean=[1.0, 0.0, 0.0, 0.0])])

@@ -64,7 +64,14 @@ from .policies.shapes import RandomAccess
 from .results import SimulationResult
 from .seeding import as_seed_sequence, child_seed, child_seeds, make_rng
 from .systems.base import Plant
-from .systems.gusts import Gust, GustSchedule, check_gusts, draw_gusts, gusted_plant
+from .systems.gusts import (
+    Gust,
+    GustSchedule,
+    check_gusts,
+    draw_gusts,
+    gusted_plant,
+    takes_gusts,
+)
 
 __all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
 
@@ -347,9 +354,11 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         Transient disturbances (:class:`~commsched.systems.gusts.Gust`): from its step, for
         its duration, the noise covariance of the hit systems is multiplied by its scale
         (and its mean force added); a gust with ``count`` hits systems drawn per run from
-        the seed, the same for every policy. They follow each other in time, hit a linear
-        fleet, and run on the numpy engine (the compiled kernels have no gust stage). The
-        result then has ``gusts`` (per gust and policy: errors, staleness, recovery).
+        the seed, the same for every policy. They follow each other in time and run on the
+        numpy engine (the compiled kernels have no gust stage). A linear fleet's noise is
+        scaled; the cart-poles take a gust as a force on the hit carts (their input noise
+        scaled, the mean force in newtons added). The result then has ``gusts`` (per gust
+        and policy: errors, staleness, recovery).
 
     Returns
     -------
@@ -384,10 +393,16 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     root = as_seed_sequence(seed)
     noise_seed, policy_seed, channel_seed = child_seeds(root, 3)
     gusts = check_gusts(gusts, systems=plant.systems, state_dim=plant.state_dim, steps=steps)
-    if gusts and callable(getattr(plant, "trajectory", None)):
+    if gusts and not takes_gusts(plant):
         raise ConfigError(f"gusts: a {type(plant).__name__} takes no gusts (its residuals "
                           f"come from its own simulation, not from noise the engine can "
-                          f"scale); gusts need a linear fleet")
+                          f"scale, and it does not take them itself)")
+    if gusts and getattr(plant, "takes_gusts", False):
+        for index, gust in enumerate(gusts):
+            if gust.mean is not None and np.ptp(gust.mean) != 0:
+                raise ConfigError(f"gusts[{index}].mean: a {type(plant).__name__} takes a "
+                                  f"gust's mean as one force on each hit system; expected a "
+                                  f"number, got {gust.mean.tolist()}")
     schedule = draw_gusts(gusts, runs=runs, systems=plant.systems,
                           seed=child_seed(root, 3)) if gusts else None
     channel_context = ChannelContext(runs, plant.systems,

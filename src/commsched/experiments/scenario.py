@@ -414,9 +414,6 @@ class Scenario:
             detection = DetectionSection.parse("detection", raw.get("detection", {}))
         gusts = tuple(GustSection.parse(f"gust[{i}]", table, systems=N, state_dim=n, steps=T)
                       for i, table in enumerate(as_tables("gust", raw.get("gust", []))))
-        if gusts and not plant.linear_noise:
-            raise ConfigError(f"gust: dynamics.kind = {kind!r} takes no gusts (its residuals "
-                              f"come from its own simulation); gusts need a linear fleet")
         scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
                        detection, gusts)
         scenario.gusts  # noqa: B018 -- their order in time is checked now

@@ -40,7 +40,7 @@ from ..errors import ConfigError, check_int, check_real
 from .base import Plant
 
 __all__ = ["Gust", "GustSchedule", "check_gusts", "disturbance_order", "draw_gusts",
-           "gusted_plant", "schedule_expectation_under_gusts"]
+           "gusted_plant", "schedule_expectation_under_gusts", "takes_gusts"]
 
 
 @dataclass(frozen=True)
@@ -227,6 +227,22 @@ class GustSchedule:
         residual[hit] = values
         return residual
 
+    def apply_force(self, step: int, force: np.ndarray) -> np.ndarray:
+        """An input force of ``step`` (runs, N) with the gust in force applied: on the hit
+        systems ``g f + m`` with ``g = sqrt(scale)`` and the gust's mean force ``m`` (a
+        number); a new array, or ``force`` itself outside the gusts."""
+        index = self.active(step)
+        if index < 0:
+            return force
+        gust = self.gusts[index]
+        hit = self.disturbed[index]
+        out = np.array(force)
+        values = out[hit] * np.sqrt(gust.scale)
+        if gust.mean is not None:
+            values += float(np.asarray(gust.mean).reshape(-1)[0])
+        out[hit] = values
+        return out
+
     def describe(self) -> list[dict[str, Any]]:
         """Per gust: its fields (as :meth:`Gust.describe`) and its first step after it."""
         return [{**gust.describe(), "stop": gust.stop} for gust in self.gusts]
@@ -275,12 +291,34 @@ class _GustedPlant:
             yield self._schedule.apply(self._plant, step, residual)
 
 
+class _ForcedPlant(_GustedPlant):
+    """A plant that takes the gusts itself (as forces): its residuals and trajectory are
+    simulated with them."""
+
+    def residuals(self, runs: int, steps: int,
+                  rng: np.random.Generator) -> Iterator[np.ndarray]:
+        return self._plant.residuals(runs, steps, rng, gusts=self._schedule)
+
+    def trajectory(self, runs: int, steps: int, rng: np.random.Generator):
+        return self._plant.trajectory(runs, steps, rng, gusts=self._schedule)
+
+
+def takes_gusts(plant: Plant) -> bool:
+    """Whether gusts can act on ``plant``: a plant whose states follow its residuals (a
+    linear fleet, whose noise the gusts scale), or one that takes them itself (a class
+    attribute ``takes_gusts = True`` and ``gusts`` arguments of ``residuals`` and
+    ``trajectory``: the cart-poles, as forces on the carts)."""
+    return bool(getattr(plant, "takes_gusts", False)) or not callable(
+        getattr(plant, "trajectory", None))
+
+
 def gusted_plant(plant: Plant, schedule: GustSchedule | None) -> Plant:
-    """``plant`` with the gusts of ``schedule`` in its residuals (``plant`` itself when
-    there are none). Only for plants whose states follow their residuals (a linear
-    fleet); the engine refuses others."""
+    """``plant`` with the gusts of ``schedule`` (``plant`` itself when there are none):
+    in its residuals, or, for a plant that takes gusts itself, in its simulation."""
     if schedule is None or not len(schedule):
         return plant
+    if getattr(plant, "takes_gusts", False):
+        return _ForcedPlant(plant, schedule)  # type: ignore[return-value]
     return _GustedPlant(plant, schedule)  # type: ignore[return-value]
 
 

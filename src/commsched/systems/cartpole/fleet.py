@@ -551,8 +551,11 @@ class CartPoleFleet:
             self._memo.identified[phase] = identified
         return identified
 
-    def residuals(self, runs: int, steps: int,
-                  rng: np.random.Generator) -> Iterator[np.ndarray]:
+    #: Gusts act on the carts as forces (:meth:`trajectory`'s ``gusts``).
+    takes_gusts = True
+
+    def residuals(self, runs: int, steps: int, rng: np.random.Generator,
+                  gusts: Any = None) -> Iterator[np.ndarray]:
         """Simulate ``runs`` replicates of the fleet; yield ``w(k)``, shape (runs, N, 4).
 
         ``w(k) = x(k+1) - A_model(k) x(k)`` with the identified model in force at ``k``.
@@ -560,13 +563,16 @@ class CartPoleFleet:
         (runs, N) if ``random_sine_phase``, then input noise in blocks of steps
         (block, runs, N) (see :class:`Rollout`). From the last residual on,
         :meth:`balance_report` holds the balance check of this simulation; poles that fell
-        raise a :class:`PoleFellWarning` just before it is yielded.
+        raise a :class:`PoleFellWarning` just before it is yielded. ``gusts`` (a
+        :class:`~commsched.systems.gusts.GustSchedule`) act as forces on the hit carts:
+        their input noise scaled by ``sqrt(scale)`` and the gust's mean force (newtons)
+        added; the identified models stay those of the fleet without gusts.
         """
-        for _, residual, _ in self.trajectory(runs, steps, rng):
+        for _, residual, _ in self.trajectory(runs, steps, rng, gusts):
             yield residual
 
-    def trajectory(self, runs: int, steps: int, rng: np.random.Generator
-                   ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def trajectory(self, runs: int, steps: int, rng: np.random.Generator,
+                   gusts: Any = None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Like :meth:`residuals`, with the states: yield ``(x(k), w(k), x(k+1))``.
 
         The sensors' detectors (:mod:`commsched.detection`) need the true states; the
@@ -578,7 +584,7 @@ class CartPoleFleet:
         phase_of = [self._phase_index(k) for k in range(steps)]
         models = {j: self.parameters(self._configurations[j].start).A for j in set(phase_of)}
         self._memo.last_balance = None
-        rollout = Rollout(self, self._configurations, runs, steps, rng)
+        rollout = Rollout(self, self._configurations, runs, steps, rng, gusts=gusts)
         x = next(rollout)
         for k in range(steps):
             x_next = next(rollout)

@@ -85,12 +85,18 @@ class Rollout:
     runs, steps : int
     rng : numpy.random.Generator
     log_sine : bool
+    gusts : GustSchedule, optional
+        Gusts as forces on the hit carts: during a gust their input noise is scaled by
+        ``sqrt(scale)`` and the gust's mean force added
+        (:meth:`~commsched.systems.gusts.GustSchedule.apply_force`).
     """
 
     def __init__(self, fleet: Any, timeline: Sequence[Configuration], runs: int,
-                 steps: int, rng: np.random.Generator, *, log_sine: bool = False) -> None:
+                 steps: int, rng: np.random.Generator, *, log_sine: bool = False,
+                 gusts: Any = None) -> None:
         self.balance: BalanceReport | None = None
         self.sine: list[np.ndarray] | None = [] if log_sine else None
+        self._gusts = gusts
         self._states = self._simulate(fleet, tuple(timeline), runs, steps, rng)
 
     def __iter__(self) -> Rollout:
@@ -170,7 +176,10 @@ class Rollout:
             sine = amplitude * np.sin(omega * j + phase)
             if sine_log is not None and k >= 0:
                 sine_log.append(sine)
-            force = -(x @ K) + sine + noise[j % _NOISE_BLOCK]
+            disturbance = noise[j % _NOISE_BLOCK]
+            if self._gusts is not None and k >= 0:
+                disturbance = self._gusts.apply_force(k, disturbance)
+            force = -(x @ K) + sine + disturbance
             clipped = np.abs(force) > force_limit
             if clipped.any():
                 saturated += int(clipped.sum())
