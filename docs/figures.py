@@ -145,6 +145,43 @@ def schedulers(directory: Path | None) -> dict[str, Any]:
     return numbers
 
 
+#: The gust scales of the swarm's breadth index, and the runs of its `commsched run`.
+SWARM_SCALES = (2.0, 5.0, 10.0, 20.0)
+SWARM_RUNS = 50
+
+
+def swarm_gust(directory: Path | None) -> dict[str, Any]:
+    """The swarm's breadth index (its figure) and its run under gusts of growing breadth."""
+    import commsched
+    from commsched.experiments.robustness import breadth_index
+    from commsched.plotting import save_breadth
+    scenario = commsched.get_experiment("swarm-gust")
+    report = breadth_index(scenario, SWARM_SCALES)
+    if directory is not None:
+        save_breadth(report, directory / "robustness")
+        shutil.copyfile(directory / "robustness" / "robustness.png", IMAGES / "swarm_gust.png")
+    result = _run(scenario, SWARM_RUNS, 1, None, None)
+    summary = result.summary()
+    gusts = [{"step": g["step"], "count": g["count"], "scale": g["scale"],
+              "duration": g["duration"],
+              "policies": {name: {"during": stats["mean_squared_error"]["mean"],
+                                  "with_recovery": stats["with_recovery"]["mean"],
+                                  "recovery_steps": stats["recovery_steps"],
+                                  "stale_share": stats["stale_share"]}
+                           for name, stats in g["policies"].items()}}
+             for g in summary["gusts"]]
+    decisions = {name: [d["choice"] for d in details["decisions"]]
+                 for name, details in summary["policy_details"].items()
+                 if "decisions" in details and details.get("changes") != "detected"}
+    return {"settings": {"runs": report["runs"], "run_runs": SWARM_RUNS, "seed": 1,
+                         "systems": report["systems"], **report["gust"],
+                         "slots_periodic": scenario.network.slots_periodic,
+                         "slots_predictive": scenario.network.slots_predictive},
+            "breadth": [{"scale": e["scale"], "m_star": e["m_star"], "bracket": e["bracket"]}
+                        for e in report["scales"]],
+            "gusts": gusts, "decisions": decisions}
+
+
 # -- the sweep -------------------------------------------------------------------------------
 
 def _cell_rows(sweep, summary) -> list[dict[str, Any]]:
@@ -527,6 +564,46 @@ def caption_schedulers(n: dict) -> str:
         f" runner-up): {won}.*")
 
 
+def _scales(entries: list[dict]) -> str:
+    return " or ".join(f"{e['scale']:g}" for e in entries)
+
+
+def caption_swarm_gust(n: dict) -> str:
+    g = n["swarm-gust"]
+    s = g["settings"]
+    found = [e for e in g["breadth"] if e["m_star"] is not None]
+    never = [e for e in g["breadth"] if e["m_star"] is None]
+    scales = ",".join(f"{e['scale']:g}" for e in g["breadth"])
+    stars = "; ".join(f"m*({e['scale']:g}) = {e['m_star']}, bracket"
+                      f" [{e['bracket'][0]}, {e['bracket'][1]}]" for e in found)
+    narrow, wide = g["gusts"][0], g["gusts"][-1]
+
+    def pair(gust: dict) -> str:
+        p = gust["policies"]
+        return _compare("predictive triggering", p["predictive"]["with_recovery"],
+                        "round-robin", p["round-robin"]["with_recovery"])
+
+    robust = g["decisions"].get("adaptive-robust", ["?"])[0]
+    mean = g["decisions"].get("adaptive-simulation", ["?"])[0]
+    rec = wide["policies"]
+    return (
+        f"*`commsched robustness swarm-gust --scales {scales}`: {s['systems']} alike drones"
+        f" (double integrators under local feedback), K_per = {s['slots_periodic']},"
+        f" K_pred = {s['slots_predictive']}; a gust from step {s['step']} for"
+        f" {s['duration']} steps, compared over it and {s['recovery']} steps after it,"
+        f" {s['runs']} runs. The breadth index: {stars}"
+        + (f"; a gust of {_scales(never)} times the noise never makes round-robin better,"
+           " even on every drone" if never else "")
+        + f". `commsched run swarm-gust --runs {s['run_runs']}`: gusts of"
+        f" {narrow['scale']:g} times the noise on {narrow['count']}, then up to"
+        f" {wide['count']} drones. On {narrow['count']} drones {pair(narrow)} (over the gust"
+        f" and {narrow['duration']} steps after it); on all {wide['count']}, {pair(wide)},"
+        f" and predictive triggering needs {rec['predictive']['recovery_steps']} steps to"
+        f" recover against round-robin's {rec['round-robin']['recovery_steps']}. The adaptive"
+        f" policy with the simulation criterion picks {mean}, with the robust criterion"
+        f" {robust}.*")
+
+
 def caption_detection_map(n: dict) -> str:
     d = n["sweep-detection"]
     s = d["settings"]
@@ -571,6 +648,7 @@ FIGURES: dict[str, Figure] = {f.key: f for f in [
     Figure("schedulers", "schedulers.png", schedulers),
     Figure("sweep-schedulers", "schedulers_map.png", sweep_schedulers),
     Figure("sweep-detection", "detection_map.png", sweep_detection),
+    Figure("swarm-gust", "swarm_gust.png", swarm_gust),
 ]}
 
 #: README caption blocks: name -> (the computations it quotes, its template).
@@ -581,6 +659,7 @@ CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "phase-diagram": (("sweep-heterogeneity",), caption_phase_diagram),
     "schedulers": (("schedulers", "sweep-schedulers"), caption_schedulers),
     "detection-map": (("sweep-detection",), caption_detection_map),
+    "swarm-gust": (("swarm-gust",), caption_swarm_gust),
 }
 
 _BLOCK = re.compile(r"<!-- figures:(?P<name>[\w-]+) -->\n(?P<body>.*?)\n"
