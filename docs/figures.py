@@ -601,7 +601,8 @@ def caption_swarm_gust(n: dict) -> str:
         f" and predictive triggering needs {rec['predictive']['recovery_steps']} steps to"
         f" recover against round-robin's {rec['round-robin']['recovery_steps']}. The adaptive"
         f" policy with the simulation criterion picks {mean}, with the robust criterion"
-        f" {robust}.*")
+        f" {robust}; the detecting one, whose sensors take the gusts for changes, has"
+        f" {_f(rec['adaptive-detected']['with_recovery'])} over the widest gust.*")
 
 
 def caption_detection_map(n: dict) -> str:

@@ -144,6 +144,13 @@ def test_scheduler_map_counts_follow_from_the_stored_cells_and_cells_recompute(s
     assert not problems, f"{problems[:5]}: {HINT}"
 
 
+def test_swarm_gust_numbers_match_a_fresh_run(stored):
+    """The swarm's breadth index (200 runs per gust size) and its run (50 runs)."""
+    fresh = figures.compute(["swarm-gust"], None, log=lambda message: None)
+    problems = figures.differences(stored["swarm-gust"], fresh["swarm-gust"])
+    assert not problems, f"{problems[:5]}: {HINT}"
+
+
 def test_differences_name_what_changed():
     assert figures.differences({"a": [1.0, "x"]}, {"a": [1.0 + 1e-12, "x"]}) == []
     assert figures.differences({"a": [1.0]}, {"a": [1.1]}) == [

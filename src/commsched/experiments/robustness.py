@@ -72,7 +72,8 @@ def _interval(values: np.ndarray) -> dict[str, Any]:
 
 def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, *,
                   duration: int | None = None, recovery: int | None = None,
-                  runs: int | None = None, exhaustive: bool = False) -> dict[str, Any]:
+                  runs: int | None = None, exhaustive: bool = False,
+                  grid: int = 6) -> dict[str, Any]:
     """The breadth index ``m*(r)`` of a scenario for each gust scale ``r``.
 
     Parameters
@@ -91,6 +92,9 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
     exhaustive : bool
         Evaluate every ``m = 1 .. N`` instead of bisecting (``m*`` is then the smallest
         ``m`` at which ``P2`` is not significantly lower).
+    grid : int
+        Also evaluate this many evenly spaced ``m`` (for the figure; ``m*`` is the
+        bisection's either way).
 
     Returns
     -------
@@ -121,7 +125,7 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
                         recovery=recovery, runs=runs, seed=scenario_seed(scenario, 1),
                         channel=channel, reset=settings.reset,
                         mean=None if template is None else template.mean,
-                        exhaustive=exhaustive, exact=None if known else False)
+                        exhaustive=exhaustive, exact=None if known else False, grid=grid)
     return {"experiment": scenario.name, "seed": settings.seed, **report}
 
 
@@ -129,7 +133,7 @@ def breadth_of(parameters: SystemParameters, pair: Sequence[Any], scales: Sequen
                *, slots_periodic: int, step: int, duration: int, recovery: int | None = None,
                runs: int, seed: int | np.random.SeedSequence = 0, channel: Any = None,
                reset: str = "noise", mean: Any = None, exhaustive: bool = False,
-               exact: bool | None = None) -> dict[str, Any]:
+               exact: bool | None = None, grid: int = 0) -> dict[str, Any]:
     """The breadth index of two policies on one model (:func:`breadth_index`'s work).
 
     Parameters
@@ -154,7 +158,10 @@ def breadth_of(parameters: SystemParameters, pair: Sequence[Any], scales: Sequen
     exact : bool, optional
         Whether ``P1``'s side may be computed exactly (default: where it is round-robin at
         ``delta = 0`` over an ideal channel); False forces simulation.
+    grid : int
+        Also evaluate this many evenly spaced ``m`` from 1 to ``N`` (for a figure).
     """
+    grid = check_int("grid", grid, minimum=0)
     N = parameters.systems
     scales = [check_real(f"scales[{i}]", r, minimum=0.0) for i, r in enumerate(scales)]
     if not scales:
@@ -214,6 +221,8 @@ def breadth_of(parameters: SystemParameters, pair: Sequence[Any], scales: Sequen
             m_hi = next((m for m in range(1, N + 1) if cache[m]["first_lower"]), None)
         else:
             m_star, m_lo, m_hi = _bisect(evaluate, N)
+            for m in np.unique(np.linspace(1, N, grid).round().astype(int)) if grid else ():
+                evaluate(int(m))
         record: dict[str, Any] = {
             "scale": r, "m_star": m_star, "bracket": [m_lo, m_hi],
             "evaluations": [cache[m] for m in sorted(cache)]}
