@@ -8,23 +8,30 @@ commented). The check reads every module's syntax tree, so it needs nothing inst
 from __future__ import annotations
 
 import ast
+import os
 import shutil
+import subprocess
 import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCE = ROOT / "src"
+#: The source folder checked: the repository's, or another (the planted copy of a test).
+SOURCE = Path(os.environ.get("COMMSCHED_LAYERS_SOURCE", ROOT / "src"))
 #: Third-party packages whose import is heavy enough to load lazily.
 HEAVY = ("numba", "dask", "distributed", "mujoco")
 #: Modules that load the package's other modules lazily (the command line).
 LAZY_LOADERS = ("commsched.cli",)
+#: Other packages a function may import, each with a comment why: heavy to import
+#: (``import commsched`` loads none of them) or there on some systems only (POSIX).
+LAZY_PACKAGES = (*HEAVY, "matplotlib", "pandas", "pyarrow", "scipy", "tqdm", "fcntl",
+                 "resource")
 
 
 @dataclass(frozen=True)
 class Import:
-    """One import statement's target among the package's modules."""
+    """One import statement's target (among the package's modules, or another package)."""
 
     module: str          # the importing module
     target: str          # the imported module
@@ -58,7 +65,16 @@ def imports(source: Path) -> list[Import]:
             for found in _module_imports(module, path, known)]
 
 
-def _module_imports(module: str, path: Path, known: dict[str, Path]) -> list[Import]:
+def other_imports_in_functions(source: Path) -> list[Import]:
+    """Every import of another package (its top-level name) inside a function."""
+    known = modules(source)
+    return [found for module, path in known.items()
+            for found in _module_imports(module, path, known, own=False)
+            if found.in_function]
+
+
+def _module_imports(module: str, path: Path, known: dict[str, Path],
+                    own: bool = True) -> list[Import]:
     text = path.read_text()
     lines = text.splitlines()
     tree = ast.parse(text)
@@ -94,8 +110,11 @@ def _module_imports(module: str, path: Path, known: dict[str, Path]) -> list[Imp
                 for target in dict.fromkeys(targets):
                     resolved = _resolve(target, known) if target.startswith(
                         "commsched") else None
-                    if resolved is not None and resolved != module:
+                    if own and resolved is not None and resolved != module:
                         out.append(Import(module, resolved, line, inner, commented))
+                    elif not own and not target.startswith("commsched") and target:
+                        out.append(Import(module, target.split(".")[0], line, inner,
+                                          commented))
             visit(child, inner)
 
     visit(tree, False)
@@ -146,14 +165,19 @@ def violations(source: Path = SOURCE, pyproject: Path = ROOT / "pyproject.toml"
         if own is not None and theirs is not None and theirs > own:
             out.append(f"{found.module}:{found.line} imports {found.target}, a layer above")
         if found.in_function:
-            allowed = found.module in LAZY_LOADERS or found.target in heavy
-            if not allowed:
-                out.append(f"{found.module}:{found.line} imports {found.target} inside a "
-                           f"function")
-            elif not found.commented:
-                out.append(f"{found.module}:{found.line} imports {found.target} lazily "
-                           f"without a comment saying why")
+            out += _lazy_rule(found, found.target in heavy)
     return out
+
+
+def _lazy_rule(found: Import, allowed: bool) -> list[str]:
+    """What is wrong with an import inside a function: none of the command line's and no
+    ``allowed`` one, or no comment saying why."""
+    if not (allowed or found.module in LAZY_LOADERS):
+        return [f"{found.module}:{found.line} imports {found.target} inside a function"]
+    if not found.commented:
+        return [f"{found.module}:{found.line} imports {found.target} lazily without a "
+                f"comment saying why"]
+    return []
 
 
 def cycles(source: Path = SOURCE) -> list[list[str]]:
@@ -196,24 +220,77 @@ def cycles(source: Path = SOURCE) -> list[list[str]]:
     return out
 
 
+def lazy_violations(source: Path = SOURCE) -> list[str]:
+    """Imports of other packages inside functions that are not of a lazy package, or
+    carry no comment saying why."""
+    return [problem for found in other_imports_in_functions(source)
+            for problem in _lazy_rule(found, found.target in LAZY_PACKAGES)]
+
+
 def test_every_module_imports_only_from_layers_below():
     assert violations() == []
+
+
+def test_other_packages_load_lazily_only_where_heavy_and_commented():
+    assert lazy_violations() == []
+
+
+def test_importing_the_package_loads_none_of_the_lazy_packages():
+    """What makes the lazy imports worth their place: ``import commsched`` (and the
+    command line's module) loads none of them."""
+    code = ("import sys, commsched, commsched.cli\n"
+            f"print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}} & "
+            f"set({LAZY_PACKAGES!r}))))")
+    env = {**os.environ, "PYTHONPATH": str(SOURCE)}
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            env=env, check=True).stdout.split()
+    assert loaded == []
+
+
+def test_the_ci_script_runs_the_layer_check_before_the_suite():
+    script = (ROOT / ".ci" / "run").read_text().splitlines()
+    commands = [line.strip() for line in script if line.strip().startswith("python -m pytest")]
+    assert commands[0] == "python -m pytest -q tests/test_layers.py"
 
 
 def test_no_modules_import_each_other_in_a_circle():
     assert cycles() == []
 
 
-def test_a_planted_upward_import_fails_the_check(tmp_path):
+def planted(tmp_path: Path, code: str) -> Path:
+    """A copy of the package under ``tmp_path`` with ``code`` appended to its lowest
+    module (``commsched.errors``); the copy's source folder."""
     shutil.copytree(SOURCE / "commsched", tmp_path / "commsched")
     errors = tmp_path / "commsched" / "errors.py"
-    errors.write_text(errors.read_text() + "\n\ndef _planted():\n    from .engine import simulate\n"
-                      "    return simulate\n")
-    found = violations(tmp_path)
-    assert any("commsched.errors:" in v and "imports commsched.engine, a layer above" in v
-               for v in found), found
-    assert any("commsched.errors:" in v and "inside a function" in v for v in found), found
-    assert cycles(tmp_path), "the planted import closes a circle"
+    errors.write_text(errors.read_text() + "\n\n" + code)
+    return tmp_path
+
+
+def says(found: list[str], phrase: str) -> bool:
+    """Whether the check's findings blame the planted module with ``phrase``."""
+    return any(v.startswith("commsched.errors:") and phrase in v for v in found)
+
+
+def test_planted_imports_fail_the_check(tmp_path):
+    """An upward import hidden in a function, and lazy imports of other packages (one
+    light, one heavy without a comment), planted in the lowest module."""
+    source = planted(tmp_path, "def _planted():\n    from .engine import simulate\n"
+                               "    import json\n    import pandas\n"
+                               "    return simulate, json, pandas\n")
+    found = violations(source)
+    assert says(found, "imports commsched.engine, a layer above"), found
+    assert says(found, "imports commsched.engine inside a function"), found
+    assert cycles(source), "the planted import closes a circle"
+    lazy = lazy_violations(source)
+    assert says(lazy, "imports json inside a function"), lazy
+    assert says(lazy, "imports pandas lazily without a comment"), lazy
+    # The step of .ci/run itself fails on that tree (and passes on the package's own).
+    step = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+            f"{Path(__file__)}::test_every_module_imports_only_from_layers_below"]
+    failed = subprocess.run(step, capture_output=True, text=True, cwd=ROOT,
+                            env={**os.environ, "COMMSCHED_LAYERS_SOURCE": str(source)})
+    assert failed.returncode == 1, failed.stdout
+    assert "commsched.errors" in failed.stdout and "a layer above" in failed.stdout
 
 
 def test_a_module_outside_the_layers_fails_the_check(tmp_path):
