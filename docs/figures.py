@@ -581,7 +581,8 @@ def caption_swarm_gust(n: dict) -> str:
     def pair(gust: dict) -> str:
         p = gust["policies"]
         return _compare("predictive triggering", p["predictive"]["with_recovery"],
-                        "round-robin", p["round-robin"]["with_recovery"])
+                        "round-robin", p["round-robin"]["with_recovery"],
+                        why=f"over the gust and {gust['duration']} steps after it")
 
     robust = g["decisions"].get("adaptive-robust", ["?"])[0]
     mean = g["decisions"].get("adaptive-simulation", ["?"])[0]
@@ -596,8 +597,8 @@ def caption_swarm_gust(n: dict) -> str:
            " even on every drone" if never else "")
         + f". `commsched run swarm-gust --runs {s['run_runs']}`: gusts of"
         f" {narrow['scale']:g} times the noise on {narrow['count']}, then up to"
-        f" {wide['count']} drones. On {narrow['count']} drones {pair(narrow)} (over the gust"
-        f" and {narrow['duration']} steps after it); on all {wide['count']}, {pair(wide)},"
+        f" {wide['count']} drones. On {narrow['count']} drones {pair(narrow)}; on all"
+        f" {wide['count']}, {pair(wide)},"
         f" and predictive triggering needs {rec['predictive']['recovery_steps']} steps to"
         f" recover against round-robin's {rec['round-robin']['recovery_steps']}. The adaptive"
         f" policy with the simulation criterion picks {mean}, with the robust criterion"

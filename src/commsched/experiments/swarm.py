@@ -38,7 +38,7 @@ def swarm_gust() -> Scenario:
                      "systems": _SYSTEMS, "state_dim": 2, "steps": 300, "runs": 200,
                      "seed": 1, "delta": 0.1},
         "dynamics": {"kind": "matrices", "A": _A},
-        "noise": {"variance": 0.01},
+        "noise": {"variance": 0.016},
         "gust": [{"step": step, "duration": 20, "scale": 10.0, "count": count}
                  for step, count in _GUSTS],
         "network": {"slots_periodic": 15, "slots_predictive": 6},
