@@ -284,10 +284,12 @@ def _linear(scenario: Any) -> bool:
 
 def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
-    numba, with ``COMMSCHED_BACKEND=numpy``, and with a policy that reacts to
+    numba, with ``COMMSCHED_BACKEND=numpy``, with gusts, and with a policy that reacts to
     re-identified models between steps (the compiled engine refuses those)."""
 
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
+        return "numpy"
+    if getattr(scenario, "gust", ()):
         return "numpy"
     if numpy_forced():
         return "numpy"
