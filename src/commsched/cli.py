@@ -1,5 +1,5 @@
 """The ``commsched`` command line: ``list``, ``run``, ``reproduce``, ``advise``, ``sweep``,
-``detect-curve``.
+``detect-curve``, ``robustness``.
 
 ``main(argv) -> int`` runs in-process (tests call it directly). Exit codes: 0 success,
 1 unexpected failure, 2 bad input (the message names the field). Heavy modules are
@@ -19,7 +19,8 @@ import click
 
 from .errors import CommschedError, ConfigError
 
-__all__ = ["cli", "format_detection", "format_summary", "main"]
+__all__ = ["cli", "format_breadth", "format_detection", "format_gusts", "format_summary",
+           "main"]
 
 
 def _format_value(entry: dict[str, Any]) -> str:
@@ -92,6 +93,7 @@ def format_summary(summary: dict[str, Any], header: bool = True) -> str:
                              f"{_number(schedule['round_robin_cost'])}, "
                              f"{schedule['channel']} channel)")
     lines.extend(format_detection(summary.get("detection") or {}))
+    lines.extend(format_gusts(summary.get("gusts") or [], width))
     check = summary.get("paper_check")
     if check:
         observed = ", ".join(f"{p['expected']}:{'ok' if p['holds'] else 'NO'}"
@@ -133,6 +135,33 @@ def _systems_text(systems: list[int]) -> str:
     if len(systems) > 2 and systems == list(range(systems[0], systems[-1] + 1)):
         return f"{systems[0]}-{systems[-1]}"
     return ", ".join(str(i) for i in systems)
+
+
+def format_gusts(gusts: list[dict[str, Any]], width: int = 12) -> list[str]:
+    """Console lines of a summary's ``gusts`` block (empty when there is none): per gust
+    and policy the error during it and with its recovery window, the staleness and the
+    recovery time."""
+    lines = []
+    for index, gust in enumerate(gusts):
+        hit = (f"{gust['count']} systems drawn per run" if "count" in gust
+               else f"systems {_systems_text(gust['systems'])}")
+        mean = f", mean force {gust['mean']}" if "mean" in gust else ""
+        lines.append(f"  gust {index}: steps {gust['step']}-{gust['stop'] - 1}, noise x "
+                     f"{gust['scale']:g} on {hit}{mean}; stale: age > "
+                     f"{gust.get('stale_age', '?')}")
+        for name, stats in gust["policies"].items():
+            recovered = stats["recovery_steps"]
+            recovery = ("not within the horizon" if recovered is None and
+                        stats["before"] is not None else
+                        "-" if recovered is None else f"{recovered} steps")
+            line = (f"    {name:<{width}} during {_format_value(stats['mean_squared_error'])}"
+                    f"   +{gust['recovery_window']} after "
+                    f"{_format_value(stats['with_recovery'])}   recovery {recovery}")
+            if "max_age" in stats:
+                line += (f"   max age {stats['max_age']}, stale "
+                         f"{100 * stats['stale_share']:.1f}%")
+            lines.append(line)
+    return lines
 
 
 def format_detection(detection: dict[str, Any]) -> list[str]:
@@ -432,6 +461,13 @@ def advise_command(file, as_json, no_simulation) -> None:
                                      order=orders[0] if orders else "blocks",
                                      periodic=periodic)
             phases.append({"start": start, **analysis})
+        family = _robust_family(scenario)
+        if family is not None and not no_simulation:
+            for j, start in enumerate(starts):
+                phases[j]["robust"] = _robust_advice(scenario, plant.parameters(start),
+                                                     family, seed=scenario_seed(scenario, 3)
+                                                     .spawn(len(starts))[j])
+                phases[j]["verdict"]["robust"] = phases[j]["robust"]["choice"]
     report = {"scenario": scenario.name, "delta": delta, **network.to_dict(),
               **{k: v for k, v in phases[0].items() if k != "start"}}
     if len(phases) > 1:
@@ -442,6 +478,47 @@ def advise_command(file, as_json, no_simulation) -> None:
         click.echo(json.dumps(jsonable(report), indent=2))
         return
     click.echo(_format_advice(report, phases))
+
+
+def _robust_family(scenario) -> dict[str, Any] | None:
+    """The gusts ``advise`` judges robustness against: those of the scenario's first
+    adaptive policy with the robust criterion, else of its first gust (up to every system);
+    None when it has neither."""
+    for spec in scenario.policy:
+        if spec.kind == "adaptive" and spec.options.get("criterion") == "robust":
+            return {"scale": float(spec.options.get("gust_scale", 10.0)),
+                    "duration": int(spec.options.get("gust_duration", 20)),
+                    "count_max": spec.options.get("count_max")}
+    if scenario.gust:
+        gust = scenario.gusts[0]
+        return {"scale": gust.scale, "duration": gust.duration, "count_max": None}
+    return None
+
+
+def _robust_advice(scenario, parameters, family: dict[str, Any], seed) -> dict[str, Any]:
+    """The robust criterion's worst cases and the breadth index at the family's scale, for
+    one model (round-robin against predictive triggering)."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from .criteria import criterion_runs, robust_criterion
+    from .experiments.robustness import breadth_of
+    from .policies import Predictive, RoundRobin
+    delta, network = scenario.scenario.delta, scenario.network
+    choice, details = robust_criterion(parameters, delta, network.slots_periodic,
+                                       network.slots_predictive, scale=family["scale"],
+                                       duration=family["duration"],
+                                       count_max=family["count_max"], seed=seed)
+    N = parameters.systems
+    step = max(20, 4 * -(-N // network.slots_periodic))
+    breadth = breadth_of(parameters, [RoundRobin(network.slots_periodic, delta),
+                                      Predictive(network.slots_predictive, delta)],
+                         [family["scale"]], slots_periodic=network.slots_periodic,
+                         step=step, duration=family["duration"], runs=criterion_runs(N),
+                         seed=seed, reset=scenario.scenario.reset)
+    entry = breadth["scales"][0]
+    return {"choice": choice, "worst_case": details["worst_case"],
+            "family": details["family"], "runs": details["runs"],
+            "m_star": entry["m_star"], "bracket": entry["bracket"],
+            "breadth_exact_first": breadth["exact_first"]}
 
 
 #: Horizon of the simulation criterion that ``advise`` runs (its default).
@@ -500,6 +577,20 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
                 entry = sim[name]
                 lines.append(f"  simulated {name:<12} mean {_format_value(entry)}, worst "
                              f"system {entry['worst_system_mean']:.4g}")
+        robust = phase.get("robust")
+        if robust:
+            family = robust["family"]
+            worst = ", ".join(f"{name} {_format_value(entry)} (m = {entry['count']})"
+                              for name, entry in robust["worst_case"].items())
+            lines.append(f"  robust: worst case over gusts of up to {family['count_max']} "
+                         f"systems, noise x {family['scale']:g} for {family['duration']} "
+                         f"steps: {worst}")
+            low, high = robust["bracket"]
+            m_star = ("none (predictive stays below for every m)" if robust["m_star"] is None
+                      else f"{robust['m_star']} [{'-' if low is None else low}, "
+                           f"{'-' if high is None else high}]")
+            lines.append(f"  breadth index m*({family['scale']:g}) = {m_star}: the fewest "
+                         f"disturbed systems at which predictive is not below round-robin")
         lines.append("  verdict: " + ", ".join(f"{k} criterion -> {v}"
                                                for k, v in phase["verdict"].items()))
     return "\n".join(lines)
@@ -656,6 +747,96 @@ def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
                    f"{_format_value(alarms)}   " + "; ".join(parts))
     click.echo(f"  wrote {out_dir}/detect_curve.json, detect_curve.csv, detect_curve.png, "
                "detect_curve.pdf")
+
+
+def _scenario_or_experiment(file: str):
+    # Loaded when the command runs, so that the command line starts fast.
+    from .experiments import experiment_names, get_experiment, load_scenario
+    if Path(file).exists():
+        return load_scenario(file)
+    if file in experiment_names():
+        return get_experiment(file)
+    raise ConfigError(f"{file}: no such scenario file or experiment (see 'commsched list')")
+
+
+def _numbers(option: str, text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}")
+    return values
+
+
+@cli.command("robustness")
+@click.argument("file")
+@click.option("--scales", default=None, metavar="R1,R2,...",
+              help="Gust scales (factors on the noise covariance), comma-separated "
+                   "[default: 2,5,10].")
+@click.option("--duration", type=int, default=None,
+              help="Steps of the gust [default: the scenario's first gust's, else 20].")
+@click.option("--recovery", type=int, default=None,
+              help="Steps after the gust in the compared window [default: the duration].")
+@_apply(_run_options)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/NAME-robustness].")
+@click.option("--json", "as_json", is_flag=True,
+              help='Print a JSON list of {"scale", "m_star", "bracket"}.')
+@click.option("--no-figure", is_flag=True, help="Skip robustness.png and robustness.pdf.")
+def robustness_command(file, scales, duration, recovery, runs, seed, out, as_json,
+                       no_figure) -> None:
+    """The breadth index m*(r) of scenario FILE (or a named experiment): for each gust
+    scale r, the smallest number of disturbed systems at which the second policy
+    (predictive triggering) is no longer below the first (round-robin) over the gust and
+    its recovery window; by bisection over nested sets, worst first, with common random
+    numbers and paired 95% intervals. Writes robustness.json and robustness.png/.pdf."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from .experiments.robustness import DEFAULT_SCALES, breadth_index
+    from .experiments.runner import resolve
+    from .results import jsonable
+    scenario = resolve(_scenario_or_experiment(file), runs, seed)
+    values = DEFAULT_SCALES if scales is None else _numbers("--scales", scales)
+    report = breadth_index(scenario, values, duration=duration, recovery=recovery)
+    out_dir = Path(out) if out else Path("results") / f"{scenario.name}-robustness"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "robustness.json").write_text(json.dumps(jsonable(report), indent=2) + "\n")
+    if not no_figure:
+        # Loaded when the command runs, so that the command line starts fast.
+        from .plotting import save_breadth
+        save_breadth(report, out_dir)
+    if as_json:
+        click.echo(json.dumps([{"scale": e["scale"], "m_star": e["m_star"],
+                                "bracket": e["bracket"]} for e in report["scales"]]))
+        return
+    click.echo(format_breadth(report))
+    click.echo(f"  wrote {out_dir}/robustness.json"
+               + ("" if no_figure else ", robustness.png, robustness.pdf"))
+
+
+def format_breadth(report: dict[str, Any]) -> str:
+    """A console table of a breadth-index report (:func:`commsched.experiments.robustness.
+    breadth_index`)."""
+    first, second = report["policies"]
+    gust = report["gust"]
+    lines = [f"{report['experiment']}: {second} against {first}, {report['systems']} "
+             f"systems, {report['runs']} runs, seed {report['seed']}",
+             f"  gust from step {gust['step']} for {gust['duration']} steps, window +"
+             f"{gust['recovery']} steps after it; nested sets, worst first; "
+             f"{report['method']}"]
+    if report["exact_first"]:
+        lines.append(f"  {first}: exact (delta = 0, its error is affine in the disturbed "
+                     f"systems' costs); intervals use it with the paired runs")
+    lines.append(f"  {'scale':>7}  {'m*':>5}  {'bracket':>12}  evaluated m")
+    for entry in report["scales"]:
+        m_star = "none" if entry["m_star"] is None else str(entry["m_star"])
+        low, high = entry["bracket"]
+        bracket = f"[{'-' if low is None else low}, {'-' if high is None else high}]"
+        counts = ",".join(str(row["count"]) for row in entry["evaluations"])
+        lines.append(f"  {entry['scale']:>7g}  {m_star:>5}  {bracket:>12}  {counts}")
+    lines.append(f"  m*: the smallest m at which {second} is not significantly below "
+                 f"{first} (none: below up to all {report['systems']})")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
