@@ -165,6 +165,7 @@ def test_bisection_finds_the_m_star_of_exhaustive_evaluation():
     for fast, full in zip(bisected["scales"], every["scales"], strict=True):
         assert fast["m_star"] == full["m_star"]
         assert fast["bracket"] == full["bracket"]
+        assert fast["consistent"] == full["consistent"]
         assert len(fast["evaluations"]) < len(full["evaluations"]) == 8
     assert bisected["exact_first"]
     assert any(entry["m_star"] is not None for entry in every["scales"])

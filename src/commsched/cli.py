@@ -833,7 +833,9 @@ def format_breadth(report: dict[str, Any]) -> str:
         low, high = entry["bracket"]
         bracket = f"[{'-' if low is None else low}, {'-' if high is None else high}]"
         counts = ",".join(str(row["count"]) for row in entry["evaluations"])
-        lines.append(f"  {entry['scale']:>7g}  {m_star:>5}  {bracket:>12}  {counts}")
+        flag = "" if entry.get("consistent", True) else \
+            "  (not one flip: some evaluated m disagree)"
+        lines.append(f"  {entry['scale']:>7g}  {m_star:>5}  {bracket:>12}  {counts}{flag}")
     lines.append(f"  m*: the smallest m at which {second} is not significantly below "
                  f"{first} (none: below up to all {report['systems']})")
     return "\n".join(lines)

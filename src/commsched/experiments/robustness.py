@@ -100,7 +100,8 @@ def breadth_index(scenario: Scenario, scales: Sequence[float] = DEFAULT_SCALES, 
     -------
     dict
         JSON-ready: the policies, the gust, the order of the systems, whether the first
-        side is exact, and per scale ``m_star``, ``bracket`` and the evaluated counts.
+        side is exact, and per scale ``m_star``, ``bracket``, ``consistent`` (whether
+        every evaluated ``m`` agrees with one flip at ``m*``) and the evaluated counts.
     """
     settings = scenario.scenario
     N = settings.systems
@@ -223,8 +224,12 @@ def breadth_of(parameters: SystemParameters, pair: Sequence[Any], scales: Sequen
             m_star, m_lo, m_hi = _bisect(evaluate, N)
             for m in np.unique(np.linspace(1, N, grid).round().astype(int)) if grid else ():
                 evaluate(int(m))
+        # Whether every evaluated m agrees with one flip at m* (the bisection's premise).
+        consistent = all(cache[m]["second_lower"] == (m_star is None or m < m_star)
+                         for m in cache)
         record: dict[str, Any] = {
             "scale": r, "m_star": m_star, "bracket": [m_lo, m_hi],
+            "consistent": bool(consistent),
             "evaluations": [cache[m] for m in sorted(cache)]}
         if exact:
             record["first_exact"] = [base + float(excess[order[:m]].sum())
