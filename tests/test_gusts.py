@@ -257,3 +257,14 @@ def test_cart_poles_take_a_gust_as_a_force_on_the_hit_carts():
     with pytest.raises(ConfigError, match=r"gusts\[0\].mean: a CartPoleFleet takes"):
         simulate(fleet, policies, runs=2, steps=40, seed=1,
                  gusts=[Gust(20, 8, 2.0, count=1, mean=[1.0, 0.0, 0.0, 0.0])])
+
+
+def test_gust_statistics_survive_saving_and_loading(tmp_path):
+    from commsched import load
+    fleet = LinearFleet(0.8 * np.eye(2), covariance=0.05, systems=6)
+    result = simulate(fleet, [RoundRobin(2, 0.0), Predictive(1, 0.0)], runs=5, steps=40,
+                      seed=3, gusts=[Gust(step=20, duration=5, scale=9.0, count=2)])
+    result.save(tmp_path, figure=False)
+    loaded = load(tmp_path)
+    assert loaded.summary()["gusts"] == result.summary()["gusts"]
+    assert np.array_equal(loaded.run_step_mean, result.run_step_mean)
