@@ -268,3 +268,45 @@ def test_gust_statistics_survive_saving_and_loading(tmp_path):
     loaded = load(tmp_path)
     assert loaded.summary()["gusts"] == result.summary()["gusts"]
     assert np.array_equal(loaded.run_step_mean, result.run_step_mean)
+
+
+def test_adaptive_policy_with_the_robust_criterion_runs_and_advise_reports_it(tmp_path,
+                                                                               capsys):
+    from commsched import Adaptive
+    fleet = LinearFleet(np.array([[0.95, 0.2], [0.0, 0.9]]), covariance=0.01, systems=8)
+    policy = Adaptive(2, 1, 0.0, criterion="robust", gust_scale=20.0, gust_duration=6,
+                      count_max=4, runs=20)
+    result = simulate(fleet, [policy], runs=4, steps=30, seed=1)
+    (decision,) = result.policy_details[0]["decisions"]
+    assert decision["details"]["family"] == {"scale": 20.0, "duration": 6, "count_max": 4,
+                                             "burn_in": 16, "recovery": 6}
+    assert sorted(decision["details"]["per_count"]) == [1, 2, 3, 4]
+    assert decision["choice"] in ("round-robin", "predictive")
+    too_many = Adaptive(2, 1, 0.0, criterion="robust", count_max=9)
+    with pytest.raises(ConfigError, match="policy.count_max: expected at most the fleet's 8"):
+        simulate(fleet, [too_many], runs=2, steps=10)
+    path = tmp_path / "fleet.toml"
+    path.write_text("""
+[scenario]
+systems = 8
+state_dim = 2
+steps = 40
+delta = 0.0
+[dynamics]
+kind = "matrices"
+A = [[0.95, 0.2], [0.0, 0.9]]
+[noise]
+variance = 0.01
+[network]
+slots_periodic = 2
+slots_predictive = 1
+[[policy]]
+kind = "adaptive"
+criterion = "robust"
+gust_scale = 30.0
+gust_duration = 6
+""")
+    assert main(["advise", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "robust: worst case over gusts of up to 8 systems, noise x 30 for 6 steps" in out
+    assert "breadth index m*(30) = " in out and "robust criterion -> " in out
