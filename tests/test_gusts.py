@@ -310,3 +310,18 @@ gust_duration = 6
     out = capsys.readouterr().out
     assert "robust: worst case over gusts of up to 8 systems, noise x 30 for 6 steps" in out
     assert "breadth index m*(30) = " in out and "robust criterion -> " in out
+
+
+def test_a_gust_that_changes_nothing_gives_the_compiled_engines_numbers():
+    """Scale 1 without a mean leaves every residual as it was (``1 w + 0`` adds nothing):
+    the numpy engine with such a gust gives the compiled engine's errors bit for bit."""
+    pytest.importorskip("numba")
+    fleet = LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6)
+    policies = [RoundRobin(2, 0.0), Predictive(1, 0.0)]
+    compiled = simulate(fleet, policies, runs=4, steps=30, seed=2, backend="numba",
+                        per_system=True)
+    gusty = simulate(fleet, policies, runs=4, steps=30, seed=2, per_system=True,
+                     gusts=[Gust(step=10, duration=8, scale=1.0, count=3)])
+    assert compiled.engine == "numba" and gusty.engine == "numpy"
+    assert np.array_equal(compiled.transmissions, gusty.transmissions)
+    np.testing.assert_allclose(gusty.system_mean, compiled.system_mean, rtol=1e-12)
