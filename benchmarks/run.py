@@ -348,7 +348,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only-fleet", action="store_true",
                         help="only the large fleets end to end")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    parser.add_argument("--against", metavar="REV", default=None,
+                        help="time the kernel workloads of this version and of git revision "
+                             "REV in alternation and print the ratios, the thread scaling "
+                             "and paper-synthetic's cold compilation (benchmarks/against.py)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="with --against: rounds of alternated processes [3]")
+    parser.add_argument("--rows", default=None,
+                        help="with --against: comma-separated kernel rows [all: "
+                             "shared-rr,shared-pred,own-rr,own-pred,paper]")
+    parser.add_argument("--no-scaling", action="store_true",
+                        help="with --against: skip the thread scaling")
+    parser.add_argument("--no-cold", action="store_true",
+                        help="with --against: skip paper-synthetic end to end")
     args = parser.parse_args(argv)
+    if args.against is not None:
+        from benchmarks import against
+        return against.main(args.against, args.rows, args.rounds, args.repeats or 3,
+                            not args.no_scaling, not args.no_cold, args.json)
     repeats = args.repeats or (1 if args.quick else 5)
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     from commsched._fast import driver

@@ -362,50 +362,60 @@ def _run_means_numpy(batch: _ModelBatch, schemes: list[Any], horizon: int, chann
     return per_run, result.squared_error
 
 
+#: Models per call of the compiled engine in a criterion's batch: the state of every run of
+#: a call is held at once, so a large batch goes in slices (the models are independent).
+_MODELS_PER_CALL = 256
+
+
 def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
                         reset: str) -> np.ndarray:
-    """The batch on the criterion's kernel (:mod:`commsched._fast.criterion`): each run's
-    mean over the measured phase, shape (2, models, replicates), as
-    :func:`_run_means_numpy` gives it (to the order of the sums over systems)."""
-    from ._fast.criterion import check_linked_sources, phase_means
-    from ._fast.driver import _prepare
+    """The batch on the compiled engine's own kernels (:func:`commsched._fast.driver.
+    simulate_models`: one chunk of runs per model): each run's mean over the measured
+    phase, shape (2, models, replicates), as :func:`_run_means_numpy` gives it (to the
+    order of the sums over systems)."""
+    from ._fast.driver import simulate_models
     from .engine import RESETS, warn_divergence
+    from .policies.base import PolicyContext
     from .seeding import make_rng
     reset = check_choice("reset", reset, RESETS)
-    M, N, n = len(batch.models), batch.systems, batch.state_dim
-    A = np.empty((M, N, n, n))
-    scale = np.zeros((M, N))
-    mean = np.zeros((M, N, n))
-    has_mean = np.zeros(M, dtype=np.bool_)
-    rng_state = np.zeros((M, 4), dtype=np.uint64)
-    noise_index = np.full(M, -1, dtype=np.int64)
-    full = [m for m, (_, s) in enumerate(batch.factors) if s is None]
-    given = np.empty((len(full), horizon, batch.replicates, N, n))
-    for index, m in enumerate(full):
-        noise_index[m] = index
-        given[index] = batch.noise(m, horizon)
-    for m, (model, (_, s), seed) in enumerate(zip(batch.models, batch.factors, batch.seeds,
-                                                  strict=True)):
-        A[m] = model.A
-        if s is not None:
-            scale[m] = s
-            mean[m] = model.mean
-            has_mean[m] = bool(np.any(model.mean))
-            rng_state[m] = make_rng(seed).bit_generator.state["state"]["state"]
-    # Round-robin in blocks: its slot table has one range of systems per row.
-    table = schemes[0].table(N)
-    table_rows = np.ascontiguousarray(np.column_stack([table.low, table.high]),
-                                      dtype=np.int64)
-    means = np.empty((2, M, batch.replicates))
-    first_nonfinite = np.empty((M, 2), dtype=np.int64)
-    arguments = (A, scale, mean, has_mean, rng_state, given, noise_index, table_rows,
-                 schemes[1].slots, float(schemes[1].delta), horizon, batch.change_steps[0],
-                 reset == "zero", means, first_nonfinite)
-    check_linked_sources()
-    _prepare(phase_means, arguments)
-    phase_means(*arguments)
-    first = first_nonfinite.min(axis=0)
-    warn_divergence([s.name for s in schemes], np.where(first < horizon, first, -1))
+    M, N, n, R = len(batch.models), batch.systems, batch.state_dim, batch.replicates
+    context = PolicyContext(plant=batch, runs=R, steps=horizon,
+                            seed=np.random.SeedSequence(0))
+    lowered = [scheme.lower(context, scheme.init(context)) for scheme in schemes]
+    keys = np.zeros(3, dtype=np.uint64)         # no random draws of the shapes
+    burn_in = batch.change_steps[0]
+    means = np.empty((2, M, R))
+    diverged = np.full(2, -1, dtype=np.int64)
+    for first in range(0, M, _MODELS_PER_CALL):
+        models = range(first, min(first + _MODELS_PER_CALL, M))
+        count = len(models)
+        A = np.empty((count, N, n, n))
+        scale = np.zeros((count, N))
+        mean = np.zeros((count, N, n))
+        has_mean = np.zeros(count, dtype=np.bool_)
+        rng_state = np.zeros((count, 4), dtype=np.uint64)
+        noise_index = np.full(count, -1, dtype=np.int64)
+        full = [m for m in models if batch.factors[m][1] is None]
+        given = np.empty((len(full), horizon, R, N, n)) if full else np.zeros((1,) * 5)
+        for index, m in enumerate(full):
+            noise_index[m - first] = index
+            given[index] = batch.noise(m, horizon)
+        for j, m in enumerate(models):
+            model, (_, s) = batch.models[m], batch.factors[m]
+            A[j] = model.A
+            if s is not None:
+                scale[j] = s
+                mean[j] = model.mean
+                has_mean[j] = bool(np.any(model.mean))
+                rng_state[j] = make_rng(batch.seeds[m]).bit_generator.state["state"]["state"]
+        statistics = simulate_models(A, scale, mean, has_mean, rng_state, given, noise_index,
+                                     R, lowered, keys, horizon, (0, burn_in), reset)
+        means[:, first:first + count] = (statistics.phase_run[:, :, 1]
+                                         / (horizon - burn_in)).reshape(2, count, R)
+        step = statistics.diverged_step
+        diverged = np.where((diverged < 0) | ((step >= 0) & (step < diverged)), step,
+                            diverged)
+    warn_divergence([s.name for s in schemes], diverged)
     return means
 
 
@@ -420,11 +430,12 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
     The models are simulated side by side (one model per run), each with its own noise from
     its seed: a model's verdict does not depend on the others in the batch. Used by the
     adaptive policy with detected changes, which re-evaluates the criterion for many runs
-    at once. For the mean objective over the ideal channel a compiled kernel simulates the
-    batch (:mod:`commsched._fast.criterion`: threads take models) where numba works and
-    ``COMMSCHED_BACKEND`` is not ``numpy``; it repeats the numpy engine's errors and
-    transmissions bit for bit, with the same noise, and differs from it only in the order
-    of the sums over systems. Otherwise the numpy engine simulates it.
+    at once. For the mean objective over the ideal channel the compiled engine's own
+    small-fleet kernel simulates the batch (one chunk of runs per model: threads take
+    models) where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``; it repeats the
+    numpy engine's errors and transmissions bit for bit, with the same noise, and differs
+    from it only in the order of the sums over systems. Otherwise the numpy engine
+    simulates it.
 
     Parameters
     ----------

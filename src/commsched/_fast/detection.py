@@ -37,6 +37,8 @@ import math
 
 from numba import njit
 
+from .stages import matrix4
+
 
 @njit(inline="always")
 def consume_announcement(p, r, i, delivered, pending):
@@ -97,7 +99,19 @@ def apply_correction(p, r, i, error, corr):
     return squared
 
 
-@njit(cache=True)
+@njit(inline="always")
+def cusum(upper, lower, s, k_up, h_up, k_low, h_low):
+    """The two-sided CUSUM's step on a normalised squared norm ``s``: the new sums
+    ``(upper, lower)`` and whether either crossed its threshold (the one CUSUM of the
+    compiled engine; :class:`commsched.detection.Cusum` is the numpy engine's)."""
+    up = upper + s - k_up
+    up = up if up > 0 else 0.0
+    low = lower + k_low - s
+    low = low if low > 0 else 0.0
+    return up, low, (up > h_up) | (low > h_low)
+
+
+@njit
 def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, scratch,
                  events, work):
     """The sensors' step on systems ``lo .. hi - 1`` of run ``r`` (residuals ``buffer[:, i -
@@ -160,11 +174,9 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             s += scratch[2, j] * scratch[2, j]
         # The CUSUM; a sensor collecting a window waits.
         slot = window_slot[r, i] if status & 4 else -1
-        up = states[n, r, i] + s - k_up
-        up = up if up > 0 else 0.0
-        low = states[n + 1, r, i] + k_low - s
-        low = low if low > 0 else 0.0
-        raised = slot < 0 and (up > h_up or low > h_low)
+        up, low, crossed = cusum(states[n, r, i], states[n + 1, r, i], s, k_up, h_up,
+                                 k_low, h_low)
+        raised = slot < 0 and crossed
         if raised:
             alarm[r, i] = 1
         if slot < 0 and not raised:
@@ -196,16 +208,6 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
                                         window_length, window_stage, limits, work)
         for j in range(n):
             states[j, r, i] = scratch[0, j]
-
-
-@njit(inline="always")
-def matrix4(A, a):
-    """The entries of ``A[a]`` (4 x 4), row by row, as a tuple that lives in registers
-    (the kernels' error update uses it too)."""
-    return (A[a, 0, 0], A[a, 0, 1], A[a, 0, 2], A[a, 0, 3],
-            A[a, 1, 0], A[a, 1, 1], A[a, 1, 2], A[a, 1, 3],
-            A[a, 2, 0], A[a, 2, 1], A[a, 2, 2], A[a, 2, 3],
-            A[a, 3, 0], A[a, 3, 1], A[a, 3, 2], A[a, 3, 3])
 
 
 @njit(inline="always")
@@ -262,11 +264,7 @@ def _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
     w0, w1, w2, w3 = W0[j], W1[j], W2[j], W3[j]
     z0, z1, z2, z3 = w0 * inverse, w1 * inverse, w2 * inverse, w3 * inverse
     s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
-    up = g_up + s - k_up
-    up = up if up > 0 else 0.0
-    low = g_low + k_low - s
-    low = low if low > 0 else 0.0
-    raised = (up > h_up) | (low > h_low)
+    up, low, raised = cusum(g_up, g_low, s, k_up, h_up, k_low, h_low)
     y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
     y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1
     y2 = M[8] * x0 + M[9] * x1 + M[10] * x2 + M[11] * x3 + w2
@@ -280,7 +278,7 @@ def _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
     AL[j] = AL[j] | (quiet & raised)
 
 
-@njit(cache=True)
+@njit
 def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection, events,
                   work):
     """:func:`detect_range` for ``n = 4`` with the vectors in registers: the same
@@ -351,11 +349,9 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
             z0, z1, z2, z3 = _whiten4(pool_whitening, model, u0, u1, u2, u3)
         s = z0 * z0 + z1 * z1 + z2 * z2 + z3 * z3
         slot = window_slot[r, i] if status & 4 else -1
-        up = states[4, r, i] + s - k_up
-        up = up if up > 0 else 0.0
-        low = states[5, r, i] + k_low - s
-        low = low if low > 0 else 0.0
-        raised = slot < 0 and (up > h_up or low > h_low)
+        up, low, crossed = cusum(states[4, r, i], states[5, r, i], s, k_up, h_up, k_low,
+                                 h_low)
+        raised = slot < 0 and crossed
         if raised:
             alarm[r, i] = 1
         if slot < 0 and not raised:

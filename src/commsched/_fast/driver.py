@@ -1,7 +1,9 @@
-"""The fast path's driver: when it applies, the policy table, and the calls into the kernels.
+"""The fast path's driver: when it applies, the policies' plan, and the calls into the kernels.
 
-Only this module imports :mod:`commsched._fast.kernels` (and with it numba), and only when a
-simulation takes the fast path, so ``import commsched`` and the CLI stay quick.
+Only this module reaches the kernels (and with them numba), and only when a simulation
+takes the fast path, so ``import commsched`` and the CLI stay quick. A run's kernels are
+specialised to it (:mod:`commsched._fast.specialise`): :func:`configuration` reads off the
+stages it needs.
 """
 
 from __future__ import annotations
@@ -16,14 +18,51 @@ import numpy as np
 from ..channels import IndependentLoss, MarkovLoss
 from ..engine import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
-from ..policies.shapes import SCORES, CyclicTable, RandomAccess, Segment, TopK
+from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.linear import LinearFleet
-from . import refuse_stale
+from . import specialise
+from .codes import (
+    CHANNEL_IDEAL,
+    CHANNEL_INDEPENDENT,
+    CHANNEL_MARKOV,
+    CYCLIC,
+    PLAN_COLUMNS,
+    PLAN_INDEX,
+    PLAN_SCORE,
+    PLAN_SHAPE,
+    PLAN_SLOTS,
+    RANDOM_ACCESS,
+    SCORE_AGE,
+    SCORE_CODES,
+    SCORE_LOOKUP,
+    SCORE_RANDOM,
+    SCORE_SQUARED,
+    TOP_K,
+)
 from .layout import chunk_states, noise_layout
+from .records import (
+    Accumulators,
+    Blocks,
+    BlockSums,
+    ChannelStage,
+    Detection,
+    Estimation,
+    LookAhead,
+    Memory,
+    Options,
+    Phase,
+    Replicates,
+    Schedule,
+    Selection,
+    Sensors,
+    State,
+)
+from .specialise import Configuration
 
-__all__ = ["Plan", "available", "import_error", "last_tally", "lower_policies",
-           "not_applicable", "simulate_compiled"]
+__all__ = ["Plan", "available", "compile_seconds", "configuration", "import_error",
+           "last_tally", "lower_policies", "not_applicable", "simulate_compiled",
+           "simulate_models"]
 
 #: Memory allowed for the per-group copies of the accumulators (small fleets), and the
 #: most groups worth having (threads take groups; a few per thread balance them).
@@ -34,10 +73,9 @@ _HISTOGRAM_BYTES = 32 << 20
 #: Slices of a phase's steps when progress is reported.
 _PROGRESS_SLICES = 50
 
-_kernels: Any = None
-_linked_checked = [False]
 _import_error: BaseException | None = None
-#: Whether this process has said that it compiles the kernels.
+_imported = [False]
+#: Whether this process has said that it compiles kernels.
 _announced = False
 _last_tally: list[np.ndarray | None] = [None]
 #: Seconds this process spent compiling kernels (not loading them from numba's cache).
@@ -53,15 +91,16 @@ def compile_seconds() -> float:
 def last_tally() -> np.ndarray | None:
     """Of the last large-fleet simulation in this process, ``(ahead, full, counted)``: the
     top-K selections taken from the previous step's look-ahead counts, those that needed a
-    selection pass of their own, and the random-access steps whose messages the previous
-    step's pass counted. For tests and benchmarks: the results never depend on them."""
+    selection pass of their own, and the random-access steps (per policy and run) whose
+    messages the previous step's pass counted. For tests and benchmarks: the results never
+    depend on them."""
     return _last_tally[0]
 
 
 def available() -> bool:
-    """Whether the compiled kernels can be imported (numba present and working)."""
-    global _kernels, _import_error
-    if _kernels is None and _import_error is None:
+    """Whether the compiled kernels can be used (numba present and working)."""
+    global _import_error
+    if not _imported[0] and _import_error is None:
         # The large-fleet kernel opens a few short parallel regions per step. Threads that
         # spin between them (OpenMP's default) take the CPU from the threads that work
         # whenever the machine is busy or its cores are shared: measured on the 2-core
@@ -69,12 +108,12 @@ def available() -> bool:
         # Read by the OpenMP runtime when numba first starts it; a user's setting wins.
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from . import kernels
+            from . import detection, rng, selection, stages  # noqa: F401  (numba's)
         except Exception as exc:  # ImportError, or numba failing on this platform
             _import_error = exc
         else:
-            _kernels = kernels
-    return _kernels is not None
+            _imported[0] = True
+    return _imported[0]
 
 
 def import_error() -> BaseException | None:
@@ -117,52 +156,45 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
 
 
 class Plan:
-    """The policies as the kernels take them (see the step-pipeline section of
-    :mod:`commsched._fast.kernels`): a plan over steps and the tables it points into."""
+    """The policies as the kernels take them: one plan row per policy over the steps, and
+    the tables its rows point into (:class:`commsched._fast.records.Schedule`)."""
 
-    def __init__(self, policies: Sequence[Policy], states: Sequence[Any],
-                 context: PolicyContext, steps: int) -> None:
-        P = len(policies)
-        self.plan = np.zeros((P, steps, 4), dtype=np.int64)
-        self.delta = np.zeros((P, steps))
-        self.access = np.ones((P, steps))
-        self.keys = np.ascontiguousarray(access_keys(context), dtype=np.uint64)
-        self.contention = False
+    def __init__(self, lowered: Sequence[Sequence[Segment]], keys: np.ndarray,
+                 steps: int) -> None:
+        rows = len(lowered)
+        self.plan = np.zeros((rows, steps, PLAN_COLUMNS), dtype=np.int64)
+        self.delta = np.zeros((rows, steps))
+        self.access = np.ones((rows, steps))
+        self.keys = np.ascontiguousarray(keys, dtype=np.uint64)
         tables: list[CyclicTable] = []
         lookups: list[np.ndarray] = []
-        self.ranks_age = False      # some segment ranks by a score other than the error
-        self.tracks_age = False     # ... by one that follows the ages
-        for p, (policy, state) in enumerate(zip(policies, states, strict=True)):
-            segments: tuple[Segment, ...] = policy.lower(context, state)
+        for p, segments in enumerate(lowered):
             starts = [s.start for s in segments]
             for segment, start, stop in zip(segments, starts, [*starts[1:], steps],
                                             strict=True):
                 if start >= steps:
                     continue
-                rows = self.plan[p, start:stop]
+                cells = self.plan[p, start:stop]
                 shape = segment.shape
                 self.delta[p, start:stop] = segment.delta
                 if isinstance(shape, CyclicTable):
-                    rows[:, 0] = 0
-                    rows[:, 1] = shape.slots
-                    rows[:, 2] = len(tables)
+                    cells[:, PLAN_SHAPE] = CYCLIC
+                    cells[:, PLAN_SLOTS] = shape.slots
+                    cells[:, PLAN_INDEX] = len(tables)
                     tables.append(shape)
                 elif isinstance(shape, RandomAccess):
-                    rows[:, 0] = 2
-                    rows[:, 1] = shape.channels
+                    cells[:, PLAN_SHAPE] = RANDOM_ACCESS
+                    cells[:, PLAN_SLOTS] = shape.channels
                     self.access[p, start:stop] = shape.access_probability
-                    self.contention = True
                 else:
-                    rows[:, 0] = 1
-                    rows[:, 1] = shape.slots
-                    rows[:, 3] = SCORES.index(shape.score)
-                    if shape.score != "squared_error":
-                        self.ranks_age = True
-                    if shape.score in ("age", "age_lookup"):
-                        self.tracks_age = True
+                    cells[:, PLAN_SHAPE] = TOP_K
+                    cells[:, PLAN_SLOTS] = shape.slots
+                    cells[:, PLAN_SCORE] = SCORE_CODES[shape.score]
                     if shape.score == "age_lookup":
-                        rows[:, 2] = len(lookups)
+                        cells[:, PLAN_INDEX] = len(lookups)
                         lookups.append(shape.lookup)
+        self.cycle_ranges = max((int(np.diff(t.row_start).max(initial=0)) for t in tables),
+                                default=0)
         table_rows, row_start, low, high = [], [np.zeros(1, np.int64)], [], []
         first_row = first_range = 0
         for table in tables:
@@ -188,18 +220,57 @@ class Plan:
         else:
             self.lookup = np.zeros((1, 1, 1))
 
-    def schedule(self) -> tuple[np.ndarray, ...]:
-        """The tuple the kernels take."""
-        return (self.plan, self.delta, self.tables, self.row_start, self.range_low,
-                self.range_high, self.lookup, self.access, self.keys)
+    def _uses(self, column: int, value: int, shape: int = TOP_K) -> bool:
+        return bool(np.any((self.plan[:, :, PLAN_SHAPE] == shape)
+                           & (self.plan[:, :, column] == value)))
+
+    @property
+    def contention(self) -> bool:
+        """Whether some row is random access."""
+        return bool(np.any(self.plan[:, :, PLAN_SHAPE] == RANDOM_ACCESS))
+
+    @property
+    def ranks_age(self) -> bool:
+        """Whether some row ranks by a score other than the squared error."""
+        return bool(np.any((self.plan[:, :, PLAN_SHAPE] == TOP_K)
+                           & (self.plan[:, :, PLAN_SCORE] != SCORE_SQUARED)))
+
+    @property
+    def tracks_age(self) -> bool:
+        """Whether some row ranks by a score that follows the ages."""
+        return self._uses(PLAN_SCORE, SCORE_AGE) or self._uses(PLAN_SCORE, SCORE_LOOKUP)
+
+    @property
+    def channels_max(self) -> int:
+        """The most channels of a random-access row (1 when there is none)."""
+        access = self.plan[:, :, PLAN_SHAPE] == RANDOM_ACCESS
+        return int(max(1, self.plan[:, :, PLAN_SLOTS][access].max(initial=1)))
+
+    def schedule(self, policies: int, runs: int) -> Schedule:
+        """The record the kernels take: policy ``p`` follows row ``p`` in every run."""
+        rows = np.broadcast_to(np.arange(policies, dtype=np.int64)[:, None],
+                               (policies, runs)).copy()
+        return Schedule(self.plan, self.delta, self.access, rows, self.tables,
+                        self.row_start, self.range_low, self.range_high, self.lookup,
+                        self.keys)
+
+    def stages(self) -> dict[str, bool]:
+        """The configuration's flags this plan needs."""
+        shapes = self.plan[:, :, PLAN_SHAPE]
+        return {"cyclic": bool(np.any(shapes == CYCLIC)), "ranges": self.cycle_ranges > 1,
+                "top_k": bool(np.any(shapes == TOP_K)), "scored": self.ranks_age,
+                "ages": self.tracks_age,
+                "random_priority": self._uses(PLAN_SCORE, SCORE_RANDOM),
+                "random_access": self.contention}
 
     def initial_score(self, runs: int, systems: int) -> np.ndarray:
         """The score ranked at step 0 (ages zero), shape (P, R, N)."""
         P = self.plan.shape[0]
         score = np.zeros((P, runs, systems))
         for p in range(P):
-            if self.plan[p, 0, 3] == 2:
-                table = self.lookup[self.plan[p, 0, 2]]
+            if self.plan[p, 0, PLAN_SHAPE] == TOP_K \
+                    and self.plan[p, 0, PLAN_SCORE] == SCORE_LOOKUP:
+                table = self.lookup[self.plan[p, 0, PLAN_INDEX]]
                 score[p] = table[:, 0] if table.shape[0] > 1 else table[0, 0]
         return score
 
@@ -207,32 +278,51 @@ class Plan:
 def lower_policies(policies: Sequence[Policy], states: Sequence[Any], context: PolicyContext,
                    steps: int) -> Plan:
     """The policies' plan for the kernels (every policy must lower itself)."""
-    return Plan(policies, states, context, steps)
+    lowered = [policy.lower(context, state) for policy, state in
+               zip(policies, states, strict=True)]
+    return Plan(lowered, access_keys(context), steps)
+
+
+def configuration(plan: Plan, phases: Sequence[Phase], channels: Sequence[int],
+                  state_dim: int, detecting: bool) -> Configuration:
+    """The stages a run needs: its plan, the noise of its phases, the kinds of its
+    channels (:mod:`commsched._fast.codes`), whether it detects changes."""
+    return Configuration(
+        state_dim_4=state_dim == 4,
+        noise_full=any(not phase.isotropic for phase in phases),
+        noise_mean=any(bool(phase.has_mean.any()) for phase in phases),
+        given_noise=any(bool((phase.given_index >= 0).any()) for phase in phases),
+        independent_loss=CHANNEL_INDEPENDENT in channels,
+        markov_loss=CHANNEL_MARKOV in channels,
+        detecting=detecting, **plan.stages())
 
 
 def _channel_arrays(phase: ChannelPhase, systems: int) -> tuple[int, np.ndarray]:
     """The kernels' channel kind and parameters (5, 1 or N) of one channel phase."""
     shape = phase.shape
     if shape is None:
-        return 0, np.zeros((5, 1))
+        return CHANNEL_IDEAL, np.zeros((5, 1))
     if isinstance(shape, IndependentLoss):
         params = np.zeros((5, shape.loss.shape[0]))
         params[0] = shape.loss
-        return 1, params
-    return 2, np.ascontiguousarray(shape.table(systems))
+        return CHANNEL_INDEPENDENT, params
+    return CHANNEL_MARKOV, np.ascontiguousarray(shape.table(systems))
 
 
-def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
-                  mean: np.ndarray) -> tuple[np.ndarray, ...]:
-    """One phase's model as the kernels take it: ``A`` (1 or N, n, n), ``factor``,
-    ``scale``, ``mean`` (C-contiguous float64) and ``options`` (isotropic, has a mean,
-    keep per-system sums)."""
+#: The given residuals of a phase that draws its own (every phase of a simulation).
+_NO_GIVEN = np.zeros((1, 1, 1, 1, 1))
+
+
+def _phase(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
+           mean: np.ndarray) -> Phase:
+    """One phase's model of a simulation as the kernels take it (one model)."""
     A = np.ascontiguousarray(A[None] if A.ndim == 2 else A, dtype=np.float64)
-    options = np.array([scale is not None, bool(np.any(mean)), False], dtype=np.int64)
     n = factor.shape[-1]
-    if scale is None:
+    has_mean = bool(np.any(mean))
+    isotropic = scale is not None
+    if not isotropic:
         factor = np.ascontiguousarray(factor, dtype=np.float64)
-        scale = np.zeros(1)
+        scale = np.zeros((1, 1))
     else:
         # Isotropic noise needs only the standard deviations: skip the (N, n, n) factor,
         # which a LinearFleet may store in a non-contiguous layout (a copy of 128 MB at
@@ -241,12 +331,22 @@ def _phase_arrays(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
         scale = np.ascontiguousarray(scale, dtype=np.float64)
         if np.all(scale == scale[0]):
             scale = scale[:1].copy()      # one variance for all: one stream less to read
+        scale = scale[None]
     # The kernels read the mean only when there is one: no (N, n) copy of zeros.
-    mean = np.ascontiguousarray(mean, dtype=np.float64) if options[1] else np.zeros((1, n))
+    mean = (np.ascontiguousarray(mean, dtype=np.float64) if has_mean
+            else np.zeros((1, n)))[None]
+    return _model_phase(A[None], factor, scale, mean, np.array([has_mean]), isotropic,
+                        _NO_GIVEN, np.full(1, -1, np.int64))
+
+
+def _model_phase(A: np.ndarray, factor: np.ndarray, scale: np.ndarray, mean: np.ndarray,
+                 has_mean: np.ndarray, isotropic: bool, given: np.ndarray,
+                 given_index: np.ndarray) -> Phase:
     # Always read-only views: a plant may hand out its own arrays read-only (shared
-    # models), and numba compiles a kernel anew, for over a minute, for every mix of
-    # writeable and read-only arguments.
-    return (*(_read_only(array) for array in (A, factor, scale, mean)), options)
+    # models), and numba compiles a kernel anew for every mix of writeable and read-only
+    # arguments.
+    return Phase(*(_read_only(array) for array in (A, factor, scale, mean, has_mean)),
+                 bool(isotropic), _read_only(given), _read_only(given_index))
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -256,21 +356,7 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return view
 
 
-def _cached(kernel: Any, signature: tuple) -> bool | None:
-    """Whether numba's disk cache holds ``kernel`` for ``signature`` (None: cannot tell).
-
-    Reads the cache index the way numba's own loader does; numba keeps this API private,
-    so any failure means "cannot tell".
-    """
-    try:
-        cache = kernel._cache
-        key = cache._index_key(signature, kernel.targetctx.codegen())
-        return cache._cache_file._load_index().get(key) is not None
-    except Exception:  # noqa: BLE001
-        return None
-
-
-def _prepare(kernel: Any, arguments: tuple) -> None:
+def _prepare(kernel: Any, arguments: tuple, configuration: Configuration) -> None:
     """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
     and tell the user, once, when that means compiling and how long it took."""
     if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
@@ -278,24 +364,26 @@ def _prepare(kernel: Any, arguments: tuple) -> None:
     from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
     global _announced
-    cached = _cached(kernel, signature)
+    cached = specialise.cached(kernel, signature)
     if cached is False and not _announced:
         _announced = True
-        progress.note("compiling the simulation kernels (first use; once, then cached) ...")
+        progress.note("compiling the simulation kernels of this configuration (first use; "
+                      "once, then cached) ...")
     started = time.perf_counter()
     misses = sum(kernel.stats.cache_misses.values())
     kernel.compile(signature)
     if sum(kernel.stats.cache_misses.values()) > misses:
         _compiling[0] += time.perf_counter() - started
-        progress.note(f"compiled the simulation kernels in {time.perf_counter() - started:.1f} s"
-                      f" (cached for later runs in {kernel.stats.cache_path})")
+        progress.note(f"compiled the simulation kernels ({configuration.describe()}) in "
+                      f"{time.perf_counter() - started:.1f} s (cached for later runs in "
+                      f"{kernel.stats.cache_path})")
 
 
-def _call(kernel: Any, first: int, stop: int, rest: tuple,
+def _call(kernel: Any, first: int, stop: int, rest: tuple, configuration: Configuration,
           advance: Callable[[int], None] | None) -> None:
     """``kernel(first, stop, *rest)``; with ``advance``, in slices of steps, reporting each
     (the kernels keep all their state in the arrays, so the slices give the same bits)."""
-    _prepare(kernel, (first, stop, *rest))
+    _prepare(kernel, (first, stop, *rest), configuration)
     if advance is None:
         kernel(first, stop, *rest)
         return
@@ -306,40 +394,71 @@ def _call(kernel: Any, first: int, stop: int, rest: tuple,
         advance(b - a)
 
 
-def _check_linked_sources(kernels: Any) -> None:
-    """Refuse stale kernels: numba's cache would reuse kernels compiled from an older
-    ``detection.py`` (:func:`commsched._fast.source_digest`)."""
-    if not _linked_checked[0]:
-        refuse_stale("kernels.py", "detection.py", kernels.LINKED_SOURCES_DIGEST)
-        _linked_checked[0] = True
+def _no_detection() -> tuple[Detection, Estimation, Sensors]:
+    """Dummies of change detection's records, for a run without it."""
+    ints3 = np.zeros((1, 1, 1), dtype=np.int64)
+    floats3 = np.zeros((1, 1, 1))
+    estimation = Estimation(ints3, np.zeros((1, 1, 1), dtype=np.bool_), floats3, floats3,
+                            floats3)
+    sensors = Sensors(np.zeros((1, 1), np.int64), np.zeros((1, 1), np.uint8),
+                      np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3,
+                      np.zeros(1), floats3, np.zeros((1, 1)), floats3, floats3,
+                      np.zeros((1, 1)), np.zeros(4), False, False, np.zeros(1, np.int64),
+                      np.zeros(1, np.int64), np.zeros(6))
+    return (Detection(ints3, floats3, np.zeros((1, 1), np.uint8), np.zeros((1, 1)),
+                      np.zeros((1, 1), np.uint8)), estimation, sensors)
 
 
-def _detection_arrays(detection: Any) -> tuple:
-    """The kernels' detection arguments: ``(pending, estimation, sensor, alarm,
-    window_sums, detection, events)`` (see :mod:`commsched._fast.detection`), from a
-    :class:`~commsched.detection.DetectionRun` or, for a simulation without detection,
-    dummies of the same types."""
-    if detection is None:
-        ints3 = np.zeros((1, 1, 1), dtype=np.int64)
-        floats3 = np.zeros((1, 1, 1))
-        estimation = (ints3, np.zeros((1, 1, 1), dtype=np.bool_), floats3, floats3, floats3)
-        sensors = (np.zeros((1, 1), np.int64), np.zeros((1, 1), np.uint8),
-                   np.zeros((1, 1), np.int64), np.zeros(1, np.int64), floats3, np.zeros(1),
-                   floats3, np.zeros((1, 1)), floats3, floats3, np.zeros((1, 1)),
-                   np.zeros(4), False, False, np.zeros(1, np.int64), np.zeros(1, np.int64),
-                   np.zeros(6))
-        return ints3, estimation, floats3, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), \
-            sensors, np.zeros((1, 1), np.uint8)
+def _detection_arrays(detection: Any) -> tuple[Detection, Estimation, Sensors]:
+    """The kernels' detection records from a :class:`~commsched.detection.DetectionRun`
+    (read each step: its windows and models change between steps)."""
     pool = detection.pool
-    estimation = (detection.est_id, detection.est_flag, pool.A, detection.A0,
-                  detection.sensor)
-    sensors = (detection.det_id, detection.det_status, detection.window_slot,
-               detection.window_start, detection.A0, detection.inverse_std0,
-               detection.whitening0, detection.mean0, pool.A, pool.whitening, pool.mean,
-               detection.thresholds, bool(detection.isotropic), detection.has_mean0,
-               detection.window_length, detection.window_stage, detection.limits)
-    return (detection.pending, estimation, detection.sensor, detection.alarm,
-            detection.window_sums, sensors, detection.events)
+    estimation = Estimation(detection.est_id, detection.est_flag, pool.A, detection.A0,
+                            detection.sensor)
+    sensors = Sensors(detection.det_id, detection.det_status, detection.window_slot,
+                      detection.window_start, detection.A0, detection.inverse_std0,
+                      detection.whitening0, detection.mean0, pool.A, pool.whitening,
+                      pool.mean, detection.thresholds, bool(detection.isotropic),
+                      bool(detection.has_mean0), detection.window_length,
+                      detection.window_stage, detection.limits)
+    return (Detection(detection.pending, detection.sensor, detection.alarm,
+                      detection.window_sums, detection.events), estimation, sensors)
+
+
+def _accumulators(groups: int, P: int, runs: int, steps: int, phases: int, N: int,
+                  per_system: bool) -> Accumulators:
+    return Accumulators(
+        np.zeros((groups, P, steps)), np.zeros((groups, P, steps)),
+        np.zeros((groups, P, steps)), np.zeros((groups, P, steps)),
+        np.zeros((groups, P, steps)), np.full((groups, P), steps, dtype=np.int64),
+        np.zeros((P, runs, phases)), np.zeros((groups, P, phases, N)),
+        np.zeros((groups, P, steps, N) if per_system else (1, 1, 1, 1)))
+
+
+def _groups(chunks: int, P: int, steps: int, phases: int, N: int, per_system: bool
+            ) -> np.ndarray:
+    """Group edges of the chunks of a small fleet: enough groups to keep the threads
+    busy, few enough that the accumulators' copies stay small (per-system ones are N
+    wide)."""
+    per_group = 8 * P * (4 * steps + phases * N + (steps * N if per_system else 0))
+    groups = int(np.clip(_GROUP_BYTES // per_group, 1, min(chunks, _MAX_GROUPS)))
+    return (np.arange(groups + 1) * chunks) // groups
+
+
+def _statistics(accumulators: Accumulators, steps: int, per_system: bool) -> Statistics:
+    # Groups are summed in a fixed order: the result does not depend on the threads.
+    first = accumulators.first_nonfinite.min(axis=0)
+    return Statistics(
+        step_sum=accumulators.step_sum.sum(axis=0),
+        step_sum_sq=accumulators.step_sum_sq.sum(axis=0),
+        transmit_count=accumulators.transmit_count.sum(axis=0),
+        delivered_count=accumulators.delivered_count.sum(axis=0),
+        collision_count=accumulators.collision_count.sum(axis=0),
+        phase_run=accumulators.phase_run,
+        phase_system=accumulators.phase_system.sum(axis=0),
+        system_sum=accumulators.system_sum.sum(axis=0) if per_system else None,
+        diverged_step=np.where(first < steps, first, -1),
+    )
 
 
 def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
@@ -361,135 +480,148 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
-    kernels = _kernels
-    _check_linked_sources(kernels)
     P, N, n = len(policies), plant.systems, plant.state_dim
     layout = noise_layout(runs, N)
     rng_state = chunk_states(rng, layout)
     plan = lower_policies(policies, states, context, steps)
-    schedule = plan.schedule()
-    phases = [entry for entry in plant._noise_phases() if entry[0] < steps]
-    starts = [entry[0] for entry in phases]
+    schedule = plan.schedule(P, runs)
+    entries = [entry for entry in plant._noise_phases() if entry[0] < steps]
+    starts = [entry[0] for entry in entries]
     stops = [*starts[1:], steps]
+    phases = [_phase(parameters.A, factor, scale, parameters.mean)
+              for _, parameters, factor, scale in entries]
     channel_at = {phase.start: phase for phase in channels}
+    channel_kinds = [_channel_arrays(phase, N)[0] for phase in channels]
+    config = configuration(plan, phases, channel_kinds, n, detection is not None)
+    package = specialise.kernels(config)
     keys = np.ascontiguousarray(channel_context.keys, dtype=np.uint64)
-    memory = (np.zeros((P, runs, N) if plan.tracks_age else (1, 1, 1), dtype=np.int64),
-              plan.initial_score(runs, N) if plan.ranks_age else np.zeros((1, 1, 1)))
-
-    error = np.zeros((P, runs, N, n))
-    squared = np.zeros((P, runs, N))
-    phase_run = np.zeros((P, runs, len(phases)))
+    memory = Memory(np.zeros((P, runs, N) if plan.tracks_age else (1, 1, 1), dtype=np.int64),
+                    plan.initial_score(runs, N) if plan.ranks_age else np.zeros((1, 1, 1)))
+    state = State(np.zeros((P, runs, N, n)), np.zeros((P, runs, N)), rng_state)
     if layout.replicate_parallel:
-        # Each group of chunks owns copies of the accumulators: enough groups to keep the
-        # threads busy, few enough that the copies stay small (per-system ones are N wide).
-        per_group = 8 * P * (4 * steps + len(phases) * N + (steps * N if per_system else 0))
-        groups = int(np.clip(_GROUP_BYTES // per_group, 1, min(layout.chunks, _MAX_GROUPS)))
-        group_edges = (np.arange(groups + 1) * layout.chunks) // groups
+        group_edges = _groups(layout.chunks, P, steps, len(phases), N, per_system)
+        cut: Any = Replicates(layout.run_edges, group_edges.astype(np.int64))
+        groups = len(group_edges) - 1
     else:
         groups = 1
-    step_sum = np.zeros((groups, P, steps))
-    step_sum_sq = np.zeros((groups, P, steps))
-    transmit_count = np.zeros((groups, P, steps))
-    delivered_count = np.zeros((groups, P, steps))
-    collision_count = np.zeros((groups, P, steps))
-    channels_max = int(max(1, plan.plan[:, :, 1][plan.plan[:, :, 0] == 2].max(initial=1)))
-    first_nonfinite = np.full((groups, P), steps, dtype=np.int64)
-    phase_system = np.zeros((groups, P, len(phases), N))
-    system_sum = np.zeros((groups, P, steps, N) if per_system else (1, 1, 1, 1))
+    accumulators = _accumulators(groups, P, runs, steps, len(phases), N, per_system)
+    channels_max = plan.channels_max
 
     if not layout.replicate_parallel:
         blocks = layout.system_blocks
-        per_group = max(1, _HISTOGRAM_BYTES // (8 * blocks * P * kernels.BUCKETS))
+        from .selection import BUCKETS, FUSED_WIDTH, SPREAD_START
+        per_group = max(1, _HISTOGRAM_BYTES // (8 * blocks * P * BUCKETS))
         run_groups = np.unique(np.minimum(np.arange(0, runs + per_group, per_group), runs))
-        work = {
-            "mode": np.zeros((P, runs), dtype=np.int64),
-            "threshold": np.zeros((P, runs)),
-            "quota": np.zeros((blocks, P, runs), dtype=np.int64),
-            "hist": np.zeros((blocks, P * min(per_group, runs), kernels.BUCKETS),
-                             dtype=np.int64),
-            "candidates": np.zeros((P, runs, N)),
-            "candidate_count": np.zeros((blocks, P * min(per_group, runs)), dtype=np.int64),
-            "bucket": np.zeros((P, runs), dtype=np.int64),
-            "rank": np.zeros((P, runs), dtype=np.int64),
-            "above": np.zeros((P, runs), dtype=np.int64),
-            "block_sum": np.zeros((blocks, P, runs)),
-            "block_sent": np.zeros((blocks, P, runs), dtype=np.int64),
-            "block_got": np.zeros((blocks, P, runs), dtype=np.int64),
-            "block_hit": np.zeros((blocks, P, runs), dtype=np.int64),
-            # Messages per channel saturate at 2 (one message, or a collision): bytes.
-            "block_counts": np.zeros((blocks, P, runs, channels_max) if plan.contention
-                                     else (1, 1, 1, 1), dtype=np.uint8),
-            "counts": np.zeros((P, runs, channels_max) if plan.contention else (1, 1, 1),
-                               dtype=np.uint8),
-        }
+        cut = Blocks(layout.system_edges, run_groups.astype(np.int64))
+        pairs = P * min(per_group, runs)
+        selection = Selection(
+            np.zeros((P, runs), dtype=np.int64), np.zeros((P, runs)),
+            np.zeros((blocks, P, runs), dtype=np.int64),
+            np.zeros((blocks, pairs, BUCKETS), dtype=np.int64), np.zeros((P, runs, N)),
+            np.zeros((blocks, pairs), dtype=np.int64), np.zeros((P, runs), dtype=np.int64),
+            np.zeros((P, runs), dtype=np.int64), np.zeros((P, runs), dtype=np.int64))
+        contention = plan.contention
+        # Messages per channel saturate at 2 (one message, or a collision): bytes.
+        sums = BlockSums(
+            np.zeros((blocks, P, runs)), np.zeros((blocks, P, runs), dtype=np.int64),
+            np.zeros((blocks, P, runs), dtype=np.int64),
+            np.zeros((blocks, P, runs), dtype=np.int64),
+            np.zeros((blocks, P, runs, channels_max) if contention else (1, 1, 1, 1),
+                     dtype=np.uint8),
+            np.zeros((P, runs, channels_max) if contention else (1, 1, 1), dtype=np.uint8))
         # What each step's pass prepares for the next (kept across the phases' calls).
         window = np.zeros((P, runs, 6))
-        window[:, :, 3] = kernels.SPREAD_START
+        window[:, :, 3] = SPREAD_START
         window[:, :, 4] = np.nan
-        look_ahead = (window, np.zeros((P, runs), dtype=np.int64),
-                      np.full((P, runs), -1, dtype=np.int64),
-                      np.zeros((blocks, P, runs, kernels.FUSED_WIDTH), dtype=np.int64),
-                      np.zeros(N), np.zeros(blocks, dtype=np.int64),
-                      np.full(P, -1, dtype=np.int64),
-                      np.zeros((P, runs, N) if plan.contention else (1, 1, 1), dtype=np.int32),
-                      np.zeros(3, dtype=np.int64))
+        look_ahead = LookAhead(
+            window, np.zeros((P, runs), dtype=np.int64),
+            np.full((P, runs), -1, dtype=np.int64),
+            np.zeros((blocks, P, runs, FUSED_WIDTH), dtype=np.int64), np.zeros(N),
+            np.zeros(blocks, dtype=np.int64), np.full((P, runs), -1, dtype=np.int64),
+            np.zeros((P, runs, N) if contention else (1, 1, 1), dtype=np.int32),
+            np.zeros(3, dtype=np.int64))
 
-    channel_kind, channel_params = 0, np.zeros((5, 1))
+    channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
-    for j, ((_, parameters, factor, scale), start, stop) in enumerate(
-            zip(phases, starts, stops, strict=True)):
-        A, factor, scale, mean, options = _phase_arrays(parameters.A, factor, scale,
-                                                        parameters.mean)
+    no_detection = _no_detection() if detection is None else None
+    for j, (phase, start, stop) in enumerate(zip(phases, starts, stops, strict=True)):
         if start in channel_at:
-            phase = channel_at[start]
+            entry = channel_at[start]
             previous = channel_kind
-            channel_kind, channel_params = _channel_arrays(phase, N)
+            channel_kind, channel_params = _channel_arrays(entry, N)
             # A Markov medium keeps its state across a change of its parameters.
-            if channel_kind == 2 and previous != 2:
-                medium = phase.shape.init(channel_context).astype(np.uint8)
-        options = np.array([*options[:2], per_system, reset == "zero", channel_kind,
-                            plan.tracks_age, detection is not None], dtype=np.int64)
-        channel = (channel_params, medium, keys)
+            if channel_kind == CHANNEL_MARKOV and previous != CHANNEL_MARKOV:
+                medium = entry.shape.init(channel_context).astype(np.uint8)
+        channel = ChannelStage(channel_kind, channel_params, medium, keys)
+        options = Options(j, per_system, reset == "zero", channels_max)
         # With detection, one step per call: windows and models change between steps.
         spans = [(start, stop)] if detection is None else [(k, k + 1)
                                                            for k in range(start, stop)]
         for first, last in spans:
             if detection is not None:
                 detection.start_step(first)
-            sensing = _detection_arrays(detection)
+            sensing = no_detection if detection is None else _detection_arrays(detection)
             if layout.replicate_parallel:
-                _call(kernels.advance_replicates, first, last, (
-                    j, A, factor, scale, mean, options, schedule, channel, memory,
-                    layout.run_edges, group_edges, rng_state, error, squared, step_sum,
-                    step_sum_sq, transmit_count, delivered_count, collision_count,
-                    first_nonfinite, phase_run, phase_system, system_sum, channels_max,
-                    *sensing), advance)
+                _call(package.replicates.advance_replicates, first, last,
+                      (phase, schedule, channel, memory, cut, state, accumulators, options,
+                       *sensing), config, advance)
             else:
-                _call(kernels.advance_blocks, first, last, (
-                    j, A, factor, scale, mean, options, schedule, channel, memory,
-                    layout.system_edges, run_groups.astype(np.int64), rng_state, error,
-                    squared, squared.view(np.uint64), work["mode"], work["threshold"],
-                    work["quota"], work["hist"], work["candidates"], work["candidate_count"],
-                    work["bucket"], work["rank"], work["above"], work["block_sum"],
-                    work["block_sent"], work["block_got"], work["block_hit"],
-                    work["block_counts"], work["counts"], step_sum, step_sum_sq,
-                    transmit_count, delivered_count, collision_count, first_nonfinite,
-                    phase_run, phase_system, system_sum, look_ahead, *sensing), advance)
+                _call(package.blocks.advance_blocks, first, last,
+                      (phase, schedule, channel, memory, cut, state, accumulators, options,
+                       *sensing, selection, sums, look_ahead), config, advance)
             if detection is not None:
                 detection.finish_step(first)
     if not layout.replicate_parallel:
-        _last_tally[0] = look_ahead[-1].copy()
+        _last_tally[0] = look_ahead.tally.copy()
+    return _statistics(accumulators, steps, per_system)
 
-    # Groups are summed in a fixed order: the result does not depend on the threads.
-    first = first_nonfinite.min(axis=0)
-    return Statistics(
-        step_sum=step_sum.sum(axis=0),
-        step_sum_sq=step_sum_sq.sum(axis=0),
-        transmit_count=transmit_count.sum(axis=0),
-        delivered_count=delivered_count.sum(axis=0),
-        collision_count=collision_count.sum(axis=0),
-        phase_run=phase_run,
-        phase_system=phase_system.sum(axis=0),
-        system_sum=system_sum.sum(axis=0) if per_system else None,
-        diverged_step=np.where(first < steps, first, -1),
-    )
+
+def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
+                    has_mean: np.ndarray, rng_state: np.ndarray, given: np.ndarray,
+                    given_index: np.ndarray, replicates: int, lowered: Sequence[
+                        Sequence[Segment]], keys: np.ndarray, steps: int,
+                    phase_starts: Sequence[int], reset: str) -> Statistics:
+    """Several models of one fleet side by side, each in its own chunk of ``replicates``
+    runs, on the compiled engine's small-fleet kernel: the simulation criterion's batch.
+
+    Chunk ``m`` holds runs ``m R .. (m + 1) R - 1`` and simulates model ``m``: its
+    transition matrices ``A[m]`` (1 or N, n, n), its isotropic noise (standard deviations
+    ``scale[m]``, means ``mean[m]`` where ``has_mean[m]``) drawn from its SFC64 state
+    ``rng_state[m]`` in (step, run, system, component) order, or the residuals
+    ``given[given_index[m]]`` (steps, R, N, n) drawn by numpy. The model is the same in
+    every phase; ``phase_starts`` only cut the statistics. The policies are given lowered
+    (``lowered``, with their hash ``keys``); the channel is ideal.
+    """
+    if not available():
+        raise ImportError("the compiled engine needs numba") from _import_error
+    M, N, n = A.shape[0], A.shape[2], A.shape[3]
+    P, runs = len(lowered), M * replicates
+    plan = Plan(lowered, keys, steps)
+    schedule = plan.schedule(P, runs)
+    phase = _model_phase(np.ascontiguousarray(A, dtype=np.float64), np.zeros((1, n, n)),
+                         np.ascontiguousarray(scale, dtype=np.float64),
+                         np.ascontiguousarray(mean, dtype=np.float64),
+                         np.ascontiguousarray(has_mean, dtype=np.bool_), True,
+                         np.ascontiguousarray(given, dtype=np.float64),
+                         np.ascontiguousarray(given_index, dtype=np.int64))
+    config = configuration(plan, [phase], [CHANNEL_IDEAL], n, False)
+    package = specialise.kernels(config)
+    state = State(np.zeros((P, runs, N, n)), np.zeros((P, runs, N)),
+                  np.ascontiguousarray(rng_state, dtype=np.uint64))
+    phases = len(phase_starts)
+    group_edges = _groups(M, P, steps, phases, N, False)
+    cut = Replicates(np.arange(M + 1, dtype=np.int64) * replicates,
+                     group_edges.astype(np.int64))
+    accumulators = _accumulators(len(group_edges) - 1, P, runs, steps, phases, N, False)
+    memory = Memory(np.zeros((P, runs, N) if plan.tracks_age else (1, 1, 1), dtype=np.int64),
+                    plan.initial_score(runs, N) if plan.ranks_age else np.zeros((1, 1, 1)))
+    channel = ChannelStage(CHANNEL_IDEAL, np.zeros((5, 1)), np.zeros((1, 1), np.uint8),
+                           np.zeros(3, np.uint64))
+    bounds = [*phase_starts, steps]
+    sensing = _no_detection()
+    for j, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
+        options = Options(j, False, reset == "zero", plan.channels_max)
+        _call(package.replicates.advance_replicates, start, stop,
+              (phase, schedule, channel, memory, cut, state, accumulators, options,
+               *sensing), config, None)
+    return _statistics(accumulators, steps, False)

@@ -1,0 +1,265 @@
+"""Kernels specialised to what a run uses, compiled on first use and cached on disk.
+
+A run's :class:`Configuration` says which stages its kernels need (the state dimension,
+the noise, the shapes of its policies, its channels, detection). For each configuration
+used, :func:`kernels` writes a copy of the template package :mod:`commsched._fast.pipeline`
+into a cache folder, with the configuration's flags in place of ``flags.py``, and imports
+it; numba drops the stages whose flags are False before it compiles, so each kernel holds
+only what its runs use and compiles in seconds. numba's own on-disk cache then applies to
+the written files, so a configuration compiles once per machine.
+
+One mechanism keeps that cache honest. numba's cache notices edits of a kernel's own file
+only, not of the stages it inlines from other modules. The written packages therefore live
+in a folder named after :func:`sources_digest`, the SHA-256 of every source a kernel may
+inline (:func:`linked_sources`: the template and every module of :mod:`commsched._fast` it
+imports, and the modules outside it that those import from); an edit of any of them gives
+a new folder, whose kernels are compiled from the edited sources.
+
+The folder: ``$NUMBA_CACHE_DIR/commsched-kernels`` when numba's cache folder is set,
+else ``$COMMSCHED_CACHE_DIR/kernels``, else ``$XDG_CACHE_HOME/commsched/kernels`` (or
+``~/.cache/commsched/kernels``); a temporary folder when none is writable.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+import os
+import sys
+import tempfile
+from functools import cache
+from pathlib import Path
+from types import ModuleType
+from typing import Any, NamedTuple
+
+__all__ = ["Configuration", "cache_root", "cached", "kernels", "linked_sources",
+           "sources_digest"]
+
+_FAST = Path(__file__).resolve().parent
+_PACKAGE = _FAST.parent
+_TEMPLATE = _FAST / "pipeline"
+#: The modules of the template package, written for each configuration.
+_MODULES = ("__init__", "flags", "sweep", "replicates", "blocks")
+
+
+class Configuration(NamedTuple):
+    """Which stages a run's kernels contain (the template's ``flags``, in lower case)."""
+
+    #: The state dimension is 4 (the vectors in registers); else loops over any ``n``.
+    state_dim_4: bool = True
+    #: Some phase has a full noise factor (else every phase's noise is isotropic).
+    noise_full: bool = False
+    #: Some phase's noise has a mean.
+    noise_mean: bool = False
+    #: Some chunks read residuals drawn by numpy (the simulation criterion's full
+    #: covariances).
+    given_noise: bool = False
+    #: Some plan row is a cyclic table; some cyclic row has several ranges of systems.
+    cyclic: bool = False
+    ranges: bool = False
+    #: Some plan row is a top-K; some top-K ranks by a score other than the squared error.
+    top_k: bool = False
+    scored: bool = False
+    #: Some plan row ranks by the age or an age-indexed table (the ages are tracked).
+    ages: bool = False
+    #: Some plan row ranks by random-priority keys.
+    random_priority: bool = False
+    #: Some plan row is random access (contention).
+    random_access: bool = False
+    #: Some phase's channel loses messages independently; some is a Markov medium.
+    independent_loss: bool = False
+    markov_loss: bool = False
+    #: Some policy detects changes.
+    detecting: bool = False
+
+    @property
+    def key(self) -> str:
+        """A short name of the configuration (the written package's)."""
+        bits = "".join("1" if value else "0" for value in self)
+        return f"k{int(bits, 2):05x}"
+
+    def describe(self) -> str:
+        """The stages present, in words."""
+        present = [name.replace("_", " ") for name, value in zip(self._fields, self)
+                   if value and name != "state_dim_4"]
+        dimension = "n = 4" if self.state_dim_4 else "any n"
+        return ", ".join([dimension, *present])
+
+    def flags_source(self) -> str:
+        """The text of ``flags.py`` for this configuration."""
+        lines = [f'"""The configuration of these kernels: {self.describe()}.\n\n'
+                 f'Written by commsched._fast.specialise from the template\'s flags.py."""',
+                 ""]
+        lines += [f"{name.upper()} = {bool(value)!r}" for name, value in
+                  zip(self._fields, self)]
+        lines += ["", "LOSSY = INDEPENDENT_LOSS or MARKOV_LOSS",
+                  "LOOK_AHEAD = TOP_K or SCORED or RANDOM_ACCESS", ""]
+        return "\n".join(lines)
+
+
+# -- the sources a kernel inlines ----------------------------------------------------------
+
+def _module_file(name: str) -> Path | None:
+    """The source file of module ``commsched.<...>`` named ``name`` (None outside)."""
+    parts = name.split(".")
+    if parts[0] != "commsched":
+        return None
+    base = _PACKAGE.joinpath(*parts[1:])
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _module_name(path: Path) -> str:
+    relative = path.relative_to(_PACKAGE.parent).with_suffix("")
+    parts = list(relative.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> list[str]:
+    """The modules (absolute names) that ``path`` imports from."""
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    package = _module_name(path)
+    if path.name != "__init__.py":
+        package = package.rpartition(".")[0]
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[:len(base) - (node.level - 1)]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            found.append(name)
+            # ``from package import module``: the submodules too.
+            found += [f"{name}.{alias.name}" for alias in node.names]
+        elif isinstance(node, ast.Import):
+            found += [alias.name for alias in node.names]
+    return found
+
+
+@cache
+def linked_sources() -> tuple[Path, ...]:
+    """Every source a kernel may inline, sorted: the template package, every module of
+    :mod:`commsched._fast` it reaches by imports, and the modules outside
+    :mod:`commsched._fast` that those import from (the kernels take constants from them,
+    defined there)."""
+    seen: set[Path] = set()
+    pending = [_TEMPLATE / f"{name}.py" for name in _MODULES]
+    while pending:
+        path = pending.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        inside = _FAST in path.parents
+        if not inside:
+            continue            # a module outside _fast: its own file, not its imports
+        for name in _imports(path):
+            found = _module_file(name)
+            if found is not None and found not in seen:
+                pending.append(found)
+    return tuple(sorted(seen))
+
+
+@cache
+def sources_digest() -> str:
+    """The SHA-256 of :func:`linked_sources` (names and contents, line ends as ``\\n``)."""
+    digest = hashlib.sha256()
+    for path in linked_sources():
+        digest.update(str(path.relative_to(_PACKAGE)).replace(os.sep, "/").encode())
+        digest.update(b"\0")
+        digest.update(path.read_bytes().replace(b"\r\n", b"\n"))
+        digest.update(b"\0")
+    return digest.hexdigest()
+
+
+# -- the written packages ------------------------------------------------------------------
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=folder, delete=True)
+        probe.close()
+        return True
+    except OSError:
+        return False
+
+
+@cache
+def cache_root() -> Path:
+    """The folder of the written kernel packages (see the module docstring)."""
+    candidates = []
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        candidates.append(Path(os.environ["NUMBA_CACHE_DIR"]) / "commsched-kernels")
+    if os.environ.get("COMMSCHED_CACHE_DIR"):
+        candidates.append(Path(os.environ["COMMSCHED_CACHE_DIR"]) / "kernels")
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    candidates.append(Path(base) / "commsched" / "kernels")
+    for folder in candidates:
+        if _writable(folder):
+            return folder
+    return Path(tempfile.mkdtemp(prefix="commsched-kernels-"))
+
+
+def _write(configuration: Configuration, target: Path) -> None:
+    """Write the package of ``configuration`` into ``target`` (atomically: a folder
+    renamed into place, so a process never imports a half-written one)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+    for name in _MODULES:
+        text = (configuration.flags_source() if name == "flags"
+                else (_TEMPLATE / f"{name}.py").read_text(encoding="utf-8"))
+        (staging / f"{name}.py").write_text(text, encoding="utf-8")
+    try:
+        staging.rename(target)
+    except OSError:
+        # Another process wrote it first: the same text; keep theirs.
+        for child in staging.iterdir():
+            child.unlink()
+        staging.rmdir()
+
+
+_loaded: dict[Configuration, ModuleType] = {}
+
+
+def kernels(configuration: Configuration) -> ModuleType:
+    """The package of kernels for ``configuration``: ``.replicates.advance_replicates``
+    and ``.blocks.advance_blocks`` (written and imported on first use in the process)."""
+    package = _loaded.get(configuration)
+    if package is not None:
+        return package
+    digest = sources_digest()[:20]
+    folder = cache_root() / digest / configuration.key
+    if not (folder / "blocks.py").is_file():
+        _write(configuration, folder)
+    name = f"commsched_kernels_{digest}_{configuration.key}"
+    spec = importlib.util.spec_from_file_location(
+        name, folder / "__init__.py", submodule_search_locations=[str(folder)])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[name] = package
+    spec.loader.exec_module(package)
+    for module in ("flags", "sweep", "replicates", "blocks"):
+        setattr(package, module, importlib.import_module(f"{name}.{module}"))
+    _loaded[configuration] = package
+    return package
+
+
+# -- numba's cache -------------------------------------------------------------------------
+
+def cached(kernel: Any, signature: tuple) -> bool | None:
+    """Whether numba's disk cache holds ``kernel`` for ``signature`` (None: cannot tell).
+
+    Reads the cache index the way numba's own loader does; numba keeps this API private,
+    so any failure means "cannot tell".
+    """
+    try:
+        cache_impl = kernel._cache
+        key = cache_impl._index_key(signature, kernel.targetctx.codegen())
+        return cache_impl._cache_file._load_index().get(key) is not None
+    except Exception:  # noqa: BLE001
+        return None
