@@ -116,16 +116,16 @@ def normals_per_second(count: int = 1 << 25, repeats: int = 5) -> tuple[float, s
     if driver.available():
         import numba
 
-        from commsched._fast import kernels
+        from commsched._fast import rng as compiled_rng
         threads = numba.get_num_threads()
         chunks = 4 * threads
         states = np.random.SFC64(7).random_raw(4 * chunks).reshape(chunks, 4)
         states = states.astype(np.uint64)
-        kernels.normals_only(states, 1000)                  # compile or load the cache
+        compiled_rng.normals_only(states, 1000)                # compile or load the cache
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            kernels.normals_only(states, count // chunks)
+            compiled_rng.normals_only(states, count // chunks)
             times.append(time.perf_counter() - start)
         return ((count // chunks) * chunks / float(np.median(times)),
                 f"inlined SFC64 + ziggurat (the compiled engine's), {threads} threads")

@@ -1,9 +1,9 @@
 """The simulation criterion's compiled path against its numpy path.
 
-``simulation_criterion_batch`` simulates its batch with a compiled kernel where it can
-(:mod:`commsched._fast.criterion`). The kernel must reproduce the numpy engine: the same
-noise, the same errors and transmissions, hence the same per-run means up to the order of
-the sums over systems, and the same choices.
+``simulation_criterion_batch`` simulates its batch on the compiled engine's own kernels
+where it can (:func:`commsched._fast.driver.simulate_models`). They must reproduce the
+numpy engine: the same noise, the same errors and transmissions, hence the same per-run
+means up to the order of the sums over systems, and the same choices.
 """
 
 from __future__ import annotations
@@ -192,20 +192,19 @@ def test_invalid_arguments_are_refused_on_both_paths(monkeypatch):
                                                 horizon=1)
 
 
-def test_the_kernel_records_the_digest_of_the_stages_it_links():
-    """numba's cache of the criterion's kernel notices edits of ``criterion.py`` only, not
-    of the stages it inlines from ``kernels.py``: the recorded digest must be the file's
-    (updating it edits ``criterion.py``), and a stale one is refused."""
-    from commsched._fast import criterion
-    assert criterion.linked_sources_digest() == criterion.LINKED_SOURCES_DIGEST, (
-        f"set LINKED_SOURCES_DIGEST in commsched/_fast/criterion.py to "
-        f"{criterion.linked_sources_digest()!r}")
+def test_the_batch_runs_on_the_engines_own_kernels(monkeypatch):
+    """No kernel of its own: the criterion's batch is the compiled engine's small-fleet
+    kernel, one chunk of runs per model."""
+    import commsched._fast as fast
+    assert not hasattr(fast, "criterion")
+    calls = []
+    original = driver.simulate_models
 
+    def counting(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return original(*args, **kwargs)
 
-def test_a_kernel_older_than_its_stages_is_refused(monkeypatch):
-    from commsched._fast import criterion
-    monkeypatch.setattr(criterion, "_linked_checked", [False])
-    monkeypatch.setattr(criterion, "LINKED_SOURCES_DIGEST", "0" * 64)
-    models = _models(4, 1, 8, 2, shared=True, noise="isotropic", with_mean=False)
-    with pytest.raises(RuntimeError, match="LINKED_SOURCES_DIGEST in criterion.py"):
-        _batch(models, 0.1, 2, 2, "noise", monkeypatch, "compiled")
+    monkeypatch.setattr(driver, "simulate_models", counting)
+    models = _models(4, 3, 8, 2, shared=True, noise="isotropic", with_mean=False)
+    _batch(models, 0.1, 2, 2, "noise", monkeypatch, "compiled")
+    assert calls == [3]

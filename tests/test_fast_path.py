@@ -57,12 +57,12 @@ def test_compiled_engine_is_available_where_numba_is_installed():
 def test_inlined_generator_is_numpys_stream_bit_for_bit(seed):
     """The kernels' SFC64 + ziggurat gives ``Generator(SFC64).standard_normal``'s numbers,
     including the rare wedge and tail branches, and leaves the same state behind."""
-    from commsched._fast import kernels
+    from commsched._fast import rng
     generator = np.random.Generator(np.random.SFC64(seed))
     state = np.array(generator.bit_generator.state["state"]["state"], dtype=np.uint64)
     count = 1_000_000
     ours = np.empty(count)
-    kernels.standard_normals(state, ours)
+    rng.standard_normals(state, ours)
     theirs = generator.standard_normal(count)
     assert np.abs(theirs).max() > 3.6541528853610088          # the tail branch was taken
     np.testing.assert_array_equal(ours.view(np.uint64), theirs.view(np.uint64))
@@ -347,7 +347,7 @@ def test_backend_validation_and_what_the_compiled_engine_refuses():
 def test_auto_falls_back_to_numpy_without_numba(monkeypatch):
     fleet, policies, runs, steps = _case("generic-n")
     expected = simulate(fleet, policies, runs=runs, steps=steps, seed=2, backend="numpy")
-    monkeypatch.setattr(driver, "_kernels", None)
+    monkeypatch.setattr(driver, "_imported", [False])
     monkeypatch.setattr(driver, "_import_error", ImportError("No module named 'numba'"))
 
     def refuse(*args, **kwargs):
@@ -419,22 +419,31 @@ def test_benchmark_quick_mode_runs(tmp_path):
     assert "| the same without the detectors |" in tables
 
 
-@needs_numba
-def test_kernels_record_the_digest_of_the_stages_they_link():
-    """numba's cache of the kernels notices edits of ``kernels.py`` only, not of the
-    detectors' stages it inlines from ``detection.py``: the recorded digest must be the
-    file's (updating it edits ``kernels.py``), and the driver refuses a stale one."""
-    from commsched._fast import kernels
-    assert kernels.linked_sources_digest() == kernels.LINKED_SOURCES_DIGEST, (
-        f"set LINKED_SOURCES_DIGEST in commsched/_fast/kernels.py to "
-        f"{kernels.linked_sources_digest()!r}")
+def test_the_kernels_cache_covers_every_source_they_inline():
+    """numba's cache notices edits of a kernel's own file only: the written kernels live in
+    a folder named after the digest of every source they may inline, so an edit of a stage
+    (or of a constant taken from outside the package) gives kernels compiled anew."""
+    from commsched._fast import specialise
+    names = {path.name for path in specialise.linked_sources()}
+    for module in ("stages.py", "selection.py", "rng.py", "detection.py", "codes.py",
+                   "records.py", "sweep.py", "replicates.py", "blocks.py", "flags.py",
+                   "channels.py", "shapes.py"):
+        assert module in names, module
+    assert "driver.py" not in names and "engine.py" not in names
 
 
-@needs_numba
-def test_driver_refuses_kernels_older_than_their_stages(monkeypatch):
-    from commsched._fast import kernels
-    monkeypatch.setattr(driver, "_linked_checked", [False])
-    monkeypatch.setattr(kernels, "LINKED_SOURCES_DIGEST", "0" * 64)
-    with pytest.raises(RuntimeError, match="LINKED_SOURCES_DIGEST"):
-        simulate(LinearFleet(np.eye(2) * 0.5, systems=4), [RoundRobin(1, 0.0)], runs=1,
-                 steps=2, backend="numba")
+def test_an_edited_source_gives_another_digest(tmp_path):
+    from commsched._fast import specialise
+    sources = specialise.linked_sources()
+    copies = []
+    for path in sources:
+        copy = tmp_path / path.relative_to(sources[0].parents[2])
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        copy.write_bytes(path.read_bytes())
+        copies.append(copy)
+    root = tmp_path / "commsched"
+    before = specialise.digest(copies, root)
+    assert before == specialise.sources_digest()
+    stage = next(c for c in copies if c.name == "stages.py")
+    stage.write_bytes(stage.read_bytes() + b"\n# an edit\n")
+    assert specialise.digest(copies, root) != before

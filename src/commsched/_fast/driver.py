@@ -359,7 +359,7 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 def _prepare(kernel: Any, arguments: tuple, configuration: Configuration) -> None:
     """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
     and tell the user, once, when that means compiling and how long it took."""
-    if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
+    if getattr(kernel, "overloads", True):      # (not .signatures: a list built, types hashed, each call)
         return
     from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
@@ -594,7 +594,7 @@ def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
-    M, N, n = A.shape[0], A.shape[2], A.shape[3]
+    M, N, n = A.shape[0], mean.shape[1], A.shape[3]
     P, runs = len(lowered), M * replicates
     plan = Plan(lowered, keys, steps)
     schedule = plan.schedule(P, runs)

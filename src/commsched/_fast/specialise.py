@@ -31,9 +31,10 @@ import tempfile
 from functools import cache
 from pathlib import Path
 from types import ModuleType
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-__all__ = ["Configuration", "cache_root", "cached", "kernels", "linked_sources",
+__all__ = ["Configuration", "cache_root", "cached", "digest", "kernels", "linked_sources",
            "sources_digest"]
 
 _FAST = Path(__file__).resolve().parent
@@ -166,16 +167,22 @@ def linked_sources() -> tuple[Path, ...]:
     return tuple(sorted(seen))
 
 
+def digest(paths: Sequence[Path], root: Path) -> str:
+    """The SHA-256 of the files ``paths`` (their names relative to ``root`` and their
+    contents, line ends as ``\\n``)."""
+    hashed = hashlib.sha256()
+    for path in paths:
+        hashed.update(str(path.relative_to(root)).replace(os.sep, "/").encode())
+        hashed.update(b"\0")
+        hashed.update(path.read_bytes().replace(b"\r\n", b"\n"))
+        hashed.update(b"\0")
+    return hashed.hexdigest()
+
+
 @cache
 def sources_digest() -> str:
-    """The SHA-256 of :func:`linked_sources` (names and contents, line ends as ``\\n``)."""
-    digest = hashlib.sha256()
-    for path in linked_sources():
-        digest.update(str(path.relative_to(_PACKAGE)).replace(os.sep, "/").encode())
-        digest.update(b"\0")
-        digest.update(path.read_bytes().replace(b"\r\n", b"\n"))
-        digest.update(b"\0")
-    return digest.hexdigest()
+    """The SHA-256 of :func:`linked_sources` (:func:`digest`)."""
+    return digest(linked_sources(), _PACKAGE)
 
 
 # -- the written packages ------------------------------------------------------------------
