@@ -40,7 +40,7 @@ from numba import njit
 from .stages import matrix4
 
 
-@njit(inline="always")
+@njit
 def consume_announcement(p, r, i, delivered, pending):
     """Whether a delivered message of system ``i`` carries its state: not while model
     parts are pending (``pending > 0``, one consumed); a pending ``-1`` rides along."""
@@ -55,7 +55,7 @@ def consume_announcement(p, r, i, delivered, pending):
     return True
 
 
-@njit(inline="always")
+@njit
 def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, est_id,
                          est_flag, pool_A, A0, states, corr):
     """Write ``(A(k) - A_model)(x(k) - (1 - d) e(k))`` into ``corr`` for an estimator whose
@@ -87,7 +87,7 @@ def estimator_correction(p, r, i, error, state_delivered, reset_zero, A, a, est_
     return True
 
 
-@njit(inline="always")
+@njit
 def apply_correction(p, r, i, error, corr):
     """``e += corr`` after the kernel's update; returns the new squared norm."""
     n = error.shape[3]

@@ -132,7 +132,7 @@ def copy_residuals(given, source, k, run, lo, hi, buffer):
 
 # -- reset and propagate -------------------------------------------------------------------
 
-@njit(inline="always")
+@njit
 def advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
     """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[:, row]``; return the
     new squared norm."""
@@ -160,41 +160,33 @@ def advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
 # same operations in the same order.
 
 @njit(inline="always")
-def advance4(error, p, r, i, M, buffer, row, delivered, reset_zero, blend):
-    """:func:`advance` for ``n = 4`` with ``A`` as :func:`matrix4`'s ``M``. ``blend``
-    computes the prediction for every system and selects (no branch): for deliveries
-    scattered at random, such as a top-K's."""
+def propagate4(M, e0, e1, e2, e3, b0, b1, b2, b3, delivered, reset_zero, blend):
+    """:func:`advance` for ``n = 4`` on values in registers: the error ``e``, the residual
+    ``b``, ``A`` as :func:`matrix4`'s ``M``; returns the new error. ``blend`` computes the
+    prediction for every system and selects (no branch): for deliveries scattered at
+    random, such as a top-K's.
+
+    Scalars in and out, no arrays: an array handed to an inlined function inside a loop
+    costs an atomic reference count per call where the function branches (numba's pruning
+    of reference counts does not see through it), which made the loop twice as slow and
+    kept a second thread from helping (both threads counting on one cache line)."""
     if blend:
-        e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
-            error[p, r, i, 3]
-        b0, b1, b2, b3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
         y0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + b0
         y1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + b1
         y2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + b2
         y3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + b3
         if reset_zero:
             b0 = b1 = b2 = b3 = 0.0
-        x0 = b0 if delivered else y0
-        x1 = b1 if delivered else y1
-        x2 = b2 if delivered else y2
-        x3 = b3 if delivered else y3
-    elif delivered:
+        return (b0 if delivered else y0, b1 if delivered else y1,
+                b2 if delivered else y2, b3 if delivered else y3)
+    if delivered:
         if reset_zero:
-            x0 = x1 = x2 = x3 = 0.0
-        else:
-            x0, x1, x2, x3 = buffer[0, row], buffer[1, row], buffer[2, row], buffer[3, row]
-    else:
-        e0, e1, e2, e3 = error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2], \
-            error[p, r, i, 3]
-        x0 = M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + buffer[0, row]
-        x1 = M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + buffer[1, row]
-        x2 = M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + buffer[2, row]
-        x3 = M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + buffer[3, row]
-    error[p, r, i, 0] = x0
-    error[p, r, i, 1] = x1
-    error[p, r, i, 2] = x2
-    error[p, r, i, 3] = x3
-    return x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
+            return 0.0, 0.0, 0.0, 0.0
+        return b0, b1, b2, b3
+    return (M[0] * e0 + M[1] * e1 + M[2] * e2 + M[3] * e3 + b0,
+            M[4] * e0 + M[5] * e1 + M[6] * e2 + M[7] * e3 + b1,
+            M[8] * e0 + M[9] * e1 + M[10] * e2 + M[11] * e3 + b2,
+            M[12] * e0 + M[13] * e1 + M[14] * e2 + M[15] * e3 + b3)
 
 
 # -- the scheduler -------------------------------------------------------------------------
@@ -218,18 +210,23 @@ def cyclic_decision(k, index, lo, schedule):
     return RANGES, 0, row_stop, walk
 
 
+@njit
+def walk_ranges(i, cursor, high, range_low, range_high):
+    """A cyclic row of several ranges: whether system ``i`` is in one, walking ``cursor``
+    on from the range it stood at (a call of its own: it reads arrays, see
+    :func:`propagate4`)."""
+    while cursor < high and i >= range_high[cursor]:
+        cursor += 1
+    return cursor < high and i >= range_low[cursor], cursor
+
+
 @njit(inline="always")
-def holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, range_high,
-               ranges, top_k):
-    """Whether system ``i`` holds a slot; returns ``(slot, cursor)``. ``cursor`` counts the
-    ties taken so far (threshold) or walks the row's ranges (cyclic table). ``ranges`` and
-    ``top_k``: whether the configuration has cyclic rows of several ranges, top-K shapes."""
+def holds_slot(mode, i, low, high, v, threshold, quota, cursor, top_k):
+    """Whether system ``i`` holds a slot under a window, a threshold or everyone (a row of
+    several ranges: :func:`walk_ranges`); returns ``(slot, cursor)``, ``cursor`` counting
+    the ties taken so far. ``top_k``: whether the configuration has top-K shapes."""
     if mode == WINDOW:
         return low <= i < high, cursor
-    if ranges and mode == RANGES:
-        while cursor < high and i >= range_high[cursor]:
-            cursor += 1
-        return cursor < high and i >= range_low[cursor], cursor
     if top_k and mode == THRESHOLD:
         # Without branches: with many ties at the threshold (ages) they mispredict.
         tie = (v == threshold) & (cursor < quota)
@@ -237,7 +234,7 @@ def holds_slot(mode, i, low, high, v, threshold, quota, cursor, range_low, range
     return mode == EVERYONE, cursor
 
 
-@njit(inline="always")
+@njit
 def remember(p, r, i, delivered, age, score, next_score, next_index, lookup):
     """Age after the step's delivery, and the score the next step ranks by."""
     a = 1 if delivered else age[p, r, i] + 1
@@ -283,7 +280,7 @@ def is_cyclic(plan, row, k):
 
 # -- contention and the channel ------------------------------------------------------------
 
-@njit(inline="always")
+@njit
 def access(k, r, i, runs, systems, keys, access_q, channels):
     """Random access for a triggered system: whether it sends, and on which channel."""
     # Every uniform is below 1: with q = 1 the draw need not be made.
@@ -306,7 +303,7 @@ def contend(p, r, lo, hi, k, squared, delta, access_q, channels, keys, counts):
                 counts[where] = min(counts[where] + 1, 2)
 
 
-@njit(inline="always")
+@njit
 def delivered_by(transmit, channel, k, r, i, runs, systems, independent, markov):
     """The channel stage for one message: whether it arrives. ``independent`` and
     ``markov``: whether the configuration has those channels."""
@@ -324,7 +321,7 @@ def delivered_by(transmit, channel, k, r, i, runs, systems, independent, markov)
     return transmit
 
 
-@njit(inline="always")
+@njit
 def move_medium(k, r, lo, hi, channel, runs, systems):
     """The Markov medium of systems ``lo .. hi - 1`` of run ``r`` moves on to step k + 1."""
     params, medium, keys = channel.params, channel.medium, channel.keys

@@ -6,8 +6,12 @@ channel (contention, then loss), then reset and propagate
 .. math:: e_i(k+1) = A_i\\,(1 - d_i(k))\\,e_i(k) + v_i(k)
 
 with ``d_i(k)`` the delivered messages (or the zero reset), and with the new squared error
-in hand what step ``k + 1`` needs (:func:`look_ahead`). Each stage is present only where
-the configuration (:mod:`.flags`) has it.
+in hand what step ``k + 1`` needs (the look-ahead). Each stage is present only where the
+configuration (:mod:`.flags`) has it.
+
+Inside the loop over systems, inlined stages take and return numbers only; a stage that
+reads arrays is either written out in the loop or a call of its own
+(:func:`commsched._fast.stages.propagate4` says why).
 """
 
 from __future__ import annotations
@@ -15,7 +19,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from commsched._fast.codes import CHANNEL_MARKOV, CONTEND, SCORE_RANDOM, SCORE_SQUARED, THRESHOLD
+from commsched._fast.codes import (
+    CHANNEL_MARKOV,
+    CONTEND,
+    RANGES as RANGES_MODE,
+    SCORE_RANDOM,
+    SCORE_SQUARED,
+    THRESHOLD,
+)
 from commsched._fast.detection import (
     apply_correction,
     consume_announcement,
@@ -27,13 +38,14 @@ from commsched._fast.selection import FUSED_FIELDS, SPARE_SLOTS, WINDOW_BUCKETS,
 from commsched._fast.stages import (
     access,
     advance,
-    advance4,
     delivered_by,
     holds_slot,
     matrix4,
     move_medium,
     priority_key,
+    propagate4,
     remember,
+    walk_ranges,
 )
 
 from .flags import (
@@ -52,47 +64,6 @@ from .flags import (
 
 
 @njit(inline="always")
-def look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused, candidates, next_counts,
-               choice, lo, nan, above, inside, blocks):
-    """What step ``k + 1`` needs of system ``i``, done while its new squared error ``s`` is
-    in hand: its random-priority key; on a large fleet (``blocks``) its place relative to
-    the look-ahead window of the top-K selection (NaN, above the window, or inside it:
-    counted in its sub-bucket and kept as a candidate), and its random-access message,
-    counted on its channel (saturating at 2: one message or a collision), with its channel
-    (-1: none) in ``choice``."""
-    if RANDOM_PRIORITY and ahead.score == SCORE_RANDOM:
-        score[p, r, i] = priority_key(s, ahead.exponential[i - lo])
-    if blocks and TOP_K and ahead.fuse:
-        v = s if ahead.score == SCORE_SQUARED else score[p, r, i]
-        nan += v != v
-        above += v > ahead.high
-        if ahead.dense:
-            within = (v >= ahead.low) & (v <= ahead.high)
-            place = min(np.int64((v - ahead.low) * ahead.scale if within else 0.0),
-                        WINDOW_BUCKETS - 1)
-            fused[ahead.block, p, r,
-                  FUSED_FIELDS + (place if within
-                                  else WINDOW_BUCKETS + (i & (SPARE_SLOTS - 1)))] += 1
-            candidates[p, r, lo + inside] = v       # kept only if inside moves on
-            inside += within
-        elif v >= ahead.low and v <= ahead.high:
-            fused[ahead.block, p, r,
-                  FUSED_FIELDS + window_bucket(v, ahead.low, ahead.scale)] += 1
-            candidates[p, r, lo + inside] = v
-            inside += 1
-    if blocks and RANDOM_ACCESS and ahead.count_access:
-        where = -1
-        if s >= ahead.delta:
-            sends, picked = access(k + 1, r, i, squared.shape[1], squared.shape[2], keys,
-                                   ahead.access_probability, ahead.channels)
-            if sends:
-                where = picked
-                next_counts[picked] = min(next_counts[picked] + 1, 2)
-        choice[p, r, i] = where
-    return nan, above, inside
-
-
-@njit(inline="always")
 def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel, memory,
           accumulators, g, options, x, counts, fused, candidates, next_counts, choice,
           detection, estimation, correction, blocks):
@@ -104,7 +75,9 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
     (n, hi - lo) the residuals, ``g`` the group whose accumulators it adds to. ``counts``
     are the random-access messages per channel of the step; ``fused``, ``candidates``,
     ``next_counts`` and ``choice`` what a large fleet's pass (``blocks``) counts for the
-    next step (:func:`look_ahead`). Returns the sum of the recorded costs (left to right),
+    next step (the look-ahead: a random-priority key; on a large fleet the place of each
+    new value relative to the top-K's look-ahead window and the next step's random-access
+    messages per channel, saturating at 2). Returns the sum of the recorded costs (left to right),
     the transmissions, the deliveries, the collisions, and the look-ahead counts (NaN,
     above the window, inside it).
     """
@@ -118,6 +91,11 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
     mode, low, high, cursor = decision.mode, decision.low, decision.high, decision.cursor
     threshold, quota, delta = decision.threshold, decision.quota, decision.delta
     ranking = decision.ranking
+    next_score, exponential = ahead.score, ahead.exponential
+    fusing, dense, block = ahead.fuse, ahead.dense, ahead.block
+    window_low, window_high, window_scale = ahead.low, ahead.high, ahead.scale
+    count_access, next_delta = ahead.count_access, ahead.delta
+    next_access, next_channels = ahead.access_probability, ahead.channels
     if DETECTING:
         pending = detection.pending
         est_model, est_flag = estimation.model, estimation.flag
@@ -155,8 +133,11 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
             v = s
             if SCORED and ranking:
                 v = score[p, r, i]
-            slot, cursor = holds_slot(mode, i, low, high, v, threshold, quota, cursor,
-                                      range_low, range_high, RANGES, TOP_K)
+            if RANGES and mode == RANGES_MODE:
+                slot, cursor = walk_ranges(i, cursor, high, range_low, range_high)
+            else:
+                slot, cursor = holds_slot(mode, i, low, high, v, threshold, quota, cursor,
+                                          TOP_K)
             transmit = slot & (s >= delta)
         delivered = transmit and not collided
         if LOSSY:
@@ -167,7 +148,7 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
         if DETECTING:
             carries_state = consume_announcement(p, r, i, delivered, pending)
         if AGES:
-            remember(p, r, i, carries_state, age, score, ahead.score, ahead.index, lookup)
+            remember(p, r, i, carries_state, age, score, next_score, ahead.index, lookup)
         total += s
         sent += transmit
         got += delivered
@@ -181,16 +162,57 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
         if STATE_DIM_4:
             if not shared:
                 M = matrix4(A, i)
-            s = advance4(error, p, r, i, M, buffer, i - lo, carries_state, reset_zero, blend)
+            x0, x1, x2, x3 = propagate4(
+                M, error[p, r, i, 0], error[p, r, i, 1], error[p, r, i, 2],
+                error[p, r, i, 3], buffer[0, i - lo], buffer[1, i - lo], buffer[2, i - lo],
+                buffer[3, i - lo], carries_state, reset_zero, blend)
+            error[p, r, i, 0] = x0
+            error[p, r, i, 1] = x1
+            error[p, r, i, 2] = x2
+            error[p, r, i, 3] = x3
+            s = x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
         else:
             s = advance(error, p, r, i, A, 0 if shared else i, buffer, i - lo, carries_state,
                         reset_zero, x)
         if DETECTING and corrected:
             s = apply_correction(p, r, i, error, correction)
         squared[p, r, i] = s
-        nan, above, inside = look_ahead(p, r, i, k, s, ahead, keys, squared, score, fused,
-                                        candidates, next_counts, choice, lo, nan, above,
-                                        inside, blocks)
+        # What step k + 1 needs of system i, done while its new squared error is in hand
+        # (written out here, not in a function of its own: see stages.propagate4).
+        if RANDOM_PRIORITY and next_score == SCORE_RANDOM:
+            score[p, r, i] = priority_key(s, exponential[i - lo])
+        if blocks and TOP_K and fusing:
+            # Its place relative to the look-ahead window of the top-K selection: NaN,
+            # above the window, or inside it (counted in its sub-bucket, kept as a
+            # candidate).
+            v = s if next_score == SCORE_SQUARED else score[p, r, i]
+            nan += v != v
+            above += v > window_high
+            if dense:
+                within = (v >= window_low) & (v <= window_high)
+                place = min(np.int64((v - window_low) * window_scale if within else 0.0),
+                            WINDOW_BUCKETS - 1)
+                fused[block, p, r,
+                      FUSED_FIELDS + (place if within
+                                      else WINDOW_BUCKETS + (i & (SPARE_SLOTS - 1)))] += 1
+                candidates[p, r, lo + inside] = v       # kept only if inside moves on
+                inside += within
+            elif v >= window_low and v <= window_high:
+                fused[block, p, r,
+                      FUSED_FIELDS + window_bucket(v, window_low, window_scale)] += 1
+                candidates[p, r, lo + inside] = v
+                inside += 1
+        if blocks and RANDOM_ACCESS and count_access:
+            # Its random-access message of step k + 1, counted on its channel (saturating
+            # at 2: one message or a collision), and its channel (-1: none).
+            where = -1
+            if s >= next_delta:
+                sends, picked = access(k + 1, r, i, runs, systems, keys, next_access,
+                                       next_channels)
+                if sends:
+                    where = picked
+                    next_counts[picked] = min(next_counts[picked] + 1, 2)
+            choice[p, r, i] = where
     return total, sent, got, hit, nan, above, inside
 
 
