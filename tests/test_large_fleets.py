@@ -144,6 +144,36 @@ def test_the_smaller_fleet_estimates_what_the_whole_fleet_gives():
         assert abs(a["mean"] - b["mean"]) < tolerance, (scheme, a, b)
 
 
+def test_the_adaptive_policy_simulates_its_criterion_on_the_smaller_fleet(monkeypatch):
+    """The adaptive policy with its default candidates takes the criterion's smaller fleet
+    (a budget made small here, so that a fleet of 200 alike systems is large); given
+    other candidates, it simulates the whole fleet."""
+    monkeypatch.setattr(criteria, "_CRITERION_BUDGET", 400)
+    monkeypatch.setattr(criteria, "_REDUCED_SYSTEMS", 20)
+    monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")
+    fleet = cs.LinearFleet(_stable(), covariance=0.01, systems=200,
+                           changes=[cs.Change(step=5, variance=0.2)])
+    sizes = []
+    original = cs.engine.simulate
+
+    def counting(plant, *args, **kwargs):
+        sizes.append(plant.systems)
+        return original(plant, *args, **kwargs)
+
+    monkeypatch.setattr(cs.engine, "simulate", counting)
+    policy = cs.Adaptive(50, 20, 0.1, horizon=20, runs=2)
+    result = original(fleet, [policy], runs=1, steps=10, seed=4)
+    decisions = result.policy_details[0]["decisions"]
+    assert sizes == [20, 20]                  # step 0 and the change: the smaller fleet
+    assert [d["details"]["systems"] for d in decisions] == [20, 20]
+    assert decisions[0]["details"]["slots_periodic"] == 5
+    sizes.clear()
+    other = cs.Adaptive(50, 20, 0.1, horizon=20, runs=2,
+                        candidates=["round-robin", "max-age"])
+    original(fleet, [other], runs=1, steps=10, seed=4)
+    assert sizes == [200, 200]
+
+
 # -- progress --------------------------------------------------------------------------
 
 def test_progress_lines_without_a_terminal():

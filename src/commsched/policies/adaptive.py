@@ -197,10 +197,14 @@ class Adaptive(ShapedPolicy):
                                            self.variant)
             chosen = self.round_robin if kind == "round-robin" else self.predictive
             return chosen.name, values
+        # The paper's pair with its defaults is the criterion's own pair, which a large
+        # fleet of alike systems simulates on a smaller fleet of the same make-up; other
+        # candidates keep their slots and are simulated on the whole fleet.
+        schemes = None if self.default_candidates else self.candidates
         return simulation_criterion(parameters, self.delta, *self.network_slots,
                                     horizon=self.horizon, runs=self.criterion_runs,
                                     objective=self.objective, seed=seed, channel=channel,
-                                    reset=reset, schemes=self.candidates)
+                                    reset=reset, schemes=schemes)
 
     def init(self, context: PolicyContext) -> AdaptiveState:
         decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
