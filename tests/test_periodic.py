@@ -14,6 +14,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import small_scenario
 from scipy.linalg import solve_discrete_lyapunov
 
 import commsched as cs
@@ -21,13 +22,13 @@ from commsched import bounds
 from commsched.cli import main
 from commsched.errors import ConfigError
 from commsched.policies import (
-    Adaptive,
     CyclicTable,
     OptimisedPeriodic,
     RoundRobin,
     make_policy,
     optimise_schedule,
 )
+from commsched.policies.adaptive import Adaptive
 from commsched.policies.periodic import default_cycle
 
 
@@ -174,7 +175,7 @@ def test_unstable_systems_get_slots_and_a_quiet_one_may_get_none():
     covariance = np.stack([np.eye(2), np.eye(2), 1e-4 * np.eye(2), np.eye(2)])
     schedule = optimise_schedule(A, covariance, 1, cycle=8)
     assert np.all(np.isfinite(schedule.system_costs))
-    slots = np.bincount(bounds._table_slots(schedule.table)[0], minlength=4)
+    slots = np.bincount(bounds.table_slots(schedule.table)[0], minlength=4)
     assert slots[0] >= slots[1] >= 1 and slots[3] >= 1
     assert slots[2] == 0                # its stationary error is below one step of the others
     # With too short a cycle for every unstable system, the cost is infinite, not an error.
@@ -261,27 +262,10 @@ def test_default_cycle_and_bad_options():
         make_policy("optimised-periodic", cycle=2.5, **common)
 
 
-_SCENARIO = """
-[scenario]
-systems = 8
-state_dim = 2
-steps = 60
-runs = 20
-seed = 3
-delta = 0.0
-[dynamics]
-kind = "matrices"
-A = [[0.9, 0.1], [0.0, 0.8]]
-[noise]
-variance = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 1.0]
-[[change]]
-step = 30
-systems = [0]
-variance = 1.0
-[network]
-slots_periodic = 2
-slots_predictive = 1
-"""
+_SCENARIO = small_scenario(
+    systems=8, seed=3, delta=0.0,
+    noise={"variance": [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 1.0]},
+    changes=[{"step": 30, "systems": [0], "variance": 1.0}])
 
 
 def test_run_and_advise_report_the_schedule(tmp_path, capsys):

@@ -16,6 +16,7 @@ and leaves the plant's own memory out (``plant_estimated`` is False).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -26,7 +27,16 @@ from typing import Any
 
 import numpy as np
 
+from ._fast.driver import _GROUP_BYTES, _MAX_GROUPS
+from ._fast.layout import CHUNK_SYSTEMS, SMALL_FLEET
+from .criteria import criterion_runs, reduced_fleet
+from .detection import CHUNK_SLOTS, REGION_SYSTEMS, DetectionSettings
+from .engine import numpy_forced
 from .errors import ConfigError
+from .experiments.config import GaussianNoise, MatricesDynamics, RandomUniformDynamics
+from .experiments.scenario import build_policies
+from .policies.adaptive import Adaptive
+from .policies.base import detects_changes, reacts_to_models
 
 __all__ = ["Estimate", "ResourceError", "available_memory", "check", "estimate",
            "format_bytes", "measured_rate", "rate_key", "record_rate"]
@@ -64,7 +74,8 @@ def format_bytes(count: float) -> str:
     return f"{count / 1024:.3g} KiB"
 
 
-def _format_seconds(seconds: float) -> str:
+def format_seconds(seconds: float) -> str:
+    """A duration in words (``"under 1 s"``, ``"40 s"``, ``"3 min"``, ...)."""
     if seconds < 1:
         return "under 1 s"
     if seconds < 90:
@@ -130,7 +141,7 @@ def _resident() -> int:
         pages = int(Path("/proc/self/statm").read_text().split()[1])
         return pages * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
-        import resource
+        import resource  # POSIX only: loaded where /proc is missing
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
@@ -229,7 +240,7 @@ class Estimate:
         """One line: memory and time with where the rate comes from."""
         source = (f"measured here on {self.rate_measured}" if self.rate_measured
                   else "a cautious default until a run measures this machine")
-        time_ = _format_seconds(self.seconds)
+        time_ = format_seconds(self.seconds)
         time_ = time_ if time_.startswith("under") else f"about {time_}"
         return (f"estimated peak memory {format_bytes(self.memory)}, time {time_} "
                 f"({self.system_steps:.3g} system-steps at "
@@ -268,19 +279,17 @@ def rate_key(scenario: Any, engine: str) -> str:
 
 def _linear(scenario: Any) -> bool:
     """Whether the scenario's plant is a linear fleet (the built-in dynamics kinds)."""
-    from .experiments.config import MatricesDynamics, RandomUniformDynamics
     return isinstance(scenario.dynamics, (RandomUniformDynamics, MatricesDynamics))
 
 
 def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
-    numba, with ``COMMSCHED_BACKEND=numpy``, and with a policy that reacts to
+    numba, with ``COMMSCHED_BACKEND=numpy``, with gusts, and with a policy that reacts to
     re-identified models between steps (the compiled engine refuses those)."""
-    import importlib.util
 
-    from .engine import numpy_forced
-    from .policies.base import reacts_to_models
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
+        return "numpy"
+    if getattr(scenario, "gust", ()):
         return "numpy"
     if numpy_forced():
         return "numpy"
@@ -292,7 +301,6 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
 def _makeup(scenario: Any) -> list[dict[str, bool]]:
     """Per phase of a linear fleet: which parts of its model are per system, and which are
     new arrays in that phase (``new_A``, ``new_covariance``, ``new_mean``)."""
-    from .experiments.config import GaussianNoise, MatricesDynamics
     dynamics, noise = scenario.dynamics, scenario.noise
     settings = scenario.scenario
     shared = (np.ndim(dynamics.A) == 2) if isinstance(dynamics, MatricesDynamics) \
@@ -335,15 +343,13 @@ def _makeup(scenario: Any) -> list[dict[str, bool]]:
 
 def _engine_bytes(engine: str, policies: int, runs: int, systems: int, state_dim: int,
                   steps: int, phases: int, per_system: bool, traces: bool,
-                  ranks_age: bool) -> tuple[int, int]:
+                  score_bytes: int) -> tuple[int, int]:
     """``(state, per-system statistics)`` bytes of one simulation."""
     P, R, N, n, T = policies, runs, systems, state_dim, steps
     cells = P * R * N
     per_system_bytes = 8 * P * T * N * (3 if per_system else 0)  # sums, their total, mean
     if engine == "numba":
-        from ._fast.driver import _GROUP_BYTES, _MAX_GROUPS
-        from ._fast.layout import CHUNK_SYSTEMS, SMALL_FLEET
-        state = 8 * cells * (n + 1) + (16 * cells if ranks_age else 0)
+        state = 8 * cells * (n + 1) + score_bytes * cells
         if N <= SMALL_FLEET:
             chunks = math.ceil(R / max(1, CHUNK_SYSTEMS // N))
             group = 8 * P * (4 * T + phases * N + (T * N if per_system else 0))
@@ -369,7 +375,6 @@ def _detection_bytes(scenario: Any, engine: str, policies: int, runs: int, syste
     expected share of sensors collecting one, at least a chunk of slots per region of
     sensors, arrays that double as they grow); and the numpy engine's temporaries of the
     detectors' step."""
-    from .detection import CHUNK_SLOTS, REGION_SYSTEMS, DetectionSettings
     settings = (scenario.detection.build() if scenario.detection is not None
                 else DetectionSettings())
     P, R, N, n = policies, runs, systems, state_dim
@@ -411,10 +416,6 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     report : bool
         Count a per-system report (``advise``: one record per system and phase).
     """
-    from .criteria import criterion_runs, reduced_fleet
-    from .experiments.scenario import build_policies
-    from .policies.adaptive import Adaptive
-    from .policies.base import detects_changes
 
     settings = scenario.scenario
     N, n, T = settings.systems, settings.state_dim, settings.steps
@@ -425,7 +426,9 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     engine = _engine(scenario, traces, policies)
     linear = _linear(scenario)
     phases = 1 + len(scenario.change_steps)
-    ranks_age = any(p.kind in ("max-age", "whittle") for p in scenario.policy)
+    # What the policies' scores keep per run and system (Policy.memory): the compiled engine
+    # holds one array for all policies when any of them needs it.
+    score_bytes = max((policy.memory for policy in policies), default=0)
 
     # The plant's model: per phase, the per-system parts (a shared part is one copy).
     plant = 0
@@ -460,13 +463,13 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
                          if alike else (N, 0, 0))
         criterion_r = criterion_runs(systems, given_runs)
         state, _ = _engine_bytes(engine, 2, criterion_r, systems, n, horizon, 2,
-                                 False, False, False)
+                                 False, False, 0)
         own_plant = 0 if alike else 3 * matrix + vector
         criterion_peak = max(criterion_peak, state + own_plant)
         criterion_steps += decisions * 2 * criterion_r * systems * horizon
 
     main_state, per_system_bytes = (_engine_bytes(engine, P, R, N, n, T, phases, per_system,
-                                                  traces, ranks_age)
+                                                  traces, score_bytes)
                                     if simulation else (0, 0))
     detecting = any(detects_changes(p) for p in policies)
     detection_bytes = (_detection_bytes(scenario, engine, P, R, N, n)
@@ -540,5 +543,5 @@ def check(estimate: Estimate, *, available: int | None = None, what: str = "the 
     raise ResourceError(
         f"{what} needs about {format_bytes(estimate.memory)} of memory, but "
         f"{format_bytes(available)} are available (estimated before allocating anything; "
-        f"time {_format_seconds(estimate.seconds)} at {estimate.rate:.2g} system-steps/s); "
+        f"time {format_seconds(estimate.seconds)} at {estimate.rate:.2g} system-steps/s); "
         f"reduce {listed}")

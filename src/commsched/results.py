@@ -14,6 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from . import progress
+from .plotting import plot_mean_squared_error, save_figure
+from .version import __version__
+
 __all__ = ["SimulationResult", "confidence_interval", "load"]
 
 SUMMARY_FILE = "summary.json"
@@ -24,7 +28,8 @@ _COMPRESS_BYTES = 8 << 20
 
 
 def _t_quantile(runs: int) -> float:
-    # scipy.special is a third of scipy.stats's import time, and this is all we need of it.
+    # scipy.special loads on the first interval (``import commsched`` does not load scipy);
+    # it is a third of scipy.stats's import time, and this is all we need of it.
     from scipy.special import stdtrit
     return float(stdtrit(runs - 1, 0.975)) if runs > 1 else math.nan
 
@@ -36,14 +41,14 @@ def confidence_interval(mean: np.ndarray, std: np.ndarray,
     return mean - half, mean + half
 
 
-def _clean(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Make ``value`` JSON-serialisable: numpy scalars and arrays, NaN/inf as null."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer,)):
@@ -106,6 +111,19 @@ class SimulationResult:
         The sensors' detection per run (:meth:`commsched.detection.DetectionRun.per_run`):
         each declared change's delays, (R, M) with NaN where a system was not detected,
         and the false alarms per 1000 tested system-steps, (R,). Not saved.
+    gusts : list of dict, optional
+        The simulation's gusts (step, stop, duration, scale, count or systems, mean); None
+        without gusts.
+    run_step_mean : ndarray, shape (P, R, T), optional
+        Per run, the mean over systems of ``||e_i(k)||^2`` at each step (kept with gusts).
+    gust_ages : tuple of ndarray, optional
+        Per gust, shape (P, A): the system-steps of the gust (over all runs) by the age of
+        the system's information at the step. Not saved.
+    stale_age : int, optional
+        The round-robin cycle ``ceil(N / K_per)``: information older than this is stale.
+    gust_report : list of dict, optional
+        The ``gusts`` block of a loaded ``summary.json`` (:meth:`gust_statistics` of the
+        saved result).
     """
 
     policies: tuple[str, ...]
@@ -130,6 +148,11 @@ class SimulationResult:
     engine_note: str | None = None
     detection: dict | None = None
     detection_per_run: dict | None = None
+    gusts: list | None = None
+    run_step_mean: np.ndarray | None = None
+    gust_ages: tuple | None = None
+    stale_age: int | None = None
+    gust_report: list | None = None
 
     # -- derived statistics -------------------------------------------------------------
     @property
@@ -190,6 +213,70 @@ class SimulationResult:
             })
         return out
 
+    def gust_statistics(self, recovery: int | None = None) -> list[dict[str, Any]] | None:
+        """Per gust and policy: the mean squared error during the gust and over it and the
+        ``recovery`` steps after it (default: the gust's duration), each with its 95% CI
+        over runs; the level before it (the mean over the ``duration`` steps before the
+        gust, or fewer after a previous gust); the staleness (the largest age of any
+        system's information during the gust, and the share of system-steps with an age
+        above the round-robin cycle ``ceil(N / K_per)``); and the recovery time: the steps
+        after the gust until the mean error (over systems and runs) is back within 10% of
+        its level before it (None if it is not within the horizon, or there is no level
+        before a gust at step 0). None without gusts.
+
+        Parameters
+        ----------
+        recovery : int, optional
+            Steps after each gust in the second window.
+        """
+        if self.gusts is None:
+            return self.gust_report
+        out = []
+        previous_stop = 0
+        for index, gust in enumerate(self.gusts):
+            start, stop, duration = gust["step"], gust["stop"], gust["duration"]
+            after = duration if recovery is None else int(recovery)
+            end = min(stop + after, self.steps)
+            before_start = max(previous_stop, start - duration)
+            previous_stop = stop
+            entry: dict[str, Any] = {**gust, "recovery_window": end - stop, "policies": {}}
+            for p, name in enumerate(self.policies):
+                level = (float(self.mean[p, before_start:start].mean())
+                         if start > before_start else None)
+                recovered = None
+                if level is not None:
+                    within = np.flatnonzero(self.mean[p, stop:] <= 1.1 * level)
+                    recovered = int(within[0]) if within.size else None
+                stats: dict[str, Any] = {
+                    "mean_squared_error": self._window(p, start, stop),
+                    "with_recovery": self._window(p, start, end),
+                    "before": level,
+                    "recovery_steps": recovered}
+                if self.gust_ages is not None:
+                    histogram = self.gust_ages[index][p]
+                    ages = np.flatnonzero(histogram)
+                    total = histogram.sum()
+                    stats["max_age"] = int(ages[-1]) if ages.size else 0
+                    stats["stale_share"] = (float(histogram[self.stale_age + 1:].sum() / total)
+                                            if total else 0.0)
+                entry["policies"][name] = stats
+            if self.stale_age is not None:
+                entry["stale_age"] = self.stale_age
+            out.append(entry)
+        return out
+
+    def _window(self, policy: int, start: int, stop: int) -> dict[str, Any]:
+        """Mean over runs of each run's mean over steps ``start .. stop - 1`` and all
+        systems, with its 95% CI (from ``run_step_mean``)."""
+        if self.run_step_mean is None or stop <= start:
+            return {"mean": None, "ci95": [None, None]}
+        with np.errstate(invalid="ignore", over="ignore"):
+            per_run = self.run_step_mean[policy, :, start:stop].mean(axis=1)
+            mean = float(per_run.mean())
+            std = float(per_run.std(ddof=1)) if self.runs > 1 else math.nan
+        low, high = confidence_interval(mean, std, self.runs)
+        return {"mean": mean, "ci95": [float(low), float(high)]}
+
     @property
     def delivered_per_step(self) -> np.ndarray:
         """Mean number of delivered messages per step, shape (P, T)."""
@@ -214,7 +301,6 @@ class SimulationResult:
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``, JSON-ready."""
-        from . import __version__
         meta = dict(self.metadata)
         phase_extras = meta.pop("phases", None) or [{} for _ in self.phases]
         phases = [{**stats, **extra}
@@ -242,7 +328,10 @@ class SimulationResult:
         }
         if self.detection:
             summary["detection"] = self.detection
-        return _clean(summary)
+        gusts = self.gust_statistics()
+        if gusts is not None:
+            summary["gusts"] = gusts
+        return jsonable(summary)
 
     # -- tables ---------------------------------------------------------------------------
     def to_frame(self, per_system: bool = False):
@@ -255,6 +344,7 @@ class SimulationResult:
         the same meaning (the fleet's, repeated on each system's row), plus ``system`` and
         ``system_mean_squared_error`` (that system's mean over runs).
         """
+        # pandas loads only for a frame (``import commsched`` does not load it).
         import pandas as pd
         return pd.DataFrame(self._columns(per_system))
 
@@ -292,7 +382,6 @@ class SimulationResult:
         ``system`` and ``system_mean_squared_error``). The arrays are compressed while
         they are small (large per-system arrays of floats compress poorly and slowly).
         """
-        from . import progress
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         with progress.task("saving", 4 if figure else 3, unit="file") as advance:
@@ -308,7 +397,7 @@ class SimulationResult:
             advance(1)
             arrays = {name: getattr(self, name) for name in (
                 "mean", "std", "transmissions", "delivered", "collisions", "phase_run_mean",
-                "phase_system_mean", "system_mean", "diverged_step")
+                "phase_system_mean", "system_mean", "diverged_step", "run_step_mean")
                 if getattr(self, name) is not None}
             small = sum(a.nbytes for a in arrays.values()) <= _COMPRESS_BYTES
             (np.savez_compressed if small else np.savez)(directory / ARRAYS_FILE, **arrays)
@@ -316,7 +405,6 @@ class SimulationResult:
             (directory / SUMMARY_FILE).write_text(json.dumps(self.summary(), indent=2) + "\n")
             advance(1)
             if figure:
-                from .plotting import save_figure
                 save_figure(self, directory)
                 advance(1)
         return directory
@@ -324,7 +412,6 @@ class SimulationResult:
     def plot(self, ax=None, **kwargs):
         """Plot the mean squared error per step with 95% bands (see
         :func:`commsched.plotting.plot_mean_squared_error`)."""
-        from .plotting import plot_mean_squared_error
         return plot_mean_squared_error(self, ax=ax, **kwargs)
 
 
@@ -347,7 +434,7 @@ def load(directory: str | Path) -> SimulationResult:
     metadata = {k: v for k, v in summary.items() if k not in {
         "version", "runs", "steps", "policies", "phases", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step", "diverged",
-        "diverged_step", "policy_details", "detection"}}
+        "diverged_step", "policy_details", "detection", "gusts"}}
     metadata["phases"] = [{k: v for k, v in phase.items() if k not in {
         "start", "stop", "mean_squared_error", "worst_system", "transmissions_per_step",
         "delivered_per_step", "loss_rate", "collisions_per_step"}}
@@ -360,7 +447,8 @@ def load(directory: str | Path) -> SimulationResult:
         phase_run_mean=arrays["phase_run_mean"], phase_system_mean=arrays["phase_system_mean"],
         system_mean=arrays.get("system_mean"), diverged_step=arrays["diverged_step"],
         policy_details=tuple(details.get(name, {}) for name in summary["policies"]),
-        metadata=metadata, detection=summary.get("detection"))
+        metadata=metadata, detection=summary.get("detection"),
+        run_step_mean=arrays.get("run_step_mean"), gust_report=summary.get("gusts"))
 
 
 def with_metadata(result: SimulationResult, **metadata: Any) -> SimulationResult:

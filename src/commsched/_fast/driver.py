@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import progress
 from ..channels import IndependentLoss, MarkovLoss
 from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
@@ -108,7 +109,9 @@ def available() -> bool:
         # Read by the OpenMP runtime when numba first starts it; a user's setting wins.
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from . import detection, rng, selection, stages  # noqa: F401  (numba's)
+            # numba: the kernels' building blocks; the kernels themselves compile on the
+            # first run that needs their configuration.
+            from . import detection, rng, selection, stages  # noqa: F401
         except Exception as exc:  # ImportError, or numba failing on this platform
             _import_error = exc
         else:
@@ -359,9 +362,8 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 def _prepare(kernel: Any, arguments: tuple, configuration: Configuration) -> None:
     """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
     and tell the user, once, when that means compiling and how long it took."""
-    if getattr(kernel, "overloads", True):      # (not .signatures: a list built, types hashed, each call)
+    if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
         return
-    from .. import progress
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
     global _announced
     cached = specialise.cached(kernel, signature)
@@ -509,6 +511,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
 
     if not layout.replicate_parallel:
         blocks = layout.system_blocks
+        # numba: the selection's constants live beside its kernels.
         from .selection import BUCKETS, FUSED_WIDTH, SPREAD_START
         per_group = max(1, _HISTOGRAM_BYTES // (8 * blocks * P * BUCKETS))
         run_groups = np.unique(np.minimum(np.arange(0, runs + per_group, per_group), runs))

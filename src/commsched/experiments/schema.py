@@ -35,12 +35,14 @@ from .config import (
     DetectionSection,
     ExpectSection,
     GaussianNoise,
+    GustSection,
     NetworkSection,
     ScenarioSection,
     TwoLevelNoise,
     policy_options,
 )
 from .scenario import SECTIONS, plant_kind, plant_kinds
+from .sweep_table import PlotSettings, SweepSection
 
 __all__ = ["DEFAULT_PATH", "main", "scenario_schema", "schema_text"]
 
@@ -141,6 +143,8 @@ def _section_properties() -> dict[str, Any]:
         "dynamics": _ref("dynamics"),
         "noise": _ref("noise"),
         "change": {"type": "array", "items": _ref("change")},
+        "gust": {"type": "array", "items": _ref("gust"),
+                 "description": "transient disturbances, one after another in time"},
         "network": _ref("network"),
         "channel": _ref("channel"),
         "policy": {"type": "array", "items": _ref("policy"),
@@ -175,7 +179,6 @@ def scenario_schema() -> dict[str, Any]:
     dict
         JSON-ready; deterministic for the same registries.
     """
-    from ..sweeps.spec import PlotSettings, SweepSection  # sweeps import experiments
 
     plants = {kind: plant_kind(kind) for kind in plant_kinds()}
     builtin = {kind: plant.record for kind, plant in plants.items() if plant.record}
@@ -197,6 +200,7 @@ def scenario_schema() -> dict[str, Any]:
         "noise.gaussian": GaussianNoise.schema(),
         "noise.two-level": TwoLevelNoise.schema(),
         "change.linear": ChangeSection.schema(),
+        "gust": GustSection.schema(),
         "network": NetworkSection.schema(),
         "channel": _tagged("channel", channel_kinds(), "ideal",
                            "[channel]: whether a transmitted message is delivered"),

@@ -12,7 +12,11 @@ criteria:
 ``"simulation"``
     beyond the paper (:mod:`commsched.criteria`): simulate every candidate on the current
     model for a short horizon and take the one with the lower mean (or worst-system) squared
-    error.
+    error;
+``"robust"``
+    simulate every candidate under gusts of up to ``count_max`` systems whose noise is
+    ``gust_scale`` times larger for ``gust_duration`` steps, and take the one with the
+    lowest worst case (:func:`commsched.criteria.robust_criterion`).
 """
 
 from __future__ import annotations
@@ -26,30 +30,39 @@ import numpy as np
 
 from .. import progress
 from ..bounds import LEMMA_VARIANTS, bound_criterion
-from ..criteria import CRITERIA, OBJECTIVES, simulation_criterion
-from ..errors import CommschedError, ConfigError, check_choice, check_int
+from ..criteria import (
+    CRITERIA,
+    OBJECTIVES,
+    robust_criterion,
+    simulation_criterion,
+    simulation_criterion_batch,
+)
+from ..errors import CommschedError, ConfigError, check_choice, check_int, check_real
 from ..seeding import child_seed
 from ..systems.base import SystemParameters
 from .base import (
+    CHANGES,
     Policy,
     PolicyContext,
+    SegmentedState,
     ShapedPolicy,
-    _SegmentedState,
     access_keys,
     initial_age,
-    make_policy,
+    policy_kinds,
     register_policy,
 )
-from .schedulers import Predictive, RoundRobin  # noqa: F401 (the paper's kinds register first)
+from .detected import DetectedAdaptiveState, PerRunStages
+from .factory import make_policy
 from .shapes import Segment
 
-__all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "simulation_criterion"]
+__all__ = ["DEFAULT_CANDIDATES", "Adaptive", "AdaptiveState", "DetectedAdaptive",
+           "simulation_criterion"]
 
 #: The candidates of an adaptive policy by default: the paper's two schemes.
 DEFAULT_CANDIDATES = ("round-robin", "predictive")
 
 @dataclass(frozen=True, eq=False)
-class AdaptiveState(_SegmentedState):
+class AdaptiveState(SegmentedState):
     """Decisions of an adaptive policy: from ``steps[j]`` on it follows ``choices[j]``.
 
     ``segments`` are the chosen candidates' shapes from each decision step on (what both
@@ -83,7 +96,7 @@ class Adaptive(ShapedPolicy):
         ``K_per`` and ``K_pred``; each candidate takes the slots of its kind.
     delta : float
         Trigger threshold of the candidates.
-    criterion : {"bound", "simulation"}
+    criterion : {"bound", "simulation", "robust"}
     name : str, optional
         Defaults to ``"adaptive-<criterion>"``.
     variant : {"precise", "printed", "group-max"}
@@ -100,6 +113,10 @@ class Adaptive(ShapedPolicy):
         ``kind`` and that kind's options (``{"kind": "optimised-periodic", "objective":
         "worst"}``); at least two, with distinct names. Default: round-robin and
         predictive triggering. Only the simulation criterion takes other candidates.
+    gust_scale, gust_duration, count_max
+        The disturbance family of the robust criterion: gusts of up to ``count_max``
+        systems (default: all) whose noise covariance is multiplied by ``gust_scale``
+        (default 10) for ``gust_duration`` steps (default 20).
     changes : {"known", "detected"}
         How the policy learns of a change: ``"known"`` (the paper's oracle: the change
         steps and the new model are given) or ``"detected"`` (the sensors detect and
@@ -110,10 +127,17 @@ class Adaptive(ShapedPolicy):
         ``"adaptive-bound-detected"``.
     """
 
+    #: Its candidates draw on either slot count (predictive triggering on ``K_pred``).
+    budget = ("slots_periodic", "slots_predictive")
+
+    @property
+    def memory(self) -> int:
+        """The largest of its candidates' :attr:`~commsched.Policy.memory`."""
+        return max(candidate.memory for candidate in self.candidates)
+
     def __new__(cls, *args: Any, changes: str = "known", **kwargs: Any) -> Adaptive:
         # Detection makes another policy of the same options (decisions per run).
         if cls is Adaptive and changes == "detected":
-            from .detected import DetectedAdaptive
             return super().__new__(DetectedAdaptive)
         return super().__new__(cls)
 
@@ -122,13 +146,17 @@ class Adaptive(ShapedPolicy):
                  variant: str = "precise", horizon: int = 200, runs: int | None = None,
                  objective: str = "mean", decisions: Sequence[str] | None = None,
                  candidates: Sequence[str | Mapping[str, Any]] | None = None,
-                 changes: str = "known") -> None:
-        from ..detection import CHANGES
+                 changes: str = "known", gust_scale: float = 10.0, gust_duration: int = 20,
+                 count_max: int | None = None) -> None:
         self.changes = check_choice("policy.changes", changes, CHANGES)
         self.criterion = check_choice("policy.criterion", criterion, CRITERIA)
         self.variant = check_choice("policy.variant", variant, LEMMA_VARIANTS)
         self.objective = check_choice("policy.objective", objective, OBJECTIVES)
         self.horizon = check_int("policy.horizon", horizon, minimum=2)
+        self.gust_scale = check_real("policy.gust_scale", gust_scale, minimum=0.0)
+        self.gust_duration = check_int("policy.gust_duration", gust_duration, minimum=1)
+        self.count_max = None if count_max is None else check_int("policy.count_max",
+                                                                  count_max, minimum=1)
         self.criterion_runs = None if runs is None else check_int("policy.runs", runs,
                                                                   minimum=2)
         self.candidate_specs = _candidate_specs(candidates)
@@ -197,6 +225,16 @@ class Adaptive(ShapedPolicy):
                                            self.variant)
             chosen = self.round_robin if kind == "round-robin" else self.predictive
             return chosen.name, values
+        if self.criterion == "robust":
+            count_max = self.count_max
+            if count_max is not None and count_max > parameters.systems:
+                raise ConfigError(f"policy.count_max: expected at most the fleet's "
+                                  f"{parameters.systems} systems, got {count_max}")
+            return robust_criterion(parameters, self.delta, *self.network_slots,
+                                    scale=self.gust_scale, duration=self.gust_duration,
+                                    count_max=count_max, runs=self.criterion_runs,
+                                    seed=seed, channel=channel, reset=reset,
+                                    schemes=self.candidates)
         # The paper's pair with its defaults is the criterion's own pair, which a large
         # fleet of alike systems simulates on a smaller fleet of the same make-up; other
         # candidates keep their slots and are simulated on the whole fleet.
@@ -327,7 +365,6 @@ def _hashable(value: Any) -> Any:
 
 def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
                      slots_predictive: int, delta: float) -> ShapedPolicy:
-    from .base import policy_kinds
     field = f"policy.candidates[{index}]"
     kinds = tuple(k for k in policy_kinds() if k != "adaptive")
     if kind == "adaptive":
@@ -347,9 +384,113 @@ def _build_candidate(index: int, kind: Any, options: tuple, slots_periodic: int,
 def _make_adaptive(*, slots_periodic: int, slots_predictive: int, delta: float,
                    changes: str = "known", **options: Any) -> Adaptive:
     allowed = {"criterion", "name", "variant", "horizon", "runs", "objective", "decisions",
-               "candidates"}
+               "candidates", "gust_scale", "gust_duration", "count_max"}
     unknown = set(options) - allowed
     if unknown:
         raise ConfigError(f"policy.{sorted(unknown)[0]}: unknown option of an adaptive "
                           f"policy; expected one of {sorted(allowed | {'changes'})}")
     return Adaptive(slots_periodic, slots_predictive, delta, changes=changes, **options)
+
+
+#: Spawn key, below the policy's seed, of the criterion's evaluations at re-identifications.
+_REEVALUATION_STREAM = 0x44455445
+
+
+class DetectedAdaptive(PerRunStages, Adaptive):
+    """Switch between the candidates per run, at re-identifications.
+
+    Made by ``Adaptive(..., changes="detected")`` (same options as
+    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
+    numpy engine: its criterion runs between steps, for each run whose models changed.
+    """
+
+    def init(self, context: PolicyContext) -> DetectedAdaptiveState:
+        # The first decision's simulations report as the criterion's, like the
+        # known-change policy's.
+        stage = (progress.task("criterion", self.horizon) if self.criterion == "simulation"
+                 else nullcontext())
+        with stage:
+            choice, details = self.decide(context.plant.parameters(0),
+                                          child_seed(context.seed, 0), context.channel_at(0),
+                                          context.reset)
+        return self._initial_state(context, self._index(choice),
+                                   {"step": 0, "choice": choice, "details": details})
+
+    def transmit(self, step: int, squared_error: np.ndarray,
+                 state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
+        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
+                           / state.choice.size)
+        return super().transmit(step, squared_error, state)
+
+    def _index(self, name: str) -> int:
+        return [c.name for c in self.candidates].index(name)
+
+    def reidentified(self, step: int, runs: np.ndarray, models: Any,
+                     state: DetectedAdaptiveState) -> DetectedAdaptiveState:
+        """Re-evaluate the criterion for each run in ``runs`` on the models its network
+        knows from ``step`` on; a chosen candidate whose shapes come from the model is
+        recomputed from them."""
+        context = state.context
+        choice = state.choice.copy()
+        runs = [int(run) for run in np.asarray(runs).tolist()]
+        seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
+                 for run in runs]
+        channel = context.channel_at(step)
+        # The criterion's own simulations are no steps of the running one: they report
+        # nothing (a stage opened inside a running one would advance it).
+        with progress.reporting(None):
+            choices = self._choices(runs, models, seeds, channel, context.reset)
+            for run, name in zip(runs, choices, strict=True):
+                choice[run] = self._index(name)
+                state.own.pop(run, None)
+                candidate = self.candidates[choice[run]]
+                if getattr(candidate, "shape_from_model", False):
+                    state.own[run] = self._recomputed(candidate, context, models(run),
+                                                      channel)
+        state.switches += int(np.sum(choice != state.choice))
+        state.evaluations += len(runs)
+        state.choice = choice
+        return state
+
+    def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
+                 reset: str) -> list[str]:
+        """The criterion's choice for each run in ``runs`` on its models."""
+        if self.criterion == "simulation" and self.default_candidates:
+            # One simulation for all these runs' models (each with its own noise).
+            return [choice for choice, _ in simulation_criterion_batch(
+                [models(run) for run in runs], self.delta, self.round_robin.slots,
+                self.predictive.slots, seeds=seeds, horizon=self.horizon,
+                runs=self.criterion_runs, objective=self.objective, channel=channel,
+                reset=reset)]
+        return [self.decide(models(run), seed, channel, reset)[0]
+                for run, seed in zip(runs, seeds, strict=True)]
+
+    def lower(self, context: PolicyContext, state: Any) -> str:
+        return ("adaptive with changes = 'detected' decides per run whenever a model is "
+                "re-identified (its criterion runs in Python between steps)")
+
+    def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
+        """The first decision, the re-evaluations and the share of runs on each
+        candidate (predictive triggering's, for the paper's two), for the summary."""
+        share = np.asarray(state.share).reshape(-1, len(self.candidates))
+        names = [c.name for c in self.candidates]
+
+        def summary(column: np.ndarray) -> dict[str, float | None]:
+            return {"first_step": float(column[0]) if column.size else None,
+                    "last_step": float(column[-1]) if column.size else None,
+                    "mean": float(column.mean()) if column.size else None}
+
+        out: dict[str, Any] = {"criterion": self.criterion, "changes": "detected"}
+        if not self.default_candidates:
+            out["candidates"] = names
+        out.update({"decisions": [state.first], "reevaluations": state.evaluations,
+                    "switches": state.switches})
+        if self.default_candidates:
+            predictive = share[:, names.index(self.predictive.name)]
+            out["predictive_share"] = summary(predictive)
+            out["predictive_share_per_step"] = predictive.tolist()
+        else:
+            out["shares"] = {name: summary(share[:, j]) for j, name in enumerate(names)}
+            out["share_per_step"] = {name: share[:, j].tolist()
+                                     for j, name in enumerate(names)}
+        return out
