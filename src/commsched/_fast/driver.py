@@ -46,6 +46,7 @@ from .records import (
     Accumulators,
     Blocks,
     BlockSums,
+    BlockWork,
     ChannelStage,
     Detection,
     Estimation,
@@ -543,6 +544,13 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             np.zeros(blocks, dtype=np.int64), np.full((P, runs), -1, dtype=np.int64),
             np.zeros((P, runs, N) if contention else (1, 1, 1), dtype=np.int32),
             np.zeros(3, dtype=np.int64))
+        width = int(np.diff(layout.system_edges).max())
+        detecting = detection is not None
+        work = BlockWork(
+            np.empty((blocks, n, width)), np.empty((blocks, 3, n)),
+            np.empty((blocks, 3, n) if detecting else (1, 3, n)),
+            np.empty((blocks, 8, n, n) if detecting else (1, 8, n, n)),
+            np.empty((blocks, width) if plan.stages()["random_priority"] else (1, width)))
 
     channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
@@ -571,7 +579,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             else:
                 _call(package.blocks.advance_blocks, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing, selection, sums, look_ahead), config, advance)
+                       *sensing, selection, sums, look_ahead, work), config, advance)
             if detection is not None:
                 detection.finish_step(first)
     if not layout.replicate_parallel:

@@ -215,6 +215,24 @@ class LookAhead(NamedTuple):
     tally: np.ndarray
 
 
+class BlockWork(NamedTuple):
+    """Each block's work arrays of a large fleet's pass, allocated once per simulation
+    (not once per block and step: the pass of a step is short)."""
+
+    #: (blocks, n, width): the residuals of the block's systems (``width``: the most
+    #: systems of a block).
+    buffer: np.ndarray
+    #: (blocks, 3, n): vectors of the update (generic ``n``) and of the estimators'
+    #: corrections.
+    vectors: np.ndarray
+    #: (blocks, 3, n) and (blocks, 8, n, n): the detectors' scratch.
+    sensor: np.ndarray
+    decision: np.ndarray
+    #: (blocks, width): the exponential draws of the random-priority keys (dummy without
+    #: random priority).
+    exponential: np.ndarray
+
+
 class Estimation(NamedTuple):
     """The estimators of detecting policies whose models differ from the plant's."""
 

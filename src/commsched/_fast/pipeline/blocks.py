@@ -32,6 +32,7 @@ from commsched._fast.stages import add_counts, contend, cyclic_decision, draw_re
 
 from .flags import (
     CYCLIC,
+    DETECTING,
     LOOK_AHEAD,
     NOISE_FULL,
     NOISE_MEAN,
@@ -46,7 +47,8 @@ from .sweep import after_policies, sweep
 
 @njit(cache=True)
 def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, accumulators,
-                   options, detection, estimation, sensors, selection, sums, look_ahead):
+                   options, detection, estimation, sensors, selection, sums, look_ahead,
+                   work):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`.replicates.advance_replicates`, with ``cut`` the blocks
@@ -54,11 +56,11 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
     length 1, ``selection`` the top-K selection's work (:class:`.records.Selection`),
     ``sums`` the blocks' partial results (:class:`.records.BlockSums`) and ``look_ahead``
     (:class:`.records.LookAhead`), kept by the caller across calls: each step's pass counts
-    what the next step needs (:func:`.sweep.look_ahead`), so that a top-K step usually
+    what the next step needs (:func:`.sweep.sweep`'s look-ahead), so that a top-K step usually
     costs no pass of its own (:func:`commsched._fast.selection.fused_select`;
     :func:`commsched._fast.selection.thresholds` where the window missed) and a
     random-access step no counting pass (:func:`_contention_blocks` where it was not
-    counted).
+    counted). ``work`` holds each block's work arrays (:class:`.records.BlockWork`).
     """
     error, squared = state.error, state.squared
     policies, runs, systems, n = error.shape
@@ -141,7 +143,7 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
                         plan[rows[p, r], k + 1, PLAN_SHAPE] == SHAPE_RANDOM_ACCESS
         _update_blocks(k, phase, schedule, channel, memory, cut, state, accumulators,
                        options, detection, estimation, sensors, selection, sums, look_ahead,
-                       count_next, stale)
+                       count_next, stale, work)
         _reduce_blocks(k, options.phase, sums, accumulators, systems)
         if TOP_K:
             for p in range(policies):
@@ -164,18 +166,18 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
 @njit(parallel=True)
 def _update_blocks(k, phase, schedule, channel, memory, cut, state, accumulators, options,
                    detection, estimation, sensors, selection, sums, look_ahead, count_next,
-                   stale):
+                   stale, work):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     for b in prange(cut.system_edges.shape[0] - 1):
         _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, options,
                detection, estimation, sensors, selection, sums, look_ahead, count_next,
-               stale)
+               stale, work)
 
 
 @njit
 def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, options,
-           detection, estimation, sensors, selection, sums, look_ahead, count_next,
-                   stale):
+           detection, estimation, sensors, selection, sums, look_ahead, count_next, stale,
+           work):
     """Step ``k`` of block ``b`` in every run and policy.
 
     Besides the step itself it prepares step ``k + 1`` (:func:`.sweep.look_ahead`): for
@@ -197,13 +199,12 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
     following = min(k + 1, plan.shape[1] - 1)
     s0, s1 = system_edges[b], system_edges[b + 1]
     A = phase.A[0]
-    buffer = np.empty((n, s1 - s0))
-    z = np.empty(n)
-    x = np.empty(n)
-    correction = np.empty(n)
-    sensor_scratch = np.empty((3, n))
-    decision_work = np.empty((8, n, n))
-    exponential = np.empty(s1 - s0)
+    buffer = work.buffer[b]
+    vectors = work.vectors[b]
+    z, x, correction = vectors[0], vectors[1], vectors[2]
+    sensor_scratch = work.sensor[b if DETECTING else 0]
+    decision_work = work.decision[b if DETECTING else 0]
+    exponential = work.exponential[b if RANDOM_PRIORITY else 0]
     for r in range(runs):
         c = r * blocks + b
         state_words = draw_residuals(s0, s1, buffer, z, phase, 0, rng_state[c, 0],
