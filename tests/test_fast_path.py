@@ -447,3 +447,24 @@ def test_an_edited_source_gives_another_digest(tmp_path):
     stage = next(c for c in copies if c.name == "stages.py")
     stage.write_bytes(stage.read_bytes() + b"\n# an edit\n")
     assert specialise.digest(copies, root) != before
+
+
+def test_a_plain_round_robin_run_compiles_only_its_stages():
+    """Specialised kernels: a round-robin run over the ideal channel without detection has
+    no top-K selection, channel, contention or detectors in its kernels' flags."""
+    from commsched._fast.codes import CHANNEL_IDEAL
+    from commsched.policies.base import PolicyContext
+    fleet = LinearFleet(0.5 * np.eye(4), covariance=0.1, systems=8)
+    context = PolicyContext(plant=fleet, runs=2, steps=5, seed=np.random.SeedSequence(0))
+    policies = [RoundRobin(2, 0.1)]
+    states = [p.init(context) for p in policies]
+    plan = driver.lower_policies(policies, states, context, 5)
+    config = driver.configuration(plan, [], [CHANNEL_IDEAL], 4, False)
+    assert config.cyclic and not (config.top_k or config.random_access or config.lossy
+                                  or config.detecting or config.ages)
+    flags = config.flags_source()
+    for name in ("TOP_K", "RANDOM_ACCESS", "LOSSY", "DETECTING"):
+        assert f"\n{name} = False" in flags
+    with_pred = [RoundRobin(2, 0.1), Predictive(1, 0.1)]
+    plan = driver.lower_policies(with_pred, [p.init(context) for p in with_pred], context, 5)
+    assert driver.configuration(plan, [], [CHANNEL_IDEAL], 4, False).top_k

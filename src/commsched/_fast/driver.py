@@ -261,9 +261,8 @@ class Plan:
     def stages(self) -> dict[str, bool]:
         """The configuration's flags this plan needs."""
         shapes = self.plan[:, :, PLAN_SHAPE]
-        return {"cyclic": bool(np.any(shapes == CYCLIC)), "ranges": self.cycle_ranges > 1,
-                "top_k": bool(np.any(shapes == TOP_K)), "scored": self.ranks_age,
-                "ages": self.tracks_age,
+        return {"cyclic": bool(np.any(shapes == CYCLIC)),
+                "top_k": bool(np.any(shapes == TOP_K)), "ages": self.tracks_age,
                 "random_priority": self._uses(PLAN_SCORE, SCORE_RANDOM),
                 "random_access": self.contention}
 
@@ -293,11 +292,9 @@ def configuration(plan: Plan, phases: Sequence[Phase], channels: Sequence[int],
     channels (:mod:`commsched._fast.codes`), whether it detects changes."""
     return Configuration(
         state_dim_4=state_dim == 4,
-        noise_full=any(not phase.isotropic for phase in phases),
-        noise_mean=any(bool(phase.has_mean.any()) for phase in phases),
-        given_noise=any(bool((phase.given_index >= 0).any()) for phase in phases),
-        independent_loss=CHANNEL_INDEPENDENT in channels,
-        markov_loss=CHANNEL_MARKOV in channels,
+        noise_general=any(not phase.isotropic or bool(phase.has_mean.any())
+                          or bool((phase.given_index >= 0).any()) for phase in phases),
+        lossy=CHANNEL_INDEPENDENT in channels or CHANNEL_MARKOV in channels,
         detecting=detecting, **plan.stages())
 
 

@@ -185,9 +185,12 @@ def thresholds(k, runs, system_edges, plan, rows, squared, squared_bits, score, 
     span = r1 - r0
     pairs = policies * span
     for b in prange(blocks):
-        _histograms(b, k, r0, span, pairs, system_edges, plan, rows, squared, squared_bits,
+        # A prange index is uint64 inside the parallel region: as int64, each function
+        # called with it is compiled once.
+        _histograms(np.int64(b), k, r0, span, pairs, system_edges, plan, rows, squared, squared_bits,
                     score, score_bits, hist)
-    for pr in prange(pairs):
+    for index in prange(pairs):
+        pr = np.int64(index)
         p, r = pr // span, r0 + pr % span
         row = rows[p, r]
         K = plan[row, k, PLAN_SLOTS]
@@ -213,9 +216,10 @@ def thresholds(k, runs, system_edges, plan, rows, squared, squared_bits, score, 
         rank[p, r] = wanted - higher          # its rank inside the bucket, from the top
         above[p, r] = higher
     for b in prange(blocks):
-        _collect(b, k, r0, span, pairs, system_edges, plan, rows, squared, squared_bits,
+        _collect(np.int64(b), k, r0, span, pairs, system_edges, plan, rows, squared, squared_bits,
                  score, score_bits, mode, bucket, candidates, candidate_count)
-    for pr in prange(pairs):
+    for index in prange(pairs):
+        pr = np.int64(index)
         p, r = pr // span, r0 + pr % span
         row = rows[p, r]
         if plan[row, k, PLAN_SHAPE] != TOP_K or mode[p, r] != THRESHOLD:

@@ -45,32 +45,32 @@ _MODULES = ("__init__", "flags", "sweep", "replicates", "blocks")
 
 
 class Configuration(NamedTuple):
-    """Which stages a run's kernels contain (the template's ``flags``, in lower case)."""
+    """Which stages a run's kernels contain (the template's ``flags``, in lower case).
+
+    A stage whose branches are cheap and predictable goes with a related one (a full noise
+    factor with a noise mean and with residuals drawn by numpy; the walk over a cyclic
+    row's ranges with cyclic tables; both lossy channels), so that the configurations
+    runs use, each compiled once per machine, stay few.
+    """
 
     #: The state dimension is 4 (the vectors in registers); else loops over any ``n``.
     state_dim_4: bool = True
-    #: Some phase has a full noise factor (else every phase's noise is isotropic).
-    noise_full: bool = False
-    #: Some phase's noise has a mean.
-    noise_mean: bool = False
-    #: Some chunks read residuals drawn by numpy (the simulation criterion's full
-    #: covariances).
-    given_noise: bool = False
-    #: Some plan row is a cyclic table; some cyclic row has several ranges of systems.
+    #: Some phase has a full noise factor or a noise mean, or some chunks read residuals
+    #: drawn by numpy (the simulation criterion's full covariances); else every phase's
+    #: noise is isotropic and centred.
+    noise_general: bool = False
+    #: Some plan row is a cyclic table (one range of systems per row, or several).
     cyclic: bool = False
-    ranges: bool = False
-    #: Some plan row is a top-K; some top-K ranks by a score other than the squared error.
+    #: Some plan row is a top-K.
     top_k: bool = False
-    scored: bool = False
     #: Some plan row ranks by the age or an age-indexed table (the ages are tracked).
     ages: bool = False
     #: Some plan row ranks by random-priority keys.
     random_priority: bool = False
     #: Some plan row is random access (contention).
     random_access: bool = False
-    #: Some phase's channel loses messages independently; some is a Markov medium.
-    independent_loss: bool = False
-    markov_loss: bool = False
+    #: Some phase's channel loses messages (independently, or a Markov medium).
+    lossy: bool = False
     #: Some policy detects changes.
     detecting: bool = False
 
@@ -94,7 +94,10 @@ class Configuration(NamedTuple):
                  ""]
         lines += [f"{name.upper()} = {bool(value)!r}" for name, value in
                   zip(self._fields, self)]
-        lines += ["", "LOSSY = INDEPENDENT_LOSS or MARKOV_LOSS",
+        lines += ["", "# Stages that go with another (see Configuration).",
+                  "NOISE_FULL = NOISE_MEAN = GIVEN_NOISE = NOISE_GENERAL",
+                  "RANGES = CYCLIC", "SCORED = AGES or RANDOM_PRIORITY",
+                  "INDEPENDENT_LOSS = MARKOV_LOSS = LOSSY",
                   "LOOK_AHEAD = TOP_K or SCORED or RANDOM_ACCESS", ""]
         return "\n".join(lines)
 

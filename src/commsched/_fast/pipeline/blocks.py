@@ -169,7 +169,9 @@ def _update_blocks(k, phase, schedule, channel, memory, cut, state, accumulators
                    stale, work):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     for b in prange(cut.system_edges.shape[0] - 1):
-        _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, options,
+        # numba types a prange index as uint64 in the parallel region and as int64
+        # outside it: one type, or the function called is compiled twice.
+        _block(np.int64(b), k, phase, schedule, channel, memory, cut, state, accumulators, options,
                detection, estimation, sensors, selection, sums, look_ahead, count_next,
                stale, work)
 
@@ -277,7 +279,7 @@ def _contention_blocks(k, system_edges, schedule, squared, stale, channel_counts
     counted per block in parallel (:func:`_sum_counts` adds the blocks up). Used where the
     previous step's pass has not counted them (:func:`.sweep.look_ahead`)."""
     for b in prange(system_edges.shape[0] - 1):
-        _contention_block(b, k, system_edges, schedule, squared, stale, channel_counts)
+        _contention_block(np.int64(b), k, system_edges, schedule, squared, stale, channel_counts)
 
 
 @njit

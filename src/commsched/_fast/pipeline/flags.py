@@ -11,30 +11,28 @@ in place is the template, and the kernels are never compiled from it.
 
 #: The state dimension is 4 (the vectors in registers); else loops over any ``n``.
 STATE_DIM_4 = True
-#: Some phase has a full noise factor (else every phase's noise is isotropic).
-NOISE_FULL = True
-#: Some phase's noise has a mean.
-NOISE_MEAN = True
-#: Some chunks read residuals drawn by numpy (the simulation criterion's full covariances).
-GIVEN_NOISE = True
-#: Some plan row is a cyclic table; some cyclic row has several ranges of systems.
+#: Some phase has a full noise factor or a mean, or some chunks read residuals drawn by
+#: numpy (the simulation criterion's full covariances).
+NOISE_GENERAL = True
+#: Some plan row is a cyclic table (of one range per row, or several).
 CYCLIC = True
-RANGES = True
-#: Some plan row is a top-K shape; some ranks by a score other than the squared error.
+#: Some plan row is a top-K shape.
 TOP_K = True
-SCORED = True
 #: Some plan row ranks by the age or an age-indexed table (the ages are tracked).
 AGES = True
 #: Some plan row ranks by random-priority keys.
 RANDOM_PRIORITY = True
 #: Some plan row is random access (contention).
 RANDOM_ACCESS = True
-#: Some phase's channel loses messages independently; some is a Markov medium.
-INDEPENDENT_LOSS = True
-MARKOV_LOSS = True
+#: Some phase's channel loses messages (independently or a Markov medium).
+LOSSY = True
 #: Some policy detects changes (announcements, estimators' own models, the detectors).
 DETECTING = True
 
-# Derived: some channel loses messages; a large fleet's pass counts for the next step.
-LOSSY = INDEPENDENT_LOSS or MARKOV_LOSS
+# Stages that go with another (commsched._fast.specialise.Configuration says why).
+NOISE_FULL = NOISE_MEAN = GIVEN_NOISE = NOISE_GENERAL
+RANGES = CYCLIC
+SCORED = AGES or RANDOM_PRIORITY
+INDEPENDENT_LOSS = MARKOV_LOSS = LOSSY
+# Derived: a large fleet's pass counts for the next step.
 LOOK_AHEAD = TOP_K or SCORED or RANDOM_ACCESS

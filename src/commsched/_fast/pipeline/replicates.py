@@ -68,7 +68,9 @@ def advance_replicates(first, stop, phase, schedule, channel, memory, cut, state
         Change detection's arrays (dummies unless the configuration detects).
     """
     for g in prange(cut.group_edges.shape[0] - 1):
-        _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumulators,
+        # numba types a prange index as uint64 in the parallel region and as int64
+        # outside it: one type, or the function called is compiled twice.
+        _group(np.int64(g), first, stop, phase, schedule, channel, memory, cut, state, accumulators,
                options, detection, estimation, sensors)
 
 
