@@ -198,13 +198,14 @@ def test_the_batch_runs_on_the_engines_own_kernels(monkeypatch):
     import commsched._fast as fast
     assert not hasattr(fast, "criterion")
     calls = []
-    original = driver.simulate_models
+    original = criteria.simulate_models
+    assert original is driver.simulate_models
 
     def counting(*args, **kwargs):
         calls.append(args[0].shape[0])
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(driver, "simulate_models", counting)
+    monkeypatch.setattr(criteria, "simulate_models", counting)
     models = _models(4, 3, 8, 2, shared=True, noise="isotropic", with_mean=False)
     _batch(models, 0.1, 2, 2, "noise", monkeypatch, "compiled")
     assert calls == [3]
