@@ -205,6 +205,33 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
     return statistics, trace_error, trace_transmit, trace_delivered
 
 
+def filter_errors(plant: Plant, phase_starts: Sequence[int]) -> np.ndarray | None:
+    """``tr Pbar_i`` of each phase, shape (phases, N), for sensors that measure (None when
+    every sensor sees its state): what the true cost adds to the error the sensor knows."""
+    values = [getattr(plant.parameters(start), "filter_error", None) for start in phase_starts]
+    if all(value is None for value in values):
+        return None
+    return np.stack([np.zeros(plant.systems) if value is None else
+                     np.asarray(value, dtype=float) for value in values])
+
+
+def _add_filter_errors(offsets: np.ndarray, phase_of_step: np.ndarray, mean: np.ndarray,
+                       phase_run_mean: np.ndarray, phase_system_mean: np.ndarray,
+                       system_mean: np.ndarray | None,
+                       squared_error: np.ndarray | None) -> None:
+    """The recorded cost of measuring sensors, in place: ``||eps_i(k)||^2 + tr Pbar_i``, the
+    expected true squared error given the measurements (its mean over runs is the true
+    ``E||x_i - x_remote_i||^2``); the spread over runs is unchanged."""
+    fleet = offsets.mean(axis=1)                                   # (phases,)
+    mean += fleet[phase_of_step]
+    phase_run_mean += fleet
+    phase_system_mean += offsets
+    if system_mean is not None:
+        system_mean += offsets[phase_of_step]
+    if squared_error is not None:
+        squared_error += offsets[phase_of_step][None, None]
+
+
 def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
                     stacklevel: int = 3) -> None:
     """Warn (:class:`~commsched.errors.DivergenceWarning`) for each policy whose errors
@@ -332,6 +359,9 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     states = [policy.init(known if detects else context)
               for policy, detects in zip(policies, detecting, strict=True)]
     run_detection = None
+    if any(detecting) and getattr(plant, "measuring", False):
+        raise ConfigError("policy.changes: change detection needs sensors that see their "
+                          "state; with measuring sensors (C, R) use changes = 'known'")
     if any(detecting):
         if detection is None:
             detection = DetectionSettings()
@@ -367,9 +397,16 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     with np.errstate(invalid="ignore", over="ignore"):
         variance = (statistics.step_sum_sq - runs * mean ** 2) / max(runs - 1, 1)
     std = np.sqrt(np.clip(variance, 0.0, None))
+    phase_run_mean = statistics.phase_run / phase_lengths
+    phase_system_mean = statistics.phase_system / (runs * phase_lengths[:, None])
+    system_mean = None if statistics.system_sum is None else statistics.system_sum / runs
+    offsets = filter_errors(plant, phase_starts)
+    if offsets is not None:
+        phase_of_step = np.repeat(np.arange(len(phase_starts)), phase_lengths)
+        _add_filter_errors(offsets, phase_of_step, mean, phase_run_mean, phase_system_mean,
+                           system_mean, trace_error)
     details = [policy.describe(state) if hasattr(policy, "describe") else {}
                for policy, state in zip(policies, states, strict=True)]
-    system_sum = statistics.system_sum
     # Delivery counts are kept only where a channel can lose messages, so results of
     # ideal channels stay exactly what they were (and their files do too).
     contention = any(type(policy).contend is not Policy.contend and any(
@@ -386,9 +423,9 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         transmissions=statistics.transmit_count / runs,
         delivered=statistics.delivered_count / runs if lossy else None,
         collisions=statistics.collision_count / runs if contention else None,
-        phase_run_mean=statistics.phase_run / phase_lengths,
-        phase_system_mean=statistics.phase_system / (runs * phase_lengths[:, None]),
-        system_mean=None if system_sum is None else system_sum / runs,
+        phase_run_mean=phase_run_mean,
+        phase_system_mean=phase_system_mean,
+        system_mean=system_mean,
         squared_error=trace_error,
         transmit=trace_transmit,
         delivered_traces=trace_delivered if lossy else None,

@@ -43,11 +43,17 @@ class SystemParameters:
     mean : ndarray, shape (N, n)
         Mean ``mu_i`` of the residual; non-zero models a load disturbance. A read-only
         broadcast view when all systems share one.
+    filter_error : ndarray, shape (N,), or None
+        For sensors that measure (:mod:`commsched.systems.sensing`): ``tr Pbar_i``, the
+        mean squared error of each sensor's own Kalman filter, which the true cost adds to
+        that of the error the sensor knows; ``covariance`` is then the covariance
+        ``K S K^T`` of that error's residual. None for sensors that see their state.
     """
 
     A: np.ndarray
     covariance: np.ndarray
     mean: np.ndarray
+    filter_error: np.ndarray | None = None
 
     @property
     def systems(self) -> int:

@@ -20,6 +20,7 @@ import numpy as np
 from .._fast.layout import chunk_generators, draw_phase_noise, noise_layout
 from ..errors import ConfigError, as_matrix_stack, check_covariance, check_int, check_mean
 from .base import SystemParameters, noise_factor
+from .sensing import SensorFilter, check_measurement, check_measurement_noise, steady_filter
 
 __all__ = ["Change", "LinearFleet"]
 
@@ -74,6 +75,16 @@ class LinearFleet:
         ``N``; required when ``A`` is shared and ``covariance`` does not say it.
     changes : sequence of Change
         Scheduled changes, applied in step order.
+    C : array_like, optional
+        Sensors that measure ``y_i = C_i x_i + r_i``: one (p, n) matrix or ``N`` of them.
+        Each sensor runs the steady-state Kalman filter of its system and sends its
+        estimate (:mod:`commsched.systems.sensing`). Default: sensors that see the state
+        (or ``C = I`` when only ``R`` is given).
+    R : float, sequence of float or array_like, optional
+        The measurement noise covariance ``R_i``: a variance (``r I``), ``N`` variances,
+        one (p, p) matrix or ``N`` of them; required with ``C``. With measuring sensors the
+        noise must have zero mean, and :meth:`parameters` gives the model of the error the
+        sensor knows (residual covariance ``K S K^T``, and ``filter_error = tr Pbar``).
 
     Examples
     --------
@@ -90,9 +101,13 @@ class LinearFleet:
     mean: Any = None
     systems: int | None = None
     changes: Sequence[Change] = ()
+    C: Any = None
+    R: Any = None
     _phases: tuple[SystemParameters, ...] = field(init=False, repr=False)
     _phase_starts: tuple[int, ...] = field(init=False, repr=False)
     _factors: tuple[tuple[np.ndarray, np.ndarray | None], ...] = field(init=False, repr=False)
+    _filters: tuple[SensorFilter, ...] = field(init=False, repr=False)
+    _process: tuple[SystemParameters, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         A = as_matrix_stack("A", self.A)
@@ -135,10 +150,47 @@ class LinearFleet:
         merged: dict[int, SystemParameters] = {}
         for step, phase in zip(steps, phases):
             merged[step] = phase
-        object.__setattr__(self, "_phases", tuple(merged.values()))
         object.__setattr__(self, "_phase_starts", tuple(merged))
-        object.__setattr__(self, "_factors", tuple(noise_factor(p.covariance)
-                                                   for p in self._phases))
+        if self.C is None and self.R is None:
+            object.__setattr__(self, "_filters", ())
+            object.__setattr__(self, "_process", ())
+            object.__setattr__(self, "_phases", tuple(merged.values()))
+            object.__setattr__(self, "_factors", tuple(noise_factor(p.covariance)
+                                                       for p in self._phases))
+            return
+        self._measure(tuple(merged.values()))
+
+    def _measure(self, phases: tuple[SystemParameters, ...]) -> None:
+        """Measuring sensors: each phase's filter, and the model of the error they know."""
+        n, systems = self.state_dim, self.systems
+        if self.R is None:
+            raise ConfigError("R: expected the measurement noise covariance (a variance, N "
+                              "variances, a p x p matrix or N of them) with C, got None")
+        C = check_measurement("C", np.eye(n) if self.C is None else self.C,
+                              systems=systems, state_dim=n)
+        R = check_measurement_noise("R", self.R, systems=systems, outputs=C.shape[-2])
+        for index, phase in enumerate(phases):
+            if np.any(phase.mean):
+                where = ("mean" if index == 0 else
+                         f"changes (the change at step {self._phase_starts[index]}).mean")
+                raise ConfigError(f"{where}: expected zero-mean noise with measuring sensors "
+                                  f"(C, R given), got a non-zero mean")
+        filters: list[SensorFilter] = []
+        known: dict[tuple[int, int], SensorFilter] = {}
+        for phase in phases:
+            key = (id(phase.A), id(phase.covariance))       # a change of the channel only
+            if key not in known:
+                known[key] = steady_filter(phase.A, phase.covariance, C, R, field="C")
+            filters.append(known[key])
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "_filters", tuple(filters))
+        object.__setattr__(self, "_phases", tuple(
+            SystemParameters(phase.A, f.residual_covariance, phase.mean, f.error_trace)
+            for phase, f in zip(phases, filters, strict=True)))
+        object.__setattr__(self, "_factors", tuple((f.residual_factor, None)
+                                                   for f in filters))
+        object.__setattr__(self, "_process", phases)
 
     def _apply(self, previous: SystemParameters, change: Change,
                field_name: str) -> SystemParameters:
@@ -225,9 +277,30 @@ class LinearFleet:
     def _phase_index(self, step: int) -> int:
         return int(np.searchsorted(self._phase_starts, step, side="right")) - 1
 
+    @property
+    def measuring(self) -> bool:
+        """True when the sensors measure (``C`` and ``R`` given) and run a Kalman filter."""
+        return bool(self._filters)
+
     def parameters(self, step: int) -> SystemParameters:
-        """The dynamics in force at ``step`` (after every change with ``change.step <= step``)."""
+        """The dynamics in force at ``step`` (after every change with ``change.step <= step``).
+
+        With measuring sensors, the model of the error the sensor knows: ``covariance`` is
+        ``K S K^T`` and ``filter_error`` is ``tr Pbar`` (:meth:`process` has ``Sigma``).
+        """
         return self._phases[self._phase_index(step)]
+
+    def process(self, step: int) -> SystemParameters:
+        """The plant's own model at ``step``: ``A``, the process noise ``Sigma``, its mean
+        (the same as :meth:`parameters` unless the sensors measure)."""
+        if not self._filters:
+            return self.parameters(step)
+        return self._process[self._phase_index(step)]
+
+    def sensor_filter(self, step: int) -> SensorFilter | None:
+        """The sensors' steady-state Kalman filter in force at ``step`` (None: the sensors
+        see their state)."""
+        return self._filters[self._phase_index(step)] if self._filters else None
 
     def _noise_phases(self) -> tuple[tuple[int, SystemParameters, np.ndarray,
                                            np.ndarray | None], ...]:

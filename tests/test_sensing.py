@@ -1,0 +1,171 @@
+"""Sensors that measure: the Kalman filter at each sensor, the error it knows, the true cost."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+import commsched as cs
+from commsched.errors import ConfigError
+from commsched.policies import Whittle
+
+from conftest import K_SIGMA
+
+
+def _stable(rng, n, radius=0.9):
+    A = rng.uniform(-1.0, 1.0, (n, n))
+    return A * radius / np.abs(np.linalg.eigvals(A)).max()
+
+
+def _fleets():
+    """Two fleets with partial measurements: a shared 4 x 4 A seen through two of its four
+    states, and per-system 2 x 2 matrices (one slightly unstable) seen through their first
+    state with per-system measurement variances."""
+    rng = np.random.default_rng(7)
+    shared = cs.LinearFleet(_stable(rng, 4), covariance=0.02, systems=6,
+                            C=[[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]], R=0.05)
+    A = np.stack([[[1.02, 0.2], [0.0, 0.7]], [[0.9, 0.3], [-0.2, 0.8]]] * 3)
+    per_system = cs.LinearFleet(A, covariance=np.diag([0.01, 0.04]), C=[[1.0, 0.0]],
+                                R=np.array([0.01, 0.01, 0.1, 0.1, 0.5, 0.5]))
+    return {"shared": shared, "per-system": per_system}
+
+
+def _explicit(fleet, slots, delta, runs, steps, seed, kind):
+    """x, y, the sensors' filters and the remote estimates, written out (numpy): per step
+    the true squared error ||x - x_remote||^2 and the one the sensor knows ||xs - x_remote||^2,
+    averaged over systems, shape (runs, steps) each."""
+    rng = np.random.default_rng(seed)
+    N, n = fleet.systems, fleet.state_dim
+    A = np.broadcast_to(fleet.A, (N, n, n))
+    kalman = fleet.sensor_filter(0)
+    K, Pbar = kalman.per_system("gain"), kalman.per_system("posterior")
+    C = np.broadcast_to(fleet.C, (N, *fleet.C.shape[-2:]))
+    p = C.shape[1]
+    L_v = np.linalg.cholesky(fleet.covariance)
+    L_r = np.linalg.cholesky(fleet.R)
+    # The filter has run forever: x(0) - xs(0) ~ N(0, Pbar); the remote starts at xs(0).
+    x = np.einsum("nij,rnj->rni", np.linalg.cholesky(Pbar), rng.standard_normal((runs, N, n)))
+    xs = np.zeros((runs, N, n))
+    xr = np.zeros((runs, N, n))
+    true = np.zeros((runs, steps))
+    known = np.zeros((runs, steps))
+    period = -(-N // slots)
+    for k in range(steps):
+        true[:, k] = ((x - xr) ** 2).sum(-1).mean(-1)
+        eps = ((xs - xr) ** 2).sum(-1)
+        known[:, k] = eps.mean(-1)
+        if kind == "round-robin":
+            block = k % period
+            slot = np.zeros(N, dtype=bool)
+            slot[block * slots:(block + 1) * slots] = True
+            slot = np.broadcast_to(slot, (runs, N))
+        else:                       # top-K of the known error, ties to the lowest index
+            order = np.argsort(-eps, axis=1, kind="stable")[:, :slots]
+            slot = np.zeros((runs, N), dtype=bool)
+            np.put_along_axis(slot, order, True, axis=1)
+        sent = slot & (eps >= delta)
+        xr = np.where(sent[..., None], np.einsum("nij,rnj->rni", A, xs),
+                      np.einsum("nij,rnj->rni", A, xr))
+        x = np.einsum("nij,rnj->rni", A, x) + np.einsum(
+            "nij,rnj->rni", L_v, rng.standard_normal((runs, N, n)))
+        y = np.einsum("npi,rni->rnp", C, x) + np.einsum(
+            "npq,rnq->rnp", L_r, rng.standard_normal((runs, N, p)))
+        predicted = np.einsum("nij,rnj->rni", A, xs)
+        xs = predicted + np.einsum("nip,rnp->rni", K,
+                                   y - np.einsum("npi,rni->rnp", C, predicted))
+    return true, known
+
+
+def test_the_steady_state_filter_solves_the_riccati_equation():
+    fleet = _fleets()["shared"]
+    f = fleet.sensor_filter(0)
+    A, Sigma, C, R = fleet.A, fleet.covariance[0], fleet.C, fleet.R[0]
+    P = f.prior[0]
+    S = C @ P @ C.T + R
+    K = P @ C.T @ np.linalg.inv(S)
+    np.testing.assert_allclose(A @ (P - K @ S @ K.T) @ A.T + Sigma, P, atol=1e-12)
+    np.testing.assert_allclose(f.gain[0], K, atol=1e-12)
+    np.testing.assert_allclose(f.posterior[0], P - K @ S @ K.T, atol=1e-12)
+    # The residual's factor reproduces K S K^T, a singular covariance (rank p = 2).
+    L = fleet._factors[0][0][0]
+    np.testing.assert_allclose(L @ L.T, K @ S @ K.T, atol=1e-14)
+    np.testing.assert_allclose(fleet.parameters(0).covariance[0], K @ S @ K.T, atol=1e-14)
+    assert np.linalg.matrix_rank(fleet.parameters(0).covariance[0], tol=1e-12) == 2
+    np.testing.assert_allclose(fleet.parameters(0).filter_error, np.trace(P - K @ S @ K.T))
+    # Telescoping: Pbar + K S K^T = A Pbar A^T + Sigma (the prior).
+    np.testing.assert_allclose(f.posterior[0] + K @ S @ K.T,
+                               A @ f.posterior[0] @ A.T + Sigma, atol=1e-12)
+    # scipy's DARE, as python-control's dlqe would give it.
+    np.testing.assert_allclose(P, scipy.linalg.solve_discrete_are(A.T, C.T, Sigma, R))
+
+
+@pytest.mark.parametrize("name", ["shared", "per-system"])
+@pytest.mark.parametrize("kind", ["round-robin", "predictive"])
+def test_true_cost_is_the_known_error_plus_the_filters_error(name, kind):
+    """E||x - x_remote||^2 = E||eps||^2 + tr Pbar against an explicit simulation of x, y,
+    the filters and the remote estimates; the product's numbers agree with it."""
+    fleet = _fleets()[name]
+    runs, steps, slots, delta = 400, 60, 2, 0.02
+    true, known = _explicit(fleet, slots, delta, runs, steps, seed=11, kind=kind)
+    offset = fleet.parameters(0).filter_error.mean()
+    # The identity, on the same samples (paired).
+    difference = (true - known).mean(axis=1)
+    assert abs(difference.mean() - offset) < K_SIGMA * difference.std(ddof=1) / np.sqrt(runs)
+    # The product's simulation (its own noise) against the explicit one.
+    policy = cs.RoundRobin(slots, delta) if kind == "round-robin" else cs.Predictive(slots,
+                                                                                     delta)
+    result = cs.simulate(fleet, [policy], runs=runs, steps=steps, seed=5, backend="numpy")
+    ours = result.phase_run_mean[0, :, 0]
+    theirs = true.mean(axis=1)
+    spread = np.sqrt(ours.var(ddof=1) / runs + theirs.var(ddof=1) / runs)
+    assert abs(ours.mean() - theirs.mean()) < K_SIGMA * spread
+
+
+def test_identity_sensors_with_vanishing_noise_are_the_full_state_fleet():
+    rng = np.random.default_rng(3)
+    A = _stable(rng, 4)
+    policies = lambda: [cs.RoundRobin(5, 0.1), cs.Predictive(2, 0.1)]  # noqa: E731
+    full = cs.simulate(cs.LinearFleet(A, covariance=0.01, systems=20), policies(), runs=100,
+                       steps=100, seed=1, backend="numpy")
+    measured = cs.simulate(cs.LinearFleet(A, covariance=0.01, systems=20, C=np.eye(4),
+                                          R=1e-10), policies(), runs=100, steps=100, seed=1,
+                           backend="numpy")
+    a, b = full.phase_run_mean[:, :, 0], measured.phase_run_mean[:, :, 0]
+    assert np.all(np.abs(a.mean(1) - b.mean(1)) < K_SIGMA * a.std(1, ddof=1) / 10)
+    np.testing.assert_allclose(b, a, rtol=1e-6)
+
+
+def test_engines_agree_bit_for_bit_on_the_known_error():
+    fleet = _fleets()["shared"]
+    policies = lambda: [cs.RoundRobin(2, 0.02), Whittle(2, 0.02)]  # noqa: E731
+    a = cs.simulate(fleet, policies(), runs=30, steps=50, seed=3, backend="numpy",
+                    per_system=True)
+    b = cs.simulate(fleet, policies(), runs=30, steps=50, seed=3, backend="numba",
+                    per_system=True)
+    assert b.engine == "numba"
+    np.testing.assert_array_equal(a.transmissions, b.transmissions)
+    np.testing.assert_array_equal(a.system_mean, b.system_mean)
+    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-13, atol=0)
+
+
+def test_without_sensing_nothing_changes():
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    fleet = cs.LinearFleet(A, covariance=0.1, systems=6)
+    assert not fleet.measuring and fleet.sensor_filter(0) is None
+    assert fleet.parameters(0).filter_error is None
+    assert fleet.process(0) is fleet.parameters(0)
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"C": [[1.0, 0.0]]}, "R"),
+    ({"C": [[1.0, 0.0, 0.0]], "R": 0.1}, "C"),
+    ({"C": [[1.0, 0.0]], "R": -0.1}, "R"),
+    ({"C": [[1.0, 0.0]], "R": [[0.1, 0.0], [0.0, 0.1]]}, "R"),
+    ({"C": [[0.0, 1.0]], "R": 0.1, "A": [[1.1, 0.0], [0.0, 0.5]]}, "C"),
+    ({"C": [[1.0, 0.0]], "R": 0.1, "mean": 0.1}, "mean"),
+])
+def test_bad_sensing_names_its_field(kwargs, field):
+    arguments = {"A": [[0.9, 0.1], [0.0, 0.8]], "covariance": 0.1, "systems": 3, **kwargs}
+    with pytest.raises(ConfigError, match=rf"^{field}"):
+        cs.LinearFleet(np.asarray(arguments.pop("A")), **arguments)
