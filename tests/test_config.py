@@ -166,8 +166,8 @@ def test_every_plant_kind_refuses_an_unknown_dynamics_field(tmp_path, capsys):
 
 def test_unknown_sections_and_sweep_tables_refused(tmp_path, capsys):
     refused(tmp_path, capsys, BASE + "[colour]\nred = 1\n",
-            r"colour: unknown section; expected one of scenario, dynamics, noise, change, "
-            r"network, channel, policy, detection, expect$")
+            r"colour: unknown section; expected one of scenario, dynamics, noise, sensing, "
+            r"change, network, channel, policy, detection, expect$")
     axes = '[sweep.axes]\n"scenario.delta" = [0.1, 0.2]\n'
     refused(tmp_path, capsys, BASE + "[sweep]\ncolour = 1\n" + axes,
             rf"sweep\.colour: unknown field; expected one of "

@@ -169,3 +169,95 @@ def test_bad_sensing_names_its_field(kwargs, field):
     arguments = {"A": [[0.9, 0.1], [0.0, 0.8]], "covariance": 0.1, "systems": 3, **kwargs}
     with pytest.raises(ConfigError, match=rf"^{field}"):
         cs.LinearFleet(np.asarray(arguments.pop("A")), **arguments)
+
+
+# -- bounds, exact expectations and criteria -------------------------------------------------
+
+def test_exact_periodic_expectations_add_the_filters_error():
+    """advise's exact round-robin numbers at delta = 0 for measuring sensors: just before a
+    slot (age T) it is tr(A^T Pbar A^T') + sum_{j<T} tr(A^j Sigma A^j') (the telescoped
+    form), and the long-run mean matches the simulation."""
+    from commsched.experiments.runner import analyse_model
+    fleet = _fleets()["per-system"]
+    parameters = fleet.parameters(0)
+    report = analyse_model(parameters, 0.0, 2, 1, simulate_schemes=False)
+    kalman, sigma = fleet.sensor_filter(0), fleet.process(0).covariance
+    period = 3
+    for i, row in enumerate(report["systems"]):
+        A = fleet.A[i]
+        power = np.linalg.matrix_power(A, period)
+        expected = np.trace(power @ kalman.per_system("posterior")[i] @ power.T) + sum(
+            np.trace(np.linalg.matrix_power(A, j) @ sigma[i] @ np.linalg.matrix_power(A, j).T)
+            for j in range(period))
+        assert row["periodic_expectation_delta0"] == pytest.approx(expected, rel=1e-10)
+        assert row["filter_error"] == pytest.approx(parameters.filter_error[i])
+        assert row["periodic_bound"] >= row["periodic_expectation_delta0"] * (1 - 1e-12)
+    result = cs.simulate(fleet, [cs.RoundRobin(2, 0.0)], runs=400, steps=120, seed=2,
+                         backend="numpy", traces=True)
+    per_run = result.squared_error[0][:, 21:, :].mean(axis=1)      # (R, N), after a start
+    exact = np.array([row["periodic_mean_delta0"] for row in report["systems"]])
+    error = per_run.std(axis=0, ddof=1) / np.sqrt(per_run.shape[0])
+    assert np.all(np.abs(per_run.mean(axis=0) - exact) < K_SIGMA * error)
+
+
+def test_bounds_and_criteria_of_measuring_sensors_add_the_filters_error():
+    from commsched.bounds import bound_criterion
+    from commsched.criteria import phase_bounds, simulation_criterion
+    from commsched.systems import SystemParameters
+    fleet = _fleets()["shared"]
+    measured = fleet.parameters(0)
+    known = SystemParameters(measured.A, measured.covariance, measured.mean)
+    with_filter = phase_bounds(measured, 0.02, 2, 1)
+    without = phase_bounds(known, 0.02, 2, 1)
+    top = measured.filter_error.max()
+    assert with_filter["periodic_worst"] == pytest.approx(without["periodic_worst"] + top)
+    for key in ("predictive", "predictive_printed", "predictive_group_max"):
+        assert with_filter[key] == pytest.approx(without[key] + top)
+    _, values = bound_criterion(measured.A, measured.covariance, 0.02, 2, 1,
+                                filter_error=measured.filter_error)
+    assert values["predictive"] == pytest.approx(with_filter["predictive"])
+    # The simulation criterion's numbers are the true errors of the measuring fleet.
+    _, details = simulation_criterion(measured, 0.02, 2, 1, horizon=80, runs=50, seed=4)
+    _, plain = simulation_criterion(known, 0.02, 2, 1, horizon=80, runs=50, seed=4)
+    for name in ("round-robin", "predictive"):
+        assert details[name]["mean"] == pytest.approx(plain[name]["mean"] + top)
+
+
+# -- scenario files --------------------------------------------------------------------------
+
+def _measured_scenario(sensing: dict, noise: dict | None = None) -> dict:
+    return {"scenario": {"systems": 6, "state_dim": 2, "steps": 40, "runs": 10,
+                         "delta": 0.05},
+            "dynamics": {"kind": "matrices", "A": [[0.9, 0.1], [0.0, 0.8]]},
+            "noise": noise or {"variance": 0.1}, "sensing": sensing,
+            "network": {"slots_periodic": 2, "slots_predictive": 1},
+            "policy": [{"kind": "round-robin"}, {"kind": "predictive"}]}
+
+
+def test_a_scenario_with_sensing_runs_and_reports_the_filters_error():
+    from commsched.experiments.scenario import Scenario, build_plant
+    scenario = Scenario.from_dict(_measured_scenario({"C": [[1.0, 0.0]], "R": 0.05}))
+    plant = build_plant(scenario)
+    assert plant.measuring
+    assert scenario.to_dict()["sensing"] == {"C": [[1.0, 0.0]], "R": 0.05}
+    result = cs.run(scenario)
+    phase = result.summary()["phases"][0]
+    assert phase["sensing"]["filter_error"] == pytest.approx(
+        list(plant.parameters(0).filter_error))
+    # Without [sensing] the resolved configuration has no such section.
+    plain = _measured_scenario({})
+    del plain["sensing"]
+    assert "sensing" not in Scenario.from_dict(plain).to_dict()
+
+
+@pytest.mark.parametrize("sensing, noise, message", [
+    ({"C": [[1.0, 0.0]]}, None, r"^sensing\.R: expected"),
+    ({"C": [[1.0, 0.0, 0.0]], "R": 0.1}, None, r"^sensing\.C: expected"),
+    ({"C": [[1.0, 0.0]], "R": [0.1, 0.2]}, None, r"^sensing\.R: expected"),
+    ({"R": 0.1, "gain": 2}, None, r"^sensing\.gain"),
+    ({"C": [[1.0, 0.0]], "R": 0.1}, {"variance": 0.1, "mean": 0.5}, r"^noise\.mean"),
+])
+def test_bad_sensing_tables_name_their_field(sensing, noise, message):
+    from commsched.experiments.scenario import Scenario, build_plant
+    with pytest.raises(ConfigError, match=message):
+        build_plant(Scenario.from_dict(_measured_scenario(sensing, noise)))

@@ -645,7 +645,8 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
 
 
 def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_periodic: int,
-                    slots_predictive: int, variant: LemmaVariant = "precise"
+                    slots_predictive: int, variant: LemmaVariant = "precise",
+                    filter_error: np.ndarray | None = None
                     ) -> tuple[str, dict[str, float]]:
     """The paper's criterion (Sec. 3.3): predictive iff ``B_pred < max_i B_per_i``.
 
@@ -663,6 +664,10 @@ def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_p
         ``K_per`` and ``K_pred``.
     variant : {"precise", "printed", "group-max"}
         Lemma 1 variant (:func:`predictive_bound`).
+    filter_error : ndarray, shape (N,), optional
+        Measuring sensors: ``tr Pbar_i``, added to each system's Prop. 1 bound and, at its
+        largest, to Lemma 1's (``covariance`` is then the residual covariance ``K S K^T``
+        of the error the sensor knows).
 
     Returns
     -------
@@ -671,7 +676,11 @@ def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_p
     values : dict
         The two numbers compared, ``{"periodic_worst": ..., "predictive": ...}``.
     """
-    periodic_worst = float(np.max(periodic_bound(A, covariance, delta, slots_periodic)))
+    periodic = periodic_bound(A, covariance, delta, slots_periodic)
     predictive = predictive_bound(A, covariance, delta, slots_predictive, variant)
+    if filter_error is not None:
+        periodic = periodic + filter_error
+        predictive = float(predictive + np.max(filter_error))
+    periodic_worst = float(np.max(periodic))
     choice = "predictive" if predictive < periodic_worst else "round-robin"
     return choice, {"periodic_worst": periodic_worst, "predictive": predictive}

@@ -456,8 +456,10 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
         # Consecutive systems that print alike share one row ("0-999999"): a large fleet
         # of alike systems is one line, not a million.
         groups: list[list[Any]] = []
+        measuring = any("filter_error" in row for row in phase["systems"])
         for row in phase["systems"]:
             values = (f"{row['gain']:>10.4g} {'yes' if row['assumption1'] else 'no':>5} "
+                      + (f"{row['filter_error']:>10.4g} " if measuring else "") +
                       f"{row['periodic_bound']:>13.4g} "
                       f"{row['periodic_expectation_delta0']:>18.4g} "
                       f"{row['periodic_mean_delta0']:>10.4g} "
@@ -468,10 +470,16 @@ def _format_advice(report: dict[str, Any], phases: list[dict[str, Any]]) -> str:
                 groups.append([row["system"], row["system"], values])
         labels = [str(a) if a == b else f"{a}-{b}" for a, b, _ in groups]
         width = max([6, *map(len, labels)])
-        lines.append(f"  {'system':>{width}} {'gain':>10} {'Ass.1':>5} {'Prop.1 bound':>13} "
+        lines.append(f"  {'system':>{width}} {'gain':>10} {'Ass.1':>5} "
+                     + (f"{'tr Pbar':>10} " if measuring else "") +
+                     f"{'Prop.1 bound':>13} "
                      f"{'E_per before slot':>18} {'RR mean':>10} {'OP mean':>10}")
         for label, (_, _, values) in zip(labels, groups):
             lines.append(f"  {label:>{width}} {values}")
+        if measuring:
+            lines.append("  (measuring sensors: tr Pbar is the sensor's own Kalman-filter "
+                         "error, part of every error below; gain and Ass.1 are those of the "
+                         "error the sensor knows)")
         lines.append("  (E_per before slot: exact E||e||^2 just before a round-robin slot at "
                      "delta = 0, ideal channel;")
         mean = phase["periodic_mean"]

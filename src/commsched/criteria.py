@@ -71,7 +71,9 @@ def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int
     """Prop. 1 (worst system) and Lemma 1 (each variant) for one model, JSON-ready.
 
     Prop. 1 is skipped, with a note, when ``N T_per`` is too large to form the powers of
-    per-system matrices.
+    per-system matrices. For measuring sensors (``parameters.filter_error``) the bounds are
+    those of the error the sensor knows plus ``tr Pbar_i`` (Prop. 1, per system) and plus
+    the largest ``tr Pbar_i`` (Lemma 1, which bounds every system).
 
     Parameters
     ----------
@@ -84,9 +86,12 @@ def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int
     """
     N = parameters.systems
     out: dict[str, Any] = {}
+    offset = parameters.filter_error
     if parameters.shared or N * bounds.periodic_period(N, slots_periodic) <= _BOUND_BUDGET:
         periodic = bounds.periodic_bound(parameters.A, parameters.covariance, delta,
                                          slots_periodic)
+        if offset is not None:
+            periodic = periodic + offset
         out["periodic_worst"] = float(np.max(periodic))
         out["periodic_worst_system"] = int(np.argmax(periodic))
     else:
@@ -96,6 +101,8 @@ def phase_bounds(parameters: SystemParameters, delta: float, slots_periodic: int
         key = "predictive" if variant == "precise" else f"predictive_{variant.replace('-', '_')}"
         out[key] = bounds.predictive_bound(parameters.A, parameters.covariance, delta,
                                            slots_predictive, variant)
+        if offset is not None:
+            out[key] = float(out[key] + np.max(offset))
     out["assumption1_violations"] = int(np.sum(~bounds.assumption1_holds(
         parameters.A, parameters.covariance)))
     return out
@@ -269,11 +276,17 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
                       channel=channel, reset=reset)
     window = result.phase_statistics()[1]
     values: dict[str, Any] = {}
+    # Measuring sensors: the fleet simulated is that of the error the sensor knows; the
+    # true cost adds each system's tr Pbar (alike systems of a reduced fleet share one).
+    offset = parameters.filter_error
+    shift, shifts = (0.0, 0.0) if offset is None else (
+        float(np.mean(offset)), offset if systems == parameters.systems else offset[:systems])
     for p, name in enumerate(result.policies):
         entry = window["mean_squared_error"][name]
-        values[name] = {"mean": float(entry["mean"]),
-                        "ci95": [float(v) for v in entry["ci95"]],
-                        "worst_system_mean": float(result.phase_system_mean[p, 1].max())}
+        values[name] = {"mean": float(entry["mean"]) + shift,
+                        "ci95": [float(v) + shift for v in entry["ci95"]],
+                        "worst_system_mean": float(
+                            (result.phase_system_mean[p, 1] + shifts).max())}
     key = "mean" if objective == "mean" else "worst_system_mean"
     choice = result.policies[0]
     for name in result.policies[1:]:          # strictly lower wins: ties to the first

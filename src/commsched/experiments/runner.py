@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -132,6 +133,24 @@ def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, A
             "holds": all(p["holds"] for p in phases)}
 
 
+#: Largest fleet whose summary lists tr Pbar of every system (larger ones: the distinct
+#: values' range).
+_LISTED_SYSTEMS = 1000
+
+
+def sensing_summary(filter_error: np.ndarray) -> dict[str, Any]:
+    """What a summary says about measuring sensors in one phase: ``tr Pbar_i``, the mean
+    squared error of each sensor's own Kalman filter (part of every reported error), per
+    system for fleets of up to 1000 systems, and its fleet mean and range."""
+    values = np.asarray(filter_error, dtype=float)
+    out: dict[str, Any] = {"filter_error_mean": float(values.mean()),
+                           "filter_error_min": float(values.min()),
+                           "filter_error_max": float(values.max())}
+    if values.size <= _LISTED_SYSTEMS:
+        out["filter_error"] = [float(v) for v in values]
+    return out
+
+
 #: Largest fleet for which the exact round-robin mean under loss is evaluated per system.
 _MEAN_SYSTEMS = 2000
 
@@ -201,15 +220,26 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     options = dict(periodic or {})
     optimiser = OptimisedPeriodic(options.pop("slots", slots_periodic), 0.0, **options)
     schedule = optimiser.schedule(parameters, channel, reset)
+    offset = parameters.filter_error
+    if offset is not None:
+        # Measuring sensors: the true error adds the filter's own, tr Pbar, per system.
+        periodic_values, exact, long_run = (periodic_values + offset, exact + offset,
+                                            long_run + offset)
+        schedule = dataclasses.replace(
+            schedule, system_costs=schedule.system_costs + offset,
+            round_robin_costs=schedule.round_robin_costs + offset)
+    optimised = schedule.system_costs
     for i in range(parameters.systems):
         systems.append({"system": i, "gain": float(gains[i]),
                         "assumption1": bool(holds[i]),
+                        **({} if offset is None else {"filter_error": float(offset[i])}),
                         "periodic_bound": float(periodic_values[i]),
                         "periodic_expectation_delta0": float(exact[i]),
                         "periodic_mean_delta0": float(long_run[i]),
-                        "optimised_periodic_mean_delta0": float(schedule.system_costs[i])})
+                        "optimised_periodic_mean_delta0": float(optimised[i])})
     bound_choice, _ = bounds.bound_criterion(A, covariance, delta, slots_periodic,
-                                             slots_predictive)
+                                             slots_predictive,
+                                             filter_error=parameters.filter_error)
     verdict = {"bound": bound_choice}
     simulated = None
     if simulate_schemes:
@@ -244,9 +274,11 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
                 decisions.setdefault(policy.criterion, steps)
     out = []
     for start, _ in result.phases:
+        parameters = plant.parameters(start)
         entry: dict[str, Any] = {"bounds": phase_bounds(
-            plant.parameters(start), delta, network.slots_periodic,
-            network.slots_predictive)}
+            parameters, delta, network.slots_periodic, network.slots_predictive)}
+        if parameters.filter_error is not None:
+            entry["sensing"] = sensing_summary(parameters.filter_error)
         bound_choice = bound_verdict(entry["bounds"])
         entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
         if "simulation" in decisions:

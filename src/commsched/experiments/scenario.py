@@ -52,6 +52,7 @@ from .config import (
     RandomUniformDynamics,
     Record,
     ScenarioSection,
+    SensingSection,
     TwoLevelNoise,
     as_table,
     as_tables,
@@ -65,8 +66,8 @@ __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_polic
            "read_toml", "register_plant", "scenario_seed"]
 
 #: The sections of a scenario file, in file order.
-SECTIONS = ("scenario", "dynamics", "noise", "change", "network", "channel", "policy",
-            "detection", "expect")
+SECTIONS = ("scenario", "dynamics", "noise", "sensing", "change", "network", "channel",
+            "policy", "detection", "expect")
 #: The policies of a scenario without ``[[policy]]`` tables.
 DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
                     {"kind": "adaptive", "criterion": "bound"},
@@ -202,8 +203,21 @@ def _build_linear(scenario: Scenario, seed: np.random.SeedSequence) -> LinearFle
     # A change of nothing but the channel becomes an empty Change: it only marks a phase.
     changes = [Change(step=c.step, systems=c.systems, A=c.A, variance=c.variance,
                       covariance=c.covariance, mean=c.mean) for c in scenario.change]
-    return LinearFleet(A, covariance=noise.covariance_argument(settings.systems),
-                       mean=noise.mean, systems=settings.systems, changes=changes)
+    sensing = {} if scenario.sensing is None else {
+        "C": np.eye(settings.state_dim) if scenario.sensing.C is None
+        else np.array(scenario.sensing.C), "R": np.array(scenario.sensing.R)}
+    try:
+        return LinearFleet(A, covariance=noise.covariance_argument(settings.systems),
+                           mean=noise.mean, systems=settings.systems, changes=changes,
+                           **sensing)
+    except ConfigError as error:
+        # The fleet names its own arguments; the file's fields are the sections'.
+        message = str(error)
+        for own, path in (("C:", "sensing.C:"), ("R:", "sensing.R:"), ("mean:", "noise.mean:"),
+                          ("changes (", "change (")):
+            if sensing and message.startswith(own):
+                raise ConfigError(path + message[len(own):]) from None
+        raise
 
 
 def _validate_with(record: type[RandomUniformDynamics] | type[MatricesDynamics]
@@ -324,6 +338,8 @@ class Scenario:
         How the sensors of policies with ``changes = "detected"`` detect and re-identify
         (the defaults when such a policy has no ``[detection]`` table); None when no
         policy detects and there is no table.
+    sensing : SensingSection or None
+        Sensors that measure (``[sensing]``); None: the sensors see their state.
     """
 
     scenario: ScenarioSection
@@ -335,6 +351,7 @@ class Scenario:
     policy: tuple[PolicySection, ...]
     expect: ExpectSection | None = None
     detection: DetectionSection | None = None
+    sensing: SensingSection | None = None
 
     @classmethod
     def from_dict(cls, mapping: Mapping[str, Any]) -> Scenario:
@@ -407,8 +424,10 @@ class Scenario:
         detection = None
         if raw.get("detection") or any(p.changes == "detected" for p in policies):
             detection = DetectionSection.parse("detection", raw.get("detection", {}))
+        sensing = SensingSection.parse("sensing", raw.get("sensing", {}), systems=N,
+                                       state_dim=n)
         scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
-                       detection)
+                       detection, sensing)
         scenario.channels  # noqa: B018 -- channel changes are validated now, not at run time
         # Building the policies checks their own options now, before anything runs.
         build_policies(scenario)
@@ -474,7 +493,9 @@ class Scenario:
     def to_dict(self) -> dict:
         """The resolved scenario as plain JSON/TOML-ready data (a deep copy)."""
         return {"scenario": self.scenario.to_dict(), "dynamics": plain(self.dynamics),
-                "noise": plain(self.noise), "change": [plain(c) for c in self.change],
+                "noise": plain(self.noise),
+                **({"sensing": self.sensing.to_dict()} if self.sensing is not None else {}),
+                "change": [plain(c) for c in self.change],
                 "network": self.network.to_dict(), "channel": self.channel.to_dict(),
                 "policy": [p.to_dict() for p in self.policy],
                 **({"detection": self.detection.to_dict()} if self.detection is not None

@@ -37,6 +37,7 @@ from .config import (
     GaussianNoise,
     NetworkSection,
     ScenarioSection,
+    SensingSection,
     TwoLevelNoise,
     policy_options,
 )
@@ -141,6 +142,7 @@ def _section_properties() -> dict[str, Any]:
         "scenario": _ref("scenario"),
         "dynamics": _ref("dynamics"),
         "noise": _ref("noise"),
+        "sensing": _ref("sensing"),
         "change": {"type": "array", "items": _ref("change")},
         "network": _ref("network"),
         "channel": _ref("channel"),
@@ -196,6 +198,7 @@ def scenario_schema() -> dict[str, Any]:
                                 "[noise] of a linear fleet"),
         "noise.gaussian": GaussianNoise.schema(),
         "noise.two-level": TwoLevelNoise.schema(),
+        "sensing": SensingSection.schema(),
         "change.linear": ChangeSection.schema(),
         "network": NetworkSection.schema(),
         "channel": _tagged("channel", channel_kinds(), "ideal",

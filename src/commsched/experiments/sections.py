@@ -19,6 +19,7 @@ from ..errors import (
     check_mean,
 )
 from ..pipeline import RESETS
+from ..systems.sensing import check_measurement, check_measurement_noise
 from .records import (
     Boolean,
     Choice,
@@ -38,7 +39,8 @@ from .records import (
 )
 
 __all__ = ["EXPECT_WINNERS", "ChangeSection", "ExpectSection", "GaussianNoise", "MatricesDynamics",
-           "RandomUniformDynamics", "ScenarioSection", "TwoLevelNoise", "parse_noise"]
+           "RandomUniformDynamics", "ScenarioSection", "SensingSection", "TwoLevelNoise",
+           "parse_noise"]
 
 #: ``expect.winners`` entries.
 EXPECT_WINNERS = ("tie", "round-robin", "predictive")
@@ -449,3 +451,53 @@ class ExpectSection(Record):
             raise ConfigError(f"{field}.winners: expected a list of {phases} entries (one per "
                               f"phase), got {table.get('winners')!r}")
         return cls(**cls.read(field, table))
+
+
+# -- sensing ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class SensingSection(Record):
+    """``[sensing]``: sensors that measure ``y_i = C_i x_i + r_i``, ``r_i ~ N(0, R_i)``, and
+    run the steady-state Kalman filter of their system (:mod:`commsched.systems.sensing`).
+
+    Attributes
+    ----------
+    C : ndarray, shape (p, n) or (N, p, n), optional
+        The measurement matrix, one shared or one per system (as given; the identity when
+        omitted).
+    R : float or ndarray
+        The measurement noise covariance: a variance, a list of ``N``, a (p, p) matrix or
+        ``N`` of them (as given).
+    """
+
+    C: np.ndarray | None = entry(
+        Numbers(), None, doc="measurement matrix: p x n (p outputs), or a list of N of them "
+                             "(default: the identity, every state measured)")
+    R: float | np.ndarray = entry(
+        Numbers(), doc="measurement noise covariance: a variance, a list of N variances, a "
+                       "p x p matrix or a list of N of them",
+        missing="sensing.R: expected the measurement noise covariance (a variance, a list of "
+                "N, a p x p matrix or N of them), got nothing")
+
+    @classmethod
+    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
+              ) -> SensingSection | None:
+        """Read and check the table against ``N`` and ``n`` (None for no table).
+
+        Parameters
+        ----------
+        field : str
+            ``"sensing"``.
+        table : any
+        systems, state_dim : int
+            ``N`` and ``n``.
+        """
+        table = as_table(field, table)
+        if not table:
+            return None
+        values = cls.read(field, table)
+        C = check_measurement(f"{field}.C", values.get("C", np.eye(state_dim)),
+                              systems=systems, state_dim=state_dim)
+        check_measurement_noise(f"{field}.R", values["R"], systems=systems,
+                                outputs=C.shape[-2])
+        return cls(**values)

@@ -204,7 +204,7 @@ class Adaptive(ShapedPolicy):
         if self.criterion == "bound":
             kind, values = bound_criterion(parameters.A, parameters.covariance, self.delta,
                                            self.round_robin.slots, self.predictive.slots,
-                                           self.variant)
+                                           self.variant, parameters.filter_error)
             chosen = self.round_robin if kind == "round-robin" else self.predictive
             return chosen.name, values
         return simulation_criterion(parameters, self.delta, *self.network_slots,
