@@ -30,6 +30,7 @@ from .detected import detected
 from .factory import make_policy
 from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
 from .priority import RandomPriority
+from .variance import VarianceBased
 from .shapes import (
     SCORES,
     CyclicTable,
@@ -60,6 +61,7 @@ __all__ = [
     "ShapedPolicy",
     "ShapedState",
     "TopK",
+    "VarianceBased",
     "age_costs",
     "check_policy",
     "check_slots",
