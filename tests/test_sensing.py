@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import K_SIGMA
 
 import commsched as cs
 from commsched.errors import ConfigError
 from commsched.policies import Whittle
-
-from conftest import K_SIGMA
 
 
 def _stable(rng, n, radius=0.9):
@@ -239,7 +238,8 @@ def test_a_scenario_with_sensing_runs_and_reports_the_filters_error():
     scenario = Scenario.from_dict(_measured_scenario({"C": [[1.0, 0.0]], "R": 0.05}))
     plant = build_plant(scenario)
     assert plant.measuring
-    assert scenario.to_dict()["sensing"] == {"C": [[1.0, 0.0]], "R": 0.05}
+    assert scenario.to_dict()["sensing"] == {"C": [[1.0, 0.0]], "R": 0.05,
+                                             "filtering": "sensor"}
     result = cs.run(scenario)
     phase = result.summary()["phases"][0]
     assert phase["sensing"]["filter_error"] == pytest.approx(
@@ -261,3 +261,64 @@ def test_bad_sensing_tables_name_their_field(sensing, noise, message):
     from commsched.experiments.scenario import Scenario, build_plant
     with pytest.raises(ConfigError, match=message):
         build_plant(Scenario.from_dict(_measured_scenario(sensing, noise)))
+
+
+# -- the estimator's filter with intermittent observations ------------------------------------
+
+def _scalar(loss_free: bool = False, **kwargs):
+    return cs.LinearFleet(np.array([[1.1]]), covariance=1.0, systems=4, C=[[1.0]], R=0.5,
+                          filtering="estimator", **kwargs)
+
+
+def test_critical_loss_of_the_estimators_filter():
+    """A = 1.1 and round-robin with T = 2 under Bernoulli loss p: the exact expectation
+    (advise's) is finite iff p * 1.1^4 < 1 (p_c = 0.683), and the simulation matches it at
+    p = 0.4."""
+    from commsched.channels import Bernoulli
+    from commsched.experiments.runner import analyse_model
+    fleet = _scalar()
+    parameters = fleet.parameters(0)
+    means = {}
+    for loss in (0.4, 0.6, 0.75):
+        report = analyse_model(parameters, 0.0, 2, 1, simulate_schemes=False,
+                               channel=Bernoulli(loss))
+        means[loss] = np.array([row["periodic_mean_delta0"] for row in report["systems"]])
+    assert np.all(np.isfinite(means[0.6])) and np.all(means[0.6] > means[0.4])
+    assert np.all(np.isinf(means[0.75]))
+    result = cs.simulate(fleet, [cs.RoundRobin(2, 0.0)], runs=1500, steps=300, seed=3,
+                         channel=Bernoulli(0.4), traces=True)
+    assert result.engine == "numpy"
+    per_run = result.squared_error[0][:, 50:, :].mean(axis=(1, 2))
+    error = per_run.std(ddof=1) / np.sqrt(per_run.size)
+    assert abs(per_run.mean() - means[0.4].mean()) < K_SIGMA * error
+
+
+def test_estimators_filter_of_a_partial_measurement_matches_its_expectation():
+    from commsched.bounds import intermittent_filter_expectation
+    from commsched.channels import Bernoulli
+    A = np.array([[1.0, 0.1], [0.0, 0.95]])
+    fleet = cs.LinearFleet(A, covariance=0.01, systems=6, C=[[1.0, 0.0]], R=0.05,
+                           filtering="estimator")
+    _, exact = intermittent_filter_expectation(A, fleet.process(0).covariance, fleet.C,
+                                               fleet.R, 3, 0.3)
+    result = cs.simulate(fleet, [cs.RoundRobin(2, 0.0)], runs=300, steps=200, seed=4,
+                         channel=Bernoulli(0.3), traces=True)
+    per_run = result.squared_error[0][:, 50:, :].mean(axis=(1, 2))
+    error = per_run.std(ddof=1) / np.sqrt(per_run.size)
+    assert abs(per_run.mean() - exact.mean()) < K_SIGMA * error
+
+
+def test_estimators_filter_with_exact_measurements_is_the_full_state_fleet():
+    from commsched.channels import Bernoulli
+    full = cs.LinearFleet(np.array([[1.1]]), covariance=1.0, systems=4)
+    exact = cs.LinearFleet(np.array([[1.1]]), covariance=1.0, systems=4, C=[[1.0]], R=1e-12,
+                           filtering="estimator")
+    policies = [cs.RoundRobin(2, 0.0), cs.Predictive(1, 0.5)]
+    a = cs.simulate(full, policies, runs=50, steps=60, seed=1, channel=Bernoulli(0.2),
+                    backend="numpy")
+    b = cs.simulate(exact, policies, runs=50, steps=60, seed=1, channel=Bernoulli(0.2))
+    np.testing.assert_allclose(b.mean[0], a.mean[0], rtol=1e-6)
+    with pytest.raises(ConfigError, match="^reset"):
+        cs.simulate(exact, policies, runs=2, steps=5, reset="zero")
+    with pytest.raises(ConfigError, match="^filtering"):
+        cs.LinearFleet(np.array([[1.1]]), covariance=1.0, systems=4, filtering="estimator")

@@ -131,7 +131,7 @@ def _alike(parameters: SystemParameters, channel: Any) -> bool:
     """Whether all systems are alike: one A, one covariance, one mean, and a channel with
     one set of parameters (the ideal channel, or one whose shape has width 1)."""
     if not (parameters.shared and is_uniform(parameters.covariance)
-            and is_uniform(parameters.mean)):
+            and is_uniform(parameters.mean)) or parameters.measurement is not None:
         return False
     if channel is None:
         return True
@@ -262,7 +262,12 @@ def simulation_criterion(parameters: SystemParameters, delta: float, slots_perio
         runs = criterion_runs(systems, runs_given)
         burn_in = max(1, min(horizon // 2,
                              2 * bounds.predictive_period(systems, predictive)))
-    if systems == parameters.systems:
+    if parameters.measurement is not None:     # raw measurements, filtered remotely
+        C, R = parameters.measurement
+        fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
+                            systems=systems, changes=[Change(step=burn_in)], C=C, R=R,
+                            filtering="estimator")
+    elif systems == parameters.systems:
         fleet = LinearFleet(parameters.A, covariance=parameters.covariance,
                             mean=parameters.mean, systems=systems,
                             changes=[Change(step=burn_in)])

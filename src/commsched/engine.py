@@ -62,7 +62,7 @@ from .pipeline import (
 from .policies.base import Policy, PolicyContext, detects_changes, reacts_to_models
 from .policies.shapes import RandomAccess
 from .results import SimulationResult
-from .seeding import as_seed_sequence, child_seeds, make_rng
+from .seeding import as_seed_sequence, child_seed, child_seeds, make_rng
 from .systems.base import Plant
 
 __all__ = ["BACKENDS", "RESETS", "as_seed_sequence", "child_seeds", "make_rng", "simulate"]
@@ -86,11 +86,13 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                     steps: int, rng: np.random.Generator, per_system: bool, traces: bool,
                     phase_starts: tuple[int, ...], channels: tuple[ChannelPhase, ...],
                     channel_context: ChannelContext, reset: str,
-                    advance: Callable[[int], None] | None = None, detection=None):
+                    advance: Callable[[int], None] | None = None, detection=None,
+                    measurement_seed: np.random.SeedSequence | None = None):
     """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums and
     the traces (or None). ``advance(1)`` is called after each step. ``detection`` is the
     :class:`~commsched.detection.DetectionRun` of the detecting policies (None: there are
-    none)."""
+    none). ``measurement_seed`` seeds the measurement noise of a fleet whose estimators
+    filter raw measurements."""
     P, N, n = len(policies), plant.systems, plant.state_dim
     phase_of_step = np.searchsorted(phase_starts, np.arange(steps), side="right") - 1
     channel_starts = {phase.start: phase for phase in channels}
@@ -119,12 +121,15 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
         listeners = [p for p, policy in enumerate(policies)
                      if reacts_to_models(policy)]
     A = plant.parameters(0).A
+    remote = _RemoteFilter.of(plant, P, runs, measurement_seed)
     channel, medium = None, None
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(steps):
             phase = phase_of_step[k]
             if k == phase_starts[phase]:
                 A = plant.parameters(k).A
+                if remote is not None:
+                    remote.model(plant.parameters(k))
             if detection is not None:
                 detection.start_step(k)
             if k in channel_starts:
@@ -150,9 +155,11 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             phase_system[:, phase] += per_system_sum
             if per_system:
                 system_sum[:, k] = per_system_sum
-            # 2-3. Scheduler and trigger.
+            # 2-3. Scheduler and trigger (on what the sensor knows: with raw measurements
+            # sent, the innovation y - C x_remote).
+            known = squared if remote is None else remote.innovations(error)
             for p, policy in enumerate(policies):
-                mask[p], states[p] = policy.transmit(k, squared[p], states[p])
+                mask[p], states[p] = policy.transmit(k, known[p], states[p])
             # 4. Channel: contention for the medium (random access), then the channel.
             survived = np.stack([policy.contend(k, mask[p], states[p])
                                  for p, policy in enumerate(policies)])
@@ -175,7 +182,9 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             # (A 0 + w = w), or, with the zero reset, after it.
             if detection is not None:
                 saved = detection.save_errors(error)
-            if reset == "noise":
+            if remote is not None:
+                remote.update(error, state)
+            elif reset == "noise":
                 np.copyto(error, 0.0, where=state)
             _propagate(A, error, advanced, term)
             if detection is None:
@@ -232,6 +241,62 @@ def _add_filter_errors(offsets: np.ndarray, phase_of_step: np.ndarray, mean: np.
         squared_error += offsets[phase_of_step][None, None]
 
 
+class _RemoteFilter:
+    """The remote estimators' Kalman filters with intermittent observations (numpy engine):
+    per policy, run and system the error covariance ``P(k)`` of the prediction, updated
+    with the delivered measurement ``y(k) = C x(k) + r(k)`` and propagated,
+    ``P(k+1) = A P^+ A^T + Sigma``; the error ``e = x - x_remote`` is updated alike,
+    ``e^+ = e - K (C e + r)``. The measurement noise has its own stream, common to all
+    policies."""
+
+    def __init__(self, C: np.ndarray, R: np.ndarray, policies: int, runs: int, systems: int,
+                 seed: np.random.SeedSequence) -> None:
+        n = C.shape[-1]
+        self.C = np.ascontiguousarray(np.broadcast_to(C, (systems, *C.shape[-2:])))
+        self.R = R
+        self.noise_factor = np.linalg.cholesky(R)
+        self.covariance = np.zeros((policies, runs, systems, n, n))
+        self.rng = make_rng(seed)
+        self.A = self.Sigma = None
+        self.innovation: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, plant: Plant, policies: int, runs: int,
+           seed: np.random.SeedSequence | None) -> _RemoteFilter | None:
+        measurement = getattr(plant.parameters(0), "measurement", None)
+        if measurement is None:
+            return None
+        return cls(*measurement, policies, runs, plant.systems, seed)
+
+    def model(self, parameters: Any) -> None:
+        """The model from a change step on."""
+        self.A = np.broadcast_to(parameters.A, parameters.covariance.shape)
+        self.Sigma = parameters.covariance
+
+    def innovations(self, error: np.ndarray) -> np.ndarray:
+        """Draw the step's measurement noise and return ``||y - C x_remote||^2`` per
+        policy, run and system (what the sensor knows); keeps the innovations."""
+        runs, systems = error.shape[2], error.shape[3]
+        z = self.rng.standard_normal((runs, systems, self.C.shape[1]))
+        noise = np.einsum("spq,rsq->rsp", self.noise_factor, z)
+        self.innovation = np.einsum("spi,iPrs->Prsp", self.C, error) + noise
+        return (self.innovation ** 2).sum(axis=-1)
+
+    def update(self, error: np.ndarray, delivered: np.ndarray) -> None:
+        """The measurement update of the delivered, then the covariance's prediction."""
+        P = self.covariance
+        if delivered.any():
+            PC = np.einsum("Prsij,skj->Prsik", P, self.C)                  # P C^T
+            S = np.einsum("spi,Prsik->Prspk", self.C, PC) + self.R[None, None]
+            gain = np.swapaxes(np.linalg.solve(S, np.swapaxes(PC, -1, -2)), -1, -2)
+            correction = np.einsum("Prsip,Prsp->Prsi", gain, self.innovation)
+            error -= np.moveaxis(np.where(delivered[..., None], correction, 0.0), -1, 0)
+            updated = P - np.einsum("Prsip,Prsjp->Prsij", gain, PC)
+            P = np.where(delivered[..., None, None], 0.5 * (updated + np.swapaxes(
+                updated, -1, -2)), P)
+        self.covariance = np.einsum("sij,Prsjk,slk->Prsil", self.A, P, self.A) + self.Sigma
+
+
 def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
                     stacklevel: int = 3) -> None:
     """Warn (:class:`~commsched.errors.DivergenceWarning`) for each policy whose errors
@@ -252,6 +317,9 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], stat
     if backend == "numpy":
         return "numpy", "backend='numpy' was asked for"
     reason = driver.not_applicable(plant, policies, states, context, channels, traces)
+    if reason is None and getattr(plant.parameters(0), "measurement", None) is not None:
+        reason = ("the estimators filter raw measurements (filtering='estimator'), which "
+                  "only the numpy engine runs")
     if backend == "numba":
         if reason is not None:
             raise ConfigError(f"backend: the compiled engine cannot run this simulation: "
@@ -359,6 +427,9 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     states = [policy.init(known if detects else context)
               for policy, detects in zip(policies, detecting, strict=True)]
     run_detection = None
+    if reset == "zero" and getattr(plant.parameters(0), "measurement", None) is not None:
+        raise ConfigError("reset: the estimators that filter raw measurements take the "
+                          "reset 'noise' (the update is the filter's), got 'zero'")
     if any(detecting) and getattr(plant, "measuring", False):
         raise ConfigError("policy.changes: change detection needs sensors that see their "
                           "state; with measuring sensors (C, R) use changes = 'known'")
@@ -387,7 +458,8 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
                 plant, policies, states, runs=runs, steps=steps, rng=rng,
                 per_system=per_system, traces=traces, phase_starts=phase_starts,
                 channels=channels, channel_context=channel_context, reset=reset,
-                advance=reported, detection=run_detection)
+                advance=reported, detection=run_detection,
+                measurement_seed=child_seed(as_seed_sequence(seed), 3))
     if run_detection is not None:
         run_detection.finish()
 

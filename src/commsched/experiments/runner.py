@@ -197,10 +197,16 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     systems: list[dict[str, Any]] = []
     gains = bounds.gain(A, covariance, delta)
     holds = bounds.assumption1_holds(A, covariance)
+    measurement = parameters.measurement
+    period = bounds.periodic_period(parameters.systems, slots_periodic)
     if bound_values.get("periodic_worst") is not None:
         periodic_values = bounds.periodic_bound(A, covariance, delta, slots_periodic)
-        exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean,
-                                            reset=reset)
+        if measurement is None:
+            exact = bounds.periodic_expectation(A, covariance, slots_periodic,
+                                                parameters.mean, reset=reset)
+        else:      # the remote filter's exact expectation, ideal channel
+            exact = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+                                                           period)[0]
     else:
         periodic_values = exact = np.full(parameters.systems, np.nan)
     shape = None if channel is None else channel.lower(parameters.systems)
@@ -211,7 +217,14 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         mean_note = f"not evaluated for more than {_MEAN_SYSTEMS} systems"
     elif np.any(parameters.mean):
         mean_note = "the closed form assumes zero-mean noise"
-    if mean_note is None:
+    elif measurement is not None and order == "circular" and \
+            parameters.systems % slots_periodic:
+        mean_note = "no closed form for the circular order with uneven slots"
+    if mean_note is None and measurement is not None:
+        loss = 0.0 if shape is None else shape.loss
+        long_run = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+                                                          period, loss)[1]
+    elif mean_note is None:
         loss = 0.0 if shape is None else shape.loss
         table = RoundRobin(slots_periodic, 0.0, order=order).table(parameters.systems)
         long_run = bounds.schedule_expectation(A, covariance, table, loss=loss, reset=reset)

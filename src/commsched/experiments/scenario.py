@@ -205,7 +205,8 @@ def _build_linear(scenario: Scenario, seed: np.random.SeedSequence) -> LinearFle
                       covariance=c.covariance, mean=c.mean) for c in scenario.change]
     sensing = {} if scenario.sensing is None else {
         "C": np.eye(settings.state_dim) if scenario.sensing.C is None
-        else np.array(scenario.sensing.C), "R": np.array(scenario.sensing.R)}
+        else np.array(scenario.sensing.C), "R": np.array(scenario.sensing.R),
+        "filtering": scenario.sensing.filtering}
     try:
         return LinearFleet(A, covariance=noise.covariance_argument(settings.systems),
                            mean=noise.mean, systems=settings.systems, changes=changes,

@@ -468,6 +468,9 @@ class SensingSection(Record):
     R : float or ndarray
         The measurement noise covariance: a variance, a list of ``N``, a (p, p) matrix or
         ``N`` of them (as given).
+    filtering : str
+        Where the Kalman filter runs: ``"sensor"`` (it sends its estimate) or
+        ``"estimator"`` (the sensor sends raw measurements; numpy engine).
     """
 
     C: np.ndarray | None = entry(
@@ -478,6 +481,9 @@ class SensingSection(Record):
                        "p x p matrix or a list of N of them",
         missing="sensing.R: expected the measurement noise covariance (a variance, a list of "
                 "N, a p x p matrix or N of them), got nothing")
+    filtering: str = entry(Choice(("sensor", "estimator")), "sensor",
+                           doc="where the Kalman filter runs: at the sensor, which sends its "
+                               "estimate, or at the estimator, which gets raw measurements")
 
     @classmethod
     def parse(cls, field: str, table: Any, *, systems: int, state_dim: int

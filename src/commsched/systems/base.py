@@ -48,12 +48,17 @@ class SystemParameters:
         mean squared error of each sensor's own Kalman filter, which the true cost adds to
         that of the error the sensor knows; ``covariance`` is then the covariance
         ``K S K^T`` of that error's residual. None for sensors that see their state.
+    measurement : tuple of ndarray, or None
+        ``(C, R)`` when the sensors send raw measurements and the remote estimator runs a
+        Kalman filter with intermittent observations (``C`` (p, n) or (N, p, n), ``R``
+        (N, p, p)); ``covariance`` is then the process noise's. None otherwise.
     """
 
     A: np.ndarray
     covariance: np.ndarray
     mean: np.ndarray
     filter_error: np.ndarray | None = None
+    measurement: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def systems(self) -> int:

@@ -18,11 +18,21 @@ from typing import Any
 import numpy as np
 
 from .._fast.layout import chunk_generators, draw_phase_noise, noise_layout
-from ..errors import ConfigError, as_matrix_stack, check_covariance, check_int, check_mean
+from ..errors import (
+    ConfigError,
+    as_matrix_stack,
+    check_choice,
+    check_covariance,
+    check_int,
+    check_mean,
+)
 from .base import SystemParameters, noise_factor
 from .sensing import SensorFilter, check_measurement, check_measurement_noise, steady_filter
 
-__all__ = ["Change", "LinearFleet"]
+__all__ = ["FILTERING", "Change", "LinearFleet"]
+
+#: Where a measuring fleet's Kalman filter runs.
+FILTERING = ("sensor", "estimator")
 
 @dataclass(frozen=True)
 class Change:
@@ -85,6 +95,10 @@ class LinearFleet:
         one (p, p) matrix or ``N`` of them; required with ``C``. With measuring sensors the
         noise must have zero mean, and :meth:`parameters` gives the model of the error the
         sensor knows (residual covariance ``K S K^T``, and ``filter_error = tr Pbar``).
+    filtering : {"sensor", "estimator"}
+        Where the Kalman filter runs: at the sensor, which sends its estimate (default), or
+        at the remote estimator, which receives raw measurements and runs a filter with
+        intermittent observations (numpy engine; ``docs/semantics.md``, §9.6).
 
     Examples
     --------
@@ -103,6 +117,7 @@ class LinearFleet:
     changes: Sequence[Change] = ()
     C: Any = None
     R: Any = None
+    filtering: str = "sensor"
     _phases: tuple[SystemParameters, ...] = field(init=False, repr=False)
     _phase_starts: tuple[int, ...] = field(init=False, repr=False)
     _factors: tuple[tuple[np.ndarray, np.ndarray | None], ...] = field(init=False, repr=False)
@@ -151,7 +166,11 @@ class LinearFleet:
         for step, phase in zip(steps, phases):
             merged[step] = phase
         object.__setattr__(self, "_phase_starts", tuple(merged))
+        check_choice("filtering", self.filtering, FILTERING)
         if self.C is None and self.R is None:
+            if self.filtering != "sensor":
+                raise ConfigError(f"filtering: expected measuring sensors (C, R) for "
+                                  f"filtering={self.filtering!r}, got none")
             object.__setattr__(self, "_filters", ())
             object.__setattr__(self, "_process", ())
             object.__setattr__(self, "_phases", tuple(merged.values()))
@@ -175,6 +194,18 @@ class LinearFleet:
                          f"changes (the change at step {self._phase_starts[index]}).mean")
                 raise ConfigError(f"{where}: expected zero-mean noise with measuring sensors "
                                   f"(C, R given), got a non-zero mean")
+        object.__setattr__(self, "C", C)
+        object.__setattr__(self, "R", R)
+        if self.filtering == "estimator":
+            # Raw measurements: the errors are the true ones, driven by the process noise.
+            object.__setattr__(self, "_filters", ())
+            object.__setattr__(self, "_process", phases)
+            object.__setattr__(self, "_phases", tuple(
+                SystemParameters(phase.A, phase.covariance, phase.mean, None, (C, R))
+                for phase in phases))
+            object.__setattr__(self, "_factors", tuple(noise_factor(p.covariance)
+                                                       for p in phases))
+            return
         filters: list[SensorFilter] = []
         known: dict[tuple[int, int], SensorFilter] = {}
         for phase in phases:
@@ -182,8 +213,6 @@ class LinearFleet:
             if key not in known:
                 known[key] = steady_filter(phase.A, phase.covariance, C, R, field="C")
             filters.append(known[key])
-        object.__setattr__(self, "C", C)
-        object.__setattr__(self, "R", R)
         object.__setattr__(self, "_filters", tuple(filters))
         object.__setattr__(self, "_phases", tuple(
             SystemParameters(phase.A, f.residual_covariance, phase.mean, f.error_trace)
@@ -279,8 +308,8 @@ class LinearFleet:
 
     @property
     def measuring(self) -> bool:
-        """True when the sensors measure (``C`` and ``R`` given) and run a Kalman filter."""
-        return bool(self._filters)
+        """True when the sensors measure (``C`` and ``R`` given), whichever side filters."""
+        return self.R is not None
 
     def parameters(self, step: int) -> SystemParameters:
         """The dynamics in force at ``step`` (after every change with ``change.step <= step``).
@@ -293,7 +322,7 @@ class LinearFleet:
     def process(self, step: int) -> SystemParameters:
         """The plant's own model at ``step``: ``A``, the process noise ``Sigma``, its mean
         (the same as :meth:`parameters` unless the sensors measure)."""
-        if not self._filters:
+        if not self._process:
             return self.parameters(step)
         return self._process[self._phase_index(step)]
 
