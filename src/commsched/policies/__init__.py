@@ -30,7 +30,6 @@ from .detected import detected
 from .factory import make_policy
 from .periodic import OptimisedPeriodic, PeriodicSchedule, optimise_schedule
 from .priority import RandomPriority
-from .variance import VarianceBased
 from .shapes import (
     SCORES,
     CyclicTable,
@@ -41,6 +40,7 @@ from .shapes import (
     priority_keys,
     top_k_mask,
 )
+from .variance import VarianceBased
 
 __all__ = [
     "ORDERS",
