@@ -35,7 +35,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from ..bounds import distinct_models
 from ..errors import ConfigError
@@ -208,6 +207,9 @@ def steady_filter(A: np.ndarray, covariance: np.ndarray, C: np.ndarray, R: np.nd
         When the DARE has no stabilising solution for some system (``(A, C)`` not
         detectable, or ``(A, Sigma^(1/2))`` with an unreachable mode on the unit circle).
     """
+    # Loaded on use: scipy costs a quarter of a second, and most fleets see their state.
+    import scipy.linalg
+
     covariance = np.asarray(covariance, dtype=float)
     systems, n = covariance.shape[0], covariance.shape[-1]
     A_all = np.broadcast_to(A, (systems, n, n))
