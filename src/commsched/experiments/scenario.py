@@ -37,6 +37,7 @@ from ..policies.base import Policy
 from ..policies.factory import make_policy
 from ..seeding import stream
 from ..systems.base import Plant
+from ..systems.gusts import Gust, check_gusts
 from ..systems.linear import Change, LinearFleet
 from .config import (
     ChangeSection,
@@ -45,6 +46,7 @@ from .config import (
     ExpectSection,
     Frozen,
     GaussianNoise,
+    GustSection,
     MatricesDynamics,
     NetworkSection,
     PluginSection,
@@ -66,8 +68,8 @@ __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_polic
            "read_toml", "register_plant", "scenario_seed"]
 
 #: The sections of a scenario file, in file order.
-SECTIONS = ("scenario", "dynamics", "noise", "sensing", "change", "network", "channel",
-            "policy", "detection", "expect")
+SECTIONS = ("scenario", "dynamics", "noise", "sensing", "change", "gust", "network",
+            "channel", "policy", "detection", "expect")
 #: The policies of a scenario without ``[[policy]]`` tables.
 DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
                     {"kind": "adaptive", "criterion": "bound"},
@@ -339,6 +341,8 @@ class Scenario:
         How the sensors of policies with ``changes = "detected"`` detect and re-identify
         (the defaults when such a policy has no ``[detection]`` table); None when no
         policy detects and there is no table.
+    gust : tuple of GustSection
+        The gusts (``[[gust]]``), in file order, which is their order in time.
     sensing : SensingSection or None
         Sensors that measure (``[sensing]``); None: the sensors see their state.
     """
@@ -352,6 +356,7 @@ class Scenario:
     policy: tuple[PolicySection, ...]
     expect: ExpectSection | None = None
     detection: DetectionSection | None = None
+    gust: tuple[GustSection, ...] = ()
     sensing: SensingSection | None = None
 
     @classmethod
@@ -425,10 +430,13 @@ class Scenario:
         detection = None
         if raw.get("detection") or any(p.changes == "detected" for p in policies):
             detection = DetectionSection.parse("detection", raw.get("detection", {}))
+        gusts = tuple(GustSection.parse(f"gust[{i}]", table, systems=N, state_dim=n, steps=T)
+                      for i, table in enumerate(as_tables("gust", raw.get("gust", []))))
         sensing = SensingSection.parse("sensing", raw.get("sensing", {}), systems=N,
                                        state_dim=n)
         scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
-                       detection, sensing)
+                       detection, gusts, sensing)
+        scenario.gusts  # noqa: B018 -- their order in time is checked now
         scenario.channels  # noqa: B018 -- channel changes are validated now, not at run time
         # Building the policies checks their own options now, before anything runs.
         build_policies(scenario)
@@ -497,6 +505,7 @@ class Scenario:
                 "noise": plain(self.noise),
                 **({"sensing": self.sensing.to_dict()} if self.sensing is not None else {}),
                 "change": [plain(c) for c in self.change],
+                **({"gust": [g.to_dict() for g in self.gust]} if self.gust else {}),
                 "network": self.network.to_dict(), "channel": self.channel.to_dict(),
                 "policy": [p.to_dict() for p in self.policy],
                 **({"detection": self.detection.to_dict()} if self.detection is not None
@@ -512,6 +521,16 @@ class Scenario:
     def change_steps(self) -> tuple[int, ...]:
         """Sorted distinct change steps."""
         return tuple(sorted({_step(c) for c in self.change}))
+
+    @functools.cached_property
+    def gusts(self) -> tuple[Gust, ...]:
+        """The gusts as :func:`commsched.simulate` takes them (validated, in time order)."""
+        settings = self.scenario
+        return check_gusts([g.build(f"gust[{i}]", systems=settings.systems,
+                                    state_dim=settings.state_dim, steps=settings.steps)
+                            for i, g in enumerate(self.gust)],
+                           systems=settings.systems, state_dim=settings.state_dim,
+                           steps=settings.steps, field="gust")
 
     @functools.cached_property
     def channels(self) -> tuple[tuple[int, ChannelSection], ...]:
@@ -663,7 +682,8 @@ def build_channel(scenario: Scenario) -> Channel | list[tuple[int, Channel]] | N
 
 def engine_options(scenario: Scenario) -> dict[str, Any]:
     """The keyword arguments of :func:`commsched.simulate` that the scenario sets beyond
-    the plant, policies, runs, steps and seed: ``channel``, ``reset`` and ``detection``.
+    the plant, policies, runs, steps and seed: ``channel``, ``reset``, ``detection`` and
+    ``gusts``.
 
     Each is left out where it is the engine's default (an ideal channel, ``reset =
     "noise"``), so a scenario without them runs exactly as the engine does by default.
@@ -680,4 +700,6 @@ def engine_options(scenario: Scenario) -> dict[str, Any]:
         options["reset"] = scenario.scenario.reset
     if scenario.detection is not None:
         options["detection"] = scenario.detection.build()
+    if scenario.gust:
+        options["gusts"] = scenario.gusts
     return options

@@ -19,7 +19,7 @@ trigger ``||e_i(k)||^2 >= delta`` still applies to an awarded slot.
 With ``score = "reducible"`` the ranking leaves out ``tr Pbar_i``, the part of the remote
 error that no message removes: with measuring sensors whose filters differ, ranking by the
 whole covariance gives the slots to the systems with the worst filters even when a message
-helps them little (``docs/semantics.md``, §9); for sensors that see their state the two
+helps them little (``docs/semantics.md``, §10.5); for sensors that see their state the two
 scores are the same.
 """
 

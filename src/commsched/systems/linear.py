@@ -98,7 +98,7 @@ class LinearFleet:
     filtering : {"sensor", "estimator"}
         Where the Kalman filter runs: at the sensor, which sends its estimate (default), or
         at the remote estimator, which receives raw measurements and runs a filter with
-        intermittent observations (numpy engine; ``docs/semantics.md``, §9.6).
+        intermittent observations (numpy engine; ``docs/semantics.md``, §10.6).
 
     Examples
     --------

@@ -26,7 +26,7 @@ so the engines simulate it unchanged with the residual covariance
 when the schedule depends on measurements only: the true cost is
 :math:`E\\lVert x - \\check x \\rVert^2 = E\\lVert \\varepsilon \\rVert^2 + \\operatorname{tr}
 \\bar P`. The sensor's filter starts in its steady state (:math:`x(0) - \\hat x^s(0)` has
-covariance :math:`\\bar P`), so these hold from step 0. ``docs/semantics.md``, §9.
+covariance :math:`\\bar P`), so these hold from step 0. ``docs/semantics.md``, §10.
 """
 
 from __future__ import annotations
