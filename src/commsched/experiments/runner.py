@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -132,6 +133,24 @@ def paper_check(result: SimulationResult, expect: ExpectSection | Mapping[str, A
             "holds": all(p["holds"] for p in phases)}
 
 
+#: Largest fleet whose summary lists tr Pbar of every system (larger ones: the distinct
+#: values' range).
+_LISTED_SYSTEMS = 1000
+
+
+def sensing_summary(filter_error: np.ndarray) -> dict[str, Any]:
+    """What a summary says about measuring sensors in one phase: ``tr Pbar_i``, the mean
+    squared error of each sensor's own Kalman filter (part of every reported error), per
+    system for fleets of up to 1000 systems, and its fleet mean and range."""
+    values = np.asarray(filter_error, dtype=float)
+    out: dict[str, Any] = {"filter_error_mean": float(values.mean()),
+                           "filter_error_min": float(values.min()),
+                           "filter_error_max": float(values.max())}
+    if values.size <= _LISTED_SYSTEMS:
+        out["filter_error"] = [float(v) for v in values]
+    return out
+
+
 #: Largest fleet for which the exact round-robin mean under loss is evaluated per system.
 _MEAN_SYSTEMS = 2000
 
@@ -178,10 +197,16 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     systems: list[dict[str, Any]] = []
     gains = bounds.gain(A, covariance, delta)
     holds = bounds.assumption1_holds(A, covariance)
+    measurement = parameters.measurement
+    period = bounds.periodic_period(parameters.systems, slots_periodic)
     if bound_values.get("periodic_worst") is not None:
         periodic_values = bounds.periodic_bound(A, covariance, delta, slots_periodic)
-        exact = bounds.periodic_expectation(A, covariance, slots_periodic, parameters.mean,
-                                            reset=reset)
+        if measurement is None:
+            exact = bounds.periodic_expectation(A, covariance, slots_periodic,
+                                                parameters.mean, reset=reset)
+        else:      # the remote filter's exact expectation, ideal channel
+            exact = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+                                                           period)[0]
     else:
         periodic_values = exact = np.full(parameters.systems, np.nan)
     shape = None if channel is None else channel.lower(parameters.systems)
@@ -192,7 +217,14 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         mean_note = f"not evaluated for more than {_MEAN_SYSTEMS} systems"
     elif np.any(parameters.mean):
         mean_note = "the closed form assumes zero-mean noise"
-    if mean_note is None:
+    elif measurement is not None and order == "circular" and \
+            parameters.systems % slots_periodic:
+        mean_note = "no closed form for the circular order with uneven slots"
+    if mean_note is None and measurement is not None:
+        loss = 0.0 if shape is None else shape.loss
+        long_run = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+                                                          period, loss)[1]
+    elif mean_note is None:
         loss = 0.0 if shape is None else shape.loss
         table = RoundRobin(slots_periodic, 0.0, order=order).table(parameters.systems)
         long_run = bounds.schedule_expectation(A, covariance, table, loss=loss, reset=reset)
@@ -201,15 +233,26 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
     options = dict(periodic or {})
     optimiser = OptimisedPeriodic(options.pop("slots", slots_periodic), 0.0, **options)
     schedule = optimiser.schedule(parameters, channel, reset)
+    offset = parameters.filter_error
+    if offset is not None:
+        # Measuring sensors: the true error adds the filter's own, tr Pbar, per system.
+        periodic_values, exact, long_run = (periodic_values + offset, exact + offset,
+                                            long_run + offset)
+        schedule = dataclasses.replace(
+            schedule, system_costs=schedule.system_costs + offset,
+            round_robin_costs=schedule.round_robin_costs + offset)
+    optimised = schedule.system_costs
     for i in range(parameters.systems):
         systems.append({"system": i, "gain": float(gains[i]),
                         "assumption1": bool(holds[i]),
+                        **({} if offset is None else {"filter_error": float(offset[i])}),
                         "periodic_bound": float(periodic_values[i]),
                         "periodic_expectation_delta0": float(exact[i]),
                         "periodic_mean_delta0": float(long_run[i]),
-                        "optimised_periodic_mean_delta0": float(schedule.system_costs[i])})
+                        "optimised_periodic_mean_delta0": float(optimised[i])})
     bound_choice, _ = bounds.bound_criterion(A, covariance, delta, slots_periodic,
-                                             slots_predictive)
+                                             slots_predictive,
+                                             filter_error=parameters.filter_error)
     verdict = {"bound": bound_choice}
     simulated = None
     if simulate_schemes:
@@ -244,9 +287,11 @@ def _phase_metadata(plant: Plant, scenario: Scenario, result: SimulationResult,
                 decisions.setdefault(policy.criterion, steps)
     out = []
     for start, _ in result.phases:
+        parameters = plant.parameters(start)
         entry: dict[str, Any] = {"bounds": phase_bounds(
-            plant.parameters(start), delta, network.slots_periodic,
-            network.slots_predictive)}
+            parameters, delta, network.slots_periodic, network.slots_predictive)}
+        if parameters.filter_error is not None:
+            entry["sensing"] = sensing_summary(parameters.filter_error)
         bound_choice = bound_verdict(entry["bounds"])
         entry["criterion"] = {"bound": decisions.get("bound", {}).get(start, bound_choice)}
         if "simulation" in decisions:

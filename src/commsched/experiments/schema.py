@@ -38,6 +38,7 @@ from .config import (
     GustSection,
     NetworkSection,
     ScenarioSection,
+    SensingSection,
     TwoLevelNoise,
     policy_options,
 )
@@ -142,6 +143,7 @@ def _section_properties() -> dict[str, Any]:
         "scenario": _ref("scenario"),
         "dynamics": _ref("dynamics"),
         "noise": _ref("noise"),
+        "sensing": _ref("sensing"),
         "change": {"type": "array", "items": _ref("change")},
         "gust": {"type": "array", "items": _ref("gust"),
                  "description": "transient disturbances, one after another in time"},
@@ -199,6 +201,7 @@ def scenario_schema() -> dict[str, Any]:
                                 "[noise] of a linear fleet"),
         "noise.gaussian": GaussianNoise.schema(),
         "noise.two-level": TwoLevelNoise.schema(),
+        "sensing": SensingSection.schema(),
         "change.linear": ChangeSection.schema(),
         "gust": GustSection.schema(),
         "network": NetworkSection.schema(),

@@ -37,6 +37,7 @@ from .shapes import (
     priority_keys,
     top_k_mask,
 )
+from .variance import VarianceBased
 
 __all__ = [
     "ORDERS",
@@ -57,6 +58,7 @@ __all__ = [
     "ShapedPolicy",
     "ShapedState",
     "TopK",
+    "VarianceBased",
     "age_costs",
     "check_policy",
     "check_slots",

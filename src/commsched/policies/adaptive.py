@@ -222,7 +222,7 @@ class Adaptive(ShapedPolicy):
         if self.criterion == "bound":
             kind, values = bound_criterion(parameters.A, parameters.covariance, self.delta,
                                            self.round_robin.slots, self.predictive.slots,
-                                           self.variant)
+                                           self.variant, parameters.filter_error)
             chosen = self.round_robin if kind == "round-robin" else self.predictive
             return chosen.name, values
         if self.criterion == "robust":
