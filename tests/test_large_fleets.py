@@ -136,13 +136,14 @@ def test_the_adaptive_policy_simulates_its_criterion_on_the_smaller_fleet(monkey
     fleet = cs.LinearFleet(_stable(), covariance=0.01, systems=200,
                            changes=[cs.Change(step=5, variance=0.2)])
     sizes = []
-    original = cs.engine.simulate
+    original = criteria.simulate
+    assert original is cs.simulate
 
     def counting(plant, *args, **kwargs):
         sizes.append(plant.systems)
         return original(plant, *args, **kwargs)
 
-    monkeypatch.setattr(cs.engine, "simulate", counting)
+    monkeypatch.setattr(criteria, "simulate", counting)
     policy = cs.Adaptive(50, 20, 0.1, horizon=20, runs=2)
     result = original(fleet, [policy], runs=1, steps=10, seed=4)
     decisions = result.policy_details[0]["decisions"]
