@@ -119,6 +119,17 @@ def paper_cartpole(directory: Path | None) -> dict[str, Any]:
     return numbers
 
 
+def paper_cartpole_measured(directory: Path | None) -> dict[str, Any]:
+    """paper-cartpole with sensors that measure position and angle (a filter each)."""
+    result = _run("paper-cartpole-measured", 50, 1, directory, "paper_cartpole_measured.png")
+    numbers = _run_numbers(result, experiment="paper-cartpole-measured", seed=1)
+    sensing = result.summary()["plant"]["sensing"]
+    numbers["filter_error_model"] = [float(np.mean(values))
+                                     for values in sensing["filter_error_model"]]
+    numbers["filter_error_realised"] = float(np.mean(sensing["filter_error_realised"]))
+    return numbers
+
+
 def mager_disturbance(directory: Path | None) -> dict[str, Any]:
     result = _run("mager-disturbance", 50, 1, directory, "mager_disturbance.png")
     return _run_numbers(result, experiment="mager-disturbance", seed=1)
@@ -632,6 +643,26 @@ def caption_detection_map(n: dict) -> str:
            f" In {missed} of {d['cells']} cells some run missed the change (hatched).*"))
 
 
+def caption_paper_cartpole_measured(n: dict) -> str:
+    m, c = n["paper-cartpole-measured"], n["paper-cartpole"]
+    rr, pr = "round-robin", "predictive triggering"
+    return (
+        f"*`commsched run paper-cartpole-measured --runs {m['settings']['runs']} --seed "
+        f"{m['settings']['seed']}`: the cart-poles of `paper-cartpole`, whose sensors measure"
+        " only the cart position (standard deviation 5 mm) and the pole angle (2 mrad) and"
+        " run the steady-state Kalman filter of their identified model. The errors add the"
+        " model's tr Pbar (a fleet mean of"
+        f" {_f(m['filter_error_model'][0])} before the change and"
+        f" {_f(m['filter_error_model'][1])} after it); the filters' realised error along the"
+        f" MuJoCo trajectories was {_f(m['filter_error_realised'])}: the identified model"
+        " is approximate, so these errors understate the true ones. Before the change "
+        + _compare(rr, _phase(m, 0, "round-robin"), pr, _phase(m, 0, "predictive"))
+        + "; after it "
+        + _compare(rr, _phase(m, 1, "round-robin"), pr, _phase(m, 1, "predictive"))
+        + f" (with sensors that see the state: {_f(_phase(c, 0, 'round-robin'))} and"
+        f" {_f(_phase(c, 1, 'round-robin'))} under round-robin).*")
+
+
 @dataclass(frozen=True)
 class Figure:
     """One computation of the script: its numbers, and the image it writes (if any)."""
@@ -644,6 +675,7 @@ class Figure:
 FIGURES: dict[str, Figure] = {f.key: f for f in [
     Figure("paper-synthetic", "paper_synthetic.png", paper_synthetic),
     Figure("paper-cartpole", "paper_cartpole.png", paper_cartpole),
+    Figure("paper-cartpole-measured", "paper_cartpole_measured.png", paper_cartpole_measured),
     Figure("mager-disturbance", "mager_disturbance.png", mager_disturbance),
     Figure("cartpole-sine", None, cartpole_sine),
     Figure("sweep-heterogeneity", "phase_diagram.png", sweep_heterogeneity),
@@ -658,6 +690,8 @@ CAPTIONS: dict[str, tuple[tuple[str, ...], Callable[[dict], str]]] = {
     "paper-synthetic": (("paper-synthetic",), caption_paper_synthetic),
     "paper-cartpole": (("paper-cartpole", "mager-disturbance", "cartpole-sine"),
                        caption_paper_cartpole),
+    "paper-cartpole-measured": (("paper-cartpole-measured", "paper-cartpole"),
+                                caption_paper_cartpole_measured),
     "phase-diagram": (("sweep-heterogeneity",), caption_phase_diagram),
     "schedulers": (("schedulers", "sweep-schedulers"), caption_schedulers),
     "detection-map": (("sweep-detection",), caption_detection_map),
@@ -716,7 +750,8 @@ def write_captions(captions: dict[str, str], path: Path = README) -> None:
 #: against 160 re-identifications, 2.0055 against 2.0310 false alarms per 1000
 #: system-steps (1.3% to 1.9%), the detecting policy's error 0.060986 against 0.060980
 #: (1e-4). Every other number agreed to 1e-9.
-CPU_DEPENDENT = ("paper-cartpole", "mager-disturbance", "cartpole-sine")
+CPU_DEPENDENT = ("paper-cartpole", "mager-disturbance", "cartpole-sine",
+                 "paper-cartpole-measured")
 #: Relative tolerances for those (path patterns, fnmatch): 5% for the detection's rates
 #: and counts (a fresh Monte-Carlo sample of 20 runs differs by about 12%, so a real change
 #: of the detector still shows), 1e-3 for the errors of the detecting policy (its 95%

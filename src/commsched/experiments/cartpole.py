@@ -45,6 +45,7 @@ import numpy as np
 
 from ..errors import ConfigError, check_int, check_real
 from ..systems.cartpole import STATE_DIM, CartHold, CartPoleConstants, CartPoleFleet, MassChange
+from ..systems.cartpole.measured import MeasuredCartPoles
 from .registry import experiment
 from .scenario import Scenario, check_change_step, register_plant
 
@@ -201,9 +202,23 @@ def _fleet(dynamics: dict, noise: dict, changes: list[dict], systems: int,
         raise ConfigError(f"dynamics.{message}") from None
 
 
-def _build(scenario: Scenario, seed: np.random.SeedSequence) -> CartPoleFleet:
-    return _fleet(scenario["dynamics"], scenario["noise"], scenario["change"],
-                  scenario["scenario"]["systems"], seed)
+def _build(scenario: Scenario, seed: np.random.SeedSequence
+           ) -> CartPoleFleet | MeasuredCartPoles:
+    fleet = _fleet(scenario["dynamics"], scenario["noise"], scenario["change"],
+                   scenario["scenario"]["systems"], seed)
+    sensing = scenario.sensing
+    if sensing is None:
+        return fleet
+    if sensing.filtering != "sensor":
+        raise ConfigError("sensing.filtering: cart-poles filter at the sensor; expected "
+                          f"'sensor', got {sensing.filtering!r}")
+    C = np.eye(fleet.state_dim) if sensing.C is None else np.array(sensing.C)
+    try:
+        return MeasuredCartPoles(fleet, C, np.array(sensing.R))
+    except ConfigError as error:
+        message = str(error)
+        raise ConfigError(message if message.startswith("sensing.")
+                          else f"sensing.{message}") from None
 
 
 register_plant("cartpole", _validate, _build, linear_noise=False)
@@ -275,3 +290,30 @@ def mager_disturbance() -> Scenario:
         "policy": _POLICIES,
         "expect": {"winners": ["predictive"], "claim": _MAGER_CLAIM},
     })
+
+
+#: The measuring sensors of ``paper-cartpole-measured``: cart position and pole angle, with
+#: standard deviations of 5 mm and 2 mrad (a linear encoder and an angle encoder of modest
+#: resolution); no velocity is measured.
+MEASURED_SENSING = {"C": [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]],
+                    "R": [[0.005 ** 2, 0.0], [0.0, 0.002 ** 2]]}
+
+
+@experiment("paper-cartpole-measured",
+            "paper-cartpole with measuring sensors: cart position (5 mm) and pole angle "
+            "(2 mrad) only, a steady-state Kalman filter at each sensor")
+def paper_cartpole_measured() -> Scenario:
+    """The paper's cart-pole comparison with sensors that measure position and angle."""
+    base = paper_cartpole().to_dict()
+    base["scenario"].update(name="paper-cartpole-measured", description=(
+        "paper-cartpole with measuring sensors: each sensor measures its cart's position "
+        "(standard deviation 5 mm) and pole angle (2 mrad), not the velocities, and runs "
+        "the steady-state Kalman filter of its identified model; it sends its estimate. "
+        "The error is the true one (the filter's own tr Pbar included). K_per = 5, "
+        "K_pred = 4, delta = 0.01; no detecting policy (detection needs full-state "
+        "sensors)."))
+    base["sensing"] = MEASURED_SENSING
+    base["policy"] = _POLICIES
+    base.pop("detection", None)
+    base.pop("expect", None)
+    return Scenario.from_dict(base)
