@@ -312,3 +312,44 @@ def test_invalid_cartpole_scenarios_name_their_field(updates, message):
     from commsched.experiments import get_experiment
     with pytest.raises(ConfigError, match=message):
         get_experiment("paper-cartpole").replace(updates)
+
+
+def test_measured_cart_poles_add_their_filters_error_and_report_it():
+    """paper-cartpole-measured: the sensors see position and angle only; the cost is the
+    known error plus the model's tr Pbar, and the plant reports both the model's and the
+    filters' realised error along the MuJoCo trajectories."""
+    from commsched.experiments import run
+    from commsched.systems.cartpole.measured import MeasuredCartPoles
+    scenario = _small("paper-cartpole-measured", **{"change.0.step": 30})
+    assert scenario.to_dict()["sensing"]["C"] == [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]
+    result = run(scenario)
+    summary = result.summary()
+    assert summary["policies"] == ["round-robin", "predictive", "adaptive-bound",
+                                   "adaptive-simulation"]
+    sensing = summary["plant"]["sensing"]
+    model = np.array(sensing["filter_error_model"])
+    realised = np.array(sensing["filter_error_realised"])
+    assert model.shape == (2, 20) and np.all(model > 0)
+    assert realised.shape == (20,) and np.all(np.isfinite(realised)) and np.all(realised > 0)
+    # The identified model is approximate: its tr Pbar and the realised error agree only in
+    # order of magnitude.
+    assert 0.1 < realised.mean() / model.mean() < 10
+    for phase, trace in zip(summary["phases"], model, strict=True):
+        assert phase["sensing"]["filter_error"] == pytest.approx(list(trace))
+        for name in ("round-robin", "predictive"):
+            assert phase["mean_squared_error"][name]["mean"] > trace.mean()
+    # Without [sensing] the experiment is the full-state one.
+    plain = _small("paper-cartpole", **{"change.0.step": 30})
+    from commsched.experiments.scenario import build_plant
+    assert not isinstance(build_plant(plain), MeasuredCartPoles)
+    assert isinstance(build_plant(scenario), MeasuredCartPoles)
+
+
+def test_measured_cart_poles_filter_at_the_sensor_only():
+    from commsched.experiments import get_experiment
+    from commsched.experiments.scenario import build_plant
+    scenario = get_experiment("paper-cartpole-measured").replace(
+        {"sensing.filtering": "estimator"})
+    with pytest.raises(ConfigError, match=r"^sensing\.filtering: cart-poles filter at the "
+                                          r"sensor; expected 'sensor'"):
+        build_plant(scenario)
