@@ -17,6 +17,8 @@ from pathlib import Path
 #: The public modules, in the order of the reference.
 MODULES = [
     "commsched.systems",
+    "commsched.systems.gusts",
+    "commsched.systems.sensing",
     "commsched.policies",
     "commsched.channels",
     "commsched.bounds",
@@ -26,6 +28,7 @@ MODULES = [
     "commsched.detect_curve",
     "commsched.sweeps",
     "commsched.experiments",
+    "commsched.experiments.robustness",
     "commsched.results",
     "commsched.registry",
     "commsched.errors",

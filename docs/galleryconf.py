@@ -24,6 +24,8 @@ READING_ORDER = (
     "plot_channels_and_loss.py",
     "plot_sweep_phase_diagram.py",
     "plot_detection_curve.py",
+    "plot_robustness.py",
+    "plot_measuring_sensors.py",
     "plot_own_scheduler.py",
     "plot_own_channel.py",
 )
