@@ -53,6 +53,8 @@ LOSSY_FRACTION = 0.8
 PREDICTIVE_FRACTION = 0.75
 #: The detectors may add at most this fraction to the time of the same workload without them.
 DETECTION_OVERHEAD = 0.3
+#: Measuring sensors keep at least this fraction of the full-state rate.
+SENSING_FRACTION = 0.9
 PLAIN_LOOP_FACTOR = 200
 CLI_SECONDS = 5.0
 HELP_SECONDS = 1.0
@@ -184,6 +186,8 @@ def paired_ratio(row: dict, backend: str = "compiled") -> float:
 def _twin_name(row: dict) -> str:
     if row.get("twin_kind") == "detection":
         return "the rate without the detectors"
+    if row.get("twin_kind") == "sensing":
+        return "the rate with full-state sensors"
     return ("the rate without the channel" if row.get("channel")
             else f"{row['twin_policies'][0]}'s rate")
 
@@ -314,6 +318,10 @@ def acceptance(rows: list[dict], cli: dict | None) -> list[str]:
                              f"{row['workload']}: the detectors add {100 * added:.0f}% to the "
                              f"time, timed in alternation (target at most "
                              f"{100 * DETECTION_OVERHEAD:.0f}%)")
+            elif row.get("twin_kind") == "sensing":
+                lines.append(f"{'meets' if ratio >= SENSING_FRACTION else 'BELOW'}: "
+                             f"{row['workload']}: {ratio:.2f} of the full-state rate, timed "
+                             f"in alternation (target {SENSING_FRACTION})")
             elif row.get("channel"):
                 lines.append(f"{'meets' if ratio >= LOSSY_FRACTION else 'BELOW'}: "
                              f"{row['workload']}: {ratio:.2f} of the lossless rate, timed "

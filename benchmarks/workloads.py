@@ -13,12 +13,15 @@ the schedulers beyond the paper (optimised-periodic, max-age, whittle and aloha 
 ``K_per``, random-priority with ``K_pred``); and with change detection (the same policy with
 ``changes = "detected"``, default ``[detection]`` settings, and once at a false-alarm rate
 of 1e-5, where windows are rare): the detectors' cost against the same workload without
-them, and how much of it the false alarms' re-identification windows make.
+them, and how much of it the false alarms' re-identification windows make; and with
+measuring sensors (:data:`MEASURED_C`, :data:`MEASURED_R`, a steady-state Kalman filter at
+each sensor): their cost against the same fleet with sensors that see the state.
 
 A workload may name a *twin*, timed in alternation with it so that the machine's drift
 cancels in their ratio: a lossy row's twin is the same workload without the channel, a
 detecting row's the same workload without the detectors, and every other large-fleet row's
-twin is round-robin on the same fleet.
+twin is round-robin on the same fleet (a measuring row's: the same policy with full-state
+sensors).
 """
 
 from __future__ import annotations
@@ -113,10 +116,20 @@ SCHEDULERS = {
 }
 
 
-def fleet(systems: int, *, shared: bool) -> LinearFleet:
-    """The fleet of workloads (b) and (c)."""
+#: What the sensors of the measuring rows see: the first two of the four states, each with
+#: noise variance :data:`MEASURED_R` (the noise's own variance).
+MEASURED_C = np.eye(STATE_DIM)[:2]
+MEASURED_R = VARIANCE
+
+
+def fleet(systems: int, *, shared: bool, measuring: bool = False) -> LinearFleet:
+    """The fleet of workloads (b) and (c); ``measuring``: its sensors measure
+    :data:`MEASURED_C` with noise :data:`MEASURED_R`."""
     rng = np.random.default_rng(2023)
     A = stable_matrix(rng) if shared else stable_matrices(rng, systems)
+    if measuring:
+        return LinearFleet(A, covariance=VARIANCE, systems=systems, C=MEASURED_C,
+                           R=MEASURED_R)
     return LinearFleet(A, covariance=VARIANCE, systems=systems)
 
 
@@ -176,6 +189,11 @@ def suite(quick: bool = False) -> list[Workload]:
                                     plant=plant, detect=True))
     rows.append(large_fleet(size_b, steps_b, "round-robin", shared=True, label="(b)",
                             plant=rows[1].plant, detect=True, false_alarm_rate=1e-5))
+    measured = fleet(size_b, shared=True, measuring=True)
+    for index, policy in ((1, "round-robin"), (2, "predictive")):
+        row = large_fleet(size_b, steps_b, policy, shared=True, label="(b)", plant=measured)
+        rows.append(replace(row, label=f"{row.label}, measuring sensors", twin=rows[index],
+                            notes={"twin": "sensing"}))
     plant = fleet(size_c, shared=True)
     rr = large_fleet(size_c, steps_c, "round-robin", shared=True, label="(c)", plant=plant)
     rows += [rr, large_fleet(size_c, steps_c, "predictive", shared=True, label="(c)",

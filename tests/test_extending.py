@@ -54,7 +54,10 @@ def test_guide_components_pass_the_contract_and_load_from_a_scenario(guide):
         "network": {"slots_periodic": 3, "slots_predictive": 2},
         "channel": {"kind": "distance-loss", "distances": list(range(12))},
         "policy": [{"kind": "round-robin"}, {"kind": "oldest-first"}]})
-    result = cs.run(scenario)
+    with pytest.MonkeyPatch.context() as patch:
+        # The compiled engine however small the run (backend="auto" takes numpy below it).
+        patch.setattr("commsched.pipeline.AUTO_COMPILED_MIN", 0)
+        result = cs.run(scenario)
     assert result.engine == "numba"
     assert result.summary()["loss_rate"]["oldest-first"] > 0.1
     with pytest.raises(ConfigError, match=r"channel.reach: expected a number|channel.rech"):

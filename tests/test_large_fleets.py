@@ -307,9 +307,10 @@ def test_the_estimate_covers_what_the_simulation_allocates(changes):
     estimate = resources.estimate(scenario, files=False)
     from commsched.experiments.scenario import build_plant, build_policies
     plant, policies = build_plant(scenario), build_policies(scenario)
-    cs.simulate(plant, policies, runs=1, steps=3, seed=1)      # kernels loaded first
+    # Kernels loaded first, on the engine the estimate expects.
+    cs.simulate(plant, policies, runs=1, steps=3, seed=1, backend=estimate.engine)
     tracemalloc.start()
-    cs.simulate(plant, policies, runs=1, steps=20, seed=1)
+    cs.simulate(plant, policies, runs=1, steps=20, seed=1, backend=estimate.engine)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert 0.5 * peak <= estimate.parts["simulation"] <= 3 * peak
@@ -328,6 +329,7 @@ def test_the_estimate_takes_the_engine_the_policies_run_on(policy, engine, monke
     if not driver.available():
         pytest.skip("numba is not available")
     monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
+    monkeypatch.setattr("commsched.pipeline.AUTO_COMPILED_MIN", 0)   # however small
     scenario = Scenario.from_dict({
         "scenario": {"systems": 20, "state_dim": 2, "steps": 50, "runs": 4, "delta": 0.1},
         "dynamics": {"kind": "random-uniform", "stable": True},
@@ -338,6 +340,35 @@ def test_the_estimate_takes_the_engine_the_policies_run_on(policy, engine, monke
     from commsched.experiments.scenario import build_plant, build_policies
     result = cs.simulate(build_plant(scenario), build_policies(scenario), runs=2, steps=20)
     assert result.engine == engine
+
+
+def test_small_simulations_take_the_numpy_engine_under_auto(monkeypatch):
+    """Below AUTO_COMPILED_MIN system-steps backend="auto" runs numpy (and the estimate says
+    so); backend="numba" still runs compiled; from the threshold on auto runs compiled."""
+    from commsched._fast import driver
+    from commsched.experiments import Scenario
+    from commsched.pipeline import AUTO_COMPILED_MIN
+    if not driver.available():
+        pytest.skip("numba is not available")
+    monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=20)
+    policies = [cs.RoundRobin(5, 0.1), cs.Predictive(2, 0.1)]
+    small = cs.simulate(fleet, policies, runs=4, steps=50, seed=1)
+    assert small.engine == "numpy" and "small simulation" in small.engine_note
+    forced = cs.simulate(fleet, policies, runs=4, steps=50, seed=1, backend="numba")
+    assert forced.engine == "numba"
+    np.testing.assert_array_equal(small.transmissions, forced.transmissions)
+    runs = AUTO_COMPILED_MIN // (2 * 20 * 50)
+    assert cs.simulate(fleet, policies, runs=runs, steps=50, seed=1).engine == "numba"
+    table = {"scenario": {"systems": 20, "state_dim": 2, "steps": 50, "runs": 4,
+                          "delta": 0.1},
+             "dynamics": {"kind": "random-uniform", "stable": True},
+             "noise": {"variance": 0.01},
+             "network": {"slots_periodic": 5, "slots_predictive": 2},
+             "policy": [{"kind": "round-robin"}, {"kind": "predictive"}]}
+    assert resources.estimate(Scenario.from_dict(table), files=False).engine == "numpy"
+    table["scenario"]["runs"] = runs
+    assert resources.estimate(Scenario.from_dict(table), files=False).engine == "numba"
 
 
 def test_rates_are_remembered_for_the_next_estimate(tmp_path, monkeypatch):

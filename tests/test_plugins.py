@@ -72,6 +72,8 @@ def test_the_kinds_are_known_from_the_entry_points_alone(plugins):
 
 def test_the_plugins_run_from_a_scenario_in_both_engines(plugins, scenario_file,
                                                          monkeypatch):
+    # The compiled engine however small the run (backend="auto" takes numpy below it).
+    monkeypatch.setattr("commsched.pipeline.AUTO_COMPILED_MIN", 0)
     compiled = cs.run(load_scenario(scenario_file))
     monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")
     reference = cs.run(load_scenario(scenario_file))

@@ -51,11 +51,13 @@ from .channels import Channel, ChannelContext, MarkovLoss, channel_timeline
 from .detection import DetectionRun, DetectionSettings, state_trajectory
 from .errors import ConfigError, DivergenceWarning, check_choice, check_int
 from .pipeline import (
+    AUTO_COMPILED_MIN,
     BACKEND_VARIABLE,
     BACKENDS,
     RESETS,
     ChannelPhase,
     Statistics,
+    compiled_pays_off,
     lower_channels,
     numpy_forced,
 )
@@ -394,6 +396,11 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], stat
         return "numpy", f"the environment variable {BACKEND_VARIABLE} is 'numpy'"
     if reason is None and not driver.available():
         reason = f"numba failed to import ({driver.import_error()!r})"
+    work = len(policies) * context.runs * context.steps * plant.systems
+    if reason is None and not compiled_pays_off(work):
+        reason = (f"a small simulation ({work} system-steps, below {AUTO_COMPILED_MIN}): "
+                  f"the numpy engine runs it in less time than a compiled kernel takes to "
+                  f"load")
     if reason is not None:
         logging.getLogger("commsched").info("numpy engine: %s", reason)
         return "numpy", reason
@@ -429,11 +436,14 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         :class:`~commsched.LinearFleet` under policies and channels that lower themselves to
         the kernels' shapes (every built-in one does), without ``traces``; it is compiled
         once and cached on disk. ``"numpy"`` runs anything. ``"auto"`` (default) takes the
-        compiled engine where it applies and numba imports, unless the environment variable
-        ``COMMSCHED_BACKEND`` is ``numpy``; the result's ``engine`` and ``engine_note`` say
-        which ran and why. Both engines draw the same noise and channel outcomes and give
-        the same errors and transmissions bit for bit (the statistics agree to rounding of
-        their sums), so the choice changes the speed only.
+        compiled engine where it applies and numba imports, for simulations of at least
+        :data:`~commsched.pipeline.AUTO_COMPILED_MIN` system-steps (policies x runs x
+        systems x steps: a smaller one runs faster on the numpy engine than a compiled
+        kernel loads), unless the environment variable ``COMMSCHED_BACKEND`` is ``numpy``;
+        the result's ``engine`` and ``engine_note`` say which ran and why. Both engines
+        draw the same noise and channel outcomes and give the same errors and transmissions
+        bit for bit (the statistics agree to rounding of their sums), so the choice changes
+        the speed only.
     channel : Channel or sequence of (int, Channel), optional
         The channel stage: one channel for the whole run, or the channel in force from each
         step on (the first at step 0; every later step must be a change step of the

@@ -11,8 +11,8 @@ import numpy as np
 
 from .channels import Channel
 
-__all__ = ["BACKENDS", "BACKEND_VARIABLE", "RESETS", "ChannelPhase", "Statistics",
-           "lower_channels", "numpy_forced"]
+__all__ = ["AUTO_COMPILED_MIN", "BACKENDS", "BACKEND_VARIABLE", "RESETS", "ChannelPhase",
+           "Statistics", "compiled_pays_off", "lower_channels", "numpy_forced"]
 
 #: Values of ``simulate(..., backend=...)``.
 BACKENDS = ("auto", "numpy", "numba")
@@ -22,9 +22,23 @@ BACKEND_VARIABLE = "COMMSCHED_BACKEND"
 RESETS = ("noise", "zero")
 
 
+#: The smallest simulation, in system-steps (policies x runs x systems x steps), that
+#: ``backend="auto"`` gives the compiled engine. The numpy engine advances some 4e6 to 1e7
+#: system-steps a second, so it finishes a smaller run in well under a second: less than the
+#: compiled engine takes to load its kernel from the cache, and far less than compiling one
+#: for a configuration not used before (seconds each).
+AUTO_COMPILED_MIN = 2_000_000
+
+
 def numpy_forced() -> bool:
     """Whether :data:`BACKEND_VARIABLE` turns the compiled engine off (``"numpy"``)."""
     return os.environ.get(BACKEND_VARIABLE, "").strip().lower() == "numpy"
+
+
+def compiled_pays_off(system_steps: int) -> bool:
+    """Whether a simulation of ``system_steps`` is large enough for ``backend="auto"`` to
+    take the compiled engine (:data:`AUTO_COMPILED_MIN`)."""
+    return system_steps >= AUTO_COMPILED_MIN
 
 
 @dataclass

@@ -35,6 +35,7 @@ from .engine import numpy_forced
 from .errors import ConfigError
 from .experiments.config import GaussianNoise, MatricesDynamics, RandomUniformDynamics
 from .experiments.scenario import build_policies
+from .pipeline import compiled_pays_off
 from .policies.adaptive import Adaptive
 from .policies.base import detects_changes, reacts_to_models
 
@@ -282,10 +283,12 @@ def _linear(scenario: Any) -> bool:
     return isinstance(scenario.dynamics, (RandomUniformDynamics, MatricesDynamics))
 
 
-def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
+def _engine(scenario: Any, traces: bool, policies: Any = (), system_steps: int | None = None
+            ) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
-    numba, with ``COMMSCHED_BACKEND=numpy``, with gusts, and with a policy that reacts to
-    re-identified models between steps (the compiled engine refuses those)."""
+    numba, with ``COMMSCHED_BACKEND=numpy``, with gusts, with a policy that reacts to
+    re-identified models between steps (the compiled engine refuses those), and for a run
+    of fewer than :data:`~commsched.pipeline.AUTO_COMPILED_MIN` ``system_steps``."""
 
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
@@ -294,6 +297,8 @@ def _engine(scenario: Any, traces: bool, policies: Any = ()) -> str:
     if numpy_forced():
         return "numpy"
     if any(reacts_to_models(policy) for policy in policies):
+        return "numpy"
+    if system_steps is not None and not compiled_pays_off(system_steps):
         return "numpy"
     return "numba"
 
@@ -423,7 +428,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     per_system = settings.per_system if per_system is None else per_system
     policies = build_policies(scenario)
     P = len(policies)
-    engine = _engine(scenario, traces, policies)
+    engine = _engine(scenario, traces, policies, P * R * N * T)
     linear = _linear(scenario)
     phases = 1 + len(scenario.change_steps)
     # What the policies' scores keep per run and system (Policy.memory): the compiled engine
