@@ -22,6 +22,7 @@ MODULES = [
     "commsched.policies",
     "commsched.channels",
     "commsched.bounds",
+    "commsched.filtering",
     "commsched.criteria",
     "commsched.detection",
     "commsched.detection.cusum",

@@ -294,8 +294,8 @@ def test_critical_loss_of_the_estimators_filter():
 
 
 def test_estimators_filter_of_a_partial_measurement_matches_its_expectation():
-    from commsched.bounds import intermittent_filter_expectation
     from commsched.channels import Bernoulli
+    from commsched.filtering import intermittent_filter_expectation
     A = np.array([[1.0, 0.1], [0.0, 0.95]])
     fleet = cs.LinearFleet(A, covariance=0.01, systems=6, C=[[1.0, 0.0]], R=0.05,
                            filtering="estimator")

@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import commsched as cs
-from commsched.bounds import intermittent_filter_expectation
+from commsched.filtering import intermittent_filter_expectation
 from commsched.policies import VarianceBased
 
 A = np.array([[0.95, 0.2], [-0.2, 0.9]])
@@ -57,7 +57,7 @@ plt.show()
 # round-robin with cycle ``T = N / K_per`` and Bernoulli loss ``p``, the expected error
 # stays bounded if and only if ``p rho(A)^(2T) < 1`` (Sinopoli et al., 2004): for
 # ``A = 1.1`` and ``T = 2`` the critical loss is ``1.1^-4 = 0.683``. The exact expectation
-# (:func:`commsched.bounds.intermittent_filter_expectation`, what ``commsched advise``
+# (:func:`commsched.filtering.intermittent_filter_expectation`, what ``commsched advise``
 # prints) against simulation (**1000 runs** per point):
 
 scalar = dict(covariance=1.0, systems=4, C=[[1.0]], R=0.5, filtering="estimator")

@@ -14,6 +14,7 @@ from ..channels import IndependentLoss
 from ..criteria import bound_verdict, phase_bounds, simulation_criterion
 from ..engine import simulate
 from ..errors import check_int
+from ..filtering import intermittent_filter_expectation
 from ..policies.adaptive import Adaptive
 from ..policies.periodic import OptimisedPeriodic
 from ..policies.schedulers import RoundRobin
@@ -205,7 +206,7 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
             exact = bounds.periodic_expectation(A, covariance, slots_periodic,
                                                 parameters.mean, reset=reset)
         else:      # the remote filter's exact expectation, ideal channel
-            exact = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+            exact = intermittent_filter_expectation(A, covariance, *measurement,
                                                            period)[0]
     else:
         periodic_values = exact = np.full(parameters.systems, np.nan)
@@ -222,7 +223,7 @@ def analyse_model(parameters: SystemParameters, delta: float, slots_periodic: in
         mean_note = "no closed form for the circular order with uneven slots"
     if mean_note is None and measurement is not None:
         loss = 0.0 if shape is None else shape.loss
-        long_run = bounds.intermittent_filter_expectation(A, covariance, *measurement,
+        long_run = intermittent_filter_expectation(A, covariance, *measurement,
                                                           period, loss)[1]
     elif mean_note is None:
         loss = 0.0 if shape is None else shape.loss

@@ -328,8 +328,8 @@ def disturbance_order(A: np.ndarray, covariance: np.ndarray, table) -> np.ndarra
     Systems are sorted by their periodic cost, the long-run mean of ``E||e_i||^2`` under
     the periodic schedule ``table`` at ``delta = 0``
     (:func:`commsched.bounds.schedule_expectation`), largest first; systems of equal cost
-    (alike systems) in index order. The first ``m`` of the order are the disturbed set of size ``m``, so the sets
-    are nested.
+    (alike systems) in index order. The first ``m`` of the order are the disturbed set of
+    size ``m``, so the sets are nested.
 
     Parameters
     ----------
