@@ -171,14 +171,15 @@ def test_bisection_finds_the_m_star_of_exhaustive_evaluation():
     assert any(entry["m_star"] is not None for entry in every["scales"])
 
 
-def test_robustness_command_prints_json(tmp_path, capsys):
-    path = tmp_path / "fleet.toml"
-    path.write_text("""
+def _eight_systems(scenario_line: str, tables: str) -> str:
+    """A scenario file of eight 2-dimensional systems, K_per = 2, K_pred = 1, delta = 0:
+    ``scenario_line`` added to its ``[scenario]`` table, ``tables`` after it."""
+    return f"""
 [scenario]
 systems = 8
 state_dim = 2
 steps = 40
-runs = 40
+{scenario_line}
 delta = 0.0
 [dynamics]
 kind = "matrices"
@@ -188,11 +189,17 @@ variance = 0.01
 [network]
 slots_periodic = 2
 slots_predictive = 1
+{tables}"""
+
+
+def test_robustness_command_prints_json(tmp_path, capsys):
+    path = tmp_path / "fleet.toml"
+    path.write_text(_eight_systems("runs = 40", """
 [[gust]]
 step = 12
 duration = 6
 count = 2
-""")
+"""))
     code = main(["robustness", str(path), "--scales", "4,30", "--json", "--out",
                  str(tmp_path / "out"), "--no-figure"])
     assert code == 0
@@ -286,26 +293,13 @@ def test_adaptive_policy_with_the_robust_criterion_runs_and_advise_reports_it(tm
     with pytest.raises(ConfigError, match="policy.count_max: expected at most the fleet's 8"):
         simulate(fleet, [too_many], runs=2, steps=10)
     path = tmp_path / "fleet.toml"
-    path.write_text("""
-[scenario]
-systems = 8
-state_dim = 2
-steps = 40
-delta = 0.0
-[dynamics]
-kind = "matrices"
-A = [[0.95, 0.2], [0.0, 0.9]]
-[noise]
-variance = 0.01
-[network]
-slots_periodic = 2
-slots_predictive = 1
+    path.write_text(_eight_systems("", """
 [[policy]]
 kind = "adaptive"
 criterion = "robust"
 gust_scale = 30.0
 gust_duration = 6
-""")
+"""))
     assert main(["advise", str(path)]) == 0
     out = capsys.readouterr().out
     assert "robust: worst case over gusts of up to 8 systems, noise x 30 for 6 steps" in out

@@ -285,7 +285,7 @@ def test_planted_imports_fail_the_check(tmp_path):
     assert says(lazy, "imports json inside a function"), lazy
     assert says(lazy, "imports pandas lazily without a comment"), lazy
     # The step of .ci/run itself fails on that tree (and passes on the package's own).
-    step = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+    step = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider",
             f"{Path(__file__)}::test_every_module_imports_only_from_layers_below"]
     failed = subprocess.run(step, capture_output=True, text=True, cwd=ROOT,
                             env={**os.environ, "COMMSCHED_LAYERS_SOURCE": str(source)})

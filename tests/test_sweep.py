@@ -399,10 +399,18 @@ def test_unreachable_scheduler_refused_without_writing(reference, tmp_path, monk
 
 # -- crash, interrupt, resume, refusal -------------------------------------------------------
 
+def _restore_ctrl_c() -> None:
+    """In the child before it starts: Ctrl-C's default disposition. A process started in
+    the background of a shell inherits SIGINT ignored, and Python then installs no
+    KeyboardInterrupt handler, so the test's SIGINT would do nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(path: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "commsched.cli", "sweep", str(path),
                              "--out", str(out), "--workers", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_restore_ctrl_c)
 
 
 def _wait_for_parts(process: subprocess.Popen, out: Path, count: int) -> int:
