@@ -15,7 +15,6 @@ from conftest import random_covariances, random_matrices
 from commsched import bounds, criteria
 from commsched.channels import Bernoulli, Ideal
 from commsched.errors import DivergenceWarning
-from commsched.pipeline import AUTO_COMPILED_MIN
 from commsched.policies.schedulers import Predictive, RoundRobin
 from commsched.systems import SystemParameters
 
@@ -104,9 +103,7 @@ def _batch(models, delta, slots_periodic, slots_predictive, reset, monkeypatch, 
     if engine == "numpy":
         monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")
     else:
-        # The compiled path however small the batch (backend="auto" would take numpy).
         monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
-        monkeypatch.setattr(criteria, "compiled_pays_off", lambda system_steps: True)
     return criteria.simulation_criterion_batch(
         models, delta, slots_periodic, slots_predictive, seeds=_seeds(len(models)),
         horizon=HORIZON, runs=REPLICATES, objective=objective, reset=reset)
@@ -163,18 +160,14 @@ def test_a_diverging_model_warns_and_compares_as_on_the_numpy_engine(scale, slot
 
 def test_the_compiled_path_runs_where_it_applies(monkeypatch):
     monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
-    large = AUTO_COMPILED_MIN
-    assert criteria._compiled_criterion("mean", None, 20, large)
-    assert criteria._compiled_criterion("mean", Ideal(), 20, large)
-    assert criteria._compiled_criterion("mean", [(0, Ideal())], 20, large)
-    assert not criteria._compiled_criterion("worst", None, 20, large)
-    assert not criteria._compiled_criterion("mean", Bernoulli(0.1), 20, large)
-    assert not criteria._compiled_criterion("mean", [(0, Ideal()), (5, Bernoulli(0.1))], 20,
-                                            large)
-    # A small batch runs on the numpy engine, as backend="auto" chooses.
-    assert not criteria._compiled_criterion("mean", None, 20, large - 1)
+    assert criteria._compiled_criterion("mean", None, 20)
+    assert criteria._compiled_criterion("mean", Ideal(), 20)
+    assert criteria._compiled_criterion("mean", [(0, Ideal())], 20)
+    assert not criteria._compiled_criterion("worst", None, 20)
+    assert not criteria._compiled_criterion("mean", Bernoulli(0.1), 20)
+    assert not criteria._compiled_criterion("mean", [(0, Ideal()), (5, Bernoulli(0.1))], 20)
     monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")
-    assert not criteria._compiled_criterion("mean", None, 20, large)
+    assert not criteria._compiled_criterion("mean", None, 20)
 
 
 def test_the_worst_objective_and_a_lossy_channel_keep_the_numpy_engine(monkeypatch):

@@ -49,7 +49,6 @@ from ._fast.driver import simulate_models
 from .channels import IndependentLoss, MarkovLoss, channel_timeline
 from .engine import RESETS, numpy_forced, simulate, warn_divergence
 from .errors import check_choice, check_int, is_uniform
-from .pipeline import compiled_pays_off
 from .policies.base import PolicyContext
 from .policies.schedulers import Predictive, RoundRobin
 from .results import confidence_interval
@@ -361,13 +360,14 @@ class _ModelBatch:
         yield from noise
 
 
-def _compiled_criterion(objective: str, channel: Any, systems: int,
-                        system_steps: int) -> bool:
+def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
     """Whether :func:`simulation_criterion_batch` runs compiled: for the mean objective over
-    the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``, for a
-    batch of at least :data:`~commsched.pipeline.AUTO_COMPILED_MIN` system-steps (as
-    ``backend="auto"`` chooses)."""
-    if objective != "mean" or not compiled_pays_off(system_steps):
+    the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``.
+
+    Unlike ``simulate(backend="auto")`` it takes the kernels however small the batch: an
+    adaptive policy evaluates its criterion again and again (per run and change, with
+    detected changes), so the kernels, compiled or loaded once, soon pay off."""
+    if objective != "mean":
         return False
     timeline = channel_timeline(channel)
     if len(timeline) != 1 or timeline[0][1].lower(systems) is not None:
@@ -483,8 +483,7 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
                                                                     slots_predictive)))
     batch = _ModelBatch(models, runs, burn_in, seeds)
     schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    work = len(schemes) * len(models) * runs * horizon * systems
-    if _compiled_criterion(objective, channel, systems, work):
+    if _compiled_criterion(objective, channel, systems):
         per_run, traces = _run_means_compiled(batch, schemes, horizon, reset), None
     else:
         per_run, traces = _run_means_numpy(batch, schemes, horizon, channel, reset,
