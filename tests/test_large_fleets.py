@@ -375,9 +375,11 @@ def test_small_simulations_take_the_numpy_engine_under_auto(monkeypatch):
     assert resources.estimate(Scenario.from_dict(table), files=False).engine == "numpy"
     table["scenario"]["runs"] = runs
     assert resources.estimate(Scenario.from_dict(table), files=False).engine == "numba"
-    # The performance page quotes the threshold.
-    page = (Path(__file__).resolve().parents[1] / "docs" / "performance.md").read_text()
-    assert f"fewer than\n{AUTO_COMPILED_MIN:.0e}".replace("+0", "") in page
+    # The pages quote the threshold.
+    quoted = f"{AUTO_COMPILED_MIN:.0e}".replace("+0", "")          # 2e6
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    assert re.search(rf"fewer than\s+{quoted} system-steps", (docs / "performance.md").read_text())
+    assert re.search(rf"under\s+{quoted} system-steps", (docs / "getting-started.md").read_text())
 
 
 def test_rates_are_remembered_for_the_next_estimate(tmp_path, monkeypatch):
