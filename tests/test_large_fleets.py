@@ -351,7 +351,6 @@ def test_small_simulations_take_the_numpy_engine_under_auto(monkeypatch):
     if not driver.available():
         pytest.skip("numba is not available")
     monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
-    monkeypatch.setattr("commsched.engine._SMALL_WORK", {})    # no small runs so far
     fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=20)
     policies = [cs.RoundRobin(5, 0.1), cs.Predictive(2, 0.1)]
     small = cs.simulate(fleet, policies, runs=4, steps=50, seed=1)
@@ -361,11 +360,9 @@ def test_small_simulations_take_the_numpy_engine_under_auto(monkeypatch):
     np.testing.assert_array_equal(small.transmissions, forced.transmissions)
     runs = AUTO_COMPILED_MIN // (2 * 20 * 50)
     assert cs.simulate(fleet, policies, runs=runs, steps=50, seed=1).engine == "numba"
-    # Small runs of one kind that add up take the compiled engine (a sweep's chunks).
-    engines = [cs.simulate(fleet, policies, runs=400, steps=50, seed=seed).engine
-               for seed in range(6)]
-    # 8e3 system-steps above, then 8e5 each: past 2e6 after the third.
-    assert engines == ["numpy"] * 3 + ["numba"] * 3
+    # By the size alone: the same call takes the same engine every time.
+    assert all(cs.simulate(fleet, policies, runs=4, steps=50, seed=1).engine == "numpy"
+               for _ in range(3))
     table = {"scenario": {"systems": 20, "state_dim": 2, "steps": 50, "runs": 4,
                           "delta": 0.1},
              "dynamics": {"kind": "random-uniform", "stable": True},

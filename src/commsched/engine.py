@@ -370,13 +370,6 @@ def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
                       f"{diverged_step[p]}", DivergenceWarning, stacklevel=stacklevel)
 
 
-#: System-steps of small simulations that ``backend="auto"`` ran on the numpy engine in this
-#: process, per kind of simulation (state dimension, policy and channel types, detection):
-#: once they add up to :data:`~commsched.pipeline.AUTO_COMPILED_MIN`, simulations of that
-#: kind take the compiled engine however small (a sweep's chunks, a loop over seeds).
-_SMALL_WORK: dict[tuple, int] = {}
-
-
 def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], states: list,
                     context: PolicyContext, channels: tuple[ChannelPhase, ...],
                     traces: bool, gusts: bool = False) -> tuple[str, str | None]:
@@ -405,16 +398,11 @@ def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], stat
         reason = f"numba failed to import ({driver.import_error()!r})"
     work = len(policies) * context.runs * context.steps * plant.systems
     if reason is None and not compiled_pays_off(work):
-        kind = (plant.state_dim, tuple(type(policy).__name__ for policy in policies),
-                tuple(type(phase.channel).__name__ for phase in channels),
-                any(detects_changes(policy) for policy in policies))
-        done = _SMALL_WORK.get(kind, 0)
-        if not compiled_pays_off(done):
-            _SMALL_WORK[kind] = done + work
-            reason = (f"a small simulation ({work} system-steps, below {AUTO_COMPILED_MIN}): "
-                      f"the numpy engine runs it in less time than a compiled kernel takes "
-                      f"to load (runs of this kind take the compiled engine once they add up "
-                      f"to {AUTO_COMPILED_MIN} system-steps in this process)")
+        # By the size alone, so that the same call always takes the same engine (the
+        # statistics of the two agree only to the rounding of their sums).
+        reason = (f"a small simulation ({work} system-steps, below {AUTO_COMPILED_MIN}): "
+                  f"the numpy engine runs it in less time than a compiled kernel takes to "
+                  f"load")
     if reason is not None:
         logging.getLogger("commsched").info("numpy engine: %s", reason)
         return "numpy", reason
