@@ -245,7 +245,7 @@ class Adaptive(ShapedPolicy):
                                     reset=reset, schemes=schemes)
 
     def init(self, context: PolicyContext) -> AdaptiveState:
-        decision_steps = [0, *(s for s in context.plant.change_steps if s < context.steps)]
+        decision_steps = context.phase_starts
         if self.decisions is not None:
             if len(self.decisions) != len(decision_steps):
                 raise ConfigError(f"policy.decisions: expected {len(decision_steps)} choices "

@@ -144,7 +144,7 @@ class Whittle(SlottedPolicy):
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
         plant = context.plant
-        starts = [0, *(s for s in plant.change_steps if s < context.steps)]
+        starts = context.phase_starts
         out = []
         for start in starts:
             parameters = plant.parameters(start)

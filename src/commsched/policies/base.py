@@ -71,6 +71,12 @@ class PolicyContext:
                 current = channel
         return current
 
+    @property
+    def phase_starts(self) -> list[int]:
+        """The steps at which a model comes into force within the run: 0 and every change
+        step of the plant before ``steps``."""
+        return [0, *(s for s in self.plant.change_steps if s < self.steps)]
+
     def knowing(self, parameters: Any) -> PolicyContext:
         """The context with the plant replaced by a model that never changes,
         ``parameters`` (a :class:`~commsched.SystemParameters`): what a network that

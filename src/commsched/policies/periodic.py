@@ -136,7 +136,7 @@ class OptimisedPeriodic(SlottedPolicy):
         if not hasattr(plant, "parameters"):
             raise CommschedError(f"{self.name}: the schedule is computed from the fleet's "
                                  "model; call init(context) with the plant first")
-        starts = [0, *(s for s in plant.change_steps if s < context.steps)]
+        starts = context.phase_starts
         reset = getattr(context, "reset", "noise")
         return tuple((start, self.schedule(plant.parameters(start),
                                            context.channel_at(start), reset))
