@@ -98,12 +98,10 @@ def predictive_period(systems: int, slots_predictive: int) -> int:
 
     Parameters
     ----------
-    systems : int
-        ``N``.
-    slots_predictive : int
-        ``K_pred``.
+    systems, slots_predictive : int
+        ``N`` and ``K_pred``.
     """
-    return -(-systems // slots_predictive)
+    return periodic_period(systems, slots_predictive)
 
 
 def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
@@ -111,12 +109,9 @@ def gain(A: np.ndarray, covariance: np.ndarray, delta: float) -> np.ndarray:
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-        Transition matrices (one shared matrix or one per system).
-    covariance : ndarray, shape (N, n, n)
-        Noise covariances ``Sigma_i``.
-    delta : float
-        Trigger threshold.
+    A, covariance, delta : ndarray, ndarray, float
+        The model, ``A_i`` and ``Sigma_i`` (shapes in the module's notes), and the trigger
+        threshold.
     """
     return _norms_per_system(A, covariance) ** 2 * delta + _traces(covariance)
 
@@ -130,10 +125,8 @@ def assumption1_holds(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-        Transition matrices (one shared matrix or one per system).
-    covariance : ndarray, shape (N, n, n)
-        Noise covariances ``Sigma_i``.
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
 
     Returns
     -------
@@ -155,8 +148,8 @@ def periodic_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     delta : float
     slots_periodic : int
         ``K_per``.
@@ -194,10 +187,8 @@ def periodic_expectation(A: np.ndarray, covariance: np.ndarray, slots_periodic: 
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-        Transition matrices (one shared matrix or one per system).
-    covariance : ndarray, shape (N, n, n)
-        Noise covariances ``Sigma_i``.
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     slots_periodic : int
         ``K_per``.
     mean : ndarray, shape (N, n), optional
@@ -236,8 +227,8 @@ def age_costs(A: np.ndarray, covariance: np.ndarray, horizon: int) -> np.ndarray
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     horizon : int
 
     Returns
@@ -284,8 +275,8 @@ def distinct_models(A: np.ndarray, covariance: np.ndarray,
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     *extra : ndarray, shape (N, ...)
         Further per-system values that must agree too (e.g. a loss probability).
 
@@ -320,8 +311,8 @@ def stationary_costs(A: np.ndarray, covariance: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     """
     covariance = np.asarray(covariance, dtype=float)
     power = _per_system(A, covariance).copy()
@@ -428,25 +419,30 @@ def slot_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
     converged : ndarray of bool, shape (count,)
         Whether the last term kept is negligible (always for a lossless channel).
     """
-    out = np.zeros(count)
-    slots = systems.shape[0]
-    if slots == 0:
-        return out, np.ones(count, dtype=bool)
-    per_system = np.bincount(systems, minlength=count)
-    first = (np.cumsum(per_system) - per_system)[systems]
-    entry = np.arange(slots)
+    if systems.shape[0] == 0:
+        return np.zeros(count), np.ones(count, dtype=bool)
+    per_system, first, entry = _slot_positions(systems, count)
     last = entry - first == per_system[systems] - 1
     gap = steps[np.where(last, first, entry + 1)] - steps + cycle * last
     # Systems with the same model, loss and gaps (in order from their first slot) cost the
     # same: each such pattern is computed once (alike systems of a regular table share
     # a few).
-    if slots * terms <= _SLOT_CHUNK // 64:          # small: finding patterns costs more
+    if systems.shape[0] * terms <= _SLOT_CHUNK // 64:   # small: finding patterns costs more
         return _pattern_costs(cumulative, model, loss, systems, gap, cycle, count, terms)
     shared = _patterns(model, loss, systems, gap, per_system)
     keep = shared[systems] == systems
     value, converged = _pattern_costs(cumulative, model, loss, systems[keep], gap[keep],
                                       cycle, count, terms)
     return value[shared], converged[shared]
+
+
+def _slot_positions(systems: np.ndarray, count: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For slots sorted by system: each system's slot count (shape (count,)), and per slot
+    the index of its system's first slot and its own index (shape (M,))."""
+    per_system = np.bincount(systems, minlength=count)
+    first = (np.cumsum(per_system) - per_system)[systems]
+    return per_system, first, np.arange(systems.shape[0])
 
 
 def _patterns(model: np.ndarray, loss: np.ndarray, systems: np.ndarray, gap: np.ndarray,
@@ -479,10 +475,8 @@ def _pattern_costs(cumulative: np.ndarray, model: np.ndarray, loss: np.ndarray,
     slots = systems.shape[0]
     if slots == 0:
         return out, np.ones(count, dtype=bool)
-    per_system = np.bincount(systems, minlength=count)
-    first = (np.cumsum(per_system) - per_system)[systems]
+    per_system, first, entry = _slot_positions(systems, count)
     own = per_system[systems]
-    entry = np.arange(slots)
     position = entry - first
     prefix = np.concatenate([[0], np.cumsum(gap)])
     p = loss[systems]
@@ -536,8 +530,8 @@ def schedule_expectation(A: np.ndarray, covariance: np.ndarray, table, loss: Any
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
+    A, covariance : ndarray
+        The model: ``A_i`` and ``Sigma_i`` (shapes in the module's notes).
     table : CyclicTable
         The schedule (:class:`commsched.policies.shapes.CyclicTable`, e.g.
         ``RoundRobin(K, 0).table(N)``).
@@ -608,12 +602,9 @@ def predictive_bound(A: np.ndarray, covariance: np.ndarray, delta: float,
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-        Transition matrices (one shared matrix or one per system).
-    covariance : ndarray, shape (N, n, n)
-        Noise covariances ``Sigma_i``.
-    delta : float
-        Trigger threshold.
+    A, covariance, delta : ndarray, ndarray, float
+        The model, ``A_i`` and ``Sigma_i`` (shapes in the module's notes), and the trigger
+        threshold.
     slots_predictive : int
         ``K_pred``.
     variant : {"precise", "printed", "group-max"}
@@ -654,12 +645,9 @@ def bound_criterion(A: np.ndarray, covariance: np.ndarray, delta: float, slots_p
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-        Transition matrices (one shared matrix or one per system).
-    covariance : ndarray, shape (N, n, n)
-        Noise covariances ``Sigma_i``.
-    delta : float
-        Trigger threshold.
+    A, covariance, delta : ndarray, ndarray, float
+        The model, ``A_i`` and ``Sigma_i`` (shapes in the module's notes), and the trigger
+        threshold.
     slots_periodic, slots_predictive : int
         ``K_per`` and ``K_pred``.
     variant : {"precise", "printed", "group-max"}

@@ -61,34 +61,22 @@ class NetworkSection(Record):
                                   doc="K_pred: slots per step left after the priority "
                                       "exchange (K_pred <= K_per)")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int,
-              policies: Sequence[PolicySection]) -> NetworkSection:
-        """Read the table and check ``K < N`` where a policy uses the value, ``K_pred <= K_per``.
-
-        Parameters
-        ----------
-        field : str
-            ``"network"``.
-        table : any
-        systems : int
-            ``N``.
-        policies : sequence of PolicySection
-            The scenario's policies (which of them use which slot count).
-        """
-        record = cls(**cls.read(field, table))
+    def checked(self, field: str, *, systems: int, policies: Sequence[PolicySection],
+                **fleet: Any) -> NetworkSection:
+        """``K < N`` where one of the scenario's ``policies`` uses the value, and
+        ``K_pred <= K_per``."""
         for key in ("slots_periodic", "slots_predictive"):
             users = sorted({p.kind for p in policies if key in p.network_slots()})
-            value = getattr(record, key)
+            value = getattr(self, key)
             if users and value >= systems:
                 raise ConfigError(f"{field}.{key}: expected fewer slots than systems (K < N = "
                                   f"{systems}) for {', '.join(users)}, got {value}")
-        if record.slots_predictive > record.slots_periodic:
+        if self.slots_predictive > self.slots_periodic:
             raise ConfigError(
                 f"{field}.slots_predictive: expected at most {field}.slots_periodic = "
-                f"{record.slots_periodic} (priorities cost bandwidth, K_pred <= K_per), got "
-                f"{record.slots_predictive}")
-        return record
+                f"{self.slots_periodic} (priorities cost bandwidth, K_pred <= K_per), got "
+                f"{self.slots_predictive}")
+        return self
 
 
 #: Options every ``[[policy]]`` table may give, whatever its kind.

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import MISSING, dataclass
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -401,6 +401,35 @@ class Record:
                 continue
             values[f.name] = f.metadata["value"].check(f"{field}.{f.name}", table[f.name])
         return values
+
+    @classmethod
+    def parse(cls, field: str, table: Any, **fleet: Any) -> Self:
+        """Read one table (:meth:`read`) and check the record (:meth:`checked`).
+
+        Parameters
+        ----------
+        field : str
+            Dotted path of the table, for messages.
+        table : any
+            The parsed TOML table.
+        **fleet
+            What the section's checks compare its values with: ``systems`` (``N``),
+            ``state_dim`` (``n``), ``steps`` (``T``), ``phases``, as the section needs.
+        """
+        return cls(**cls.read(field, table)).checked(field, **fleet)
+
+    @classmethod
+    def parse_optional(cls, field: str, table: Any, **fleet: Any) -> Self | None:
+        """:meth:`parse`, or ``None`` for an empty or absent table (a section that may be
+        left out, and then means "none")."""
+        table = as_table(field, table)
+        return cls.parse(field, table, **fleet) if table else None
+
+    def checked(self, field: str, **fleet: Any) -> Self:
+        """The record after the checks that relate its fields to each other or to the
+        fleet (a :class:`~commsched.errors.ConfigError` naming the field otherwise); a
+        check may return a converted copy. The base checks nothing."""
+        return self
 
     def to_dict(self) -> dict[str, Any]:
         """The record as plain data, unset optional fields left out."""

@@ -426,13 +426,13 @@ class Scenario:
             policy.check_slots(f"policy[{index}]", systems=N, network=network)
         channel = ChannelSection.parse("channel", raw.get("channel", {}), systems=N)
         phases = 1 + len({_step(c) for c in changes})
-        expect = ExpectSection.parse("expect", raw.get("expect", {}), phases=phases)
+        expect = ExpectSection.parse_optional("expect", raw.get("expect", {}), phases=phases)
         detection = None
         if raw.get("detection") or any(p.changes == "detected" for p in policies):
             detection = DetectionSection.parse("detection", raw.get("detection", {}))
         gusts = tuple(GustSection.parse(f"gust[{i}]", table, systems=N, state_dim=n, steps=T)
                       for i, table in enumerate(as_tables("gust", raw.get("gust", []))))
-        sensing = SensingSection.parse("sensing", raw.get("sensing", {}), systems=N,
+        sensing = SensingSection.parse_optional("sensing", raw.get("sensing", {}), systems=N,
                                        state_dim=n)
         scenario = cls(settings, dynamics, noise, changes, network, channel, policies, expect,
                        detection, gusts, sensing)

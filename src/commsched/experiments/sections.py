@@ -4,7 +4,7 @@ network: ``[scenario]``, ``[dynamics]``, ``[noise]``, ``[[change]]``, ``[network
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,18 +82,6 @@ class ScenarioSection(Record):
                        doc="a delivered message resets the error to the noise v(k) (paper) "
                            "or to zero")
 
-    @classmethod
-    def parse(cls, field: str, table: Any) -> ScenarioSection:
-        """Read and check the ``[scenario]`` table.
-
-        Parameters
-        ----------
-        field : str
-            Its dotted path, ``"scenario"``.
-        table : any
-        """
-        return cls(**cls.read(field, table))
-
 
 # -- dynamics --------------------------------------------------------------------------------
 
@@ -123,24 +111,12 @@ class RandomUniformDynamics(Record):
     spectral_radius: float | None = entry(Real(minimum=0.0, strict=True), None,
                                           doc="rescale A to exactly this spectral radius")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
-              ) -> RandomUniformDynamics:
-        """Read and check the table.
-
-        Parameters
-        ----------
-        field : str
-            ``"dynamics"``.
-        table : any
-        systems, state_dim : int
-            ``N`` and ``n`` (unused: the draw has the right shape by construction).
-        """
-        record = cls(**cls.read(field, table))
-        if not record.high > record.low:
-            raise ConfigError(f"{field}.high: expected a number > {field}.low = {record.low}, "
-                              f"got {record.high}")
-        return record
+    def checked(self, field: str, **fleet: Any) -> RandomUniformDynamics:
+        """The range is not empty (the draw has the fleet's shape by construction)."""
+        if not self.high > self.low:
+            raise ConfigError(f"{field}.high: expected a number > {field}.low = {self.low}, "
+                              f"got {self.high}")
+        return self
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -158,22 +134,11 @@ class MatricesDynamics(Record):
                           missing="dynamics.A: expected a matrix or a list of N matrices, "
                                   "got nothing")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
-              ) -> MatricesDynamics:
-        """Read and check the table (square matrices of size ``n``, ``N`` of them if a list).
-
-        Parameters
-        ----------
-        field : str
-            ``"dynamics"``.
-        table : any
-        systems, state_dim : int
-            ``N`` and ``n``.
-        """
-        values = cls.read(field, table)
-        A = as_matrix_stack(f"{field}.A", values["A"], systems=systems, state_dim=state_dim)
-        return cls(kind="matrices", A=freeze(A))
+    def checked(self, field: str, *, systems: int, state_dim: int, **fleet: Any
+                ) -> MatricesDynamics:
+        """Square matrices of size ``n``, ``N`` of them if a list; frozen."""
+        A = as_matrix_stack(f"{field}.A", self.A, systems=systems, state_dim=state_dim)
+        return MatricesDynamics(kind="matrices", A=freeze(A))
 
 
 # -- noise -----------------------------------------------------------------------------------
@@ -204,35 +169,27 @@ class GaussianNoise(Record):
     mean: float | np.ndarray | None = entry(
         Numbers(), None, doc="noise mean: a number, a vector of n or an N x n array")
 
-    @classmethod
-    def parse(cls, field: str, table: Mapping, *, systems: int, state_dim: int
-              ) -> GaussianNoise:
-        """Read and check the table against the fleet's ``N`` and ``n``.
-
-        Parameters
-        ----------
-        field : str
-            ``"noise"``.
-        table : mapping
-        systems, state_dim : int
-            ``N`` and ``n``.
-        """
-        values = cls.read(field, table)
-        if "variance" in values and "covariance" in values:
+    def checked(self, field: str, *, systems: int, state_dim: int, **fleet: Any
+                ) -> GaussianNoise:
+        """One of variance and covariance (variance 1 when neither), each and the mean of
+        the fleet's shape."""
+        if self.variance is not None and self.covariance is not None:
             raise ConfigError(f"{field}: expected one of {field}.variance or "
                               f"{field}.covariance, got both")
-        if "covariance" in values:
-            check_covariance(f"{field}.covariance", values["covariance"], systems=systems,
+        record = self
+        if self.covariance is not None:
+            check_covariance(f"{field}.covariance", self.covariance, systems=systems,
                              state_dim=state_dim)
             # Kept as given (one shared matrix stays one): the fleet resolves it.
-            values["covariance"] = freeze(np.asarray(values["covariance"], dtype=float))
+            record = dataclasses.replace(
+                self, covariance=freeze(np.asarray(self.covariance, dtype=float)))
         else:
-            values.setdefault("variance", 1.0)
-            check_covariance(f"{field}.variance", values["variance"], systems=systems,
+            record = dataclasses.replace(self, variance=1.0 if self.variance is None
+                                         else self.variance)
+            check_covariance(f"{field}.variance", record.variance, systems=systems,
                              state_dim=state_dim)
-        if "mean" in values:
-            check_mean(f"{field}.mean", values["mean"], systems=systems, state_dim=state_dim)
-        return cls(**values)
+        _check_noise_mean(field, self.mean, systems=systems, state_dim=state_dim)
+        return record
 
     def covariance_argument(self, systems: int) -> float | np.ndarray:
         """What :class:`~commsched.LinearFleet` takes as ``covariance``.
@@ -272,23 +229,11 @@ class TwoLevelNoise(Record):
     mean: float | np.ndarray | None = entry(
         Numbers(), None, doc="noise mean: a number, a vector of n or an N x n array")
 
-    @classmethod
-    def parse(cls, field: str, table: Mapping, *, systems: int, state_dim: int
-              ) -> TwoLevelNoise:
-        """Read and check the table.
-
-        Parameters
-        ----------
-        field : str
-            ``"noise"``.
-        table : mapping
-        systems, state_dim : int
-            ``N`` and ``n``.
-        """
-        record = cls(**cls.read(field, table))
-        if record.mean is not None:
-            check_mean(f"{field}.mean", record.mean, systems=systems, state_dim=state_dim)
-        return record
+    def checked(self, field: str, *, systems: int, state_dim: int, **fleet: Any
+                ) -> TwoLevelNoise:
+        """The mean of the fleet's shape."""
+        _check_noise_mean(field, self.mean, systems=systems, state_dim=state_dim)
+        return self
 
     def covariance_argument(self, systems: int) -> np.ndarray:
         """The ``N`` variances, for :class:`~commsched.LinearFleet`'s ``covariance``.
@@ -302,6 +247,11 @@ class TwoLevelNoise(Record):
         disturbed = int(round(self.fraction * systems))
         variances[systems - disturbed:] *= self.ratio
         return variances
+
+
+def _check_noise_mean(field: str, mean: Any, *, systems: int, state_dim: int) -> None:
+    if mean is not None:
+        check_mean(f"{field}.mean", mean, systems=systems, state_dim=state_dim)
 
 
 NOISE_KINDS: dict[str, type[GaussianNoise] | type[TwoLevelNoise]] = {
@@ -369,25 +319,17 @@ class ChangeSection(Record):
     channel: Frozen | None = entry(Table(_channel_update_schema), None,
                                    doc="channel fields that change from this step on")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int, steps: int
-              ) -> ChangeSection:
-        """Read and check one change table.
-
-        Parameters
-        ----------
-        field : str
-            ``"change[j]"``.
-        table : any
-        systems, state_dim, steps : int
-            ``N``, ``n`` and ``T``.
-        """
-        values = cls.read(field, table)
-        step = values["step"]
+    def checked(self, field: str, *, systems: int, state_dim: int, steps: int,
+                **fleet: Any) -> ChangeSection:
+        """The step inside the horizon, the systems among the fleet's, the new values of
+        their shape (one or one per changing system)."""
+        values = {key: getattr(self, key) for key in ("variance", "covariance", "mean", "A")
+                  if getattr(self, key) is not None}
+        step = self.step
         if not 0 < step < steps:
             raise ConfigError(f"{field}.step: expected a step in 1..{steps - 1} (inside the "
                               f"horizon scenario.steps = {steps}), got {step}")
-        indices = values.get("systems")
+        indices = self.systems
         if indices is not None:
             bad = [i for i in indices if not 0 <= i < systems]
             if bad:
@@ -407,7 +349,7 @@ class ChangeSection(Record):
             if A.ndim == 3 and A.shape[0] != count:
                 raise ConfigError(f"{field}.A: expected {count} matrices, one per changed "
                                   f"system, got {A.shape[0]}")
-        return cls(**values)
+        return self
 
 
 # -- gusts ----------------------------------------------------------------------------------
@@ -442,22 +384,12 @@ class GustSection(Record):
                                             doc="force added to the residual of each hit "
                                                 "system: a number or a vector of n")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int, steps: int
-              ) -> GustSection:
-        """Read and check one gust table (the order of several: :func:`check_gusts`).
-
-        Parameters
-        ----------
-        field : str
-            ``"gust[j]"``.
-        table : any
-        systems, state_dim, steps : int
-            ``N``, ``n`` and ``T``.
-        """
-        record = cls(**cls.read(field, table))
-        record.build(field, systems=systems, state_dim=state_dim, steps=steps)
-        return record
+    def checked(self, field: str, *, systems: int, state_dim: int, steps: int,
+                **fleet: Any) -> GustSection:
+        """The gust fits the fleet and the horizon (the order of several:
+        :func:`check_gusts`)."""
+        self.build(field, systems=systems, state_dim=state_dim, steps=steps)
+        return self
 
     def build(self, field: str = "gust[0]", *, systems: int, state_dim: int,
               steps: int) -> Gust:
@@ -498,26 +430,12 @@ class ExpectSection(Record):
                                  doc="relative difference below which the schemes tie")
     claim: str = entry(Text(), "", doc="the claim in words")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, phases: int) -> ExpectSection | None:
-        """Read the table (``None`` for an empty one); one winner per phase.
-
-        Parameters
-        ----------
-        field : str
-            ``"expect"``.
-        table : any
-        phases : int
-            Number of phases of the scenario.
-        """
-        table = as_table(field, table)
-        if not table:
-            return None
-        if not isinstance(table.get("winners"), (list, tuple)) or \
-                len(table["winners"]) != phases:
+    def checked(self, field: str, *, phases: int, **fleet: Any) -> ExpectSection:
+        """One winner per phase of the scenario."""
+        if len(self.winners) != phases:
             raise ConfigError(f"{field}.winners: expected a list of {phases} entries (one per "
-                              f"phase), got {table.get('winners')!r}")
-        return cls(**cls.read(field, table))
+                              f"phase), got {list(self.winners)!r}")
+        return self
 
 
 # -- sensing ---------------------------------------------------------------------------------
@@ -552,25 +470,10 @@ class SensingSection(Record):
                            doc="where the Kalman filter runs: at the sensor, which sends its "
                                "estimate, or at the estimator, which gets raw measurements")
 
-    @classmethod
-    def parse(cls, field: str, table: Any, *, systems: int, state_dim: int
-              ) -> SensingSection | None:
-        """Read and check the table against ``N`` and ``n`` (None for no table).
-
-        Parameters
-        ----------
-        field : str
-            ``"sensing"``.
-        table : any
-        systems, state_dim : int
-            ``N`` and ``n``.
-        """
-        table = as_table(field, table)
-        if not table:
-            return None
-        values = cls.read(field, table)
-        C = check_measurement(f"{field}.C", values.get("C", np.eye(state_dim)),
+    def checked(self, field: str, *, systems: int, state_dim: int, **fleet: Any
+                ) -> SensingSection:
+        """``C`` and ``R`` of the fleet's shape and of one output count."""
+        C = check_measurement(f"{field}.C", np.eye(state_dim) if self.C is None else self.C,
                               systems=systems, state_dim=state_dim)
-        check_measurement_noise(f"{field}.R", values["R"], systems=systems,
-                                outputs=C.shape[-2])
-        return cls(**values)
+        check_measurement_noise(f"{field}.R", self.R, systems=systems, outputs=C.shape[-2])
+        return self
