@@ -531,9 +531,10 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
     if reset == "zero" and getattr(plant.parameters(0), "measurement", None) is not None:
         raise ConfigError("reset: the estimators that filter raw measurements take the "
                           "reset 'noise' (the update is the filter's), got 'zero'")
-    if any(detecting) and getattr(plant, "measuring", False):
-        raise ConfigError("policy.changes: change detection needs sensors that see their "
-                          "state; with measuring sensors (C, R) use changes = 'known'")
+    if any(detecting) and getattr(plant.parameters(0), "measurement", None) is not None:
+        raise ConfigError("policy.changes: change detection with measuring sensors tests "
+                          "the sensors' filters' innovations and needs filtering = "
+                          "'sensor'; with filtering = 'estimator' use changes = 'known'")
     if any(detecting):
         if detection is None:
             detection = DetectionSettings()

@@ -276,6 +276,7 @@ def detection_statistics(run: Any,
                                "simulation of the plant without its changes under its "
                                "model of step 0"),
                         **run.calibration_report,
+                        "degrees_of_freedom": run.design.state_dim,
                         "reference_up": run.design.reference_up,
                         "threshold_up": run.design.threshold_up,
                         "reference_low": run.design.reference_low,

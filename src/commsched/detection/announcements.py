@@ -146,7 +146,9 @@ class Announcements:
 
     def estimator_models(self, policy: int, run: int) -> SystemParameters:
         """The models policy ``policy``'s estimators of run ``run`` predict with now
-        (what its scheduler knows): ``A``, covariance and mean per system."""
+        (what its scheduler knows): ``A``, covariance and mean per system, and for
+        measuring sensors the filters' errors ``tr Pbar`` of step 0 (a model
+        re-identified from the filter's estimates does not give its filter's error)."""
         bank = self.bank
         N = bank.systems
         A = np.array(np.broadcast_to(bank.A0, (N, bank.state_dim, bank.state_dim)))
@@ -158,7 +160,7 @@ class Announcements:
             A[pooled] = bank.pool.A[ids[pooled]]
             covariance[pooled] = bank.pool.covariance[ids[pooled]]
             mean[pooled] = bank.pool.mean[ids[pooled]]
-        return SystemParameters(A, covariance, mean)
+        return SystemParameters(A, covariance, mean, bank.filter_error0)
 
     def report(self, policy: int, steps: int) -> dict[str, Any]:
         """What announcing the models cost policy ``policy`` over ``steps`` steps."""

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..systems.base import Plant, noise_factor
+from .innovations import check_gain_rank, filter_whitening
 from .trajectory import as_stack
 
 __all__ = ["FLAG", "POOLED", "WINDOW", "ModelPool", "SensorBank"]
@@ -65,6 +66,13 @@ class SensorBank:
     A0, covariance0, mean0 : the model of step 0; ``isotropic`` with ``inverse_std0``
         (1 or N) for a scalar covariance, else ``whitening0`` (N, n, n).
     oracle_A : the plant's transition matrices now (1 or N, n, n).
+    rank : the dimensions ``q`` of the residual under the model: ``n``, or for sensors
+        that measure ``p < n`` outputs ``p``: ``x`` is then the filter's estimate, its
+        residual ``K nu`` and ``whitening0`` the lower-triangular factor of
+        ``(K S K')^+`` (:func:`~commsched.detection.innovations.filter_whitening`), so
+        that ``||T r||^2 = nu' S^-1 nu``.
+    filter_error0 : ``tr Pbar`` per system of the filters of step 0, or None (sensors
+        that see their state).
     """
 
     def __init__(self, plant: Plant, runs: int) -> None:
@@ -76,6 +84,34 @@ class SensorBank:
         self.A0 = as_stack(initial.A)
         self.covariance0 = np.asarray(initial.covariance, dtype=float)
         self.mean0 = np.ascontiguousarray(initial.mean, dtype=np.float64)
+        self.rank = n
+        self.filter_error0 = initial.filter_error
+        sensors = plant.sensor_filter(0) if getattr(plant, "measuring", False) else None
+        if sensors is not None and sensors.gain.shape[-1] < n:
+            # The filter's residual K nu has rank p: its statistic is nu' S^-1 nu.
+            self.rank = sensors.gain.shape[-1]
+            self.isotropic = False
+            self.inverse_std0 = np.zeros(1)
+            rows = filter_whitening(sensors.gain, sensors.innovation)
+            self.whitening0 = np.ascontiguousarray(rows[sensors.model])
+        else:
+            if sensors is not None:
+                check_gain_rank(sensors.gain)        # K S K' is then positive definite
+            self._factorise(n)
+        self.sensor = np.zeros((n + 2, runs, N))
+        self.x = np.moveaxis(self.sensor[:n], 0, -1)
+        self.g = np.moveaxis(self.sensor[n:], 0, -1)
+        self.alarm = np.zeros((runs, N), dtype=np.uint8)
+        self.det_id = np.full((runs, N), -1, dtype=np.int64)
+        self.det_status = np.zeros((runs, N), dtype=np.uint8)
+        self.has_mean0 = bool(np.any(self.mean0))
+        self.pool = ModelPool(n)
+        self.oracle_A = self.A0
+        self._differs0 = np.zeros(self.A0.shape[0], dtype=bool)
+
+    def _factorise(self, n: int) -> None:
+        """The whitening of the covariances of step 0: inverse standard deviations for
+        scalar covariances, else inverse Cholesky factors."""
         _, scale = noise_factor(self.covariance0)
         if scale is not None:
             if np.any(scale <= 0):
@@ -99,16 +135,6 @@ class SensorBank:
             self.isotropic = False
             self.inverse_std0 = np.zeros(1)
             self.whitening0 = np.ascontiguousarray(np.tril(np.linalg.inv(factor)))
-        self.sensor = np.zeros((n + 2, runs, N))
-        self.x = np.moveaxis(self.sensor[:n], 0, -1)
-        self.g = np.moveaxis(self.sensor[n:], 0, -1)
-        self.alarm = np.zeros((runs, N), dtype=np.uint8)
-        self.det_id = np.full((runs, N), -1, dtype=np.int64)
-        self.det_status = np.zeros((runs, N), dtype=np.uint8)
-        self.has_mean0 = bool(np.any(self.mean0))
-        self.pool = ModelPool(n)
-        self.oracle_A = self.A0
-        self._differs0 = np.zeros(self.A0.shape[0], dtype=bool)
 
     def model_A(self, ids: np.ndarray, systems: np.ndarray) -> np.ndarray:
         """Transition matrices of models ``ids`` (-1: the initial one of ``systems``)."""

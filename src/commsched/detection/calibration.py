@@ -82,7 +82,7 @@ def _calibration_trajectory(plant: Plant, runs: int, steps: int
 
 def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.ndarray,
                             mean: np.ndarray, whitening: np.ndarray,
-                            method: DetectionMethod | None = None
+                            method: DetectionMethod | None = None, *, rank: int | None = None
                             ) -> tuple[CusumDesign, SimulatedNull, dict[str, Any]]:
     """The CUSUM's thresholds and the window tests' distributions from simulated runs.
 
@@ -104,6 +104,9 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
         The per-system model of step 0: (N, n, n), (N, n), (N, n, n).
     method : DetectionMethod, optional
         The settings' method (built from them when omitted).
+    rank : int, optional
+        The residual's dimensions under the model, the statistic's degrees of freedom
+        (default ``n``; ``p`` for sensors that measure ``p < n`` outputs).
 
     Returns
     -------
@@ -112,7 +115,7 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     report : dict
         What was simulated, for the summary.
     """
-    n = plant.state_dim
+    dof = plant.state_dim if rank is None else rank
     rate = settings.false_alarm_rate
     runs, steps = _calibration_size(plant, rate)
     states, residuals = _calibration_trajectory(plant, runs, steps)
@@ -121,10 +124,10 @@ def calibrate_by_simulation(plant: Plant, settings: DetectionSettings, A: np.nda
     s = np.einsum("rtni,rtni->rtn", z, z)
     series = np.moveaxis(s, 1, 0).reshape(s.shape[1], -1)          # (T, R N)
     method = settings.detector() if method is None else method
-    chi = method.design(n, rate)
-    design = method.calibrated(series, n, rate)
+    chi = method.design(dof, rate)
+    design = method.calibrated(series, dof, rate)
     report = {"runs": runs, "steps": steps,
               "mean_normalised_squared_residual": float(s.mean()),
               "chi_square_threshold_up": chi.threshold_up,
               "chi_square_threshold_low": chi.threshold_low}
-    return design, SimulatedNull(states, A, mean, whitening), report
+    return design, SimulatedNull(states, A, mean, whitening, rank), report

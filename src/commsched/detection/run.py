@@ -114,16 +114,20 @@ class DetectionRun:
         self.null: Any = ChiSquareNull()
         self.calibration_report: dict[str, Any] = {}
         self.method = settings.detector()
+        # The statistic's degrees of freedom: n, or p for sensors that measure p < n
+        # outputs (their filters' normalised innovations).
+        self.rank = rank = self.bank.rank
         if settings.calibration == "simulation":
             systems = np.arange(N)
             _, _, mean, whitening = self.bank.models(np.full(N, -1), systems)
             self.design, self.null, self.calibration_report = calibrate_by_simulation(
                 plant, settings, self.bank.model_A(np.full(N, -1), systems), mean, whitening,
-                self.method)
+                self.method, rank=rank)
         else:
-            self.design = self.method.design(n, settings.false_alarm_rate)
+            self.design = self.method.design(rank, settings.false_alarm_rate)
         self.thresholds = self.design.array
-        self.limits = dismissal_limits(self.null, settings.window, n, settings.test_level)
+        self.limits = dismissal_limits(self.null, settings.window, n, settings.test_level,
+                                       rank)
         self.notify: dict[int, np.ndarray] = {}
 
     def start_step(self, step: int) -> None:
@@ -299,12 +303,13 @@ class DetectionRun:
                 # window only: a short one gives a rescaled interim model.
                 outcome = select_models(windows.sums[s], L, A, covariance, mean,
                                         whitening, settings.test_level,
-                                        refit=settings.refine_window <= L, null=self.null)
+                                        refit=settings.refine_window <= L, null=self.null,
+                                        rank=self.rank)
             else:
                 outcome = select_models(windows.sums[s], L, A, covariance, mean,
                                         whitening, settings.test_level,
                                         decided=windows.decided[s],
-                                        moved=windows.moved[s])
+                                        moved=windows.moved[s], rank=self.rank)
             kinds[members] = outcome.kind
             moved[members] = outcome.moved
             changed[members] = outcome.transition_changed

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..identification import WINDOW_CONDITION_LIMIT, fit_sums, window_sums
+from .innovations import covariance_numbers, innovation_basis, truncated_model
 
 __all__ = ["DISMISSED", "OUTCOMES", "POSTPONED", "REFINED", "REFITTED", "RESCALED",
            "ChiSquareNull", "SimulatedNull", "WindowOutcome", "dismissal_limits", "dismissals",
@@ -96,7 +97,8 @@ class _WindowStatistics:
     log_ratio: np.ndarray         # ln det E - ln det E_0 (Wilks), 0 where unusable
     usable: np.ndarray            # both determinants positive
     scale: np.ndarray             # sum_j (r_j - mu)' Sigma^-1 (r_j - mu)
-    mean_ratio: np.ndarray        # L (rbar - mu)' Sigma^-1 (rbar - mu) / (n c)
+    mean_ratio: np.ndarray        # L (rbar - mu)' Sigma^-1 (rbar - mu) / (q c)
+    rank: int                     # q, the residual's dimensions (n, or a filter's p)
 
 
 def _weighted_trace(whitening: np.ndarray, matrix: np.ndarray) -> np.ndarray:
@@ -113,11 +115,14 @@ def _centred(sscp: np.ndarray, total: np.ndarray, centre: np.ndarray,
 
 
 def _window_statistics(sums: np.ndarray, length: int, A: np.ndarray, mean: np.ndarray,
-                       whitening: np.ndarray) -> _WindowStatistics:
+                       whitening: np.ndarray, rank: int | None = None) -> _WindowStatistics:
     """The tests' statistics from the windows' sufficient statistics
-    (:func:`commsched.identification.window_sums`)."""
+    (:func:`commsched.identification.window_sums`). With ``rank`` q < n (a measuring
+    sensor's residual ``K nu``, whitening ``T`` of rank q) Wilks' ratio is that of the
+    whitened residuals ``W r`` (``W' W = T' T``, q x n) regressed on the states."""
     M = sums.shape[0]
     n, L = A.shape[-1], length
+    q = n if rank is None else rank
     fit = fit_sums(sums, L, n)
     sxx = sums[:, :n * n].reshape(M, n, n)
     sxy = sums[:, n * n:2 * n * n].reshape(M, n, n)
@@ -128,28 +133,36 @@ def _window_statistics(sums: np.ndarray, length: int, A: np.ndarray, mean: np.nd
     sscp = syy - cross - np.swapaxes(cross, -1, -2) + np.matmul(np.matmul(A, sxx), At)
     sscp = (sscp + np.swapaxes(sscp, -1, -2)) / 2
     total = sy - np.matmul(A, sx[:, :, None])[:, :, 0]
+    if q < n:
+        # E_z = W E W' is the error matrix of the whitened residuals regressed on x.
+        basis = innovation_basis(whitening, q)
+        fit_matrix = basis @ fit.residual_sscp @ np.swapaxes(basis, -1, -2)
+        model_matrix = basis @ sscp @ np.swapaxes(basis, -1, -2)
+    else:
+        fit_matrix, model_matrix = fit.residual_sscp, sscp
     with np.errstate(divide="ignore", invalid="ignore"):
-        sign_fit, log_fit = np.linalg.slogdet(fit.residual_sscp)
-        sign_model, log_model = np.linalg.slogdet(sscp)
+        sign_fit, log_fit = np.linalg.slogdet(fit_matrix)
+        sign_model, log_model = np.linalg.slogdet(model_matrix)
     usable = (sign_fit > 0) & (sign_model > 0)
     scale = _weighted_trace(whitening, _centred(sscp, total, mean, L))
     # The mean against the window's own scale about its mean (which may have changed too).
     average = total / L
     z_mean = _whiten(whitening, average - mean)
-    own = _weighted_trace(whitening, _centred(sscp, total, average, L)) / (n * (L - 1)) \
+    own = _weighted_trace(whitening, _centred(sscp, total, average, L)) / (q * (L - 1)) \
         if L > 1 else np.full(M, np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (n * own)
+        ratio = L * np.einsum("mi,mi->m", z_mean, z_mean) / (q * own)
     return _WindowStatistics(fit=fit, residual_sscp=sscp, residual_sum=total,
                              log_ratio=np.where(usable, log_fit - log_model, 0.0),
                              usable=usable, scale=scale,
-                             mean_ratio=np.where(np.isfinite(ratio), ratio, 0.0))
+                             mean_ratio=np.where(np.isfinite(ratio), ratio, 0.0), rank=q)
 
 
 class ChiSquareNull:
     """The window tests' distributions for a white Gaussian residual under the model:
-    Wilks' ``Lambda(n, L - n, n)`` (Rao's F), the scale chi-square with ``n L`` degrees of
-    freedom (two-sided), the mean ``F(n, n (L - 1))``."""
+    Wilks' ``Lambda(q, L - n, n)`` (Rao's F), the scale chi-square with ``q L`` degrees of
+    freedom (two-sided), the mean ``F(q, q (L - 1))``, with ``q`` the residual's
+    dimensions (``n``, or ``p`` for a measuring sensor's innovations)."""
 
     by = "chi-square"
 
@@ -157,11 +170,11 @@ class ChiSquareNull:
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # scipy.special loads on the first p-value (``import commsched`` does not load scipy).
         from scipy.special import fdtrc
-        n, L = state_dim, length
+        n, q, L = state_dim, statistics.rank, length
         p_transition = np.where(statistics.usable, _wilks_p_value(
-            statistics.log_ratio, n, n, L - n), 1.0)
-        p_scale = _two_sided(n * L, statistics.scale)
-        p_mean = fdtrc(n, n * max(L - 1, 1), statistics.mean_ratio)
+            statistics.log_ratio, q, n, L - n), 1.0)
+        p_scale = _two_sided(q * L, statistics.scale)
+        p_mean = fdtrc(q, q * max(L - 1, 1), statistics.mean_ratio)
         return p_transition, p_scale, p_mean
 
 
@@ -179,7 +192,8 @@ def _empirical_lower(null: np.ndarray, values: np.ndarray) -> np.ndarray:
 def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.ndarray,
                   mean: np.ndarray, whitening: np.ndarray, level: float, *,
                   decided: np.ndarray | None = None, moved: np.ndarray | None = None,
-                  refit: bool = True, null: Any = None) -> WindowOutcome:
+                  refit: bool = True, null: Any = None, rank: int | None = None
+                  ) -> WindowOutcome:
     """Decide from each window whether (and how) the model changed.
 
     Three tests of the model in force ``(A, Sigma, mu)`` on the window's residuals
@@ -227,13 +241,23 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
         for a refit from a longer window later.
     null : ChiSquareNull or SimulatedNull, optional
         The tests' distributions (default: chi-square).
+    rank : int, optional
+        ``q``, the dimensions of the residual under the model (default ``n``). A measuring
+        sensor's residual ``K nu`` has ``q = p``: its covariance is singular and
+        ``whitening`` is the lower-triangular factor of its pseudo-inverse
+        (:mod:`~commsched.detection.innovations`); the tests count ``q`` dimensions
+        (Wilks' test on the whitened residuals), a rescaled covariance is divided by
+        ``q L`` and a refitted one is the rank-``q`` part of the fit's
+        (:func:`~commsched.detection.innovations.truncated_model`; ``n q - q (q - 1) / 2``
+        numbers for it).
 
     Returns
     -------
     WindowOutcome
     """
     M, n, L = sums.shape[0], A.shape[-1], length
-    statistics = _window_statistics(sums, L, A, mean, whitening)
+    q = n if rank is None else rank
+    statistics = _window_statistics(sums, L, A, mean, whitening, q)
     fit = statistics.fit
     average = statistics.residual_sum / L
     if decided is None:
@@ -264,7 +288,7 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
     new_mean[moved] = average[moved]
     factor = _weighted_trace(whitening, _centred(statistics.residual_sscp,
                                                   statistics.residual_sum, new_mean, L)) \
-        / (n * L)
+        / (q * L)
     scaled = noise & (factor > 0) & np.isfinite(factor)
     new_covariance[scaled] = covariance[scaled] * factor[scaled, None, None]
     new_whitening[scaled] = whitening[scaled] / np.sqrt(factor[scaled])[:, None, None]
@@ -272,7 +296,16 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
     kind[noise & ~scaled] = POSTPONED
     # Refitted: the fit's A and its residuals' statistics.
     rows = np.flatnonzero(refit & fit.well_posed)
-    if rows.size:
+    if rows.size and q < n:
+        truncated, factors, positive = truncated_model(fit.residual_covariance[rows], q)
+        kind[rows[~positive]] = POSTPONED
+        good = rows[positive]
+        new_A[good] = fit.A[good]
+        new_mean[good] = fit.residual_mean[good]
+        new_covariance[good] = truncated[positive]
+        new_whitening[good] = factors[positive]
+        numbers[good] = n * n + covariance_numbers(n, q) + n
+    elif rows.size:
         try:
             factors = np.linalg.cholesky(fit.residual_covariance[rows])
         except np.linalg.LinAlgError:
@@ -290,14 +323,17 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
                          p_scale=p_scale, p_mean=p_mean)
 
 
-def dismissal_limits(null: Any, length: int, state_dim: int, level: float) -> np.ndarray:
+def dismissal_limits(null: Any, length: int, state_dim: int, level: float,
+                     rank: int | None = None) -> np.ndarray:
     """Critical values for dismissing an alarm where a window completes (in the sensors'
     stage, :func:`dismissals`): ``[smallest Wilks ratio, scale low, scale high, largest
     mean ratio, window length, smallest pivot ratio]``. A window whose tests all pass them
-    is dismissed there; any other goes to :func:`select_models`."""
+    is dismissed there; any other goes to :func:`select_models`. The stage's tests are
+    those of a residual of full rank: for a residual of ``rank`` below ``n`` (a measuring
+    sensor's) no window length matches, and every window goes to :func:`select_models`."""
     n, L = state_dim, length
     each = level / 3
-    if L < 2 * n:
+    if L < 2 * n or (rank is not None and rank < n):
         return np.array([np.inf, 0.0, 0.0, 0.0, -1.0, 1.0])
     if isinstance(null, SimulatedNull):
         log_ratio, scale, mean_ratio = null._samples(L)
@@ -459,9 +495,10 @@ class SimulatedNull:
     by = "simulation"
 
     def __init__(self, states: np.ndarray, A: np.ndarray, mean: np.ndarray,
-                 whitening: np.ndarray) -> None:
-        # states (R, T + 1, N, n); per-system model arrays (N, ...).
+                 whitening: np.ndarray, rank: int | None = None) -> None:
+        # states (R, T + 1, N, n); per-system model arrays (N, ...); the residual's rank.
         self._states, self._A, self._mean, self._whitening = states, A, mean, whitening
+        self._rank = rank
         self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def _samples(self, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -477,7 +514,7 @@ class SimulatedNull:
             systems = np.tile(np.arange(N), R * blocks)
             statistics = _window_statistics(window_sums(windows), length,
                                             self._A[systems], self._mean[systems],
-                                            self._whitening[systems])
+                                            self._whitening[systems], self._rank)
             self._cache[length] = (np.sort(statistics.log_ratio[statistics.usable]),
                                    np.sort(statistics.scale), np.sort(statistics.mean_ratio))
         return self._cache[length]
