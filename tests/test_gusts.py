@@ -18,6 +18,12 @@ def _silent(name: str, slots: int = 2) -> RoundRobin:
     return RoundRobin(slots, 1e300, name=name)
 
 
+def _six_systems() -> tuple[LinearFleet, list]:
+    """Six alike stable systems under round-robin and predictive triggering."""
+    return (LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6),
+            [RoundRobin(2, 0.0), Predictive(1, 0.0)])
+
+
 def test_drawn_gust_hits_the_same_systems_under_every_policy_and_others_across_runs():
     fleet = LinearFleet(np.zeros((1, 1)), covariance=1.0, systems=10)
     result = simulate(fleet, [_silent("a"), Predictive(2, 1e300, name="b")], runs=30,
@@ -52,8 +58,7 @@ def test_gust_scales_the_covariance_and_adds_its_mean():
 
 
 def test_runs_without_gusts_and_steps_before_a_gust_are_unchanged():
-    fleet = LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6)
-    policies = [RoundRobin(2, 0.0), Predictive(1, 0.0)]
+    fleet, policies = _six_systems()
     plain = simulate(fleet, policies, runs=5, steps=30, seed=2, backend="numpy",
                      traces=True)
     gusty = simulate(fleet, policies, runs=5, steps=30, seed=2, traces=True,
@@ -310,8 +315,7 @@ def test_a_gust_that_changes_nothing_gives_the_compiled_engines_numbers():
     """Scale 1 without a mean leaves every residual as it was (``1 w + 0`` adds nothing):
     the numpy engine with such a gust gives the compiled engine's errors bit for bit."""
     pytest.importorskip("numba")
-    fleet = LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=6)
-    policies = [RoundRobin(2, 0.0), Predictive(1, 0.0)]
+    fleet, policies = _six_systems()
     compiled = simulate(fleet, policies, runs=4, steps=30, seed=2, backend="numba",
                         per_system=True)
     gusty = simulate(fleet, policies, runs=4, steps=30, seed=2, per_system=True,

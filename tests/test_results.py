@@ -53,6 +53,23 @@ def test_to_frame_columns_and_values(result):
     np.testing.assert_allclose(frame["ci_high"], (result.mean + half).reshape(-1), rtol=1e-12)
 
 
+def test_phase_frame_has_a_row_per_phase_and_policy_with_its_interval(result):
+    frame = result.phase_frame()
+    assert list(frame.columns) == ["phase", "start", "stop", "policy", "mean_squared_error",
+                                   "ci_low", "ci_high", "transmissions"]
+    assert len(frame) == len(result.phases) * len(result.policies)
+    assert frame[["start", "stop"]].drop_duplicates().values.tolist() == \
+        [list(p) for p in result.phases]
+    for row in frame.itertuples():
+        per_run = result.phase_run_mean[result.index(row.policy), :, row.phase]
+        assert row.mean_squared_error == pytest.approx(per_run.mean(), rel=1e-12)
+        half = stats.t.ppf(0.975, result.runs - 1) * per_run.std(ddof=1) / \
+            math.sqrt(result.runs)
+        assert row.ci_high - row.ci_low == pytest.approx(2 * half, rel=1e-9)
+        assert row.transmissions == pytest.approx(
+            result.transmissions[result.index(row.policy), row.start:row.stop].mean())
+
+
 def test_to_frame_per_system(result):
     frame = result.to_frame(per_system=True)
     # One meaning per column name: mean_squared_error is the fleet's in every frame and

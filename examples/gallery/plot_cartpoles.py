@@ -17,19 +17,14 @@ import matplotlib.pyplot as plt
 import commsched as cs
 
 result = cs.run("paper-cartpole", runs=3, seed=1)
-fig, ax = plt.subplots(figsize=(8, 4.5))
-result.plot(ax=ax)
-ax.set_title("paper-cartpole, 3 runs")
+result.plot(title="paper-cartpole, 3 runs")
 plt.show()
 
 # %%
 # The identified models and the balance check of every pole in every run are in the
-# summary, under ``plant``:
+# summary, under ``plant``; the mean squared error of each policy, phase by phase, in the
+# result's phase table:
 
-summary = result.summary()
-plant = summary["plant"]
-print("every pole balanced:", plant["balance"]["all_balanced"])
-for phase in summary["phases"]:
-    means = {name: round(entry["mean"], 5)
-             for name, entry in phase["mean_squared_error"].items()}
-    print(f"steps {phase['start']}-{phase['stop'] - 1}:", means)
+print("every pole balanced:", result.summary()["plant"]["balance"]["all_balanced"])
+print(result.phase_frame().pivot(index="policy", columns="start",
+                                 values="mean_squared_error").round(5))

@@ -23,17 +23,15 @@ import matplotlib.pyplot as plt
 import commsched as cs
 
 result = cs.run("schedulers", runs=20, seed=1)
-fig, ax = plt.subplots(figsize=(8, 5))
-result.plot(ax=ax)
-ax.set_title("every scheduler, 20 runs")
+result.plot(title="every scheduler, 20 runs")
 plt.show()
 
 # %%
-# Lowest mean squared error first, per phase:
+# Lowest mean squared error first, per phase (the steps between two changes), with the
+# 95% confidence interval over the runs:
 
-summary = result.summary()
-for phase in summary["phases"]:
-    ranked = sorted(phase["mean_squared_error"].items(), key=lambda item: item[1]["mean"])
-    print(f"steps {phase['start']}-{phase['stop'] - 1}")
-    for name, entry in ranked:
-        print(f"  {name:<20} {entry['mean']:.3f}")
+table = result.phase_frame().sort_values(["phase", "mean_squared_error"])
+for (start, stop), rows in table.groupby(["start", "stop"]):
+    print(f"steps {start}-{stop - 1}")
+    print(rows[["policy", "mean_squared_error", "ci_low", "ci_high"]]
+          .to_string(index=False, float_format="{:.3f}".format))

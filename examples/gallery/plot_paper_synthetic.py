@@ -18,9 +18,7 @@ import matplotlib.pyplot as plt
 import commsched as cs
 
 result = cs.run("paper-synthetic", runs=20, seed=1)
-fig, ax = plt.subplots(figsize=(8, 4.5))
-result.plot(ax=ax)
-ax.set_title("paper-synthetic, 20 runs")
+result.plot(title="paper-synthetic, 20 runs")
 plt.show()
 
 # %%

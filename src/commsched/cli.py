@@ -450,60 +450,6 @@ def _sweep_detection_lines(summary: Any) -> list[str]:
     return lines
 
 
-@cli.command("detect-curve")
-@click.argument("file")
-@click.option("--rates", default=None, metavar="R1,R2,...",
-              help="False-alarm rates per system per step, comma-separated "
-                   "[default: 1e-5,1e-4,3e-4,1e-3,3e-3,1e-2].")
-@_apply(_run_options)
-@click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Output folder [default: results/NAME-detect-curve].")
-@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
-def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
-    """The detectors' operating characteristic for scenario FILE (or a named experiment):
-    sweep [detection] false_alarm_rate and plot each change's mean detection delay
-    against the measured false alarms per 1000 system-steps. Writes detect_curve.json,
-    detect_curve.csv, detect_curve.png and detect_curve.pdf."""
-    # Loaded when the command runs, so that the command line starts fast.
-    from .detect_curve import DEFAULT_RATES, detection_curve, save_detection_curve
-    from .experiments import experiment_names, get_experiment, load_scenario
-    if Path(file).exists():
-        scenario = load_scenario(file)
-    elif file in experiment_names():
-        scenario = get_experiment(file)
-    else:
-        raise ConfigError(f"{file}: no such scenario file or experiment (see 'commsched "
-                          "list')")
-    if rates is None:
-        values = DEFAULT_RATES
-    else:
-        try:
-            values = tuple(float(v) for v in rates.split(",") if v.strip())
-        except ValueError:
-            raise ConfigError(f"--rates: expected comma-separated numbers, got "
-                              f"{rates!r}") from None
-    # Loaded when the command runs, so that the command line starts fast.
-    from .experiments.runner import resolve
-    scenario = resolve(scenario, runs, seed)
-    out_dir = Path(out) if out else Path("results") / f"{scenario.name}-detect-curve"
-    curve = detection_curve(scenario, values)
-    save_detection_curve(curve, out_dir)
-    if quiet:
-        return
-    click.echo(f"{curve['experiment']}: detectors only, {curve['runs']} runs x "
-               f"{curve['steps']} steps")
-    for point in curve["points"]:
-        alarms = point["false_alarms_per_1000_system_steps"]
-        parts = [f"step {c['step']}: delay "
-                 + ("-" if c["delay"]["mean"] is None else f"{c['delay']['mean']:.3g}")
-                 + f", detected {100 * c['detected_fraction']:.1f}%"
-                 for c in point["changes"]]
-        click.echo(f"  rate {point['false_alarm_rate']:<8g} false alarms/1000 "
-                   f"{format_value(alarms)}   " + "; ".join(parts))
-    click.echo(f"  wrote {out_dir}/detect_curve.json, detect_curve.csv, detect_curve.png, "
-               "detect_curve.pdf")
-
-
 def _scenario_or_experiment(file: str):
     # Loaded when the command runs, so that the command line starts fast.
     from .experiments import experiment_names, get_experiment, load_scenario
@@ -522,6 +468,44 @@ def _numbers(option: str, text: str) -> tuple[float, ...]:
     if not values:
         raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}")
     return values
+
+
+@cli.command("detect-curve")
+@click.argument("file")
+@click.option("--rates", default=None, metavar="R1,R2,...",
+              help="False-alarm rates per system per step, comma-separated "
+                   "[default: 1e-5,1e-4,3e-4,1e-3,3e-3,1e-2].")
+@_apply(_run_options)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder [default: results/NAME-detect-curve].")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+def detect_curve_command(file, rates, runs, seed, out, quiet) -> None:
+    """The detectors' operating characteristic for scenario FILE (or a named experiment):
+    sweep [detection] false_alarm_rate and plot each change's mean detection delay
+    against the measured false alarms per 1000 system-steps. Writes detect_curve.json,
+    detect_curve.csv, detect_curve.png and detect_curve.pdf."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from .detect_curve import DEFAULT_RATES, detection_curve, save_detection_curve
+    from .experiments.runner import resolve
+    scenario = resolve(_scenario_or_experiment(file), runs, seed)
+    values = DEFAULT_RATES if rates is None else _numbers("--rates", rates)
+    out_dir = Path(out) if out else Path("results") / f"{scenario.name}-detect-curve"
+    curve = detection_curve(scenario, values)
+    save_detection_curve(curve, out_dir)
+    if quiet:
+        return
+    click.echo(f"{curve['experiment']}: detectors only, {curve['runs']} runs x "
+               f"{curve['steps']} steps")
+    for point in curve["points"]:
+        alarms = point["false_alarms_per_1000_system_steps"]
+        parts = [f"step {c['step']}: delay "
+                 + ("-" if c["delay"]["mean"] is None else f"{c['delay']['mean']:.3g}")
+                 + f", detected {100 * c['detected_fraction']:.1f}%"
+                 for c in point["changes"]]
+        click.echo(f"  rate {point['false_alarm_rate']:<8g} false alarms/1000 "
+                   f"{format_value(alarms)}   " + "; ".join(parts))
+    click.echo(f"  wrote {out_dir}/detect_curve.json, detect_curve.csv, detect_curve.png, "
+               "detect_curve.pdf")
 
 
 @cli.command("robustness")

@@ -348,6 +348,25 @@ class SimulationResult:
         import pandas as pd
         return pd.DataFrame(self._columns(per_system))
 
+    def phase_frame(self):
+        """Tidy :class:`pandas.DataFrame` of :meth:`phase_statistics`, one row per phase and
+        policy.
+
+        Columns: ``phase`` (0-based), ``start`` and ``stop`` (its steps, ``stop``
+        excluded), ``policy``, ``mean_squared_error`` (mean over the phase's steps, the
+        systems and the runs) with ``ci_low`` and ``ci_high`` (its 95% confidence interval
+        over runs), and ``transmissions`` (mean per step).
+        """
+        # pandas loads only for a frame (``import commsched`` does not load it).
+        import pandas as pd
+        rows = [{"phase": j, "start": phase["start"], "stop": phase["stop"], "policy": name,
+                 "mean_squared_error": entry["mean"], "ci_low": entry["ci95"][0],
+                 "ci_high": entry["ci95"][1],
+                 "transmissions": phase["transmissions_per_step"][name]}
+                for j, phase in enumerate(self.phase_statistics())
+                for name, entry in phase["mean_squared_error"].items()]
+        return pd.DataFrame(rows)
+
     def _columns(self, per_system: bool) -> dict[str, np.ndarray]:
         """The columns of :meth:`to_frame`, as arrays."""
         P, T = self.mean.shape

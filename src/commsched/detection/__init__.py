@@ -18,6 +18,11 @@ as larger residuals, so the upper side sees it too. The thresholds are calibrate
 known distribution (a Markov-chain evaluation of the average run length, Brook and Evans
 1972), each side to twice the average run length ``1 / false_alarm_rate``.
 
+**Sensors that measure** (``[sensing]``) see their filters' estimates instead of their
+states; the residual of the estimate is ``K nu``, and ``s`` is the filter's normalised
+innovation ``nu' S^-1 nu``, chi-square with ``p`` degrees of freedom
+(:mod:`.innovations`; ``docs/semantics.md``, Sec. 10.7).
+
 **Re-identification.** An alarm opens a window: the next ``window`` transitions of that
 system, during which its detector waits and its sensor accumulates the window's sufficient
 statistics. When it is complete, least squares
@@ -42,6 +47,7 @@ in the same order (the compiled one in :mod:`commsched._fast.detection`).
 The package's modules, lowest first: :mod:`.cusum` (the CUSUM's design and the
 calibration of its thresholds), :mod:`.methods` (detection methods: the registered
 component that designs the detector), :mod:`.settings` (the ``[detection]`` table),
+:mod:`.innovations` (the statistic of measuring sensors' filters),
 :mod:`.windows` (the window tests and their distributions), :mod:`.trajectory` (the plant's
 states), :mod:`.calibration` (calibration by simulation), :mod:`.analysis` (alarms
 classified, the summary's block), :mod:`.bank`, :mod:`.pool` and :mod:`.announcements` (the

@@ -250,24 +250,24 @@ def _bisect(evaluate: Any, systems: int) -> tuple[int | None, int | None, int | 
     is, the smallest at which the first policy is significantly lower."""
     if evaluate(systems)["second_lower"]:
         return None, systems, None
-    lo, hi = 0, systems                      # second lower at lo (0: by convention), not at hi
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if evaluate(mid)["second_lower"]:
-            lo = mid
-        else:
-            hi = mid
-    m_star, m_lo = hi, (lo if lo >= 1 else None)
+    # The second policy is lower at 0 (by convention), not at N.
+    m_star = _smallest(lambda m: not evaluate(m)["second_lower"], 0, systems)
+    m_lo = m_star - 1 if m_star > 1 else None
     if not evaluate(systems)["first_lower"]:
         return m_star, m_lo, None
-    lo, hi = m_star - 1, systems              # first not lower at lo, lower at hi
     if evaluate(m_star)["first_lower"]:
         return m_star, m_lo, m_star
-    lo = m_star
+    # The first policy is not lower at m_star, lower at N.
+    return m_star, m_lo, _smallest(lambda m: evaluate(m)["first_lower"], m_star, systems)
+
+
+def _smallest(holds: Any, lo: int, hi: int) -> int:
+    """The smallest ``m`` in ``lo + 1 .. hi`` at which a test that turns true once and
+    stays true holds, by bisection, given that it holds at ``hi`` and not at ``lo``."""
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        if evaluate(mid)["first_lower"]:
+        if holds(mid):
             hi = mid
         else:
             lo = mid
-    return m_star, m_lo, hi
+    return hi

@@ -112,11 +112,6 @@ class MaxAge(SlottedPolicy):
 
     Greedy oldest-first: optimal for symmetric networks (Kadota et al. 2018).
 
-    Parameters
-    ----------
-    slots, delta, name : int, float, str
-        ``K_per``, the trigger threshold (paper eq. 3) and the result name
-        (``"max-age"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "max-age"
@@ -131,11 +126,6 @@ class Whittle(SlottedPolicy):
     Gilbert-Elliott channel by its stationary loss rate, :func:`channel_loss_rate`); it is
     recomputed from the new model and channel at every change step.
 
-    Parameters
-    ----------
-    slots, delta, name : int, float, str
-        ``K_per``, the trigger threshold (paper eq. 3) and the result name
-        (``"whittle"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     default_name = "whittle"
@@ -143,11 +133,8 @@ class Whittle(SlottedPolicy):
     shape_from_model = True
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
-        plant = context.plant
-        starts = context.phase_starts
         out = []
-        for start in starts:
-            parameters = plant.parameters(start)
+        for start, parameters in context.phase_models():
             A, covariance = parameters.A, parameters.covariance
             loss, _ = channel_loss_rate(context.channel_at(start), parameters.systems)
             # Alike systems (one A, one covariance, one loss) share one row of the table.

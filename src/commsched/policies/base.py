@@ -17,6 +17,7 @@ serve several simulations.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -76,6 +77,12 @@ class PolicyContext:
         """The steps at which a model comes into force within the run: 0 and every change
         step of the plant before ``steps``."""
         return [0, *(s for s in self.plant.change_steps if s < self.steps)]
+
+    def phase_models(self) -> list[tuple[int, Any]]:
+        """``(start, parameters)`` for every model of the run: each of
+        :attr:`phase_starts` with the plant's :class:`~commsched.SystemParameters` from
+        then on."""
+        return [(start, self.plant.parameters(start)) for start in self.phase_starts]
 
     def knowing(self, parameters: Any) -> PolicyContext:
         """The context with the plant replaced by a model that never changes,
@@ -333,6 +340,22 @@ class ShapedPolicy(Policy):
         return state.segments
 
 
+#: The parameters of :class:`SlottedPolicy`'s constructor, for the docstrings of the
+#: subclasses that keep it.
+_SLOTTED_PARAMETERS = """
+
+Parameters
+----------
+slots : int
+    ``{symbol}``, the slots per step (``network.{field}`` in a scenario file).
+delta : float
+    Trigger threshold (paper eq. 3).
+name : str, optional
+    Result name, ``"{name}"`` when omitted.
+"""
+_SLOT_SYMBOLS = {"slots_periodic": "K_per", "slots_predictive": "K_pred"}
+
+
 class SlottedPolicy(ShapedPolicy):
     """A shaped policy with a slot count, a threshold and a name: the constructor that the
     built-in schedulers share.
@@ -355,6 +378,11 @@ class SlottedPolicy(ShapedPolicy):
         super().__init_subclass__(**kwargs)
         if "budget" not in cls.__dict__:
             cls.budget = (cls.slots_field,)
+        # A subclass that keeps this constructor documents its parameters from it.
+        if "__init__" not in cls.__dict__ and cls.__doc__ and "Parameters\n" not in cls.__doc__:
+            cls.__doc__ = inspect.cleandoc(cls.__doc__) + _SLOTTED_PARAMETERS.format(
+                symbol=_SLOT_SYMBOLS.get(cls.slots_field, "K"), field=cls.slots_field,
+                name=cls.default_name)
 
     def shape(self, context: PolicyContext) -> CyclicTable | TopK:
         """A top-K of the class's :attr:`~Policy.ranks_by` score (a subclass that ranks

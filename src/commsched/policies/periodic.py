@@ -136,11 +136,9 @@ class OptimisedPeriodic(SlottedPolicy):
         if not hasattr(plant, "parameters"):
             raise CommschedError(f"{self.name}: the schedule is computed from the fleet's "
                                  "model; call init(context) with the plant first")
-        starts = context.phase_starts
         reset = getattr(context, "reset", "noise")
-        return tuple((start, self.schedule(plant.parameters(start),
-                                           context.channel_at(start), reset))
-                     for start in starts)
+        return tuple((start, self.schedule(parameters, context.channel_at(start), reset))
+                     for start, parameters in context.phase_models())
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
         return tuple(Segment(start, schedule.table, self.delta)

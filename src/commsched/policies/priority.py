@@ -26,11 +26,6 @@ class RandomPriority(SlottedPolicy):
     (two random-priority policies of one simulation see the same draws), so both engines
     reproduce them bit for bit.
 
-    Parameters
-    ----------
-    slots, delta, name : int, float, str
-        ``K_pred``, the trigger threshold (paper eq. 3) and the result name
-        (``"random-priority"`` by default): :class:`~commsched.policies.base.SlottedPolicy`.
     """
 
     slots_field = "slots_predictive"

@@ -84,11 +84,8 @@ class VarianceBased(SlottedPolicy):
         self.score = check_choice("score", score, SCORES)
 
     def segments(self, context: PolicyContext) -> tuple[Segment, ...]:
-        plant = context.plant
-        starts = context.phase_starts
         out = []
-        for start in starts:
-            parameters = plant.parameters(start)
+        for start, parameters in context.phase_models():
             A, covariance = parameters.A, parameters.covariance
             offset = getattr(parameters, "filter_error", None) if self.score == "remote" \
                 else None
