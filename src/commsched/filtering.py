@@ -123,11 +123,9 @@ def intermittent_filter_expectation(A: np.ndarray, covariance: np.ndarray, C: np
 
     Parameters
     ----------
-    A : ndarray, shape (n, n) or (N, n, n)
-    covariance : ndarray, shape (N, n, n)
-        Process noise ``Sigma_i``.
-    C : ndarray, shape (p, n) or (N, p, n)
-    R : ndarray, shape (N, p, p)
+    A, covariance, C, R : ndarray
+        The systems and their sensors, as for
+        :func:`~commsched.systems.sensing.steady_filter`.
     period : int
         ``T``, the steps between a system's slots.
     loss : float or ndarray of shape (N,)

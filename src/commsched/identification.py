@@ -165,11 +165,6 @@ class LinearFit:
     relative_residual: np.ndarray
 
     @property
-    def systems(self) -> int:
-        """Number of systems ``N``."""
-        return self.A.shape[0]
-
-    @property
     def spectral_radius(self) -> np.ndarray:
         """Spectral radius of each identified ``A_i``, shape (N,)."""
         return spectral_radius(self.A)
@@ -178,6 +173,11 @@ class LinearFit:
     def spectral_norm(self) -> np.ndarray:
         """Spectral norm ``||A_i||`` (the norm of the paper's bounds), shape (N,)."""
         return np.linalg.norm(self.A, ord=2, axis=(-2, -1))
+
+    @property
+    def systems(self) -> int:
+        """Number of systems ``N``."""
+        return self.A.shape[0]
 
     def report(self) -> dict[str, Any]:
         """The fit as a JSON-ready dict: per-system lists and fleet-wide extremes."""

@@ -47,7 +47,8 @@ from ..errors import ConfigError, check_int, check_real
 from ..systems.cartpole import STATE_DIM, CartHold, CartPoleConstants, CartPoleFleet, MassChange
 from ..systems.cartpole.measured import MeasuredCartPoles
 from .registry import experiment
-from .scenario import Scenario, check_change_step, register_plant
+from .scenario import DEFAULT_POLICIES, Scenario, check_change_step, register_plant
+from .synthetic import DETECTED_ADAPTIVE
 
 __all__: list[str] = []
 
@@ -223,10 +224,6 @@ def _build(scenario: Scenario, seed: np.random.SeedSequence
 
 register_plant("cartpole", _validate, _build, linear_noise=False)
 
-_POLICIES = [{"kind": "round-robin"}, {"kind": "predictive"},
-             {"kind": "adaptive", "criterion": "bound"},
-             {"kind": "adaptive", "criterion": "simulation"}]
-
 _PAPER_CLAIM = ("phase 1 (steps 0-99, identical carts): round-robin and predictive "
                 "triggering almost identical; phase 2 (100-299, carts 15-19 with a third of "
                 "the cart mass): predictive triggering lower; the adaptive scheme follows the "
@@ -236,9 +233,6 @@ _MAGER_CLAIM = ("one cart held 1 m from its set point by a force its estimator d
                 "round-robin (paper Sec. 3.3, citing Mager et al. 2021)")
 
 
-#: The adaptive scheme without the oracle (see paper-synthetic for its criterion's size).
-_DETECTED = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
-             "runs": 5, "horizon": 60}
 #: The identified models leave the sine's share in the residual, which is not white: the
 #: detectors are calibrated by simulating the fleet without its change. A change of the
 #: closed loop needs more data than one of the noise: a refit from 50 steps after the
@@ -247,28 +241,37 @@ _DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3, "window": 50,
               "refine_window": 150, "calibration": "simulation"}
 
 
+def _cartpoles(name: str, description: str, *, slots: tuple[int, int],
+               **sections: Any) -> Scenario:
+    """The 20 cart-poles of the paper's Sec. 4.2, 300 steps of 50 runs, ``delta = 0.01``,
+    with ``(K_per, K_pred) = slots`` and the given sections."""
+    return Scenario.from_dict({
+        "scenario": {"name": name, "description": description, "systems": 20,
+                     "state_dim": 4, "steps": 300, "runs": 50, "seed": 1, "delta": 0.01},
+        "network": {"slots_periodic": slots[0], "slots_predictive": slots[1]},
+        **sections,
+    })
+
+
 @experiment("paper-cartpole",
             "Sec. 4.2: 20 MuJoCo cart-poles under LQR with a sine on the input, identified "
             "closed loops, cart mass of carts 15..19 divided by 3 at step 100")
 def paper_cartpole() -> Scenario:
     """The paper's cart-pole experiment (Sec. 4.2, Fig. 3)."""
-    return Scenario.from_dict({
-        "scenario": {"name": "paper-cartpole", "description": (
-            "Paper Sec. 4.2: 20 MuJoCo cart-poles (one model), local LQR state feedback "
-            "with a 5 N, 1 Hz sine and 0.3 N noise added to the force, closed-loop matrices "
-            "identified by least squares before and after the change, the cart mass of "
-            "carts 15..19 divided by 3 at step 100. K_per = 5, K_pred = 4, delta = 0.01. "
-            "Physical, controller and noise values are ours (the paper gives none); the "
-            "error is the squared norm of the unscaled state [m, rad, m/s, rad/s]."),
-            "systems": 20, "state_dim": 4, "steps": 300, "runs": 50, "seed": 1,
-            "delta": 0.01},
-        "dynamics": {"kind": "cartpole"},
-        "change": [{"step": 100, "systems": [15, 16, 17, 18, 19], "mass_factor": 3.0}],
-        "network": {"slots_periodic": 5, "slots_predictive": 4},
-        "policy": [*_POLICIES, _DETECTED],
-        "detection": _DETECTION,
-        "expect": {"winners": ["tie", "predictive"], "claim": _PAPER_CLAIM},
-    })
+    return _cartpoles(
+        "paper-cartpole",
+        "Paper Sec. 4.2: 20 MuJoCo cart-poles (one model), local LQR state feedback "
+        "with a 5 N, 1 Hz sine and 0.3 N noise added to the force, closed-loop matrices "
+        "identified by least squares before and after the change, the cart mass of "
+        "carts 15..19 divided by 3 at step 100. K_per = 5, K_pred = 4, delta = 0.01. "
+        "Physical, controller and noise values are ours (the paper gives none); the "
+        "error is the squared norm of the unscaled state [m, rad, m/s, rad/s].",
+        slots=(5, 4),
+        dynamics={"kind": "cartpole"},
+        change=[{"step": 100, "systems": [15, 16, 17, 18, 19], "mass_factor": 3.0}],
+        policy=[*DEFAULT_POLICIES, DETECTED_ADAPTIVE],
+        detection=_DETECTION,
+        expect={"winners": ["tie", "predictive"], "claim": _PAPER_CLAIM})
 
 
 @experiment("mager-disturbance",
@@ -276,20 +279,17 @@ def paper_cartpole() -> Scenario:
             "an unmodelled force, K_per = 3, K_pred = 2")
 def mager_disturbance() -> Scenario:
     """One cart held at a fixed position while its estimator keeps the undisturbed model."""
-    return Scenario.from_dict({
-        "scenario": {"name": "mager-disturbance", "description": (
-            "Paper Sec. 3.3 citing Mager et al. 2021: 20 MuJoCo cart-poles as in "
-            "paper-cartpole, no mass change; cart 19 is held at 1 m by a constant force "
-            "that makes that position its closed-loop rest, while its remote estimator "
-            "keeps the model identified without the force (a non-zero-mean residual). "
-            "K_per = 3, K_pred = 2, delta = 0.01."),
-            "systems": 20, "state_dim": 4, "steps": 300, "runs": 50, "seed": 1,
-            "delta": 0.01},
-        "dynamics": {"kind": "cartpole", "hold": [{"system": 19, "position": 1.0}]},
-        "network": {"slots_periodic": 3, "slots_predictive": 2},
-        "policy": _POLICIES,
-        "expect": {"winners": ["predictive"], "claim": _MAGER_CLAIM},
-    })
+    return _cartpoles(
+        "mager-disturbance",
+        "Paper Sec. 3.3 citing Mager et al. 2021: 20 MuJoCo cart-poles as in "
+        "paper-cartpole, no mass change; cart 19 is held at 1 m by a constant force "
+        "that makes that position its closed-loop rest, while its remote estimator "
+        "keeps the model identified without the force (a non-zero-mean residual). "
+        "K_per = 3, K_pred = 2, delta = 0.01.",
+        slots=(3, 2),
+        dynamics={"kind": "cartpole", "hold": [{"system": 19, "position": 1.0}]},
+        policy=list(DEFAULT_POLICIES),
+        expect={"winners": ["predictive"], "claim": _MAGER_CLAIM})
 
 
 #: The measuring sensors of ``paper-cartpole-measured``: cart position and pole angle, with
@@ -313,7 +313,7 @@ def paper_cartpole_measured() -> Scenario:
         "K_pred = 4, delta = 0.01; no detecting policy (detection needs full-state "
         "sensors)."))
     base["sensing"] = MEASURED_SENSING
-    base["policy"] = _POLICIES
+    base["policy"] = list(DEFAULT_POLICIES)
     base.pop("detection", None)
     base.pop("expect", None)
     return Scenario.from_dict(base)

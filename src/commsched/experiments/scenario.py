@@ -70,7 +70,8 @@ __all__ = ["PlantKind", "Scenario", "build_channel", "build_plant", "build_polic
 #: The sections of a scenario file, in file order.
 SECTIONS = ("scenario", "dynamics", "noise", "sensing", "change", "gust", "network",
             "channel", "policy", "detection", "expect")
-#: The policies of a scenario without ``[[policy]]`` tables.
+#: The policies of a scenario without ``[[policy]]`` tables: the paper's (Sec. 4), the two
+#: schemes and the adaptive scheme by each criterion.
 DEFAULT_POLICIES = ({"kind": "round-robin"}, {"kind": "predictive"},
                     {"kind": "adaptive", "criterion": "bound"},
                     {"kind": "adaptive", "criterion": "simulation"})

@@ -11,7 +11,7 @@ shared A. Both are shipped; ``paper-synthetic`` is the reproducing one.
 from __future__ import annotations
 
 from .registry import experiment
-from .scenario import Scenario
+from .scenario import DEFAULT_POLICIES, Scenario
 
 _CLAIM = ("phase 1 (steps 0-99): round-robin and predictive close; phase 2 (100-199): "
           "predictive lower; phase 3 (200-299): round-robin lower; the adaptive scheme "
@@ -21,8 +21,8 @@ _CLAIM = ("phase 1 (steps 0-99): round-robin and predictive close; phase 2 (100-
 #: The adaptive scheme without the oracle. Its criterion runs for every run whose models
 #: change, so it simulates fewer and shorter replicates than the oracle's (the schemes'
 #: differences here are large enough for them).
-_DETECTED = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
-             "runs": 5, "horizon": 60}
+DETECTED_ADAPTIVE = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
+                     "runs": 5, "horizon": 60}
 #: The changes are of the noise only: a short window rescales the covariance soon after an
 #: alarm, a longer one refines it (and the detector's calibration on it).
 _DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3, "window": 10,
@@ -40,10 +40,7 @@ def _synthetic(name: str, description: str, *, variance: float, stable: bool,
         "change": [{"step": 100, "systems": [19], "variance": 0.5},
                    {"step": 200, "systems": last_group, "variance": 0.2}],
         "network": {"slots_periodic": 5, "slots_predictive": 2},
-        "policy": [{"kind": "round-robin"}, {"kind": "predictive"},
-                   {"kind": "adaptive", "criterion": "bound"},
-                   {"kind": "adaptive", "criterion": "simulation"},
-                   _DETECTED],
+        "policy": [*DEFAULT_POLICIES, DETECTED_ADAPTIVE],
         "detection": _DETECTION,
         "expect": {"winners": ["tie", "predictive", "round-robin"], "claim": _CLAIM},
     })
