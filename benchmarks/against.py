@@ -168,34 +168,42 @@ def format_pair(entry: dict, versions) -> str:
             f"{rates[names[0]] / rates[names[1]]:.2f}x")
 
 
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table: the first column left-aligned, the others right-aligned."""
+    rule = "|---|" + "---:|" * (len(header) - 1)
+    return [f"| {' | '.join(header)} |", rule, *(f"| {' | '.join(row)} |" for row in rows)]
+
+
 def format_report(result: dict) -> str:
     """The comparison as Markdown tables."""
     revision = result["revision"]
     lines = [f"This version against {revision}: each figure the best of {result['repeats']} "
              f"calls after a warm-up, in {result['rounds']} rounds of alternated processes; "
-             "ratio: this version's rate over the revision's.", "",
-             f"| workload | this | {revision} | ratio | per round |", "|---|---:|---:|---:|---|"]
+             "ratio: this version's rate over the revision's.", ""]
+    rows = []
     for row, entry in result["rows"].items():
         this, other = entry["this"], entry[revision]
         rate = this["system_steps"] / min(this["best"])
         base = other["system_steps"] / min(other["best"])
         rounds = [b / a for a, b in zip(this["best"], other["best"], strict=True)]
-        lines.append(f"| {ROWS[row]} | {rate:.3g} | {base:.3g} | {rate / base:.2f} | "
-                     f"{', '.join(f'{x:.2f}' for x in rounds)} |")
+        rows.append([ROWS[row], f"{rate:.3g}", f"{base:.3g}", f"{rate / base:.2f}",
+                     ", ".join(f"{x:.2f}" for x in rounds)])
+    lines += _table(["workload", "this", revision, "ratio", "per round"], rows)
     if result["scaling"]:
         lines += ["", "Thread scaling: the rate with 2 threads over the rate with 1 "
-                  "(alternated processes, best of each).", "",
-                  f"| workload | this | {revision} |", "|---|---:|---:|"]
-        for row, entry in result["scaling"].items():
-            lines.append(f"| {ROWS[row]} | {_speedup(entry['this']):.2f} | "
-                         f"{_speedup(entry[revision]):.2f} |")
+                  "(alternated processes, best of each).", ""]
+        lines += _table(["workload", "this", revision],
+                        [[ROWS[row], f"{_speedup(entry['this']):.2f}",
+                          f"{_speedup(entry[revision]):.2f}"]
+                         for row, entry in result["scaling"].items()])
     if result["cold"]:
         lines += ["", "`commsched run paper-synthetic` end to end (seconds; cold: empty "
-                  "kernel caches; warm: best of three).", "",
-                  f"| command | this | {revision} | ratio |", "|---|---:|---:|---:|"]
+                  "kernel caches; warm: best of three).", ""]
+        cold = []
         for label, entry in result["cold"].items():
             this, other = min(entry["this"]), min(entry[revision])
-            lines.append(f"| {label} | {this:.1f} | {other:.1f} | {this / other:.2f} |")
+            cold.append([label, f"{this:.1f}", f"{other:.1f}", f"{this / other:.2f}"])
+        lines += _table(["command", "this", revision, "ratio"], cold)
     return "\n".join(lines)
 
 

@@ -164,26 +164,9 @@ def write_api_pages(folder: Path) -> list[Path]:
     # autosummary keeps the stub of a name that moved or went, and Sphinx would then fail
     # on it: remove the stubs whose object no longer exists.
     for path in folder.glob("*.rst"):
-        if path.name not in texts and not _resolves(path.stem):
+        if path.name not in texts and _lookup(path.stem) is _MISSING:
             path.unlink()
     return written
-
-
-def _resolves(dotted: str) -> bool:
-    """Whether ``dotted`` (``package.module.name.attribute``) names an existing object."""
-    parts = dotted.split(".")
-    for cut in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:cut]))
-        except ImportError:
-            continue
-        try:
-            for name in parts[cut:]:
-                obj = getattr(obj, name)
-        except AttributeError:
-            return False
-        return True
-    return False
 
 
 def type_aliases() -> dict[str, str]:

@@ -15,10 +15,45 @@ from typing import Any
 import numpy as np
 import pytest
 
+import commsched as cs
+from commsched._fast import driver
+from commsched.detection import state_trajectory
 from commsched.systems import SystemParameters
 
 #: Width of the Monte-Carlo tolerances, in standard errors.
 K_SIGMA = 4.0
+
+#: Skips a test of the compiled engine where numba cannot be imported.
+needs_numba = pytest.mark.skipif(not driver.available(),
+                                 reason=f"numba unavailable: {driver.import_error()!r}")
+
+
+def detect_along(run, fleet, runs: int, steps: int, rng: np.random.Generator):
+    """Feed a :class:`~commsched.detection.DetectionRun` the fleet's own state trajectory
+    (every sensor sees its noise; no scheduler), step by step; returns the run."""
+    for k, (_, w, following) in enumerate(state_trajectory(fleet, runs, steps, rng)):
+        run.start_step(k)
+        run.detect(k, w, following)
+        run.finish_step(k)
+    return run
+
+
+def assert_detecting_engines_agree(plant, policies, settings, **options):
+    """Simulate with change detection in both engines and assert that they agree: the
+    same transmissions and detection report, the errors to rounding; the second policy
+    must have alarmed and re-identified. Returns the compiled engine's result."""
+    compiled = cs.simulate(plant, policies, detection=settings, backend="numba", **options)
+    reference = cs.simulate(plant, policies, detection=settings, backend="numpy", **options)
+    assert compiled.engine == "numba" and reference.engine == "numpy"
+    np.testing.assert_array_equal(compiled.transmissions, reference.transmissions)
+    np.testing.assert_array_equal(compiled.delivered_per_step, reference.delivered_per_step)
+    np.testing.assert_allclose(compiled.mean, reference.mean, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(compiled.phase_run_mean, reference.phase_run_mean,
+                               rtol=1e-12, atol=0)
+    assert compiled.detection == reference.detection
+    block = reference.detection[policies[1].name]
+    assert block["alarms"] > 0 and block["reidentifications"] > 0
+    return compiled
 
 
 # -- scenario files ------------------------------------------------------------------------

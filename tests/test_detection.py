@@ -18,10 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import K_SIGMA, small_scenario
+from conftest import (
+    K_SIGMA,
+    assert_detecting_engines_agree,
+    detect_along,
+    needs_numba,
+    small_scenario,
+)
 
 import commsched as cs
-from commsched._fast import driver
 from commsched.cli import main
 from commsched.detection import (
     DetectionRun,
@@ -36,9 +41,6 @@ from commsched.detection import (
 from commsched.errors import ConfigError, DetectionWarning
 from commsched.identification import fit_sums, fit_windows, window_sums
 from commsched.seeding import as_seed_sequence, child_seeds, make_rng
-
-needs_numba = pytest.mark.skipif(not driver.available(),
-                                 reason=f"numba unavailable: {driver.import_error()!r}")
 
 A_SLOW = np.array([[0.9, 0.2], [0.0, 0.7]])
 A_FAST = np.array([[0.5, 0.8], [-0.3, 0.9]])
@@ -136,10 +138,7 @@ def test_a_change_of_A_is_detected_and_refitted_close_to_the_new_A():
     settings = DetectionSettings(window=40, refine_window=200, false_alarm_rate=1e-4)
     run = DetectionRun(fleet, settings, [], runs=6, steps=400)
     noise = child_seeds(as_seed_sequence(3), 3)[0]
-    for k, (_, w, following) in enumerate(state_trajectory(fleet, 6, 400, make_rng(noise))):
-        run.start_step(k)
-        run.detect(k, w, following)
-        run.finish_step(k)
+    detect_along(run, fleet, 6, 400, make_rng(noise))
     ids = run.det_id[:, [2, 5]]
     assert np.all(ids >= 0)
     # The refined fit from 200 steps: its A within 0.15 of the new A, entry by entry
@@ -251,19 +250,8 @@ def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
                 detected(cs.make_policy("aloha", slots_periodic=N // 4, slots_predictive=1,
                                         delta=0.01))]
     settings = DetectionSettings(window=10, refine_window=30, false_alarm_rate=1e-2)
-    compiled = cs.simulate(plant, policies, runs=runs, steps=steps, seed=4,
-                           detection=settings, backend="numba", **extra)
-    reference = cs.simulate(plant, policies, runs=runs, steps=steps, seed=4,
-                            detection=settings, backend="numpy", **extra)
-    assert compiled.engine == "numba" and reference.engine == "numpy"
-    np.testing.assert_array_equal(compiled.transmissions, reference.transmissions)
-    np.testing.assert_array_equal(compiled.delivered_per_step, reference.delivered_per_step)
-    np.testing.assert_allclose(compiled.mean, reference.mean, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(compiled.phase_run_mean, reference.phase_run_mean,
-                               rtol=1e-12, atol=0)
-    assert compiled.detection == reference.detection
-    block = reference.detection[policies[1].name]
-    assert block["alarms"] > 0 and block["reidentifications"] > 0
+    assert_detecting_engines_agree(plant, policies, settings, runs=runs, steps=steps, seed=4,
+                                   **extra)
 
 
 def test_detection_does_not_change_the_policies_that_know_the_changes():

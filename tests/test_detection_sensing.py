@@ -17,10 +17,15 @@ import re
 
 import numpy as np
 import pytest
-from conftest import K_SIGMA, small_scenario
+from conftest import (
+    K_SIGMA,
+    assert_detecting_engines_agree,
+    detect_along,
+    needs_numba,
+    small_scenario,
+)
 
 import commsched as cs
-from commsched._fast import driver
 from commsched.cli import main
 from commsched.detection import (
     DetectionRun,
@@ -33,9 +38,6 @@ from commsched.detection import (
 from commsched.detection.innovations import filter_whitening, truncated_model
 from commsched.errors import ConfigError
 from commsched.seeding import make_rng
-
-needs_numba = pytest.mark.skipif(not driver.available(),
-                                 reason=f"numba unavailable: {driver.import_error()!r}")
 
 #: A 2-state system measured in its first component (p = 1 < n = 2).
 A_MEASURED = np.array([[0.95, 0.2], [-0.2, 0.9]])
@@ -153,11 +155,7 @@ def test_a_fourfold_noise_covariance_is_detected_fast_and_rescaled():
     fleet = _measured_fleet(changes=[cs.Change(step=200, systems=changed, variance=0.04)])
     settings = DetectionSettings(false_alarm_rate=1e-3, window=50)
     run = DetectionRun(fleet, settings, [], runs=20, steps=400)
-    for k, (_, w, following) in enumerate(state_trajectory(
-            fleet, 20, 400, make_rng(np.random.SeedSequence(11)))):
-        run.start_step(k)
-        run.detect(k, w, following)
-        run.finish_step(k)
+    detect_along(run, fleet, 20, 400, make_rng(np.random.SeedSequence(11)))
     stats = cs.detection.detection_statistics(run, cs.detection.declared_changes(fleet))
     change = stats["changes"][0]
     assert change["detected_fraction"] == 1.0
@@ -180,11 +178,7 @@ def test_a_change_of_A_is_refitted_with_a_covariance_of_the_filters_rank():
                                                    A=A_new)])
     settings = DetectionSettings(false_alarm_rate=1e-3, window=100)
     run = DetectionRun(fleet, settings, [], runs=10, steps=400)
-    for k, (_, w, following) in enumerate(state_trajectory(
-            fleet, 10, 400, make_rng(np.random.SeedSequence(2)))):
-        run.start_step(k)
-        run.detect(k, w, following)
-        run.finish_step(k)
+    detect_along(run, fleet, 10, 400, make_rng(np.random.SeedSequence(2)))
     ids = run.det_id[:, :10].ravel()
     refitted = ids[ids >= 0]
     assert refitted.size >= 80
@@ -247,18 +241,8 @@ def test_numpy_and_compiled_engines_agree_with_measuring_sensors(case):
     policies = [cs.RoundRobin(3, 0.01), detected(cs.RoundRobin(3, 0.01)),
                 detected(cs.Predictive(2, 0.01))]
     settings = DetectionSettings(window=10, refine_window=30, false_alarm_rate=1e-2)
-    compiled = cs.simulate(plant, policies, runs=20, steps=120, seed=4, detection=settings,
-                           backend="numba", **extra)
-    reference = cs.simulate(plant, policies, runs=20, steps=120, seed=4, detection=settings,
-                            backend="numpy", **extra)
-    assert compiled.engine == "numba" and reference.engine == "numpy"
-    np.testing.assert_array_equal(compiled.transmissions, reference.transmissions)
-    np.testing.assert_allclose(compiled.mean, reference.mean, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(compiled.phase_run_mean, reference.phase_run_mean,
-                               rtol=1e-12, atol=0)
-    assert compiled.detection == reference.detection
-    block = reference.detection[policies[1].name]
-    assert block["alarms"] > 0 and block["reidentifications"] > 0
+    assert_detecting_engines_agree(plant, policies, settings, runs=20, steps=120, seed=4,
+                                   **extra)
 
 
 # -- configuration and the command line ------------------------------------------------------

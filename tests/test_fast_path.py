@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import needs_numba
 
 from commsched import (
     Adaptive,
@@ -36,8 +37,6 @@ from commsched._fast.layout import SMALL_FLEET, noise_layout
 
 ROOT = Path(__file__).resolve().parent.parent
 
-needs_numba = pytest.mark.skipif(not driver.available(),
-                                 reason=f"numba unavailable: {driver.import_error()!r}")
 
 
 # -- the random numbers ----------------------------------------------------------------------

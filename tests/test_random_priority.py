@@ -14,15 +14,12 @@ import tomllib
 
 import numpy as np
 import pytest
-from conftest import small_scenario
+from conftest import needs_numba, small_scenario
 
 import commsched as cs
 from commsched._fast import driver
 from commsched.experiments.scenario import build_policies
 from commsched.policies import RandomPriority, TopK, exponentials, make_policy, priority_keys
-
-needs_numba = pytest.mark.skipif(not driver.available(),
-                                 reason=f"numba unavailable: {driver.import_error()!r}")
 
 KEYS = np.array([11, 12, 0x9E3779B97F4A7C15], dtype=np.uint64)
 

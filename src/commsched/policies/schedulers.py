@@ -92,8 +92,7 @@ class Predictive(SlottedPolicy):
 def _make_round_robin(*, slots_periodic: int, slots_predictive: int, delta: float,
                       name: str = "round-robin", slots: int | None = None,
                       order: str = "blocks") -> RoundRobin:
-    return RoundRobin(slots_periodic if slots is None else slots, delta, name=name,
-                      order=order)
+    return RoundRobin(slots_periodic if slots is None else slots, delta, name=name, order=order)
 
 
 @register_policy("predictive")

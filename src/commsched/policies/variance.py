@@ -104,5 +104,4 @@ class VarianceBased(SlottedPolicy):
 def _make_variance_based(*, slots_periodic: int, slots_predictive: int, delta: float,
                          name: str = "variance-based", slots: int | None = None,
                          score: str = "remote") -> VarianceBased:
-    return VarianceBased(slots_periodic if slots is None else slots, delta, name=name,
-                         score=score)
+    return VarianceBased(slots_periodic if slots is None else slots, delta, name=name, score=score)
