@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .kernel import ROWS
+from .kernel import DEFAULT_ROWS, ROWS
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Rows whose thread scaling is printed.
@@ -209,7 +209,7 @@ def format_report(result: dict) -> str:
 
 def main(revision: str, argv_rows: str | None, rounds: int, repeats: int, scaling: bool,
          cold: bool, json_path: Path | None) -> int:
-    rows = list(ROWS) if not argv_rows else [r.strip() for r in argv_rows.split(",")]
+    rows = list(DEFAULT_ROWS) if not argv_rows else [r.strip() for r in argv_rows.split(",")]
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         print(f"--rows: unknown rows {unknown}; expected some of {sorted(ROWS)}",

@@ -16,7 +16,11 @@ Rows (shared or per-system stable 4 x 4 A with U[-1, 1] entries, noise variance 
     the same with one A per system;
 ``paper``
     the paper's size: N = 20, R = 1000, T = 300, round-robin (K = 5) and predictive
-    triggering (K = 2) together, delta = 0.1, one shared A.
+    triggering (K = 2) together, delta = 0.1, one shared A;
+``sensing-rr``, ``sensing-pred``
+    ``shared-rr`` and ``shared-pred`` with measuring sensors: each sees the first two
+    states with noise variance 0.01 through a steady-state Kalman filter (``C=`` and ``R=``
+    of ``LinearFleet``: versions that have them; not in the default rows).
 """
 
 from __future__ import annotations
@@ -34,7 +38,11 @@ ROWS = {
     "own-rr": "N = 1e5, one A per system, round-robin (K = N/5, delta 0.01, T = 300)",
     "own-pred": "N = 1e5, one A per system, predictive (K = N/10, delta 0.01, T = 300)",
     "paper": "N = 20, R = 1000, T = 300, round-robin + predictive (K = 5, 2; delta 0.1)",
+    "sensing-rr": "shared-rr with sensors measuring 2 of the 4 states (Kalman filter)",
+    "sensing-pred": "shared-pred with sensors measuring 2 of the 4 states (Kalman filter)",
 }
+#: The rows every version since the compiled engine can run (``--against``'s default).
+DEFAULT_ROWS = ("shared-rr", "shared-pred", "own-rr", "own-pred", "paper")
 
 
 def _stable(rng: np.random.Generator, count: int | None) -> np.ndarray:
@@ -58,9 +66,10 @@ def workload(row: str):
         plant = commsched.LinearFleet(_stable(rng, None), covariance=0.01, systems=20)
         return plant, [commsched.RoundRobin(5, 0.1), commsched.Predictive(2, 0.1)], 1000, 300
     systems = 100_000
-    shared = row.startswith("shared")
+    shared = not row.startswith("own")
+    sensing = {"C": np.eye(4)[:2], "R": 0.01} if row.startswith("sensing") else {}
     plant = commsched.LinearFleet(_stable(rng, None if shared else systems), covariance=0.01,
-                                  systems=systems)
+                                  systems=systems, **sensing)
     policy = (commsched.RoundRobin(systems // 5, 0.01) if row.endswith("rr")
               else commsched.Predictive(systems // 10, 0.01))
     return plant, [policy], 1, 300

@@ -363,8 +363,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3,
                         help="with --against: rounds of alternated processes [3]")
     parser.add_argument("--rows", default=None,
-                        help="with --against: comma-separated kernel rows [all: "
-                             "shared-rr,shared-pred,own-rr,own-pred,paper]")
+                        help="with --against: comma-separated kernel rows [shared-rr,"
+                             "shared-pred,own-rr,own-pred,paper; also: sensing-rr,"
+                             "sensing-pred]")
     parser.add_argument("--no-scaling", action="store_true",
                         help="with --against: skip the thread scaling")
     parser.add_argument("--no-cold", action="store_true",

@@ -17,6 +17,7 @@ import numpy as np
 
 from .. import progress
 from ..channels import IndependentLoss, MarkovLoss
+from ..errors import is_uniform
 from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
 from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
@@ -322,7 +323,10 @@ def _phase(A: np.ndarray, factor: np.ndarray, scale: np.ndarray | None,
     has_mean = bool(np.any(mean))
     isotropic = scale is not None
     if not isotropic:
-        factor = np.ascontiguousarray(factor, dtype=np.float64)
+        # One factor for all (a shared covariance, alike sensors' filters): one copy, not
+        # an (N, n, n) stream that every system-step would read.
+        factor = np.ascontiguousarray(factor[:1] if is_uniform(factor) else factor,
+                                      dtype=np.float64)
         scale = np.zeros((1, 1))
     else:
         # Isotropic noise needs only the standard deviations: skip the (N, n, n) factor,

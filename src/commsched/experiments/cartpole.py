@@ -310,8 +310,8 @@ def paper_cartpole_measured() -> Scenario:
         "(standard deviation 5 mm) and pole angle (2 mrad), not the velocities, and runs "
         "the steady-state Kalman filter of its identified model; it sends its estimate. "
         "The error is the true one (the filter's own tr Pbar included). K_per = 5, "
-        "K_pred = 4, delta = 0.01; no detecting policy (detection needs full-state "
-        "sensors)."))
+        "K_pred = 4, delta = 0.01; paper-cartpole's policies without its detecting "
+        "adaptive one."))
     base["sensing"] = MEASURED_SENSING
     base["policy"] = list(DEFAULT_POLICIES)
     base.pop("detection", None)
