@@ -121,6 +121,16 @@ def normal(a, b, c, counter):
     return _normal_rare(a, b, c, counter, idx, rabs, x)
 
 
+@njit(inline="always")
+def normal4(a, b, c, counter):
+    """Four standard normals from the stream (a system's draws when ``n = 4``)."""
+    a, b, c, counter, z0 = normal(a, b, c, counter)
+    a, b, c, counter, z1 = normal(a, b, c, counter)
+    a, b, c, counter, z2 = normal(a, b, c, counter)
+    a, b, c, counter, z3 = normal(a, b, c, counter)
+    return a, b, c, counter, z0, z1, z2, z3
+
+
 @njit
 def standard_normals(state, out):
     """Fill ``out`` with standard normals from the SFC64 ``state`` (updated in place).

@@ -28,10 +28,10 @@ import importlib.util
 import os
 import sys
 import tempfile
+from collections.abc import Sequence
 from functools import cache
 from pathlib import Path
 from types import ModuleType
-from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 __all__ = ["Configuration", "cache_root", "cached", "digest", "kernels", "linked_sources",
@@ -41,7 +41,7 @@ _FAST = Path(__file__).resolve().parent
 _PACKAGE = _FAST.parent
 _TEMPLATE = _FAST / "pipeline"
 #: The modules of the template package, written for each configuration.
-_MODULES = ("__init__", "flags", "sweep", "replicates", "blocks")
+_MODULES = ("__init__", "flags", "noise", "sweep", "replicates", "blocks")
 
 
 class Configuration(NamedTuple):

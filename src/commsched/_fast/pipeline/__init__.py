@@ -2,6 +2,8 @@
 
 ``flags``
     the configuration: which stages the kernels contain;
+``noise``
+    the residuals of a step, drawn once per run for every policy;
 ``sweep``
     the pipeline of one policy over a range of systems;
 ``replicates``

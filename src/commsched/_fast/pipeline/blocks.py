@@ -28,20 +28,18 @@ from commsched._fast.codes import (
 from commsched._fast.records import Ahead, Decision
 from commsched._fast.rng import draw_exponentials
 from commsched._fast.selection import FUSED_WIDTH, fused_select, set_window, thresholds
-from commsched._fast.stages import add_counts, contend, cyclic_decision, draw_residuals
+from commsched._fast.stages import add_counts, contend, cyclic_decision
 
 from .flags import (
     CYCLIC,
     DETECTING,
     LOOK_AHEAD,
-    NOISE_FULL,
-    NOISE_MEAN,
     RANDOM_ACCESS,
     RANDOM_PRIORITY,
     SCORED,
-    STATE_DIM_4,
     TOP_K,
 )
+from .noise import draw_residuals
 from .sweep import after_policies, sweep
 
 
@@ -210,8 +208,7 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
     for r in range(runs):
         c = r * blocks + b
         state_words = draw_residuals(s0, s1, buffer, z, phase, 0, rng_state[c, 0],
-                                     rng_state[c, 1], rng_state[c, 2], rng_state[c, 3],
-                                     STATE_DIM_4, NOISE_FULL, NOISE_MEAN)
+                                     rng_state[c, 1], rng_state[c, 2], rng_state[c, 3])
         rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = state_words
         if RANDOM_PRIORITY:
             keyed = False

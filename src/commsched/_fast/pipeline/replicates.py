@@ -25,19 +25,17 @@ from commsched._fast.codes import (
 from commsched._fast.records import Ahead, Decision
 from commsched._fast.rng import draw_exponentials
 from commsched._fast.selection import INSERTION_SLOTS, kth_largest
-from commsched._fast.stages import contend, copy_residuals, cyclic_decision, draw_residuals
+from commsched._fast.stages import contend, copy_residuals, cyclic_decision
 
 from .flags import (
     CYCLIC,
     GIVEN_NOISE,
-    NOISE_FULL,
-    NOISE_MEAN,
     RANDOM_ACCESS,
     RANDOM_PRIORITY,
     SCORED,
-    STATE_DIM_4,
     TOP_K,
 )
+from .noise import draw_residuals
 from .sweep import after_policies, sweep
 
 
@@ -131,8 +129,7 @@ def _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumul
                                    buffer)
                 else:
                     sa, sb, sc, sw = draw_residuals(0, systems, buffer, z, phase, m, sa, sb,
-                                                    sc, sw, STATE_DIM_4, NOISE_FULL,
-                                                    NOISE_MEAN)
+                                                    sc, sw)
                 if RANDOM_PRIORITY:
                     keyed = False
                     for p in range(policies):
