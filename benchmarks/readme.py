@@ -46,6 +46,8 @@ def rates_table(rows: list[dict]) -> str:
     lines = ["| workload | compiled | numpy | plain Python loop | compiled / loop | "
              "compiled / normals floor |", "|---|---:|---:|---:|---:|---:|"]
     for row in rows:
+        if "compiled" not in row["engines"]:        # a smoke test's row (--quick)
+            continue
         compiled = row["engines"]["compiled"]["rate"]
         numpy_rate = row["engines"].get("numpy", {}).get("rate")
         loop = row.get("plain_loop")

@@ -115,11 +115,14 @@ def _plain_loop_applies(workload: Workload) -> bool:
                for p in workload.policies)
 
 
-def _warm_up(engines: list[str]) -> float:
-    """Compile the kernels (first use) or load them from numba's cache; return seconds."""
+def _warm_up(engines: list[str], quick: bool = False) -> float:
+    """Compile the kernels (first use) or load them from numba's cache; return seconds.
+    With ``quick`` only the smallest: a smoke test's timings include compilation."""
     start = time.perf_counter()
     for backend in engines:
         large_fleet(40, 3, "predictive", shared=True, label="warm-up").simulate(backend)
+        if quick:
+            continue
         large_fleet(8192, 3, "predictive", shared=False, label="warm-up").simulate(backend)
         # The detectors' kernels and their calibrations (computed once per process).
         for rate in (None, 1e-5):
@@ -135,9 +138,26 @@ def _plain_size(workload: Workload, quick: bool) -> dict:
     return {"systems": 200 if quick else 2000, "runs": 1, "steps": 5 if quick else 20}
 
 
+#: The policies whose rows a smoke test (``--quick``) times on the compiled engine.
+_QUICK_COMPILED = {"round-robin", "predictive", "round-robin-detected"}
+
+
+def _compiled_in_quick(workload: Workload) -> bool:
+    """Whether ``--quick`` times the workload on the compiled engine: the paper's row, and
+    the rows of the paper's two schedulers without a channel (plain, paired with
+    round-robin, with round-robin's detectors). Those need four kernel configurations; each
+    of the others needs its own, whose compilation would take most of a smoke test's time
+    (the engines' agreement tests compile them). They run on the numpy engine only."""
+    if workload.plant.systems <= 100:
+        return True
+    return (workload.channel is None and workload.notes.get("twin") in (None, "detection")
+            and {p.name for p in workload.policies} <= _QUICK_COMPILED)
+
+
 def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float,
                    log=print) -> list[dict]:
-    """Time every workload under every engine, with its two reference rates."""
+    """Time every workload under every engine, with its two reference rates (with
+    ``quick``, the compiled engine only where :func:`_compiled_in_quick`)."""
     rows = []
     for workload in suite(quick):
         n, P = workload.plant.state_dim, len(workload.policies)
@@ -157,6 +177,8 @@ def benchmark_rows(quick: bool, repeats: int, engines: list[str], normals: float
             if workload.notes.get("twin"):
                 entry["twin_kind"] = workload.notes["twin"]
         for backend in engines:
+            if quick and backend == "compiled" and not _compiled_in_quick(workload):
+                continue
             reps = repeats if backend != "numpy" else max(1, min(repeats, 3))
             engine = "numba" if backend == "compiled" else backend
             if workload.twin is None or (backend == "numpy" and workload.channel is None
@@ -344,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="small sizes and one repeat: a smoke test for CI")
+                        help="small sizes and one repeat, the compiled engine on the "
+                             "paper's two schedulers only: a smoke test for CI")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed runs per row, the median is reported [5; 1 with --quick]")
     parser.add_argument("--engines", default="compiled,numpy",
@@ -385,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
-    warm = _warm_up(["numba" if e == "compiled" else e for e in engines])
+    warm = _warm_up(["numba" if e == "compiled" else e for e in engines], args.quick)
     machine = _machine()
     if args.only_fleet:
         fleet = fleet_rows(args.quick, args.repeats, log=log)

@@ -299,14 +299,16 @@ def _variance_change_fleet() -> cs.LinearFleet:
 def test_a_detecting_scheduler_recomputes_its_shape_from_the_announced_models_only():
     # A Whittle index computed from the model: the policy that knows the changes
     # recomputes it at step 40 and gives the noisier system 9 every step from then on; the
-    # detecting one keeps the index of alike systems until its sensors have re-identified
-    # the model (a 10-step window after the alarm), then recomputes it per run.
+    # detecting one, without provisional models, keeps the index of alike systems until its
+    # sensors have re-identified the model (a 10-step window after the alarm), then
+    # recomputes it per run.
     fleet = _variance_change_fleet()
     known = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0)
     policy = detected(known)
     assert type(policy).__name__ == "DetectedShapes" and policy.name == "whittle-detected"
     result = cs.simulate(fleet, [known, policy], runs=8, steps=200, seed=3,
-                         detection=DetectionSettings(window=10), traces=True)
+                         detection=DetectionSettings(window=10, provisional=False),
+                         traces=True)
     assert "re-identified" in cs.simulate(fleet, [policy], runs=2, steps=50).engine_note
     system9 = result.transmit[:, :, :, 9]
     assert system9[0, :, 40:50].mean() == 1.0

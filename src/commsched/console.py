@@ -166,6 +166,8 @@ def format_detection(detection: dict[str, Any]) -> list[str]:
              f"{settings['false_alarm_rate']:g} per system-step "
              f"(calibrated by {settings['calibration']}), window {settings['window']}"
              + (f", refined at {settings['refine_window']}" if settings["refine_window"]
+                else "")
+             + (", provisional models at the alarm" if settings.get("provisional")
                 else "")]
     for change in block["changes"]:
         delay = change["delay"]

@@ -17,6 +17,7 @@ __all__ = [
     "DetectionWarning",
     "DivergenceWarning",
     "as_matrix_stack",
+    "check_bool",
     "check_choice",
     "check_covariance",
     "check_int",
@@ -76,6 +77,13 @@ def check_real(field: str, value: Any, *, minimum: float | None = None,
         if not strict and value < minimum:
             raise ConfigError(f"{field}: expected a number >= {minimum}, got {value}")
     return value
+
+
+def check_bool(field: str, value: Any) -> bool:
+    """Return ``value`` as a ``bool`` if it is one, else raise :class:`ConfigError`."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ConfigError(f"{field}: expected true or false, got {value!r}")
+    return bool(value)
 
 
 def check_choice(field: str, value: Any, choices: tuple[str, ...] | list[str]) -> str:

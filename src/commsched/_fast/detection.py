@@ -24,7 +24,8 @@ det_status, window_slot, window_start, A0, inverse_std0, whitening0, mean0, pool
 pool_whitening, pool_mean, thresholds, isotropic, has_mean, window_length, window_stage,
 limits)``. ``sensor`` (n + 2, R, N)
 holds each sensor's state (the first ``n``) and its CUSUM sums (upper, lower), each
-component contiguous over the systems; the bits of
+component contiguous over the systems (at an alarm, the upper one holds the alarm step's
+statistic until Python has read it); the bits of
 ``det_status`` say which of ``det_id`` and ``window_slot`` need reading (1: the model's
 ``A`` differs from the plant's, 2: a re-identified model, 4: a window collects), so that
 the common case reads neither. A window complete at a step gets an event (``events``,
@@ -183,7 +184,8 @@ def detect_range(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection,
             states[n, r, i] = up
             states[n + 1, r, i] = low
         else:
-            states[n, r, i] = 0.0
+            # An alarm leaves its step's statistic, the evidence Python reads and clears.
+            states[n, r, i] = s if raised else 0.0
             states[n + 1, r, i] = 0.0
         # The state moves on: x(k+1) = A(k) x(k) + w(k) (scratch[0] reused).
         for j in range(n):
@@ -273,7 +275,7 @@ def _quiet4(j, M, inverse, W0, W1, W2, W3, X0, X1, X2, X3, GU, GL, AL, ST, k_up,
     X1[j] = y1 if quiet else x1
     X2[j] = y2 if quiet else x2
     X3[j] = y3 if quiet else x3
-    GU[j] = (0.0 if raised else up) if quiet else g_up
+    GU[j] = (s if raised else up) if quiet else g_up
     GL[j] = (0.0 if raised else low) if quiet else g_low
     AL[j] = AL[j] | (quiet & raised)
 
@@ -358,7 +360,7 @@ def detect_range4(k, r, lo, hi, A, buffer, states, alarm, window_sums, detection
             states[4, r, i] = up
             states[5, r, i] = low
         else:
-            states[4, r, i] = 0.0
+            states[4, r, i] = s if raised else 0.0
             states[5, r, i] = 0.0
         y0 = M[0] * x0 + M[1] * x1 + M[2] * x2 + M[3] * x3 + w0
         y1 = M[4] * x0 + M[5] * x1 + M[6] * x2 + M[7] * x3 + w1

@@ -129,6 +129,8 @@ class DetectionRun:
         self.limits = dismissal_limits(self.null, settings.window, n, settings.test_level,
                                        rank)
         self.notify: dict[int, np.ndarray] = {}
+        # Sensors whose estimators hold a provisional model while their window collects.
+        self._provisional = np.zeros((runs, N), dtype=bool)
 
     def start_step(self, step: int) -> None:
         """At a change step the plant's ``A`` changes: recompute which models differ."""
@@ -204,7 +206,9 @@ class DetectionRun:
         low = self.g[..., 1] + k_low - s
         low = np.where(low > 0, low, 0.0)
         alarm = ((up > h_up) | (low > h_low)) & testing
-        self.g[..., 0] = np.where(testing & ~alarm, up, 0.0)
+        # An alarm leaves its step's statistic in the upper sum, the evidence that
+        # finish_step reads (and clears) for a provisional model.
+        self.g[..., 0] = np.where(testing & ~alarm, up, np.where(alarm, s, 0.0))
         self.g[..., 1] = np.where(testing & ~alarm, low, 0.0)
         self.alarm[alarm] = 1
         if following is None:
@@ -259,9 +263,15 @@ class DetectionRun:
             rows, cols = np.divmod(flat, self.systems)
             self.alarm.ravel()[flat] = 0
             self.log.alarms.append((rows, cols, step + 1))
+            # The alarm's step left its statistic in the upper sum.
+            evidence = self.g[rows, cols, 0]
+            self.g[rows, cols, 0] = 0.0
             opening = self.window_slot[rows, cols] < 0
             if opening.any():
-                self._open(step + 1, rows[opening], cols[opening])
+                rows, cols, evidence = rows[opening], cols[opening], evidence[opening]
+                self._open(step + 1, rows, cols)
+                if self.settings.provisional and self.detecting.any():
+                    self._announce_provisional(step, rows, cols, evidence, notify)
         # Windows complete with this step's state: dismissed by the stage, or decided here.
         flat = np.flatnonzero(self.events.ravel() != 0)
         if flat.size:
@@ -273,10 +283,29 @@ class DetectionRun:
             if dismissed.any():
                 self._finish_windows(step, slots[dismissed], rows[dismissed],
                                      cols[dismissed], np.full(int(dismissed.sum()),
-                                                              DISMISSED))
+                                                              DISMISSED), notify)
             if not dismissed.all():
                 self._close(step, slots[~dismissed], notify)
         return {p: np.unique(np.concatenate(runs)) for p, runs in notify.items()}
+
+    def _announce_provisional(self, step: int, rows: np.ndarray, cols: np.ndarray,
+                              evidence: np.ndarray, notify: dict) -> None:
+        """The estimators of sensors ``(rows, cols)``, which alarmed at ``step`` with the
+        statistic ``evidence``, take a provisional model: the model in force with its
+        covariance scaled by ``evidence / rank`` (an upward alarm: its statistic exceeds
+        the upper reference; at least ``shift``) or by ``1 / shift`` (a downward one). One
+        number, announced as a rescaled covariance is."""
+        ids = self.det_id[rows, cols]
+        A, covariance, mean, whitening = self.bank.models(ids, cols)
+        shift = self.settings.shift
+        upward = evidence > self.thresholds[0]
+        scale = np.where(upward, np.maximum(evidence / self.rank, shift), 1.0 / shift)
+        model = self.pool.add(A, whitening / np.sqrt(scale)[:, None, None], mean,
+                              covariance * scale[:, None, None])
+        messages = np.full(rows.size, self.settings.messages(1, self.state_dim),
+                           dtype=np.int64)
+        self.announcements.announce(step, rows, cols, model, messages, notify)
+        self._provisional[rows, cols] = True
 
     def _open(self, start: int, rows: np.ndarray, cols: np.ndarray) -> None:
         self.windows.open(start, rows, cols, self.settings.window, self.det_id[rows, cols])
@@ -338,12 +367,22 @@ class DetectionRun:
         if not done.all():
             self.log.windows.append((rows[~done], cols[~done], logged[~done], step + 1,
                                      windows.start[slots[~done]].copy()))
-        self._finish_windows(step, slots[done], rows[done], cols[done], logged[done])
+        self._finish_windows(step, slots[done], rows[done], cols[done], logged[done],
+                             notify)
 
 
     def _finish_windows(self, step: int, slots: np.ndarray, rows: np.ndarray,
-                        cols: np.ndarray, logged: np.ndarray) -> None:
-        """Log and free finished windows; their sensors test again from the next step."""
+                        cols: np.ndarray, logged: np.ndarray, notify: dict) -> None:
+        """Log and free finished windows; their sensors test again from the next step.
+        The estimators of a dismissed alarm's provisional model return to the sensor's."""
+        revert = self._provisional[rows, cols] & (logged == DISMISSED)
+        if revert.any():
+            r, c = rows[revert], cols[revert]
+            messages = np.full(r.size, self.settings.messages(1, self.state_dim),
+                               dtype=np.int64)
+            self.announcements.announce(step, r, c, self.det_id[r, c], messages,
+                                        notify)
+        self._provisional[rows, cols] = False
         starts = self.windows.release(slots, rows, cols)
         self.log.finished(rows, cols, logged, step, starts)
         self.det_status[rows, cols] &= ~np.uint8(WINDOW)
@@ -351,8 +390,9 @@ class DetectionRun:
     def _adopt(self, step: int, rows: np.ndarray, cols: np.ndarray, model: np.ndarray,
                numbers: np.ndarray, notify: dict) -> None:
         """The sensor takes its new model at once; each detecting policy's estimator
-        after the announcement."""
+        after the announcement (in place of a provisional one)."""
         self.bank.adopt(rows, cols, model)
+        self._provisional[rows, cols] = False
         messages = np.array([self.settings.messages(int(c), self.state_dim)
                              for c in numbers], dtype=np.int64)
         self.announcements.announce(step, rows, cols, model, messages, notify)

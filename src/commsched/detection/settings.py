@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..errors import ConfigError, check_choice, check_int, check_real
+from ..errors import ConfigError, check_bool, check_choice, check_int, check_real
 from ..policies.base import CHANGES
 from ..policies.detected import detected
 from .methods import DetectionMethod, detection_methods, make_detector
@@ -54,6 +54,14 @@ class DetectionSettings:
         re-identified once more, of the same kind, from all of them (> ``window``): a
         short ``window`` reacts fast, the longer one makes the model, and the detector's
         calibration on it, more accurate.
+    provisional : bool
+        Whether the estimators of a detecting policy take a provisional model at the alarm
+        (default): the covariance of the model in force rescaled by the alarm's own
+        evidence, the normalised squared residual of the step that raised it over its
+        degrees of freedom (at least ``shift`` for an upward alarm; ``1 / shift`` for a
+        downward one, whose evidence accumulates over many small steps). The window's
+        outcome replaces it; a dismissed alarm restores the model in force before it.
+        ``False``: the estimators keep their model until the window has re-identified one.
     calibration : {"chi-square", "simulation"}
         How the CUSUM's thresholds and the window tests' distributions are found: from
         the chi-square distribution of a white Gaussian residual under the model (the
@@ -71,6 +79,7 @@ class DetectionSettings:
     test_level: float = 0.01
     announcement: int | str = "auto"
     refine_window: int = 0
+    provisional: bool = True
     calibration: str = "chi-square"
     options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -102,6 +111,7 @@ class DetectionSettings:
             raise ConfigError(f"detection.refine_window: expected 0 (no refinement) or more "
                               f"steps than detection.window = {self.window}, got {refine}")
         set_(self, "refine_window", refine)
+        set_(self, "provisional", check_bool("detection.provisional", self.provisional))
         set_(self, "calibration", check_choice("detection.calibration", self.calibration,
                                                CALIBRATIONS))
         set_(self, "options", dict(self.options))
@@ -124,4 +134,4 @@ class DetectionSettings:
         return {"method": self.method, "false_alarm_rate": self.false_alarm_rate,
                 "window": self.window, "shift": self.shift, "test_level": self.test_level,
                 "announcement": self.announcement, "refine_window": self.refine_window,
-                "calibration": self.calibration, **self.options}
+                "provisional": self.provisional, "calibration": self.calibration, **self.options}

@@ -189,6 +189,20 @@ def _empirical_lower(null: np.ndarray, values: np.ndarray) -> np.ndarray:
     return (1.0 + below) / (1.0 + null.size)
 
 
+def _destabilising(fit: Any, A: np.ndarray) -> np.ndarray:
+    """Whether each well-posed fit's ``A`` has a spectral radius of at least 1 where the
+    model's is below 1. Such a fit is far likelier an artefact (a window across a change,
+    whose data no single ``A`` explains) than a change to unstable dynamics, and an
+    estimator that predicts with it diverges between messages."""
+    out = np.zeros(A.shape[0], dtype=bool)
+    rows = np.flatnonzero(fit.well_posed & np.all(np.isfinite(fit.A), axis=(1, 2)))
+    if rows.size:
+        radius = np.abs(np.linalg.eigvals(fit.A[rows])).max(axis=1)
+        before = np.abs(np.linalg.eigvals(A[rows])).max(axis=1)
+        out[rows] = (radius >= 1.0) & (before < 1.0)
+    return out
+
+
 def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.ndarray,
                   mean: np.ndarray, whitening: np.ndarray, level: float, *,
                   decided: np.ndarray | None = None, moved: np.ndarray | None = None,
@@ -213,7 +227,10 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
     such as the simulated ones of :func:`calibrate_by_simulation`.)
 
     A rejected ``A`` gives the refitted model (the fit's ``A`` and the mean and covariance
-    of its residuals; ``n^2 + n (n + 1) / 2 + n`` numbers). Else a rejected scale or mean
+    of its residuals; ``n^2 + n (n + 1) / 2 + n`` numbers), unless the fit's ``A`` is
+    unstable where the model's is stable: that window gives the rescaled model (its
+    covariance takes in the part of the residual the model's ``A`` does not predict).
+    Else a rejected scale or mean
     gives the rescaled one: ``A`` kept, the mean replaced by ``rbar`` if it was rejected,
     ``Sigma`` times the mean normalised squared residual over ``n`` (1 number, plus ``n``
     for a new mean). Else the alarm is dismissed. A window whose fit is not well-posed
@@ -266,14 +283,14 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
         # re-identifies it with probability at most ``level``.
         each = level / 3
         changed = p_transition < each
-        refit = changed if refit else np.zeros(M, dtype=bool)
+        refit = changed & ~_destabilising(fit, A) if refit else np.zeros(M, dtype=bool)
         noise = ~refit & (changed | (p_scale < each) | (p_mean < each))
         moved = noise & (p_mean < each)
     else:
         p_transition = p_scale = p_mean = np.full(M, np.nan)
         changed = decided == REFITTED
-        refit = changed
-        noise = decided == RESCALED
+        refit = changed & ~_destabilising(fit, A)
+        noise = (decided == RESCALED) | (changed & ~refit)
         moved = noise & np.asarray(moved, dtype=bool)
     kind = np.full(M, DISMISSED)
     kind[refit] = REFITTED

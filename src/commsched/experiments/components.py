@@ -26,6 +26,7 @@ from ..errors import (
 from ..policies.base import policy_budget, policy_kinds
 from ..registry import DETECTORS, POLICIES
 from .records import (
+    Boolean,
     Choice,
     Frozen,
     Integer,
@@ -350,6 +351,10 @@ class DetectionSection(Record):
     refine_window: int = entry(Integer(minimum=0), _DETECTION["refine_window"],
                                doc="0, or the steps after an alarm from which a "
                                    "re-identified model is estimated once more (> window)")
+    provisional: bool = entry(Boolean(), _DETECTION["provisional"],
+                              doc="whether the estimators take a provisional model at the "
+                                  "alarm (the covariance rescaled by the alarm's own "
+                                  "evidence) until the window re-identifies")
     calibration: str = entry(Choice(CALIBRATIONS), _DETECTION["calibration"],
                              doc="thresholds and test distributions from the chi-square "
                                  "distribution, or from simulated runs of the plant "

@@ -23,10 +23,9 @@ _CLAIM = ("phase 1 (steps 0-99): round-robin and predictive close; phase 2 (100-
 #: differences here are large enough for them).
 DETECTED_ADAPTIVE = {"kind": "adaptive", "criterion": "simulation", "changes": "detected",
                      "runs": 5, "horizon": 60}
-#: The changes are of the noise only: a short window rescales the covariance soon after an
-#: alarm, a longer one refines it (and the detector's calibration on it).
-_DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3, "window": 10,
-              "refine_window": 50}
+#: The default detection: the estimators take a provisional model at each alarm, and a
+#: 50-step window re-identifies it.
+_DETECTION = {"method": "cusum", "false_alarm_rate": 1e-3}
 
 
 def _synthetic(name: str, description: str, *, variance: float, stable: bool,
