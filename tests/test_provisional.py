@@ -30,11 +30,11 @@ def _run(fleet, settings, steps, seed=5):
 
 
 def test_the_provisional_scale_is_the_alarm_steps_statistic_over_its_dimensions():
-    # A 100-fold variance: most sensors alarm at the change's first step. Each provisional
-    # scale is that step's s / n (at least the shift), s the normalised squared residual
-    # of the model in force; s / 100 is chi-square with n = 2 degrees of freedom, so the
-    # scales average about 100 (a little more: an alarm needs s above a threshold). The
-    # estimators hold it until the window completes; the detectors keep their model.
+    # A 100-fold variance: most sensors alarm at the change's first step. Where that step's
+    # scale s / n is at least shift^2 = 4 (s the normalised squared residual of the model in
+    # force; s / 100 is chi-square with n = 2 degrees of freedom, so nearly everywhere) the
+    # estimators take the model with its covariance times s / n, and hold it while the
+    # window collects; the others keep their model. The detectors keep their model.
     fleet = _jump_fleet()
     policy = detected(cs.Predictive(slots=2, delta=0.0))
     run = DetectionRun(fleet, DetectionSettings(window=20), [policy], runs=2, steps=31)
@@ -44,14 +44,29 @@ def test_the_provisional_scale_is_the_alarm_steps_statistic_over_its_dimensions(
         run.finish_step(k)
     rows, cols, step = run.log.alarms[-1]
     assert step == 31 and rows.size >= 0.85 * 800
+    assert np.all(run.det_id[rows, cols] == -1)
+    scale = np.sum(w[rows, cols] ** 2, axis=1) / 0.01 / 2
+    strong = scale >= 4.0
+    assert strong.sum() >= 0.95 * rows.size
     ids = run.announcements._pending_id[0, rows, cols]
-    assert np.all(ids >= 0) and np.all(run.det_id[rows, cols] == -1)
-    expected = np.maximum(np.sum(w[rows, cols] ** 2, axis=1) / 0.01 / 2, 2.0)
-    covariance = run.pool.covariance[ids]
-    np.testing.assert_allclose(covariance[:, 0, 0] / 0.01, expected, rtol=1e-12)
-    np.testing.assert_allclose(covariance[:, 1, 1] / 0.01, expected, rtol=1e-12)
+    assert np.all(ids[strong] >= 0) and np.all(ids[~strong] == -1)
+    covariance = run.pool.covariance[ids[strong]]
+    np.testing.assert_allclose(covariance[:, 0, 0] / 0.01, scale[strong], rtol=1e-12)
+    np.testing.assert_allclose(covariance[:, 1, 1] / 0.01, scale[strong], rtol=1e-12)
     assert covariance[:, 0, 1].max() == 0.0
-    assert 95 < expected.mean() < 125
+    assert 95 < scale[strong].mean() < 125
+
+
+@pytest.mark.parametrize(("n", "share"), [(2, 0.4), (4, 0.25)])
+def test_weak_evidence_and_downward_alarms_wait_for_their_window(n, share):
+    # No change, the default false-alarm rate: about half of the false alarms are upward,
+    # and fewer of them reach shift^2 (measured: 31% with n = 2, 18% with n = 4).
+    fleet = cs.LinearFleet(0.9 * np.eye(n), covariance=0.01, systems=500)
+    run = _run(fleet, DetectionSettings(), steps=400, seed=1)
+    alarms = sum(r.size for r, _, _ in run.log.alarms)
+    # The pool holds the provisional models (the windows of a model that holds are
+    # dismissed, but for about test_level of them).
+    assert alarms > 250 and run.pool.size < share * alarms
 
 
 def test_a_dismissed_alarm_restores_the_model_in_force():
@@ -69,18 +84,22 @@ def test_a_dismissed_alarm_restores_the_model_in_force():
 
 
 def test_a_detecting_scheduler_reacts_at_the_alarm():
-    # The Whittle index of alike systems, one of which triples its noise at step 40: with
-    # provisional models the detecting scheduler recomputes its index at the alarm and gives
-    # the noisier system nearly every slot before its 10-step window has completed (3 of
-    # 10 without them, test_detection).
+    # The Whittle index of alike systems, one of which becomes 30 times noisier at step 40:
+    # with provisional models the detecting scheduler recomputes its index at the alarm and
+    # gives the noisier system most slots before its 10-step window has completed; without
+    # them it keeps its 3 slots of 10 until then.
     fleet = cs.LinearFleet(0.95 * np.eye(2), covariance=0.01, systems=10,
-                           changes=[cs.Change(step=40, systems=[9], variance=3.0)])
+                           changes=[cs.Change(step=40, systems=[9], variance=0.3)])
     known = cs.make_policy("whittle", slots_periodic=3, slots_predictive=2, delta=0.0)
-    result = cs.simulate(fleet, [known, detected(known)], runs=8, steps=80, seed=3,
-                         detection=DetectionSettings(window=10), traces=True)
-    system9 = result.transmit[:, :, :, 9]
-    assert system9[1, :, 40:50].mean() >= 0.7
-    assert system9[1, :, 60:].mean() == 1.0
+    shares = {}
+    for provisional in (True, False):
+        result = cs.simulate(fleet, [known, detected(known)], runs=8, steps=80, seed=3,
+                             detection=DetectionSettings(window=10, provisional=provisional),
+                             traces=True)
+        system9 = result.transmit[:, :, :, 9]
+        shares[provisional] = system9[1, :, 40:50].mean()
+        assert system9[1, :, 60:].mean() == 1.0
+    assert shares[True] >= 0.6 and shares[False] <= 0.4
 
 
 def test_the_adaptive_policy_switches_at_the_alarm_with_the_default_window():
@@ -107,3 +126,19 @@ def test_the_adaptive_policy_switches_at_the_alarm_with_the_default_window():
 def test_provisional_must_be_a_boolean(value):
     with pytest.raises(ConfigError, match=r"detection\.provisional: expected true or false"):
         DetectionSettings(provisional=value)
+
+
+def test_in_swarm_gust_the_detecting_adaptive_policy_is_within_a_tenth_of_the_oracle():
+    # The numbers of the swarm-gust figure (kept true by test_figures): over each gust,
+    # detection delay included, the detecting adaptive policy's error is within 10% of the
+    # oracle's (which knows the changes, and gusts are none) and of the better of the two
+    # schemes in that gust.
+    import json
+    from pathlib import Path
+    numbers = json.loads((Path(__file__).resolve().parents[1] / "docs" / "images"
+                          / "numbers.json").read_text())["swarm-gust"]
+    for gust in numbers["gusts"]:
+        error = {name: entry["during"] for name, entry in gust["policies"].items()}
+        best = min(error["round-robin"], error["predictive"])
+        assert error["adaptive-detected"] <= 1.1 * error["adaptive-simulation"], gust["step"]
+        assert error["adaptive-detected"] <= 1.1 * best, gust["step"]

@@ -291,15 +291,20 @@ class DetectionRun:
     def _announce_provisional(self, step: int, rows: np.ndarray, cols: np.ndarray,
                               evidence: np.ndarray, notify: dict) -> None:
         """The estimators of sensors ``(rows, cols)``, which alarmed at ``step`` with the
-        statistic ``evidence``, take a provisional model: the model in force with its
-        covariance scaled by ``evidence / rank`` (an upward alarm: its statistic exceeds
-        the upper reference; at least ``shift``) or by ``1 / shift`` (a downward one). One
-        number, announced as a rescaled covariance is."""
+        statistic ``evidence`` (``s``), take a provisional model where the evidence is
+        strong: an upward alarm whose one-step scale ``s / rank`` is at least ``shift^2``
+        gets the model in force with its covariance times ``s / rank``. One number,
+        announced as a rescaled covariance is. (A change large enough to
+        matter to a scheduler shows on its first step; fewer false alarms' steps do. A
+        downward alarm's evidence is many small steps, and it waits for its window.)"""
+        shift = self.settings.shift
+        scale = evidence / self.rank
+        strong = (evidence > self.thresholds[0]) & (scale >= shift * shift)
+        if not strong.any():
+            return
+        rows, cols, scale = rows[strong], cols[strong], scale[strong]
         ids = self.det_id[rows, cols]
         A, covariance, mean, whitening = self.bank.models(ids, cols)
-        shift = self.settings.shift
-        upward = evidence > self.thresholds[0]
-        scale = np.where(upward, np.maximum(evidence / self.rank, shift), 1.0 / shift)
         model = self.pool.add(A, whitening / np.sqrt(scale)[:, None, None], mean,
                               covariance * scale[:, None, None])
         messages = np.full(rows.size, self.settings.messages(1, self.state_dim),

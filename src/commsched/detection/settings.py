@@ -55,13 +55,12 @@ class DetectionSettings:
         short ``window`` reacts fast, the longer one makes the model, and the detector's
         calibration on it, more accurate.
     provisional : bool
-        Whether the estimators of a detecting policy take a provisional model at the alarm
-        (default): the covariance of the model in force rescaled by the alarm's own
-        evidence, the normalised squared residual of the step that raised it over its
-        degrees of freedom (at least ``shift`` for an upward alarm; ``1 / shift`` for a
-        downward one, whose evidence accumulates over many small steps). The window's
-        outcome replaces it; a dismissed alarm restores the model in force before it.
-        ``False``: the estimators keep their model until the window has re-identified one.
+        Whether the estimators of a detecting policy take a provisional model at an alarm
+        with strong evidence (default): an upward alarm whose step's normalised squared
+        residual, over its degrees of freedom, is at least ``shift ** 2`` gives the
+        model in force with its covariance scaled by that ratio. The window's outcome
+        replaces it; a dismissed alarm restores the model in force before it. ``False``:
+        the estimators keep their model until the window has re-identified one.
     calibration : {"chi-square", "simulation"}
         How the CUSUM's thresholds and the window tests' distributions are found: from
         the chi-square distribution of a white Gaussian residual under the model (the

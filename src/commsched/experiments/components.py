@@ -352,9 +352,9 @@ class DetectionSection(Record):
                                doc="0, or the steps after an alarm from which a "
                                    "re-identified model is estimated once more (> window)")
     provisional: bool = entry(Boolean(), _DETECTION["provisional"],
-                              doc="whether the estimators take a provisional model at the "
-                                  "alarm (the covariance rescaled by the alarm's own "
-                                  "evidence) until the window re-identifies")
+                              doc="whether the estimators take a provisional model at an "
+                                  "alarm with strong evidence (the covariance rescaled by "
+                                  "the alarm step's own) until the window re-identifies")
     calibration: str = entry(Choice(CALIBRATIONS), _DETECTION["calibration"],
                              doc="thresholds and test distributions from the chi-square "
                                  "distribution, or from simulated runs of the plant "
