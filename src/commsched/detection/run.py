@@ -307,10 +307,13 @@ class DetectionRun:
         A, covariance, mean, whitening = self.bank.models(ids, cols)
         model = self.pool.add(A, whitening / np.sqrt(scale)[:, None, None], mean,
                               covariance * scale[:, None, None])
-        messages = np.full(rows.size, self.settings.messages(1, self.state_dim),
-                           dtype=np.int64)
-        self.announcements.announce(step, rows, cols, model, messages, notify)
+        self.announcements.announce(step, rows, cols, model, self._one_number(rows.size),
+                                    notify)
         self._provisional[rows, cols] = True
+
+    def _one_number(self, count: int) -> np.ndarray:
+        """The messages of ``count`` announcements of one number each (a scale)."""
+        return np.full(count, self.settings.messages(1, self.state_dim), dtype=np.int64)
 
     def _open(self, start: int, rows: np.ndarray, cols: np.ndarray) -> None:
         self.windows.open(start, rows, cols, self.settings.window, self.det_id[rows, cols])
@@ -383,10 +386,8 @@ class DetectionRun:
         revert = self._provisional[rows, cols] & (logged == DISMISSED)
         if revert.any():
             r, c = rows[revert], cols[revert]
-            messages = np.full(r.size, self.settings.messages(1, self.state_dim),
-                               dtype=np.int64)
-            self.announcements.announce(step, r, c, self.det_id[r, c], messages,
-                                        notify)
+            self.announcements.announce(step, r, c, self.det_id[r, c],
+                                        self._one_number(r.size), notify)
         self._provisional[rows, cols] = False
         starts = self.windows.release(slots, rows, cols)
         self.log.finished(rows, cols, logged, step, starts)

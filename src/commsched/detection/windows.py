@@ -189,17 +189,20 @@ def _empirical_lower(null: np.ndarray, values: np.ndarray) -> np.ndarray:
     return (1.0 + below) / (1.0 + null.size)
 
 
-def _destabilising(fit: Any, A: np.ndarray) -> np.ndarray:
-    """Whether each well-posed fit's ``A`` has a spectral radius of at least 1 where the
-    model's is below 1. Such a fit is far likelier an artefact (a window across a change,
-    whose data no single ``A`` explains) than a change to unstable dynamics, and an
-    estimator that predicts with it diverges between messages."""
-    out = np.zeros(A.shape[0], dtype=bool)
-    rows = np.flatnonzero(fit.well_posed & np.all(np.isfinite(fit.A), axis=(1, 2)))
-    if rows.size:
-        radius = np.abs(np.linalg.eigvals(fit.A[rows])).max(axis=1)
-        before = np.abs(np.linalg.eigvals(A[rows])).max(axis=1)
-        out[rows] = (radius >= 1.0) & (before < 1.0)
+def _stable_refits(fit: Any, A: np.ndarray, refit: np.ndarray) -> np.ndarray:
+    """``refit`` without the well-posed fits whose ``A`` has a spectral radius of at least
+    1 where the model's is below 1. Such a fit is far likelier an artefact (a window
+    across a change, whose data no single ``A`` explains) than a change to unstable
+    dynamics, and an estimator that predicts with it diverges between messages."""
+    rows = np.flatnonzero(refit & fit.well_posed
+                          & np.all(np.isfinite(fit.A), axis=(1, 2)))
+    if not rows.size:
+        return refit
+    unstable = np.abs(np.linalg.eigvals(fit.A[rows])).max(axis=1) >= 1.0
+    rows = rows[unstable]
+    stable_before = np.abs(np.linalg.eigvals(A[rows])).max(axis=1) < 1.0
+    out = refit.copy()
+    out[rows[stable_before]] = False
     return out
 
 
@@ -283,13 +286,13 @@ def select_models(sums: np.ndarray, length: int, A: np.ndarray, covariance: np.n
         # re-identifies it with probability at most ``level``.
         each = level / 3
         changed = p_transition < each
-        refit = changed & ~_destabilising(fit, A) if refit else np.zeros(M, dtype=bool)
+        refit = _stable_refits(fit, A, changed) if refit else np.zeros(M, dtype=bool)
         noise = ~refit & (changed | (p_scale < each) | (p_mean < each))
         moved = noise & (p_mean < each)
     else:
         p_transition = p_scale = p_mean = np.full(M, np.nan)
         changed = decided == REFITTED
-        refit = changed & ~_destabilising(fit, A)
+        refit = _stable_refits(fit, A, changed)
         noise = (decided == RESCALED) | (changed & ~refit)
         moved = noise & np.asarray(moved, dtype=bool)
     kind = np.full(M, DISMISSED)

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import (
     ConfigError,
+    check_bool,
     check_choice,
     check_int,
     check_real,
@@ -212,9 +213,7 @@ class Boolean(Value):
     """``true`` or ``false``."""
 
     def check(self, field: str, value: Any) -> bool:
-        if not isinstance(value, (bool, np.bool_)):
-            raise ConfigError(f"{field}: expected true or false, got {value!r}")
-        return bool(value)
+        return check_bool(field, value)
 
     def schema(self) -> dict[str, Any]:
         return {"type": "boolean"}

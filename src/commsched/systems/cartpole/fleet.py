@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ...errors import ConfigError, check_int, check_real
+from ...errors import ConfigError, check_bool, check_int, check_real
 from ..base import SystemParameters
 from .model import (
     CART_POSITION,
@@ -381,9 +381,7 @@ class CartPoleFleet:
                               f"{min(self.sine_frequency)}")
         set_(self, "sine_phase", _per_system("sine_phase", self.sine_phase, N))
         for name in ("random_sine_phase", "identify_with_sine"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name}: expected true or false, got "
-                                  f"{getattr(self, name)!r}")
+            set_(self, name, check_bool(name, getattr(self, name)))
         set_(self, "input_noise_std", check_real("input_noise_std", self.input_noise_std,
                                                  minimum=0.0))
         set_(self, "initial_state_std", _state_vector("initial_state_std",
