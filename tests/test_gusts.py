@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import needs_numba
 
 from commsched import ConfigError, LinearFleet, Predictive, RoundRobin, simulate
 from commsched.cli import main
@@ -63,7 +64,6 @@ def test_runs_without_gusts_and_steps_before_a_gust_are_unchanged():
                      traces=True)
     gusty = simulate(fleet, policies, runs=5, steps=30, seed=2, traces=True,
                      gusts=[Gust(step=12, duration=5, scale=3.0, count=2)])
-    assert gusty.engine == "numpy" and "gust" in gusty.engine_note
     assert np.array_equal(plain.squared_error[:, :, :13], gusty.squared_error[:, :, :13])
     assert not np.array_equal(plain.squared_error, gusty.squared_error)
     assert plain.gusts is None and "gusts" not in plain.summary()
@@ -100,15 +100,61 @@ def test_bad_gusts_name_their_field(gust, message):
         check_gusts([gust], systems=10, state_dim=2, steps=20)
 
 
-def test_gusts_must_follow_each_other_and_the_compiled_engine_refuses_them():
+def test_gusts_must_follow_each_other():
     with pytest.raises(ConfigError, match=r"gusts\[1\].step: expected a step >= 8"):
         check_gusts([Gust(5, 3, count=1), Gust(7, 2, count=1)], systems=4, state_dim=1,
                     steps=20)
-    fleet = LinearFleet(0.5 * np.eye(1), covariance=1.0, systems=4)
-    with pytest.raises(ConfigError, match="backend: the compiled engine cannot run this "
-                                          "simulation: gusts run on the numpy engine"):
-        simulate(fleet, [RoundRobin(1, 0.0)], runs=2, steps=10, backend="numba",
-                 gusts=[Gust(2, 2, count=1)])
+
+
+@needs_numba
+@pytest.mark.parametrize(("systems", "runs"), [(50, 1), (50, 30), (5000, 1)])
+def test_gusts_in_both_engines_agree_bit_for_bit(systems, runs):
+    """The same gusts (drawn sets, a fixed set with a mean force) in both engines, on the
+    small-fleet kernel and the large-fleet one: the same decisions and gust records, and
+    with one run the same errors bit for bit (its per-system means are the errors).
+
+    Four-dimensional systems of their own dynamics; on the small fleet the noise has a mean
+    (a gust's offset then has its ``(1 - g) mu`` term) and the second policy is predictive.
+    The large fleet runs two round-robin schedules: the gust's stage is the same code in
+    both kernels, and the large-fleet kernel with top-K selection compiles for a minute.
+    """
+    small = systems < 1000
+    rng = np.random.default_rng(7)
+    A = 0.9 * np.eye(4) + 0.05 * rng.standard_normal((systems, 4, 4))
+    fleet = LinearFleet(A, covariance=0.01, systems=systems,
+                        mean=[0.02, 0.0, -0.01, 0.0] if small else None)
+    second = (Predictive(systems // 10, 0.01) if small
+              else RoundRobin(systems // 10, 0.0, name="predictive"))
+    policies = [RoundRobin(systems // 5, 0.01), second]
+    gusts = [Gust(step=8, duration=6, scale=9.0, count=systems // 4),
+             Gust(step=20, duration=4, scale=0.25, systems=[1, 3, 4],
+                  mean=[0.5, 0.0, -0.3, 0.1])]
+    results = [simulate(fleet, policies, runs=runs, steps=36, seed=9, per_system=True,
+                        backend=backend, gusts=gusts) for backend in ("numba", "numpy")]
+    compiled, reference = results
+    assert compiled.engine == "numba" and reference.engine == "numpy"
+    np.testing.assert_array_equal(compiled.transmissions, reference.transmissions)
+    if runs == 1:
+        np.testing.assert_array_equal(compiled.system_mean, reference.system_mean)
+    np.testing.assert_allclose(compiled.system_mean, reference.system_mean, rtol=1e-12)
+    np.testing.assert_allclose(compiled.run_step_mean, reference.run_step_mean, rtol=1e-12)
+    for ours, theirs in zip(compiled.gust_ages, reference.gust_ages, strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+    if small:
+        before = simulate(fleet, policies, runs=runs, steps=36, seed=9, per_system=True,
+                          backend="numba")
+        # Up to the first gust's step the gusts change nothing; after it they do.
+        np.testing.assert_array_equal(before.system_mean[:, :9],
+                                      compiled.system_mean[:, :9])
+        assert not np.array_equal(before.system_mean, compiled.system_mean)
+    for ours, theirs in zip(compiled.summary()["gusts"], reference.summary()["gusts"],
+                            strict=True):
+        for name in ("round-robin", "predictive"):
+            a, b = ours["policies"][name], theirs["policies"][name]
+            assert a["max_age"] == b["max_age"] and a["stale_share"] == b["stale_share"]
+            assert a["recovery_steps"] == b["recovery_steps"]
+            assert a["mean_squared_error"]["mean"] == pytest.approx(
+                b["mean_squared_error"]["mean"], rel=1e-12)
 
 
 def _scenario(**gust_tables) -> dict:

@@ -99,8 +99,8 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                     advance: Callable[[int], None] | None = None, detection=None,
                     gusts: GustSchedule | None = None,
                     measurement_seed: np.random.SeedSequence | None = None):
-    """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums,
-    the traces (or None) and the gusts' records (or None). ``advance(1)`` is called after
+    """The step pipeline in numpy: any plant, any policy. Returns the statistics' sums
+    (with the gusts' records) and the traces (or None). ``advance(1)`` is called after
     each step. ``detection`` is the :class:`~commsched.detection.DetectionRun` of the
     detecting policies (None: there are none); ``gusts`` the resolved gusts (None: none),
     which enter the plant's residuals and add the records :class:`GustRecords` keeps.
@@ -229,8 +229,11 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
                             transmit_count=transmit_count, delivered_count=delivered_count,
                             collision_count=collision_count, phase_run=phase_run,
                             phase_system=phase_system, system_sum=system_sum,
-                            diverged_step=diverged_step)
-    return statistics, trace_error, trace_transmit, trace_delivered, records
+                            diverged_step=diverged_step,
+                            run_step_mean=None if records is None else records.run_step_mean,
+                            gust_ages=None if records is None else tuple(
+                                records.age_histogram))
+    return statistics, trace_error, trace_transmit, trace_delivered
 
 
 class GustRecords:
@@ -372,15 +375,13 @@ def warn_divergence(names: Sequence[str], diverged_step: np.ndarray,
 
 def _choose_backend(backend: str, plant: Plant, policies: Sequence[Policy], states: list,
                     context: PolicyContext, channels: tuple[ChannelPhase, ...],
-                    traces: bool, gusts: bool = False) -> tuple[str, str | None]:
+                    traces: bool) -> tuple[str, str | None]:
     """``("numpy" | "numba", reason)`` for this simulation (see :func:`simulate`); the
     reason says why the compiled engine does not run it (None when it does)."""
     check_choice("backend", backend, BACKENDS)
     if backend == "numpy":
         return "numpy", "backend='numpy' was asked for"
-    reason = ("gusts run on the numpy engine (the compiled kernels have no gust stage)"
-              if gusts else
-              driver.not_applicable(plant, policies, states, context, channels, traces))
+    reason = driver.not_applicable(plant, policies, states, context, channels, traces)
     if reason is None and getattr(plant.parameters(0), "measurement", None) is not None:
         reason = ("the estimators filter raw measurements (filtering='estimator'), which "
                   "only the numpy engine runs")
@@ -462,10 +463,10 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         Transient disturbances (:class:`~commsched.systems.gusts.Gust`): from its step, for
         its duration, the noise covariance of the hit systems is multiplied by its scale
         (and its mean force added); a gust with ``count`` hits systems drawn per run from
-        the seed, the same for every policy. They follow each other in time and run on the
-        numpy engine (the compiled kernels have no gust stage). A linear fleet's noise is
-        scaled; the cart-poles take a gust as a force on the hit carts (their input noise
-        scaled, the mean force in newtons added). The result then has ``gusts`` (per gust
+        the seed, the same for every policy. They follow each other in time; both engines
+        apply them alike (the same errors bit for bit). A linear fleet's noise is scaled;
+        the cart-poles take a gust as a force on the hit carts (their input noise scaled,
+        the mean force in newtons added). The result then has ``gusts`` (per gust
         and policy: errors, staleness, recovery).
 
     Returns
@@ -543,7 +544,7 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
                               f"{type(detection).__name__}")
         run_detection = DetectionRun(plant, detection, policies, runs=runs, steps=steps)
     engine, engine_note = _choose_backend(backend, plant, policies, states, context,
-                                          channels, traces, bool(gusts))
+                                          channels, traces)
     phase_starts = (0, *change_steps)
     phase_lengths = np.diff([*phase_starts, steps])
 
@@ -554,10 +555,10 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
             statistics = simulate_compiled(plant, policies, states, context, channels,
                                            channel_context, runs=runs, steps=steps, rng=rng,
                                            per_system=per_system, reset=reset,
-                                           advance=reported, detection=run_detection)
+                                           advance=reported, detection=run_detection,
+                                           gusts=schedule)
         else:
-            statistics, trace_error, trace_transmit, trace_delivered, records = \
-                _simulate_numpy(
+            statistics, trace_error, trace_transmit, trace_delivered = _simulate_numpy(
                 plant, policies, states, runs=runs, steps=steps, rng=rng,
                 per_system=per_system, traces=traces, phase_starts=phase_starts,
                 channels=channels, channel_context=channel_context, reset=reset,
@@ -611,8 +612,8 @@ def simulate(plant: Plant, policies: Sequence[Policy], *, runs: int, steps: int,
         detection=None if run_detection is None else run_detection.report(names),
         detection_per_run=None if run_detection is None else run_detection.per_run(),
         gusts=None if schedule is None else schedule.describe(),
-        run_step_mean=None if schedule is None else records.run_step_mean,
-        gust_ages=None if schedule is None else tuple(records.age_histogram),
+        run_step_mean=statistics.run_step_mean,
+        gust_ages=statistics.gust_ages,
         stale_age=None if schedule is None else _cycle(plant.systems, policies),
     )
 

@@ -56,6 +56,10 @@ class Statistics:
     phase_system: np.ndarray      # (P, phases, N) sum over runs and the phase's steps
     system_sum: np.ndarray | None  # (P, T, N) sum over runs
     diverged_step: np.ndarray     # (P,) first step with a non-finite run mean, else -1
+    # With gusts: each run's mean over systems at every step, (P, R, T), and per gust the
+    # system-steps by age before the step's message, (P, A) (None without gusts).
+    run_step_mean: np.ndarray | None = None
+    gust_ages: tuple[np.ndarray, ...] | None = None
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
 from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
 from ..systems.base import Plant
+from ..systems.gusts import GustSchedule
 from ..systems.linear import LinearFleet
 from . import specialise
 from .codes import (
@@ -51,6 +52,7 @@ from .records import (
     ChannelStage,
     Detection,
     Estimation,
+    Gusts,
     LookAhead,
     Memory,
     Options,
@@ -288,15 +290,16 @@ def lower_policies(policies: Sequence[Policy], states: Sequence[Any], context: P
 
 
 def configuration(plan: Plan, phases: Sequence[Phase], channels: Sequence[int],
-                  state_dim: int, detecting: bool) -> Configuration:
+                  state_dim: int, detecting: bool, gusts: bool = False) -> Configuration:
     """The stages a run needs: its plan, the noise of its phases, the kinds of its
-    channels (:mod:`commsched._fast.codes`), whether it detects changes."""
+    channels (:mod:`commsched._fast.codes`), whether it detects changes, whether it has
+    gusts."""
     return Configuration(
         state_dim_4=state_dim == 4,
         noise_general=any(not phase.isotropic or bool(phase.has_mean.any())
                           or bool((phase.given_index >= 0).any()) for phase in phases),
         lossy=CHANNEL_INDEPENDENT in channels or CHANNEL_MARKOV in channels,
-        detecting=detecting, **plan.stages())
+        detecting=detecting, gusts=gusts, **plan.stages())
 
 
 def _channel_arrays(phase: ChannelPhase, systems: int) -> tuple[int, np.ndarray]:
@@ -429,6 +432,62 @@ def _detection_arrays(detection: Any) -> tuple[Detection, Estimation, Sensors]:
                       detection.window_sums, detection.events), estimation, sensors)
 
 
+class _GustCalls:
+    """The gusts of a simulation as the kernels take them: the phases' steps cut at the
+    gusts' edges, a :class:`~commsched._fast.records.Gusts` record per call, and what the
+    kernels recorded, as the numpy engine records it."""
+
+    def __init__(self, schedule: GustSchedule | None, slots: int, policies: int, runs: int,
+                 steps: int) -> None:
+        self.schedule = schedule
+        present = schedule is not None and len(schedule) > 0
+        count = len(schedule) if present else 0
+        self.run_step = np.zeros((policies, runs, steps) if present else (1, 1, 1))
+        # Ages before a step's message are at most its index: T + 1 columns hold them all.
+        self.ages = np.zeros((max(count, 1), slots if present else 1,
+                              policies if present else 1, steps + 1 if present else 1),
+                             dtype=np.int64)
+        self.edges = sorted({edge for gust in (schedule.gusts if present else ())
+                             for edge in (gust.step, gust.stop)})
+        self.idle = Gusts(False, _read_only(np.zeros((1, 1), dtype=np.bool_)), 1.0,
+                           _read_only(np.zeros((1, 1))), False, self.ages[0], self.run_step)
+
+    def spans(self, start: int, stop: int) -> list[tuple[int, int]]:
+        """Steps ``start .. stop - 1`` cut where a gust starts or ends."""
+        cuts = [start, *(edge for edge in self.edges if start < edge < stop), stop]
+        return list(zip(cuts[:-1], cuts[1:]))
+
+    def record(self, step: int, mean: np.ndarray) -> Gusts:
+        """The record of a call whose steps start at ``step``, given the phase's noise
+        mean (N, n)."""
+        if self.schedule is None:
+            return self.idle
+        index = self.schedule.active(step)
+        if index < 0:
+            return self.idle
+        gain, offset = self.schedule.terms(index, mean)
+        shifted = offset is not None
+        if not shifted:
+            offset = np.zeros((1, 1))
+        elif is_uniform(offset):
+            offset = offset[:1]
+        return Gusts(True, _read_only(self.schedule.disturbed[index]), gain,
+                     _read_only(np.ascontiguousarray(offset)), shifted, self.ages[index],
+                     self.run_step)
+
+    def results(self) -> tuple[np.ndarray | None, tuple[np.ndarray, ...] | None]:
+        """Each run's mean at every step and, per gust, its histogram of ages (slots
+        summed, trailing empty ages dropped: the numpy engine's widths)."""
+        if self.schedule is None or not len(self.schedule):
+            return None, None
+        histograms = []
+        for j in range(len(self.schedule)):
+            counts = self.ages[j].sum(axis=0)
+            used = np.flatnonzero(counts.any(axis=0))
+            histograms.append(counts[:, :int(used[-1]) + 1 if used.size else 1])
+        return self.run_step, tuple(histograms)
+
+
 def _accumulators(groups: int, P: int, runs: int, steps: int, phases: int, N: int,
                   per_system: bool) -> Accumulators:
     return Accumulators(
@@ -471,7 +530,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                       rng: np.random.Generator, per_system: bool,
                       reset: str = "noise",
                       advance: Callable[[int], None] | None = None,
-                      detection: Any = None) -> Statistics:
+                      detection: Any = None, gusts: GustSchedule | None = None
+                      ) -> Statistics:
     """Run the kernels; ``rng`` is the generator the numpy engine hands to ``residuals``.
 
     The chunk streams are drawn from ``rng`` exactly as ``LinearFleet.residuals`` draws
@@ -480,7 +540,8 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     finish (the kernels then run in slices of steps; the numbers are the same). With
     ``detection`` (a :class:`~commsched.detection.DetectionRun`) the kernels advance one
     step per call and the run's windows, re-identifications and announcements are handled
-    between steps.
+    between steps. ``gusts`` (resolved) enter the residuals as in the numpy engine, and
+    the statistics then carry each run's mean at every step and the gusts' ages.
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -496,10 +557,13 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
               for _, parameters, factor, scale in entries]
     channel_at = {phase.start: phase for phase in channels}
     channel_kinds = [_channel_arrays(phase, N)[0] for phase in channels]
-    config = configuration(plan, phases, channel_kinds, n, detection is not None)
+    gusted = gusts is not None and len(gusts) > 0
+    config = configuration(plan, phases, channel_kinds, n, detection is not None, gusted)
     package = specialise.kernels(config)
     keys = np.ascontiguousarray(channel_context.keys, dtype=np.uint64)
-    memory = Memory(np.zeros((P, runs, N) if plan.tracks_age else (1, 1, 1), dtype=np.int64),
+    # The ages are tracked for the policies that rank by them, and for the gusts' records.
+    tracked = plan.tracks_age or gusted
+    memory = Memory(np.zeros((P, runs, N) if tracked else (1, 1, 1), dtype=np.int64),
                     plan.initial_score(runs, N) if plan.ranks_age else np.zeros((1, 1, 1)))
     state = State(np.zeros((P, runs, N, n)), np.zeros((P, runs, N)), rng_state)
     if layout.replicate_parallel:
@@ -553,10 +617,14 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
             np.empty((blocks, 8, n, n) if detecting else (1, 8, n, n)),
             np.empty((blocks, width) if plan.stages()["random_priority"] else (1, width)))
 
+    calls = _GustCalls(gusts, groups if layout.replicate_parallel else layout.system_blocks,
+                       P, runs, steps)
     channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
     no_detection = _no_detection() if detection is None else None
-    for j, (phase, start, stop) in enumerate(zip(phases, starts, stops, strict=True)):
+    for j, (phase, start, stop, entry) in enumerate(zip(phases, starts, stops, entries,
+                                                          strict=True)):
+        noise_mean = entry[1].mean
         if start in channel_at:
             entry = channel_at[start]
             previous = channel_kind
@@ -567,25 +635,29 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
         channel = ChannelStage(channel_kind, channel_params, medium, keys)
         options = Options(j, per_system, reset == "zero", channels_max)
         # With detection, one step per call: windows and models change between steps.
-        spans = [(start, stop)] if detection is None else [(k, k + 1)
-                                                           for k in range(start, stop)]
+        # Without, one call per stretch of steps inside a gust or outside every gust.
+        spans = calls.spans(start, stop) if detection is None else [
+            (k, k + 1) for k in range(start, stop)]
         for first, last in spans:
             if detection is not None:
                 detection.start_step(first)
             sensing = no_detection if detection is None else _detection_arrays(detection)
+            gust = calls.record(first, noise_mean)
             if layout.replicate_parallel:
                 _call(package.replicates.advance_replicates, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing), config, advance)
+                       *sensing, gust), config, advance)
             else:
                 _call(package.blocks.advance_blocks, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing, selection, sums, look_ahead, work), config, advance)
+                       *sensing, gust, selection, sums, look_ahead, work), config, advance)
             if detection is not None:
                 detection.finish_step(first)
     if not layout.replicate_parallel:
         _last_tally[0] = look_ahead.tally.copy()
-    return _statistics(accumulators, steps, per_system)
+    statistics = _statistics(accumulators, steps, per_system)
+    statistics.run_step_mean, statistics.gust_ages = calls.results()
+    return statistics
 
 
 def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
@@ -630,7 +702,7 @@ def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
     channel = ChannelStage(CHANNEL_IDEAL, np.zeros((5, 1)), np.zeros((1, 1), np.uint8),
                            np.zeros(3, np.uint64))
     bounds = [*phase_starts, steps]
-    sensing = _no_detection()
+    sensing = (*_no_detection(), _GustCalls(None, 1, 1, 1, 1).idle)
     for j, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         options = Options(j, False, reset == "zero", plan.channels_max)
         _call(package.replicates.advance_replicates, start, stop,

@@ -300,6 +300,27 @@ class Detection(NamedTuple):
     events: np.ndarray
 
 
+class Gusts(NamedTuple):
+    """The gusts' stage of a kernel call (dummies unless the configuration has gusts;
+    :mod:`commsched.systems.gusts`). A call's steps lie all in one gust or outside every
+    gust: the driver cuts the phases at the gusts' edges."""
+
+    #: Whether a gust is in force over the call's steps.
+    active: bool
+    #: (R, N) bool, read-only: the systems the gust hits in each run.
+    hit: np.ndarray
+    #: The factor ``g = sqrt(scale)`` on a hit system's residual.
+    gain: float
+    #: (1 or N, n), read-only: what is added to a hit system's residual, where ``shifted``.
+    offset: np.ndarray
+    shifted: bool
+    #: (slots, P, T + 1) int64: the gust's system-steps by age before the step's message,
+    #: one histogram per group of runs (small fleets) or block of systems (large ones).
+    ages: np.ndarray
+    #: (P, R, T): each run's mean over systems at every step.
+    run_step: np.ndarray
+
+
 class Decision(NamedTuple):
     """What a policy's shape decided for one run at one step (made inside the kernels)."""
 

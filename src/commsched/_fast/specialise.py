@@ -73,6 +73,9 @@ class Configuration(NamedTuple):
     lossy: bool = False
     #: Some policy detects changes.
     detecting: bool = False
+    #: The simulation has gusts (their residuals' stage; the ages and each run's mean
+    #: at every step are kept).
+    gusts: bool = False
 
     @property
     def key(self) -> str:

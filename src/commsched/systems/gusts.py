@@ -211,21 +211,27 @@ class GustSchedule:
         index = self.active(step)
         if index < 0:
             return residual
-        gust = self.gusts[index]
         hit = self.disturbed[index]
-        gain = np.sqrt(gust.scale)
+        gain, offset = self.terms(index, plant.parameters(step).mean)
         values = residual[hit]
         values *= gain
-        offset = np.zeros(residual.shape[1:])
-        mean = plant.parameters(step).mean
+        if offset is not None:
+            values += np.broadcast_to(offset, residual.shape)[hit]
+        residual[hit] = values
+        return residual
+
+    def terms(self, index: int, mean: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """Gust ``index``'s gain ``g`` and offset ``c`` (N, n) on a hit system's residual,
+        given the model's noise mean ``mu`` (broadcast to (N, n)); None for a zero offset.
+        Every engine applies a gust with these numbers."""
+        gust = self.gusts[index]
+        gain = float(np.sqrt(gust.scale))
+        offset = np.zeros((self.disturbed.shape[2], np.shape(mean)[-1]))
         if gain != 1.0 and np.any(mean):
             offset += (1.0 - gain) * mean
         if gust.mean is not None:
             offset += gust.mean
-        if np.any(offset):
-            values += np.broadcast_to(offset, residual.shape)[hit]
-        residual[hit] = values
-        return residual
+        return gain, offset if np.any(offset) else None
 
     def apply_force(self, step: int, force: np.ndarray) -> np.ndarray:
         """An input force of ``step`` (runs, N) with the gust in force applied: on the hit
@@ -392,7 +398,7 @@ def schedule_expectation_under_gusts(plant: Plant, table, steps: int,
         A = params.A_per_system
         Sigma = np.array(params.covariance)
         mu = np.array(params.mean)
-        for index, gust in enumerate(gusts):
+        for gust in gusts:
             if gust.step <= k < gust.stop:
                 hit = list(gust.systems)
                 Sigma[hit] *= gust.scale

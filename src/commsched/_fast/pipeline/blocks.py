@@ -33,20 +33,21 @@ from commsched._fast.stages import add_counts, contend, cyclic_decision
 from .flags import (
     CYCLIC,
     DETECTING,
+    GUSTS,
     LOOK_AHEAD,
     RANDOM_ACCESS,
     RANDOM_PRIORITY,
     SCORED,
     TOP_K,
 )
-from .noise import draw_residuals
+from .noise import apply_gust, draw_residuals
 from .sweep import after_policies, sweep
 
 
 @njit(cache=True)
 def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, accumulators,
-                   options, detection, estimation, sensors, selection, sums, look_ahead,
-                   work):
+                   options, detection, estimation, sensors, gusts, selection, sums,
+                   look_ahead, work):
     """Advance steps ``first .. stop - 1`` of one phase; chunks are blocks of one run.
 
     Arguments as for :func:`.replicates.advance_replicates`, with ``cut`` the blocks
@@ -58,7 +59,8 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
     costs no pass of its own (:func:`commsched._fast.selection.fused_select`;
     :func:`commsched._fast.selection.thresholds` where the window missed) and a
     random-access step no counting pass (:func:`_contention_blocks` where it was not
-    counted). ``work`` holds each block's work arrays (:class:`.records.BlockWork`).
+    counted). ``work`` holds each block's work arrays (:class:`.records.BlockWork`); the
+    gust's histogram of ages has a slot per block.
     """
     error, squared = state.error, state.squared
     policies, runs, systems, n = error.shape
@@ -140,9 +142,9 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
                     count_next[p, r] = k + 1 < steps and \
                         plan[rows[p, r], k + 1, PLAN_SHAPE] == SHAPE_RANDOM_ACCESS
         _update_blocks(k, phase, schedule, channel, memory, cut, state, accumulators,
-                       options, detection, estimation, sensors, selection, sums, look_ahead,
-                       count_next, stale, work)
-        _reduce_blocks(k, options.phase, sums, accumulators, systems)
+                       options, detection, estimation, sensors, gusts, selection, sums,
+                       look_ahead, count_next, stale, work)
+        _reduce_blocks(k, options.phase, sums, accumulators, systems, gusts)
         if TOP_K:
             for p in range(policies):
                 for r in range(runs):
@@ -163,21 +165,21 @@ def advance_blocks(first, stop, phase, schedule, channel, memory, cut, state, ac
 
 @njit(parallel=True)
 def _update_blocks(k, phase, schedule, channel, memory, cut, state, accumulators, options,
-                   detection, estimation, sensors, selection, sums, look_ahead, count_next,
-                   stale, work):
+                   detection, estimation, sensors, gusts, selection, sums, look_ahead,
+                   count_next, stale, work):
     """The fused pass of step ``k`` over every block of every run (parallel over blocks)."""
     for b in prange(cut.system_edges.shape[0] - 1):
         # numba types a prange index as uint64 in the parallel region and as int64
         # outside it: one type, or the function called is compiled twice.
-        _block(np.int64(b), k, phase, schedule, channel, memory, cut, state, accumulators, options,
-               detection, estimation, sensors, selection, sums, look_ahead, count_next,
-               stale, work)
+        _block(np.int64(b), k, phase, schedule, channel, memory, cut, state, accumulators,
+               options, detection, estimation, sensors, gusts, selection, sums, look_ahead,
+               count_next, stale, work)
 
 
 @njit
 def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, options,
-           detection, estimation, sensors, selection, sums, look_ahead, count_next, stale,
-           work):
+           detection, estimation, sensors, gusts, selection, sums, look_ahead, count_next,
+           stale, work):
     """Step ``k`` of block ``b`` in every run and policy.
 
     Besides the step itself it prepares step ``k + 1`` (:func:`.sweep.look_ahead`): for
@@ -210,6 +212,8 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
         state_words = draw_residuals(s0, s1, buffer, z, phase, 0, rng_state[c, 0],
                                      rng_state[c, 1], rng_state[c, 2], rng_state[c, 3])
         rng_state[c, 0], rng_state[c, 1], rng_state[c, 2], rng_state[c, 3] = state_words
+        if GUSTS:
+            apply_gust(s0, s1, r, buffer, gusts)
         if RANDOM_PRIORITY:
             keyed = False
             for p in range(policies):
@@ -257,7 +261,7 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
                 p, r, s0, s1, k, A, buffer, state, decision, ahead, schedule, channel,
                 memory, accumulators, 0, options, x, sums.counts[p, r], fused,
                 selection.candidates, sums.channel_counts[b, p, r], look_ahead.choice,
-                detection, estimation, correction, LOOK_AHEAD)
+                detection, estimation, correction, LOOK_AHEAD, gusts, b)
             sums.cost[b, p, r] = total
             sums.sent[b, p, r] = sent
             sums.got[b, p, r] = got
@@ -309,7 +313,7 @@ def _sum_counts(which, channels, channel_counts, counts):
 
 
 @njit
-def _reduce_blocks(k, phase, sums, accumulators, systems):
+def _reduce_blocks(k, phase, sums, accumulators, systems, gusts):
     """Per-run statistics of step ``k`` from the blocks' partial sums, in block order."""
     blocks, policies, runs = sums.cost.shape
     for p in range(policies):
@@ -324,6 +328,8 @@ def _reduce_blocks(k, phase, sums, accumulators, systems):
                 got += sums.got[b, p, r]
                 hit += sums.hit[b, p, r]
             run_mean = total / systems
+            if GUSTS:
+                gusts.run_step[p, r, k] = run_mean
             accumulators.step_sum[0, p, k] += run_mean
             accumulators.step_sum_sq[0, p, k] += run_mean * run_mean
             accumulators.phase_run[p, r, phase] += run_mean

@@ -28,6 +28,8 @@ RANDOM_ACCESS = True
 LOSSY = True
 #: Some policy detects changes (announcements, estimators' own models, the detectors).
 DETECTING = True
+#: The simulation has gusts (their residuals' stage, the ages and per-run records).
+GUSTS = True
 
 # Stages that go with another (commsched._fast.specialise.Configuration says why).
 NOISE_FULL = NOISE_MEAN = GIVEN_NOISE = NOISE_GENERAL

@@ -1,4 +1,5 @@
-"""The residuals of one step: drawn once per run and applied to every policy.
+"""The residuals of one step: drawn once per run, disturbed by a gust, and applied to
+every policy.
 
 A stage of the template of its own, not of :mod:`commsched._fast.stages`: it reads the
 configuration's flags as constants, so numba drops the noise cases a configuration does
@@ -13,7 +14,7 @@ from numba import njit
 from commsched._fast.rng import normal, normal4
 from commsched._fast.stages import matrix4
 
-from .flags import NOISE_FULL, NOISE_MEAN, STATE_DIM_4
+from .flags import GUSTS, NOISE_FULL, NOISE_MEAN, STATE_DIM_4
 
 
 @njit(inline="always")
@@ -78,3 +79,25 @@ def draw_residuals(lo, hi, buffer, z, phase, m, a, b, c, counter):
             for j in range(n):
                 buffer[j, i - lo] += mean[i, j]
     return a, b, c, counter
+
+
+@njit(inline="always")
+def apply_gust(lo, hi, r, buffer, gusts):
+    """The gust in force on the residuals of systems ``lo .. hi - 1`` of run ``r`` in
+    ``buffer`` (as :func:`draw_residuals` left them): ``w' = g w + c`` on the hit systems,
+    the multiply and the add rounded apart, as numpy's :meth:`GustSchedule.apply
+    <commsched.systems.gusts.GustSchedule.apply>` does."""
+    if not (GUSTS and gusts.active):
+        return
+    n = buffer.shape[0]
+    hit = gusts.hit[r]
+    gain, offset, shifted = gusts.gain, gusts.offset, gusts.shifted
+    alike = offset.shape[0] == 1
+    for i in range(lo, hi):
+        if hit[i]:
+            for j in range(n):
+                buffer[j, i - lo] *= gain
+            if shifted:
+                o = 0 if alike else i
+                for j in range(n):
+                    buffer[j, i - lo] += offset[o, j]

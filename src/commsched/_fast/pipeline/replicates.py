@@ -30,18 +30,19 @@ from commsched._fast.stages import contend, copy_residuals, cyclic_decision
 from .flags import (
     CYCLIC,
     GIVEN_NOISE,
+    GUSTS,
     RANDOM_ACCESS,
     RANDOM_PRIORITY,
     SCORED,
     TOP_K,
 )
-from .noise import draw_residuals
+from .noise import apply_gust, draw_residuals
 from .sweep import after_policies, sweep
 
 
 @njit(parallel=True, cache=True)
 def advance_replicates(first, stop, phase, schedule, channel, memory, cut, state,
-                       accumulators, options, detection, estimation, sensors):
+                       accumulators, options, detection, estimation, sensors, gusts):
     """Advance steps ``first .. stop - 1`` of one phase; chunks hold whole runs.
 
     Parameters
@@ -64,17 +65,19 @@ def advance_replicates(first, stop, phase, schedule, channel, memory, cut, state
     options : Options
     detection, estimation, sensors : Detection, Estimation, Sensors
         Change detection's arrays (dummies unless the configuration detects).
+    gusts : Gusts
+        The gust in force over the steps (dummies unless the configuration has gusts).
     """
     for g in prange(cut.group_edges.shape[0] - 1):
         # numba types a prange index as uint64 in the parallel region and as int64
         # outside it: one type, or the function called is compiled twice.
-        _group(np.int64(g), first, stop, phase, schedule, channel, memory, cut, state, accumulators,
-               options, detection, estimation, sensors)
+        _group(np.int64(g), first, stop, phase, schedule, channel, memory, cut, state,
+               accumulators, options, detection, estimation, sensors, gusts)
 
 
 @njit
 def _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumulators,
-           options, detection, estimation, sensors):
+           options, detection, estimation, sensors, gusts):
     """The chunks of group ``g`` (a function of its own: records are read here, outside
     the parallel loop, where numba keeps every write to their arrays)."""
     error, squared, rng_state = state.error, state.squared, state.rng_state
@@ -130,6 +133,8 @@ def _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumul
                 else:
                     sa, sb, sc, sw = draw_residuals(0, systems, buffer, z, phase, m, sa, sb,
                                                     sc, sw)
+                if GUSTS:
+                    apply_gust(0, systems, r, buffer, gusts)
                 if RANDOM_PRIORITY:
                     keyed = False
                     for p in range(policies):
@@ -167,8 +172,10 @@ def _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumul
                         p, r, 0, systems, k, A, buffer, state, decision, ahead, schedule,
                         channel, memory, accumulators, g, options, x, channel_count,
                         no_fused, no_candidates, no_counts, no_choice, detection, estimation,
-                        correction, False)
+                        correction, False, gusts, g)
                     run_mean = total / systems
+                    if GUSTS:
+                        gusts.run_step[p, r, k] = run_mean
                     step_sum[g, p, k] += run_mean
                     step_sum_sq[g, p, k] += run_mean * run_mean
                     transmit_count[g, p, k] += sent

@@ -51,6 +51,7 @@ from commsched._fast.stages import (
 from .flags import (
     AGES,
     DETECTING,
+    GUSTS,
     INDEPENDENT_LOSS,
     LOSSY,
     MARKOV_LOSS,
@@ -66,7 +67,7 @@ from .flags import (
 @njit(inline="always")
 def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel, memory,
           accumulators, g, options, x, counts, fused, candidates, next_counts, choice,
-          detection, estimation, correction, blocks):
+          detection, estimation, correction, blocks, gusts, histogram):
     """The pipeline of policy ``p`` on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     ``decision`` (:class:`commsched._fast.records.Decision`) is what the policy's shape
@@ -79,7 +80,9 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
     new value relative to the top-K's look-ahead window and the next step's random-access
     messages per channel, saturating at 2). Returns the sum of the recorded costs (left to right),
     the transmissions, the deliveries, the collisions, and the look-ahead counts (NaN,
-    above the window, inside it).
+    above the window, inside it). ``gusts`` (:class:`commsched._fast.records.Gusts`)
+    counts the ages during a gust into its histogram ``histogram`` (the group's or the
+    block's).
     """
     error, squared = state.error, state.squared
     runs, systems = squared.shape[1], squared.shape[2]
@@ -147,7 +150,10 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
         carries_state = delivered
         if DETECTING:
             carries_state = consume_announcement(p, r, i, delivered, pending)
-        if AGES:
+        if GUSTS and gusts.active:
+            # The gust's staleness: its system-steps by age before the step's message.
+            gusts.ages[histogram, p, age[p, r, i]] += 1
+        if AGES or GUSTS:
             remember(p, r, i, carries_state, age, score, next_score, ahead.index, lookup)
         total += s
         sent += transmit
