@@ -57,36 +57,14 @@ def copy_residuals(given, source, k, run, lo, hi, buffer):
 
 # -- reset and propagate -------------------------------------------------------------------
 
-@njit
-def advance(error, p, r, i, A, a, buffer, row, delivered, reset_zero, x):
-    """Advance ``error[p, r, i]`` with ``A[a]`` and residual ``buffer[:, row]``; return the
-    new squared norm."""
-    n = error.shape[3]
-    if delivered:
-        # A (0) + w is w exactly: the reset error is the residual; or zero.
-        for j in range(n):
-            error[p, r, i, j] = 0.0 if reset_zero else buffer[j, row]
-    else:
-        for j in range(n):
-            acc = A[a, j, 0] * error[p, r, i, 0]
-            for q in range(1, n):
-                acc += A[a, j, q] * error[p, r, i, q]
-            x[j] = acc + buffer[j, row]
-        for j in range(n):
-            error[p, r, i, j] = x[j]
-    squared = error[p, r, i, 0] * error[p, r, i, 0]
-    for j in range(1, n):
-        squared += error[p, r, i, j] * error[p, r, i, j]
-    return squared
-
-
 # The state dimension of the paper's systems (and of a cart-pole) is 4: a path with the
-# matrix and the vectors in registers, about twice as fast as the loops above, and the very
-# same operations in the same order.
+# matrix and the vectors in registers, about twice as fast as the sweep's loops over any n,
+# and the very same operations in the same order.
 
 @njit(inline="always")
 def propagate4(M, e0, e1, e2, e3, b0, b1, b2, b3, delivered, reset_zero, blend):
-    """:func:`advance` for ``n = 4`` on values in registers: the error ``e``, the residual
+    """The reset and propagation of one system for ``n = 4`` on values in registers (the
+    sweep writes out the loops of any ``n``): the error ``e``, the residual
     ``b``, ``A`` as :func:`matrix4`'s ``M``; returns the new error. ``blend`` computes the
     prediction for every system and selects (no branch): for deliveries scattered at
     random, such as a top-K's.
@@ -135,20 +113,10 @@ def cyclic_decision(k, index, lo, schedule):
     return RANGES, 0, row_stop, walk
 
 
-@njit
-def walk_ranges(i, cursor, high, range_low, range_high):
-    """A cyclic row of several ranges: whether system ``i`` is in one, walking ``cursor``
-    on from the range it stood at (a call of its own: it reads arrays, see
-    :func:`propagate4`)."""
-    while cursor < high and i >= range_high[cursor]:
-        cursor += 1
-    return cursor < high and i >= range_low[cursor], cursor
-
-
 @njit(inline="always")
 def holds_slot(mode, i, low, high, v, threshold, quota, cursor, top_k):
     """Whether system ``i`` holds a slot under a window, a threshold or everyone (a row of
-    several ranges: :func:`walk_ranges`); returns ``(slot, cursor)``, ``cursor`` counting
+    several ranges: walked in the sweep); returns ``(slot, cursor)``, ``cursor`` counting
     the ties taken so far. ``top_k``: whether the configuration has top-K shapes."""
     if mode == WINDOW:
         return low <= i < high, cursor
@@ -160,10 +128,9 @@ def holds_slot(mode, i, low, high, v, threshold, quota, cursor, top_k):
 
 
 @njit
-def remember(p, r, i, delivered, age, score, next_score, next_index, lookup):
-    """Age after the step's delivery, and the score the next step ranks by."""
-    a = 1 if delivered else age[p, r, i] + 1
-    age[p, r, i] = a
+def remember_score(p, r, i, a, score, next_score, next_index, lookup):
+    """The score the next step ranks by, of a system of age ``a`` after the step's
+    delivery, where that score follows the age (``SCORE_AGE`` or ``SCORE_LOOKUP``)."""
     if next_score == SCORE_AGE:
         score[p, r, i] = float(a)
     elif next_score == SCORE_LOOKUP:

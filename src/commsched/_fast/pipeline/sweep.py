@@ -23,6 +23,8 @@ from commsched._fast.codes import (
     CHANNEL_MARKOV,
     CONTEND,
     RANGES as RANGES_MODE,
+    SCORE_AGE,
+    SCORE_LOOKUP,
     SCORE_RANDOM,
     SCORE_SQUARED,
     THRESHOLD,
@@ -37,15 +39,13 @@ from commsched._fast.detection import (
 from commsched._fast.selection import FUSED_FIELDS, SPARE_SLOTS, WINDOW_BUCKETS, window_bucket
 from commsched._fast.stages import (
     access,
-    advance,
     delivered_by,
     holds_slot,
     matrix4,
     move_medium,
     priority_key,
     propagate4,
-    remember,
-    walk_ranges,
+    remember_score,
 )
 
 from .flags import (
@@ -137,31 +137,41 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
             if SCORED and ranking:
                 v = score[p, r, i]
             if RANGES and mode == RANGES_MODE:
-                slot, cursor = walk_ranges(i, cursor, high, range_low, range_high)
+                # Whether system i is in one of the row's ranges, walking the cursor on
+                # from the range it stood at.
+                while cursor < high and i >= range_high[cursor]:
+                    cursor += 1
+                slot = cursor < high and i >= range_low[cursor]
             else:
                 slot, cursor = holds_slot(mode, i, low, high, v, threshold, quota, cursor,
                                           TOP_K)
             transmit = slot & (s >= delta)
         delivered = transmit and not collided
-        if LOSSY:
+        # The calls below happen only where they can change something: a call per
+        # system, with its arrays, costs more than the stage's own work.
+        if LOSSY and delivered:
             delivered = delivered_by(delivered, channel, k, r, i, runs, systems,
                                      INDEPENDENT_LOSS, MARKOV_LOSS)
         # A delivered message that carries part of an announced model resets nothing.
         carries_state = delivered
-        if DETECTING:
+        if DETECTING and delivered and pending[p, r, i] != 0:
             carries_state = consume_announcement(p, r, i, delivered, pending)
         if GUSTS and gusts.active:
             # The gust's staleness: its system-steps by age before the step's message.
             gusts.ages[histogram, p, age[p, r, i]] += 1
         if AGES or GUSTS:
-            remember(p, r, i, carries_state, age, score, next_score, ahead.index, lookup)
+            # The age after the step's delivery, and the score that follows it.
+            a = 1 if carries_state else age[p, r, i] + 1
+            age[p, r, i] = a
+            if AGES and (next_score == SCORE_AGE or next_score == SCORE_LOOKUP):
+                remember_score(p, r, i, a, score, next_score, ahead.index, lookup)
         total += s
         sent += transmit
         got += delivered
         hit += collided
         # 5. Reset and propagate.
         corrected = False
-        if DETECTING:
+        if DETECTING and est_flag[p, r, i]:
             corrected = estimator_correction(p, r, i, error, carries_state, reset_zero, A,
                                              0 if shared else i, est_model, est_flag,
                                              est_pool, est_A0, est_states, correction)
@@ -178,8 +188,24 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
             error[p, r, i, 3] = x3
             s = x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
         else:
-            s = advance(error, p, r, i, A, 0 if shared else i, buffer, i - lo, carries_state,
-                        reset_zero, x)
+            # Any n, written out here (a call per system costs more than the update).
+            n = error.shape[3]
+            if carries_state:
+                # A (0) + w is w exactly: the reset error is the residual; or zero.
+                for j in range(n):
+                    error[p, r, i, j] = 0.0 if reset_zero else buffer[j, i - lo]
+            else:
+                a = 0 if shared else i
+                for j in range(n):
+                    acc = A[a, j, 0] * error[p, r, i, 0]
+                    for q in range(1, n):
+                        acc += A[a, j, q] * error[p, r, i, q]
+                    x[j] = acc + buffer[j, i - lo]
+                for j in range(n):
+                    error[p, r, i, j] = x[j]
+            s = error[p, r, i, 0] * error[p, r, i, 0]
+            for j in range(1, n):
+                s += error[p, r, i, j] * error[p, r, i, j]
         if DETECTING and corrected:
             s = apply_correction(p, r, i, error, correction)
         squared[p, r, i] = s
