@@ -11,6 +11,7 @@ from commsched.cli import main
 from commsched.criteria import periodic_gust_exact
 from commsched.experiments import Scenario
 from commsched.experiments.robustness import breadth_index
+from commsched.resources import estimate
 from commsched.systems.gusts import Gust, check_gusts, disturbance_order
 
 
@@ -183,6 +184,19 @@ def test_scenario_gust_tables_are_checked_and_run():
         Scenario.from_dict(_scenario(gust=[{"step": 1, "duration": 2, "size": 3}]))
     with pytest.raises(ConfigError, match=r"gust\[0\].count: expected an integer <= 8"):
         Scenario.from_dict(_scenario(gust=[{"step": 1, "duration": 2, "count": 9}]))
+
+
+@needs_numba
+def test_resource_estimate_counts_the_gusts_records_on_the_engine_that_runs_them(
+        monkeypatch):
+    monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
+    data = _scenario(gust=[{"step": 10, "duration": 5, "scale": 10, "count": 3}])
+    data["scenario"].update(systems=5000, runs=8)      # 3.2e6 system-steps
+    data["network"].update(slots_periodic=1000, slots_predictive=500)
+    result = estimate(Scenario.from_dict(data))
+    assert result.engine == "numba"
+    # Each run's mean at every step and the ages, per policy: 8 P R (T + N) bytes.
+    assert result.parts["of which gusts"] == 8 * 2 * 8 * (40 + 5000)
 
 
 def test_round_robin_exact_error_under_a_gust_matches_simulation():

@@ -286,13 +286,11 @@ def _linear(scenario: Any) -> bool:
 def _engine(scenario: Any, traces: bool, policies: Any = (), system_steps: int | None = None
             ) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
-    numba, with ``COMMSCHED_BACKEND=numpy``, with gusts, with a policy that reacts to
+    numba, with ``COMMSCHED_BACKEND=numpy``, with a policy that reacts to
     re-identified models between steps (the compiled engine refuses those), and for a run
     of fewer than :data:`~commsched.pipeline.AUTO_COMPILED_MIN` ``system_steps``."""
 
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
-        return "numpy"
-    if getattr(scenario, "gust", ()):
         return "numpy"
     if numpy_forced():
         return "numpy"
@@ -480,6 +478,10 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     detection_bytes = (_detection_bytes(scenario, engine, P, R, N, n)
                        if simulation and detecting else 0)
     main_state += detection_bytes
+    # With gusts, both engines keep each run's mean at every step and the ages.
+    gusts = len(getattr(scenario, "gust", ()) or ()) if simulation else 0
+    gust_bytes = 8 * P * R * (T + N) if gusts else 0
+    main_state += gust_bytes
     saved = 0
     if files and simulation:
         saved = 8 * P * phases * N * 2           # the result's per-system phase means
@@ -491,6 +493,7 @@ def estimate(scenario: Any, *, runs: int | None = None, per_system: bool | None 
     base = max(BASE_BYTES, _resident())
     parts = {"interpreter": base, "plant": plant, "simulation": main_state,
              **({"of which detection": detection_bytes} if detection_bytes else {}),
+             **({"of which gusts": gust_bytes} if gust_bytes else {}),
              "per-system statistics": per_system_bytes, "criterion": criterion_peak,
              "bounds": bounds_bytes, "files": saved, "report": report_bytes}
     memory = base + plant + max(criterion_peak, main_state + per_system_bytes + saved,
