@@ -114,8 +114,10 @@ def test_draws_are_common_to_every_policy_and_the_engines_agree(systems):
             np.testing.assert_array_equal(fast.system_mean, reference.system_mean)
         np.testing.assert_array_equal(fast.transmissions[0], fast.transmissions[2])
         np.testing.assert_array_equal(fast.mean[0], fast.mean[2])
-        alone = cs.simulate(fleet, policies[:1], backend="numba", **options)
-        np.testing.assert_array_equal(alone.mean[0], fast.mean[0])
+        # Alone, on the reference engine (the compiled one gives its decisions, above).
+        alone = cs.simulate(fleet, policies[:1], backend="numpy", **options)
+        np.testing.assert_array_equal(alone.transmissions[0], fast.transmissions[0])
+        np.testing.assert_array_equal(alone.mean[0], reference.mean[0])
 
 
 def test_it_serves_the_large_errors_more_often_than_their_share():
