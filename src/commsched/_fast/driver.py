@@ -432,6 +432,13 @@ def _detection_arrays(detection: Any) -> tuple[Detection, Estimation, Sensors]:
                       detection.window_sums, detection.events), estimation, sensors)
 
 
+def _no_gusts() -> Gusts:
+    """A dummy of the gusts' record, for a run without them."""
+    return Gusts(False, _read_only(np.zeros((1, 1), dtype=np.bool_)), 1.0,
+                 _read_only(np.zeros((1, 1))), False, np.zeros((1, 1, 1), dtype=np.int64),
+                 np.zeros((1, 1, 1)))
+
+
 class _GustCalls:
     """The gusts of a simulation as the kernels take them: the phases' steps cut at the
     gusts' edges, a :class:`~commsched._fast.records.Gusts` record per call, and what the
@@ -439,18 +446,19 @@ class _GustCalls:
 
     def __init__(self, schedule: GustSchedule | None, slots: int, policies: int, runs: int,
                  steps: int) -> None:
-        self.schedule = schedule
-        present = schedule is not None and len(schedule) > 0
-        count = len(schedule) if present else 0
-        self.run_step = np.zeros((policies, runs, steps) if present else (1, 1, 1))
-        # Ages before a step's message are at most its index: T + 1 columns hold them all.
-        self.ages = np.zeros((max(count, 1), slots if present else 1,
-                              policies if present else 1, steps + 1 if present else 1),
-                             dtype=np.int64)
-        self.edges = sorted({edge for gust in (schedule.gusts if present else ())
+        self.schedule = schedule if schedule is not None and len(schedule) else None
+        self.idle = _no_gusts()
+        self.edges: list[int] = []
+        if self.schedule is None:
+            return
+        self.edges = sorted({edge for gust in self.schedule.gusts
                              for edge in (gust.step, gust.stop)})
-        self.idle = Gusts(False, _read_only(np.zeros((1, 1), dtype=np.bool_)), 1.0,
-                           _read_only(np.zeros((1, 1))), False, self.ages[0], self.run_step)
+        # Ages before a step's message are at most its index: T + 1 columns hold them all.
+        self.ages = np.zeros((len(self.schedule), slots, policies, steps + 1),
+                             dtype=np.int64)
+        # Each run's mean is kept at every step, inside the gusts or not.
+        self.idle = self.idle._replace(ages=self.ages[0],
+                                       run_step=np.zeros((policies, runs, steps)))
 
     def spans(self, start: int, stop: int) -> list[tuple[int, int]]:
         """Steps ``start .. stop - 1`` cut where a gust starts or ends."""
@@ -460,9 +468,7 @@ class _GustCalls:
     def record(self, step: int, mean: np.ndarray) -> Gusts:
         """The record of a call whose steps start at ``step``, given the phase's noise
         mean (N, n)."""
-        if self.schedule is None:
-            return self.idle
-        index = self.schedule.active(step)
+        index = -1 if self.schedule is None else self.schedule.active(step)
         if index < 0:
             return self.idle
         gain, offset = self.schedule.terms(index, mean)
@@ -471,21 +477,20 @@ class _GustCalls:
             offset = np.zeros((1, 1))
         elif is_uniform(offset):
             offset = offset[:1]
-        return Gusts(True, _read_only(self.schedule.disturbed[index]), gain,
-                     _read_only(np.ascontiguousarray(offset)), shifted, self.ages[index],
-                     self.run_step)
+        return self.idle._replace(active=True, hit=_read_only(self.schedule.disturbed[index]),
+                                  gain=gain, offset=_read_only(np.ascontiguousarray(offset)),
+                                  shifted=shifted, ages=self.ages[index])
 
     def results(self) -> tuple[np.ndarray | None, tuple[np.ndarray, ...] | None]:
         """Each run's mean at every step and, per gust, its histogram of ages (slots
         summed, trailing empty ages dropped: the numpy engine's widths)."""
-        if self.schedule is None or not len(self.schedule):
+        if self.schedule is None:
             return None, None
         histograms = []
-        for j in range(len(self.schedule)):
-            counts = self.ages[j].sum(axis=0)
+        for counts in self.ages.sum(axis=1):
             used = np.flatnonzero(counts.any(axis=0))
             histograms.append(counts[:, :int(used[-1]) + 1 if used.size else 1])
-        return self.run_step, tuple(histograms)
+        return self.idle.run_step, tuple(histograms)
 
 
 def _accumulators(groups: int, P: int, runs: int, steps: int, phases: int, N: int,
@@ -622,9 +627,9 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
     no_detection = _no_detection() if detection is None else None
-    for j, (phase, start, stop, entry) in enumerate(zip(phases, starts, stops, entries,
-                                                          strict=True)):
-        noise_mean = entry[1].mean
+    noise_means = [parameters.mean for _, parameters, _, _ in entries]
+    for j, (phase, start, stop, noise_mean) in enumerate(zip(phases, starts, stops,
+                                                               noise_means, strict=True)):
         if start in channel_at:
             entry = channel_at[start]
             previous = channel_kind
@@ -702,7 +707,7 @@ def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
     channel = ChannelStage(CHANNEL_IDEAL, np.zeros((5, 1)), np.zeros((1, 1), np.uint8),
                            np.zeros(3, np.uint64))
     bounds = [*phase_starts, steps]
-    sensing = (*_no_detection(), _GustCalls(None, 1, 1, 1, 1).idle)
+    sensing = (*_no_detection(), _no_gusts())
     for j, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:])):
         options = Options(j, False, reset == "zero", plan.channels_max)
         _call(package.replicates.advance_replicates, start, stop,
