@@ -51,6 +51,7 @@ def assert_detecting_engines_agree(plant, policies, settings, **options):
     np.testing.assert_allclose(compiled.phase_run_mean, reference.phase_run_mean,
                                rtol=1e-12, atol=0)
     assert compiled.detection == reference.detection
+    assert compiled.policy_details == reference.policy_details
     block = reference.detection[policies[1].name]
     assert block["alarms"] > 0 and block["reidentifications"] > 0
     return compiled

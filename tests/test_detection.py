@@ -245,13 +245,17 @@ def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
     if case == "zero reset":
         extra["reset"] = "zero"
     N = plant.systems
+    # The adaptive policy moves each run to its candidate's plan row between steps.
     policies = [cs.RoundRobin(N // 4, 0.01), detected(cs.RoundRobin(N // 4, 0.01)),
                 detected(cs.Predictive(N // 6, 0.01)),
                 detected(cs.make_policy("aloha", slots_periodic=N // 4, slots_predictive=1,
-                                        delta=0.01))]
+                                        delta=0.01)),
+                cs.Adaptive(N // 4, N // 8, 0.01, changes="detected", runs=2, horizon=20)]
     settings = DetectionSettings(window=10, refine_window=30, false_alarm_rate=1e-2)
-    assert_detecting_engines_agree(plant, policies, settings, runs=runs, steps=steps, seed=4,
-                                   **extra)
+    compiled = assert_detecting_engines_agree(plant, policies, settings, runs=runs,
+                                              steps=steps, seed=4, **extra)
+    adaptive = compiled.policy_details[-1]
+    assert adaptive["switches"] > 0 and adaptive["predictive_share"]["first_step"] == 0.0
 
 
 def test_detection_does_not_change_the_policies_that_know_the_changes():
@@ -277,7 +281,7 @@ def test_adaptive_with_detected_changes_decides_per_run_after_re_identification(
         "adaptive-bound-detected"
     result = cs.simulate(fleet, [oracle, policy], runs=20, steps=160, seed=3,
                          detection=DetectionSettings(window=10))
-    assert result.engine == "numpy" and "re-identified" in result.engine_note
+    assert "re-identified" not in (result.engine_note or "")     # either engine runs it
     details = result.policy_details[1]
     share = np.array(details["predictive_share_per_step"])
     oracle_choices = {d["step"]: d["choice"] for d in result.policy_details[0]["decisions"]}
@@ -309,7 +313,8 @@ def test_a_detecting_scheduler_recomputes_its_shape_from_the_announced_models_on
     result = cs.simulate(fleet, [known, policy], runs=8, steps=200, seed=3,
                          detection=DetectionSettings(window=10, provisional=False),
                          traces=True)
-    assert "re-identified" in cs.simulate(fleet, [policy], runs=2, steps=50).engine_note
+    assert "in Python between steps" in cs.simulate(fleet, [policy], runs=2,
+                                                    steps=50).engine_note
     system9 = result.transmit[:, :, :, 9]
     assert system9[0, :, 40:50].mean() == 1.0
     assert system9[1, :, 40:50].mean() == pytest.approx(0.3, abs=0.1)   # 3 of 10 slots

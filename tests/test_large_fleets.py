@@ -319,11 +319,14 @@ def test_the_estimate_covers_what_the_simulation_allocates(changes):
 
 @pytest.mark.parametrize("policy, engine", [
     ({"kind": "predictive", "changes": "detected"}, "numba"),
-    ({"kind": "adaptive", "changes": "detected"}, "numpy"),
+    ({"kind": "adaptive", "changes": "detected"}, "numba"),
+    ({"kind": "adaptive", "changes": "detected", "candidates": ["max-age", "predictive"]},
+     "numpy"),
     ({"kind": "whittle", "changes": "detected"}, "numpy"),
 ])
 def test_the_estimate_takes_the_engine_the_policies_run_on(policy, engine, monkeypatch):
-    # Policies that react to re-identified models run on the numpy engine, at its rate.
+    # Policies that react to re-identified models in Python run on the numpy engine, at its
+    # rate; the adaptive policy switching runs between its default candidates does not.
     from commsched._fast import driver
     from commsched.experiments import Scenario
     if not driver.available():

@@ -37,7 +37,7 @@ from .experiments.config import GaussianNoise, MatricesDynamics, RandomUniformDy
 from .experiments.scenario import build_policies
 from .pipeline import compiled_pays_off
 from .policies.adaptive import Adaptive
-from .policies.base import detects_changes, reacts_to_models
+from .policies.base import detects_changes, reacts_in_python
 
 __all__ = ["Estimate", "ResourceError", "available_memory", "check", "estimate",
            "format_bytes", "measured_rate", "rate_key", "record_rate"]
@@ -287,14 +287,15 @@ def _engine(scenario: Any, traces: bool, policies: Any = (), system_steps: int |
             ) -> str:
     """The engine a run of the scenario takes: numpy for traces, other plants, without
     numba, with ``COMMSCHED_BACKEND=numpy``, with a policy that reacts to
-    re-identified models between steps (the compiled engine refuses those), and for a run
+    re-identified models in Python between steps (:func:`~commsched.policies.base.
+    reacts_in_python`: the compiled engine refuses those), and for a run
     of fewer than :data:`~commsched.pipeline.AUTO_COMPILED_MIN` ``system_steps``."""
 
     if traces or not _linear(scenario) or importlib.util.find_spec("numba") is None:
         return "numpy"
     if numpy_forced():
         return "numpy"
-    if any(reacts_to_models(policy) for policy in policies):
+    if any(reacts_in_python(policy) for policy in policies):
         return "numpy"
     if system_steps is not None and not compiled_pays_off(system_steps):
         return "numpy"

@@ -20,7 +20,7 @@ from ..channels import IndependentLoss, MarkovLoss
 from ..errors import is_uniform
 from ..pipeline import ChannelPhase, Statistics
 from ..policies.base import Policy, PolicyContext, access_keys, reacts_to_models
-from ..policies.shapes import CyclicTable, RandomAccess, Segment, TopK
+from ..policies.shapes import CyclicTable, PerRun, RandomAccess, Segment, TopK
 from ..systems.base import Plant
 from ..systems.gusts import GustSchedule
 from ..systems.linear import LinearFleet
@@ -142,18 +142,19 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
         return "full traces (traces=True) are kept by the numpy engine only"
     if type(plant) is not LinearFleet:
         return f"the plant is a {type(plant).__name__}, not a LinearFleet"
-    for policy in policies:
-        if reacts_to_models(policy):
-            return (f"policy {policy.name!r} reacts to re-identified models "
-                    "(reidentified()), in Python between steps")
     for policy, state in zip(policies, states, strict=True):
         lowered = policy.lower(context, state)
         if isinstance(lowered, str):
             return f"policy {policy.name!r}: {lowered}"
-        for segment in lowered:
-            if not isinstance(segment.shape, (CyclicTable, TopK, RandomAccess)):
-                return (f"policy {policy.name!r} lowers to a "
-                        f"{type(segment.shape).__name__}, which the kernels do not know")
+        if reacts_to_models(policy) and not isinstance(lowered, PerRun):
+            # Its state changes between steps; only a choice per run reaches the kernels.
+            return (f"policy {policy.name!r} reacts to re-identified models "
+                    "(reidentified()), in Python between steps")
+        for segments in (lowered.candidates if isinstance(lowered, PerRun) else (lowered,)):
+            for segment in segments:
+                if not isinstance(segment.shape, (CyclicTable, TopK, RandomAccess)):
+                    return (f"policy {policy.name!r} lowers to a "
+                            f"{type(segment.shape).__name__}, which the kernels do not know")
     for phase in channels:
         if phase.shape is not None and not isinstance(phase.shape,
                                                       (IndependentLoss, MarkovLoss)):
@@ -163,11 +164,26 @@ def not_applicable(plant: Plant, policies: Sequence[Policy], states: Sequence[An
 
 
 class Plan:
-    """The policies as the kernels take them: one plan row per policy over the steps, and
-    the tables its rows point into (:class:`commsched._fast.records.Schedule`)."""
+    """The policies as the kernels take them: one plan row per policy over the steps (one
+    per candidate of a policy that chooses per run, :class:`~commsched.policies.shapes.
+    PerRun`), and the tables its rows point into (:class:`commsched._fast.records.Schedule`).
+    """
 
-    def __init__(self, lowered: Sequence[Sequence[Segment]], keys: np.ndarray,
+    def __init__(self, lowered: Sequence[Sequence[Segment] | PerRun], keys: np.ndarray,
                  steps: int) -> None:
+        #: Each policy's first plan row, and the candidate of each run (None: one row).
+        self.first_row: list[int] = []
+        self.choice: list[np.ndarray | None] = []
+        flat: list[Sequence[Segment]] = []
+        for entry in lowered:
+            self.first_row.append(len(flat))
+            if isinstance(entry, PerRun):
+                flat.extend(entry.candidates)
+                self.choice.append(np.asarray(entry.choice, dtype=np.int64))
+            else:
+                flat.append(entry)
+                self.choice.append(None)
+        lowered = flat
         rows = len(lowered)
         self.plan = np.zeros((rows, steps, PLAN_COLUMNS), dtype=np.int64)
         self.delta = np.zeros((rows, steps))
@@ -253,10 +269,19 @@ class Plan:
         access = self.plan[:, :, PLAN_SHAPE] == RANDOM_ACCESS
         return int(max(1, self.plan[:, :, PLAN_SLOTS][access].max(initial=1)))
 
+    def rows(self, p: int, choice: np.ndarray | None = None) -> np.ndarray | int:
+        """The plan rows policy ``p`` follows: its one row, or per run the row of the
+        candidate in ``choice`` (R,) (its choice at step 0 when not given)."""
+        if self.choice[p] is None:
+            return self.first_row[p]
+        return self.first_row[p] + (self.choice[p] if choice is None else choice)
+
     def schedule(self, policies: int, runs: int) -> Schedule:
-        """The record the kernels take: policy ``p`` follows row ``p`` in every run."""
-        rows = np.broadcast_to(np.arange(policies, dtype=np.int64)[:, None],
-                               (policies, runs)).copy()
+        """The record the kernels take: policy ``p`` follows its row in every run, or, one
+        that chooses per run, its candidate's row in each run."""
+        rows = np.empty((policies, runs), dtype=np.int64)
+        for p in range(policies):
+            rows[p] = self.rows(p)
         return Schedule(self.plan, self.delta, self.access, rows, self.tables,
                         self.row_start, self.range_low, self.range_high, self.lookup,
                         self.keys)
@@ -271,12 +296,13 @@ class Plan:
 
     def initial_score(self, runs: int, systems: int) -> np.ndarray:
         """The score ranked at step 0 (ages zero), shape (P, R, N)."""
-        P = self.plan.shape[0]
+        P = len(self.first_row)
         score = np.zeros((P, runs, systems))
         for p in range(P):
-            if self.plan[p, 0, PLAN_SHAPE] == TOP_K \
-                    and self.plan[p, 0, PLAN_SCORE] == SCORE_LOOKUP:
-                table = self.lookup[self.plan[p, 0, PLAN_INDEX]]
+            row = self.first_row[p]       # (a policy choosing per run ranks no age)
+            if self.plan[row, 0, PLAN_SHAPE] == TOP_K \
+                    and self.plan[row, 0, PLAN_SCORE] == SCORE_LOOKUP:
+                table = self.lookup[self.plan[row, 0, PLAN_INDEX]]
                 score[p] = table[:, 0] if table.shape[0] > 1 else table[0, 0]
         return score
 
@@ -529,7 +555,7 @@ def _statistics(accumulators: Accumulators, steps: int, per_system: bool) -> Sta
     )
 
 
-def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Sequence[Any],
+def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: list,
                       context: PolicyContext, channels: Sequence[ChannelPhase],
                       channel_context: Any, *, runs: int, steps: int,
                       rng: np.random.Generator, per_system: bool,
@@ -545,8 +571,10 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     finish (the kernels then run in slices of steps; the numbers are the same). With
     ``detection`` (a :class:`~commsched.detection.DetectionRun`) the kernels advance one
     step per call and the run's windows, re-identifications and announcements are handled
-    between steps. ``gusts`` (resolved) enter the residuals as in the numpy engine, and
-    the statistics then carry each run's mean at every step and the gusts' ages.
+    between steps; the policies that react to re-identified models are told then, and
+    ``states`` (a list) holds their new states. ``gusts`` (resolved) enter the residuals
+    as in the numpy engine, and the statistics then carry each run's mean at every step
+    and the gusts' ages.
     """
     if not available():
         raise ImportError("the compiled engine needs numba") from _import_error
@@ -627,6 +655,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
     channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
     no_detection = _no_detection() if detection is None else None
+    listeners = [p for p, policy in enumerate(policies) if reacts_to_models(policy)]
     noise_means = [parameters.mean for _, parameters, _, _ in entries]
     for j, (phase, start, stop, noise_mean) in enumerate(zip(phases, starts, stops,
                                                                noise_means, strict=True)):
@@ -657,12 +686,39 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: Se
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
                        *sensing, gust, selection, sums, look_ahead, work), config, advance)
             if detection is not None:
-                detection.finish_step(first)
+                changed = detection.finish_step(first)
+                if listeners and changed:
+                    _reidentified(first + 1, changed, listeners, policies, states, plan,
+                                  schedule, detection,
+                                  None if layout.replicate_parallel else look_ahead)
     if not layout.replicate_parallel:
         _last_tally[0] = look_ahead.tally.copy()
     statistics = _statistics(accumulators, steps, per_system)
     statistics.run_step_mean, statistics.gust_ages = calls.results()
     return statistics
+
+
+def _reidentified(step: int, changed: dict[int, np.ndarray], listeners: Sequence[int],
+                  policies: Sequence[Policy], states: list, plan: Plan, schedule: Schedule,
+                  detection: Any, look_ahead: LookAhead | None) -> None:
+    """Tell the policies in ``listeners`` whose runs took new models (``changed``, from
+    ``detection.finish_step``, in force from ``step``), as the numpy engine does, and
+    move the runs of one that chooses per run to its candidates' rows. A moved run's
+    selection prepared for the old row is dropped (``look_ahead``: the large-fleet
+    kernel's), so that the next step selects afresh."""
+    for p, runs in changed.items():
+        if p not in listeners:
+            continue
+        states[p] = policies[p].reidentified(
+            step, runs, lambda run, p=p: detection.estimator_models(p, run), states[p])
+        if plan.choice[p] is None:
+            continue
+        rows = plan.rows(p, np.asarray(policies[p].runs_follow(states[p]), dtype=np.int64))
+        moved = rows != schedule.rows[p]
+        if moved.any():
+            schedule.rows[p] = rows
+            if look_ahead is not None:
+                look_ahead.ready[p][moved] = -1
 
 
 def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,

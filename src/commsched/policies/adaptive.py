@@ -400,8 +400,10 @@ class DetectedAdaptive(PerRunStages, Adaptive):
     """Switch between the candidates per run, at re-identifications.
 
     Made by ``Adaptive(..., changes="detected")`` (same options as
-    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Runs on the
-    numpy engine: its criterion runs between steps, for each run whose models changed.
+    :class:`~commsched.policies.adaptive.Adaptive`, without ``decisions``). Its criterion
+    runs between steps, for each run whose models changed; with the default candidates (or
+    any that are cyclic tables or top-K by the squared error) the steps run on either
+    engine, the compiled one switching each run's plan row.
     """
 
     def init(self, context: PolicyContext) -> DetectedAdaptiveState:
@@ -415,12 +417,6 @@ class DetectedAdaptive(PerRunStages, Adaptive):
                                           context.reset)
         return self._initial_state(context, self._index(choice),
                                    {"step": 0, "choice": choice, "details": details})
-
-    def transmit(self, step: int, squared_error: np.ndarray,
-                 state: DetectedAdaptiveState) -> tuple[np.ndarray, DetectedAdaptiveState]:
-        state.share.append(np.bincount(state.choice, minlength=len(self.candidates))
-                           / state.choice.size)
-        return super().transmit(step, squared_error, state)
 
     def _index(self, name: str) -> int:
         return [c.name for c in self.candidates].index(name)
@@ -450,6 +446,7 @@ class DetectedAdaptive(PerRunStages, Adaptive):
         state.switches += int(np.sum(choice != state.choice))
         state.evaluations += len(runs)
         state.choice = choice
+        state.log_share(step, len(self.candidates))
         return state
 
     def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
@@ -465,14 +462,10 @@ class DetectedAdaptive(PerRunStages, Adaptive):
         return [self.decide(models(run), seed, channel, reset)[0]
                 for run, seed in zip(runs, seeds, strict=True)]
 
-    def lower(self, context: PolicyContext, state: Any) -> str:
-        return ("adaptive with changes = 'detected' decides per run whenever a model is "
-                "re-identified (its criterion runs in Python between steps)")
-
     def describe(self, state: DetectedAdaptiveState) -> dict[str, Any]:
         """The first decision, the re-evaluations and the share of runs on each
         candidate (predictive triggering's, for the paper's two), for the summary."""
-        share = np.asarray(state.share).reshape(-1, len(self.candidates))
+        share = state.share_per_step(state.context.steps, len(self.candidates))
         names = [c.name for c in self.candidates]
 
         def summary(column: np.ndarray) -> dict[str, float | None]:

@@ -151,6 +151,9 @@ class Policy(ABC):
     #: The score the policy's top-K ranks by (one of :data:`.shapes.SCORES`), or None
     #: where it ranks none (a cyclic table, random access).
     ranks_by: str | None = None
+    #: Whether the policy's systems contend for the medium (random access) instead of
+    #: holding slots.
+    contends: bool = False
 
     @property
     def memory(self) -> int:
@@ -218,6 +221,13 @@ def reacts_to_models(policy: Any) -> bool:
     """Whether ``policy`` changes its state when its estimators take re-identified models
     (it overrides :meth:`Policy.reidentified`): that runs in Python between steps."""
     return type(policy).reidentified is not Policy.reidentified
+
+
+def reacts_in_python(policy: Any) -> bool:
+    """Whether ``policy`` reacts to re-identified models in a way only the numpy engine
+    runs: it does (:func:`reacts_to_models`) and does not lower to a choice per run among
+    candidates the kernels switch between (``lowers_per_run``, :class:`.shapes.PerRun`)."""
+    return reacts_to_models(policy) and not getattr(policy, "lowers_per_run", False)
 
 
 def access_keys(context: PolicyContext) -> np.ndarray:

@@ -32,6 +32,8 @@ class Aloha(SlottedPolicy):
         Result name, ``"aloha"`` by default.
     """
 
+    contends = True
+
     default_name = "aloha"
 
     def __init__(self, slots: int, delta: float, access_probability: float = 1.0,

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from .base import Policy, PolicyContext
+from .shapes import PerRun
 
 __all__ = ["DetectedAdaptiveState", "DetectedShapes", "PerRunStages", "detected"]
 
@@ -45,8 +46,10 @@ class DetectedAdaptiveState:
     come from the model, :attr:`~commsched.policies.base.ShapedPolicy.shape_from_model`).
     ``age`` (R, N) is the network's age of every system's last delivery, when a candidate
     ranks by age (else None). ``evaluations`` counts the criterion's evaluations and
-    ``switches`` the changes of candidate; ``share`` holds, per step, the fraction of runs
-    on each candidate.
+    ``switches`` the changes of candidate; ``share`` holds ``(step, fractions)`` for step 0
+    and each step from which the runs' candidates changed: the fraction of runs on each
+    candidate from that step on (:meth:`share_per_step`). The log does not depend on
+    which engine runs the steps.
     """
 
     choice: np.ndarray
@@ -58,6 +61,19 @@ class DetectedAdaptiveState:
     evaluations: int = 0
     switches: int = 0
     share: list = field(default_factory=list)
+
+    def log_share(self, step: int, candidates: int) -> None:
+        """Log the fraction of runs on each of the ``candidates`` from ``step`` on."""
+        self.share.append((step, np.bincount(self.choice, minlength=candidates)
+                           / self.choice.size))
+
+    def share_per_step(self, steps: int, candidates: int) -> np.ndarray:
+        """The fraction of runs on each candidate at every step, shape (steps, candidates)."""
+        out = np.zeros((steps, candidates))
+        starts = [start for start, _ in self.share]
+        for (start, fractions), stop in zip(self.share, [*starts[1:], steps], strict=True):
+            out[start:stop] = fractions
+        return out
 
     @property
     def segments(self) -> tuple:
@@ -115,6 +131,40 @@ class PerRunStages:
             return candidate.contend(step, transmit if rows is None else transmit[rows], own)
         return self._stage(state, each)
 
+    def lower(self, context: PolicyContext, state: DetectedAdaptiveState) -> PerRun | str:
+        """Each candidate's segments and the candidate of each run (:class:`.shapes.PerRun`),
+        or why the kernels cannot switch the runs: a candidate whose shape is recomputed
+        per run from the announced models, or one whose shape prepares a step by its plan
+        row (ranking by age or random priority, contention)."""
+        recomputed = [c.name for c in self.candidates if getattr(c, "shape_from_model", False)]
+        if recomputed:
+            return (f"the shape of {', '.join(map(repr, recomputed))} is recomputed per run "
+                    "from the announced models, in Python between steps")
+        lowered = []
+        for candidate, own in zip(self.candidates, state.states, strict=True):
+            segments = candidate.lower(context, own)
+            if isinstance(segments, str):
+                return f"candidate {candidate.name!r}: {segments}"
+            lowered.append(tuple(segments))
+        per_run = PerRun(tuple(lowered), state.choice.copy())
+        reason = per_run.switchable()
+        return per_run if reason is None else reason
+
+    @property
+    def lowers_per_run(self) -> bool:
+        """Whether :meth:`lower` gives a choice per run (:class:`.shapes.PerRun`): no
+        candidate's shape is recomputed from the models, and each is a cyclic table or
+        a top-K by the squared error (what its class declares; :meth:`lower` checks the
+        shapes)."""
+        return all(not getattr(c, "shape_from_model", False)
+                   and getattr(c, "ranks_by", None) in (None, "squared_error")
+                   and not getattr(c, "contends", False) for c in self.candidates)
+
+    @staticmethod
+    def runs_follow(state: DetectedAdaptiveState) -> np.ndarray:
+        """The candidate each run follows now, shape (R,)."""
+        return state.choice
+
     def feedback(self, step: int, delivered: np.ndarray, state: Any) -> Any:
         if state.age is not None:
             state.age = np.where(delivered, 1, state.age + 1)
@@ -126,11 +176,13 @@ class PerRunStages:
         0; ages zero when a candidate ranks by age."""
         states = tuple(candidate.init(context) for candidate in self.candidates)
         ranks_by_age = any(getattr(s, "age", None) is not None for s in states)
-        return DetectedAdaptiveState(
+        state = DetectedAdaptiveState(
             choice=np.full(context.runs, choice, dtype=np.int64), states=states,
             context=context, first=first,
             age=(np.zeros((context.runs, context.plant.systems), dtype=np.int64)
                  if ranks_by_age else None))
+        state.log_share(0, len(self.candidates))
+        return state
 
     @staticmethod
     def _recomputed(candidate: Any, context: PolicyContext, model: Any, channel: Any) -> Any:

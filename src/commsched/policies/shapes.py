@@ -34,8 +34,8 @@ import numpy as np
 
 from ..channels import channel_uniforms
 
-__all__ = ["SCORES", "CyclicTable", "RandomAccess", "Segment", "TopK", "exponentials",
-           "priority_keys", "top_k_mask"]
+__all__ = ["SCORES", "CyclicTable", "PerRun", "RandomAccess", "Segment", "TopK",
+           "exponentials", "priority_keys", "top_k_mask"]
 
 #: Scores a :class:`TopK` shape can rank by.
 SCORES = ("squared_error", "age", "age_lookup", "random_priority")
@@ -378,3 +378,32 @@ class Segment:
     start: int
     shape: Shape
     delta: float
+
+
+@dataclass(frozen=True, eq=False)
+class PerRun:
+    """A policy lowered to a choice per run among candidates, each a sequence of segments.
+
+    ``candidates[j]`` is candidate ``j``'s segments and ``choice`` (R,) the candidate each
+    run follows at first. A policy that lowers to this implements ``runs_follow(state)``,
+    the candidate of each run after a :meth:`~commsched.Policy.reidentified`; the compiled
+    engine reads it between steps and moves those runs to the new candidate's plan row.
+    The kernels switch a run between cyclic tables and top-K by the squared error (the
+    step a shape prepares for the next does not depend on the row then).
+    """
+
+    candidates: tuple[tuple[Segment, ...], ...]
+    choice: np.ndarray
+
+    def switchable(self) -> str | None:
+        """Why a run cannot switch between these candidates in the kernels, or None."""
+        for j, segments in enumerate(self.candidates):
+            for segment in segments:
+                shape = segment.shape
+                if not (isinstance(shape, CyclicTable) or (
+                        isinstance(shape, TopK) and shape.score == "squared_error")):
+                    return (f"candidate {j} lowers to a {type(shape).__name__}"
+                            + (f" ranking by {shape.score}" if isinstance(shape, TopK)
+                               else "") + "; the kernels switch runs between cyclic "
+                            "tables and top-K by the squared error only")
+        return None
