@@ -160,14 +160,14 @@ def test_a_diverging_model_warns_and_compares_as_on_the_numpy_engine(scale, slot
 
 def test_the_compiled_path_runs_where_it_applies(monkeypatch):
     monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
-    assert criteria._compiled_criterion("mean", None, 20)
-    assert criteria._compiled_criterion("mean", Ideal(), 20)
-    assert criteria._compiled_criterion("mean", [(0, Ideal())], 20)
-    assert not criteria._compiled_criterion("worst", None, 20)
-    assert not criteria._compiled_criterion("mean", Bernoulli(0.1), 20)
-    assert not criteria._compiled_criterion("mean", [(0, Ideal()), (5, Bernoulli(0.1))], 20)
+    assert criteria.compiled_criterion("mean", None, 20)
+    assert criteria.compiled_criterion("mean", Ideal(), 20)
+    assert criteria.compiled_criterion("mean", [(0, Ideal())], 20)
+    assert not criteria.compiled_criterion("worst", None, 20)
+    assert not criteria.compiled_criterion("mean", Bernoulli(0.1), 20)
+    assert not criteria.compiled_criterion("mean", [(0, Ideal()), (5, Bernoulli(0.1))], 20)
     monkeypatch.setenv("COMMSCHED_BACKEND", "numpy")
-    assert not criteria._compiled_criterion("mean", None, 20)
+    assert not criteria.compiled_criterion("mean", None, 20)
 
 
 def test_the_worst_objective_and_a_lossy_channel_keep_the_numpy_engine(monkeypatch):
@@ -209,3 +209,26 @@ def test_the_batch_runs_on_the_engines_own_kernels(monkeypatch):
     models = _models(4, 3, 8, 2, shared=True, noise="isotropic", with_mean=False)
     _batch(models, 0.1, 2, 2, "noise", monkeypatch, "compiled")
     assert calls == [3]
+
+
+def test_kernels_compile_in_another_process_while_the_engine_compiles_its_own(tmp_path):
+    import json
+
+    import commsched as cs
+    from commsched._fast import specialise
+    made = tmp_path / "made"
+    assert specialise.compile_elsewhere([("os", "makedirs", (str(made),))])
+    specialise.wait_elsewhere()
+    assert made.is_dir() and not specialise.compile_elsewhere([])
+    # The adaptive policy with detected changes names its criterion's kernels, as a call
+    # another process can make (its arguments JSON).
+    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=10)
+    context = cs.PolicyContext(plant=fleet, runs=2, steps=10)
+    [(module, function, arguments)] = cs.Adaptive(3, 2, 0.05, changes="detected"
+                                                  ).kernels_ahead(context)
+    assert (module, function, arguments) == ("commsched.criteria", "compile_batch_kernels",
+                                             (10, 2, 3, 2, 0.05, "noise"))
+    assert json.loads(json.dumps(arguments)) == list(arguments)
+    criteria.compile_batch_kernels(*arguments)
+    assert cs.Adaptive(3, 2, 0.05, changes="detected",
+                       criterion="bound").kernels_ahead(context) == []

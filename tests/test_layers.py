@@ -26,7 +26,7 @@ LAZY_LOADERS = ("commsched.cli",)
 #: Other packages a function may import, each with a comment why: heavy to import
 #: (``import commsched`` loads none of them) or there on some systems only (POSIX).
 LAZY_PACKAGES = (*HEAVY, "matplotlib", "pandas", "pyarrow", "scipy", "tqdm", "fcntl",
-                 "resource")
+                 "resource", "subprocess")
 
 
 @dataclass(frozen=True)

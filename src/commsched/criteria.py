@@ -360,7 +360,7 @@ class _ModelBatch:
         yield from noise
 
 
-def _compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
+def compiled_criterion(objective: str, channel: Any, systems: int) -> bool:
     """Whether :func:`simulation_criterion_batch` runs compiled: for the mean objective over
     the ideal channel, where numba works and ``COMMSCHED_BACKEND`` is not ``numpy``.
 
@@ -441,6 +441,25 @@ def _run_means_compiled(batch: _ModelBatch, schemes: list[Any], horizon: int,
     return means
 
 
+def compile_batch_kernels(systems: int, state_dim: int, slots_periodic: int,
+                          slots_predictive: int, delta: float, reset: str = "noise") -> None:
+    """Compile (or load from the cache) the kernels :func:`simulation_criterion_batch`
+    runs for a fleet of ``systems`` systems of dimension ``state_dim`` and these schemes:
+    those of a batch of isotropic models, and of one with a full covariance. A tiny batch
+    of each (two steps, one replicate) is simulated and thrown away; the adaptive policy
+    with detected changes has another process run this while the engine compiles its own
+    kernels (:func:`commsched._fast.specialise.compile_elsewhere`)."""
+    eye = np.eye(state_dim)
+    spread = np.diag(np.linspace(1.0, 2.0, state_dim))
+    for covariance in (0.01 * eye, 0.01 * spread):
+        model = SystemParameters(0.5 * eye, np.broadcast_to(covariance, (systems, state_dim,
+                                                                         state_dim)),
+                                 np.zeros((systems, state_dim)))
+        simulation_criterion_batch([model], delta, slots_periodic, slots_predictive,
+                                   seeds=[np.random.SeedSequence(0)], horizon=2, runs=1,
+                                   reset=reset)
+
+
 def simulation_criterion_batch(models: list[SystemParameters], delta: float,
                                slots_periodic: int, slots_predictive: int, *,
                                seeds: list[np.random.SeedSequence], horizon: int = 200,
@@ -483,7 +502,7 @@ def simulation_criterion_batch(models: list[SystemParameters], delta: float,
                                                                     slots_predictive)))
     batch = _ModelBatch(models, runs, burn_in, seeds)
     schemes = [RoundRobin(slots_periodic, delta), Predictive(slots_predictive, delta)]
-    if _compiled_criterion(objective, channel, systems):
+    if compiled_criterion(objective, channel, systems):
         per_run, traces = _run_means_compiled(batch, schemes, horizon, reset), None
     else:
         per_run, traces = _run_means_numpy(batch, schemes, horizon, channel, reset,

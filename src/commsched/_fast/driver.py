@@ -390,14 +390,24 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return view
 
 
-def _prepare(kernel: Any, arguments: tuple, configuration: Configuration) -> None:
+def _prepare(kernel: Any, arguments: tuple, configuration: Configuration,
+             ahead: Sequence[tuple[str, str, tuple]] = ()) -> None:
     """Compile ``kernel`` for ``arguments`` (or load it from numba's cache) before it runs,
-    and tell the user, once, when that means compiling and how long it took."""
+    and tell the user, once, when that means compiling and how long it took.
+
+    When it must be compiled, ``ahead`` (the kernels the simulation will need next, as
+    calls that compile them) is started in another process first
+    (:func:`.specialise.compile_elsewhere`), so that both compile at once; without it, a
+    process started earlier is waited for, since it may be compiling this kernel."""
     if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
         return
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
     global _announced
     cached = specialise.cached(kernel, signature)
+    if cached is not True:
+        if not (ahead and specialise.compile_elsewhere(ahead)):
+            specialise.wait_elsewhere()
+            cached = specialise.cached(kernel, signature)
     if cached is False and not _announced:
         _announced = True
         progress.note("compiling the simulation kernels of this configuration (first use; "
@@ -413,10 +423,12 @@ def _prepare(kernel: Any, arguments: tuple, configuration: Configuration) -> Non
 
 
 def _call(kernel: Any, first: int, stop: int, rest: tuple, configuration: Configuration,
-          advance: Callable[[int], None] | None) -> None:
+          advance: Callable[[int], None] | None,
+          ahead: Sequence[tuple[str, str, tuple]] = ()) -> None:
     """``kernel(first, stop, *rest)``; with ``advance``, in slices of steps, reporting each
-    (the kernels keep all their state in the arrays, so the slices give the same bits)."""
-    _prepare(kernel, (first, stop, *rest), configuration)
+    (the kernels keep all their state in the arrays, so the slices give the same bits).
+    ``ahead`` as for :func:`_prepare`."""
+    _prepare(kernel, (first, stop, *rest), configuration, ahead)
     if advance is None:
         kernel(first, stop, *rest)
         return
@@ -656,6 +668,9 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
     medium = np.zeros((1, 1), dtype=np.uint8)
     no_detection = _no_detection() if detection is None else None
     listeners = [p for p, policy in enumerate(policies) if reacts_to_models(policy)]
+    # Kernels the policies will need between steps, compiled elsewhere while these are.
+    ahead = [job for policy in policies
+             for job in getattr(policy, "kernels_ahead", lambda context: ())(context)]
     noise_means = [parameters.mean for _, parameters, _, _ in entries]
     for j, (phase, start, stop, noise_mean) in enumerate(zip(phases, starts, stops,
                                                                noise_means, strict=True)):
@@ -680,11 +695,13 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
             if layout.replicate_parallel:
                 _call(package.replicates.advance_replicates, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing, gust), config, advance)
+                       *sensing, gust), config, advance, ahead)
             else:
                 _call(package.blocks.advance_blocks, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing, gust, selection, sums, look_ahead, work), config, advance)
+                       *sensing, gust, selection, sums, look_ahead, work), config, advance,
+                      ahead)
+            ahead = ()
             if detection is not None:
                 changed = detection.finish_step(first)
                 if listeners and changed:

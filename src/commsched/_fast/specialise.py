@@ -18,13 +18,21 @@ a new folder, whose kernels are compiled from the edited sources.
 The folder: ``$NUMBA_CACHE_DIR/commsched-kernels`` when numba's cache folder is set,
 else ``$COMMSCHED_CACHE_DIR/kernels``, else ``$XDG_CACHE_HOME/commsched/kernels`` (or
 ``~/.cache/commsched/kernels``); a temporary folder when none is writable.
+
+Compiling takes one core. Where a simulation will need kernels besides its own (the
+simulation criterion's, which an adaptive policy re-evaluates between steps), another
+process can compile those into the same cache while this one compiles its own
+(:func:`compile_elsewhere`); before this process compiles anything else it waits for that
+one (:func:`wait_elsewhere`), and then loads what it compiled.
 """
 
 from __future__ import annotations
 
 import ast
+import atexit
 import hashlib
 import importlib.util
+import json
 import os
 import sys
 import tempfile
@@ -34,8 +42,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
 
-__all__ = ["Configuration", "cache_root", "cached", "digest", "kernels", "linked_sources",
-           "sources_digest"]
+__all__ = ["Configuration", "cache_root", "cached", "compile_elsewhere", "digest", "kernels",
+           "linked_sources", "sources_digest", "wait_elsewhere"]
 
 _FAST = Path(__file__).resolve().parent
 _PACKAGE = _FAST.parent
@@ -216,7 +224,12 @@ def cache_root() -> Path:
     for folder in candidates:
         if _writable(folder):
             return folder
+    _temporary_root[0] = True
     return Path(tempfile.mkdtemp(prefix="commsched-kernels-"))
+
+
+#: Whether :func:`cache_root` fell back to a temporary folder of this process.
+_temporary_root = [False]
 
 
 def _write(configuration: Configuration, target: Path) -> None:
@@ -276,3 +289,72 @@ def cached(kernel: Any, signature: tuple) -> bool | None:
         return cache_impl._cache_file._load_index().get(key) is not None
     except Exception:  # noqa: BLE001
         return None
+
+
+# -- compiling in another process --------------------------------------------------------------
+
+#: The processes compiling kernels for this one (:func:`compile_elsewhere`).
+_elsewhere: list[Any] = []
+#: The longest this process waits for one of them, in seconds (then it compiles itself).
+_ELSEWHERE_TIMEOUT = 600
+_stopping_registered = [False]
+_RUNNER = ("import importlib, json, sys\n"
+           "for module, function, arguments in json.loads(sys.argv[1]):\n"
+           "    getattr(importlib.import_module(module), function)(*arguments)\n")
+
+
+def compile_elsewhere(jobs: Sequence[tuple[str, str, tuple]]) -> bool:
+    """Start one process that calls each job's ``module.function(*arguments)`` in turn
+    (JSON-serialisable arguments), to compile kernels into this process's cache while it
+    compiles others. Returns whether it started (not with a temporary cache folder, which
+    the other process would not share, nor for no jobs).
+
+    The process inherits the environment, with this package first on its path; its output
+    is discarded; if it fails, this process compiles what it needed itself.
+    """
+    if not jobs:
+        return False
+    cache_root()
+    if _temporary_root[0]:
+        return False
+    # Loaded here: subprocess loads fcntl, which `import commsched` leaves out.
+    import subprocess
+    environment = dict(os.environ)
+    environment["PYTHONPATH"] = os.pathsep.join(
+        [str(_PACKAGE.parent), *filter(None, [environment.get("PYTHONPATH")])])
+    try:
+        process = subprocess.Popen(
+            [sys.executable, "-c", _RUNNER, json.dumps([list(job) for job in jobs])],
+            env=environment, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL)
+    except OSError:
+        return False
+    if not _stopping_registered[0]:
+        atexit.register(_stop_elsewhere)
+        _stopping_registered[0] = True
+    _elsewhere.append(process)
+    return True
+
+
+def wait_elsewhere() -> None:
+    """Wait for the processes :func:`compile_elsewhere` started (each at most
+    ``_ELSEWHERE_TIMEOUT`` seconds; one that takes longer is stopped)."""
+    if not _elsewhere:
+        return
+    # Loaded here: subprocess loads fcntl, which `import commsched` leaves out.
+    import subprocess
+    while _elsewhere:
+        process = _elsewhere.pop()
+        try:
+            process.wait(timeout=_ELSEWHERE_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def _stop_elsewhere() -> None:
+    """At exit: stop what still compiles (numba writes each cache entry whole)."""
+    for process in _elsewhere:
+        if process.poll() is None:
+            process.terminate()
+    _elsewhere.clear()

@@ -33,6 +33,7 @@ from ..bounds import LEMMA_VARIANTS, bound_criterion
 from ..criteria import (
     CRITERIA,
     OBJECTIVES,
+    compiled_criterion,
     robust_criterion,
     simulation_criterion,
     simulation_criterion_batch,
@@ -448,6 +449,18 @@ class DetectedAdaptive(PerRunStages, Adaptive):
         state.choice = choice
         state.log_share(step, len(self.candidates))
         return state
+
+    def kernels_ahead(self, context: PolicyContext) -> list[tuple[str, str, tuple]]:
+        """The compiled criterion's kernels its re-evaluations take, as the call that
+        compiles them (:func:`~commsched.criteria.compile_batch_kernels`): the compiled
+        engine has another process make it while it compiles its own kernels."""
+        systems = context.plant.systems
+        if not (self.criterion == "simulation" and self.default_candidates
+                and compiled_criterion(self.objective, context.channel_at(0), systems)):
+            return []
+        return [("commsched.criteria", "compile_batch_kernels",
+                 (systems, context.plant.state_dim, self.round_robin.slots,
+                  self.predictive.slots, float(self.delta), context.reset))]
 
     def _choices(self, runs: list[int], models: Any, seeds: list, channel: Any,
                  reset: str) -> list[str]:
