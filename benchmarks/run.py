@@ -139,18 +139,18 @@ def _plain_size(workload: Workload, quick: bool) -> dict:
 
 
 #: The policies whose rows a smoke test (``--quick``) times on the compiled engine.
-_QUICK_COMPILED = {"round-robin", "predictive", "round-robin-detected"}
+_QUICK_COMPILED = {"round-robin", "predictive"}
 
 
 def _compiled_in_quick(workload: Workload) -> bool:
     """Whether ``--quick`` times the workload on the compiled engine: the paper's row, and
-    the rows of the paper's two schedulers without a channel (plain, paired with
-    round-robin, with round-robin's detectors). Those need four kernel configurations; each
-    of the others needs its own, whose compilation would take most of a smoke test's time
-    (the engines' agreement tests compile them). They run on the numpy engine only."""
+    the rows of the paper's two schedulers without a channel or detectors (plain, and
+    paired with round-robin). Those need three kernel configurations; each of the others
+    needs its own, whose compilation would take most of a smoke test's time (the engines'
+    agreement tests compile them). They run on the numpy engine only."""
     if workload.plant.systems <= 100:
         return True
-    return (workload.channel is None and workload.notes.get("twin") in (None, "detection")
+    return (workload.channel is None and workload.notes.get("twin") is None
             and {p.name for p in workload.policies} <= _QUICK_COMPILED)
 
 

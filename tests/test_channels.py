@@ -59,30 +59,6 @@ def _assert_same(first, second):
 
 # -- the ideal channel changes nothing --------------------------------------------------------
 
-def test_ideal_channel_keeps_every_number_of_the_engine_before_channels():
-    """Numbers produced by the engine before the channel stage existed, same seeds."""
-    result = cs.run("paper-synthetic", runs=500, seed=1)
-    phases = result.summary()["phases"]
-    pinned = [{"round-robin": 0.10989422930949118, "predictive": 0.1119739373449273,
-               "adaptive-simulation": 0.10989422930949118},
-              {"round-robin": 0.34494299536702966, "predictive": 0.22929438079015588,
-               "adaptive-simulation": 0.22928152743366884},
-              {"round-robin": 1.4538782463914421, "predictive": 1.5855457172367469,
-               "adaptive-simulation": 1.4545087947866866}]
-    for phase, expected in zip(phases, pinned, strict=True):
-        for name, value in expected.items():
-            assert phase["mean_squared_error"][name]["mean"] == pytest.approx(value, rel=1e-13)
-    assert result.summary()["transmissions_per_step"]["adaptive-simulation"] == \
-        pytest.approx(3.0148266666666665, rel=1e-13)
-    literal = cs.run("paper-synthetic-literal", runs=100, seed=3)
-    np.testing.assert_allclose(literal.phase_run_mean.mean(axis=1)[:2], [
-        [10.069329385503723, 10.029817445018045, 3.8450083971604916],
-        [13.757983378779265, 13.833658833221591, 5.05110064820916]], rtol=1e-13)
-    np.testing.assert_array_equal(literal.transmissions.sum(axis=1)[:2], [1493.25, 598.0])
-    assert result.delivered is None                   # ideal: no delivery arrays at all
-    assert result.summary()["loss_rate"]["round-robin"] == 0.0
-
-
 def test_ideal_channel_pins_the_readme_example_and_a_large_fleet():
     fleet = cs.LinearFleet(np.array([[0.95, 0.1], [0.0, 0.9]]), covariance=0.01, systems=10,
                            changes=[cs.Change(step=100, systems=[9], variance=1.0)])

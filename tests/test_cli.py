@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from conftest import small_scenario
 
+import commsched as cs
 from commsched.cli import main
 
 BASE = small_scenario(name="small")
@@ -144,22 +146,47 @@ def test_divergence_is_reported_not_plotted_silently(tmp_path, capsys):
 
 
 def test_reproduce_writes_table(tmp_path, capsys):
+    # Two experiments side by side, each in a process of its own: the numbers of one
+    # after another.
     out = tmp_path / "repro"
-    assert main(["reproduce", "--out", str(out), "--only", "paper-synthetic", "--runs",
-                 "20"]) == 0
+    assert main(["reproduce", "--out", str(out), "--only", "paper-synthetic", "--only",
+                 "paper-synthetic-literal", "--runs", "20", "--jobs", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "2 at a time" in printed and printed.count("wrote ") == 3
     assert (out / "paper-synthetic" / "summary.json").exists()
     table = (out / "reproduction.md").read_text()
     assert "| paper-synthetic | 100-199 | predictive |" in table
-    assert len(pd.read_csv(out / "reproduction.csv")) == 3 * 5
+    assert table.index("| paper-synthetic |") < table.index("| paper-synthetic-literal |")
+    side_by_side = pd.read_csv(out / "reproduction.csv")
+    assert len(side_by_side) == 2 * 3 * 5
+    alone = tmp_path / "alone"
+    assert main(["reproduce", "--out", str(alone), "--only", "paper-synthetic", "--runs",
+                 "20", "--jobs", "1"]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(alone / "reproduction.csv"),
+                                  side_by_side[side_by_side.experiment == "paper-synthetic"])
 
 
 def test_paper_synthetic_reproduces_described_pattern(tmp_path):
     """The reproducing reading shows the paper's pattern in its own
-    numbers (500 runs, seed 1), the literal reading does not and says so."""
+    numbers (500 runs, seed 1), the literal reading does not and says so. Both keep the
+    numbers of the engine before the channel stage existed (same seeds, ideal channel)."""
     out = tmp_path / "syn"
     assert main(["run", "paper-synthetic", "--runs", "500", "--seed", "1", "--out", str(out),
                  "--quiet", "--no-figure"]) == 0
     summary = json.loads((out / "summary.json").read_text())
+    pinned = [{"round-robin": 0.10989422930949118, "predictive": 0.1119739373449273,
+               "adaptive-simulation": 0.10989422930949118},
+              {"round-robin": 0.34494299536702966, "predictive": 0.22929438079015588,
+               "adaptive-simulation": 0.22928152743366884},
+              {"round-robin": 1.4538782463914421, "predictive": 1.5855457172367469,
+               "adaptive-simulation": 1.4545087947866866}]
+    for phase, expected in zip(summary["phases"], pinned, strict=True):
+        for name, value in expected.items():
+            assert phase["mean_squared_error"][name]["mean"] == pytest.approx(value, rel=1e-13)
+    assert summary["transmissions_per_step"]["adaptive-simulation"] == \
+        pytest.approx(3.0148266666666665, rel=1e-13)
+    assert summary["loss_rate"]["round-robin"] == 0.0
+    assert cs.load(out).delivered is None              # ideal: no delivery arrays at all
     assert summary["reproduces_paper"] is True
     phases = summary["phases"]
     mse = [{k: v["mean"] for k, v in p["mean_squared_error"].items()} for p in phases]
@@ -171,11 +198,16 @@ def test_paper_synthetic_reproduces_described_pattern(tmp_path):
         assert phases[phase]["criterion"]["simulation"] == better
 
     literal = tmp_path / "literal"
-    assert main(["run", "paper-synthetic-literal", "--runs", "100", "--out", str(literal),
-                 "--quiet", "--no-figure"]) == 0
+    assert main(["run", "paper-synthetic-literal", "--runs", "100", "--seed", "3", "--out",
+                 str(literal), "--quiet", "--no-figure"]) == 0
     summary = json.loads((literal / "summary.json").read_text())
     assert summary["reproduces_paper"] is False
     assert not all(p["holds"] for p in summary["paper_check"]["phases"])
+    stored = cs.load(literal)
+    np.testing.assert_allclose(stored.phase_run_mean.mean(axis=1)[:2], [
+        [10.069329385503723, 10.029817445018045, 3.8450083971604916],
+        [13.757983378779265, 13.833658833221591, 5.05110064820916]], rtol=1e-13)
+    np.testing.assert_array_equal(stored.transmissions.sum(axis=1)[:2], [1493.25, 598.0])
 
 
 @pytest.mark.parametrize("command", [["run", "--config"], ["advise"], ["sweep"]])

@@ -11,6 +11,7 @@ benchmark suite's quick mode as a smoke test. Nothing here asserts a time.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -414,8 +415,20 @@ def test_benchmark_quick_mode_runs(tmp_path):
         [sys.executable, "-m", "benchmarks.readme", str(tmp_path / "bench.json")], cwd=ROOT,
         capture_output=True, text=True, env=environment, timeout=60, check=True).stdout
     assert "| workload | compiled | numpy | plain Python loop |" in tables
-    assert "detecting, false_alarm_rate = 1e-5" in tables
-    assert "| the same without the detectors |" in tables
+    assert "| workload (compiled engine) | timed in alternation with |" in tables
+
+
+def test_the_readme_tables_render_the_detecting_rows():
+    """The detecting rows of a benchmark run (stored: ``--quick`` times detection on the
+    numpy engine only) render with their label and their ratio to the plain twin."""
+    from benchmarks import readme
+    rows = json.loads((ROOT / "tests" / "data" / "bench-detecting-rows.json").read_text())[
+        "rows"]
+    rates, ratios = readme.rates_table(rows), readme.ratios_table(rows)
+    assert "shared A, round-robin, detecting, false_alarm_rate = 1e-5, R=1, T=30 |" in rates
+    assert rates.count("| n/a | n/a |") == 3     # no plain loop beside a detecting row
+    assert ratios.count("| the same without the detectors |") == 3
+    assert "| the same without the detectors | 0.04 |" in ratios    # 0.007 s over 0.186 s
 
 
 def test_the_kernels_cache_covers_every_source_they_inline():

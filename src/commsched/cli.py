@@ -8,7 +8,10 @@ imported inside the commands so that ``commsched --help`` stays fast.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 import sys
 import warnings
 from collections.abc import Sequence
@@ -67,7 +70,7 @@ def _estimate(scenario, per_system: bool, dry_run: bool, quiet: bool, **options)
 
 
 def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
-                  estimate=None):
+                  estimate=None, show_progress=True):
     # Loaded when the command runs, so that the command line starts fast.
     from . import progress, resources
     from .experiments import run
@@ -80,7 +83,7 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
         estimate = _estimate(scenario, per_system, False, quiet)
     # Loaded when the command runs, so that the command line starts fast.
     from ._fast.driver import compile_seconds
-    reporter = progress.Reporter(enabled=not quiet)
+    reporter = progress.Reporter(enabled=not quiet and show_progress)
     compiled = compile_seconds()
     with progress.reporting(reporter), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # divergence is reported in the summary instead
@@ -184,11 +187,16 @@ def run_command(name, config, runs, seed, out, per_system, no_figure, quiet,
               show_default=True, help="Output folder; one subfolder per experiment.")
 @_apply(_run_options)
 @click.option("--only", multiple=True, help="Run only these experiments (repeatable).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Experiments run at once, each in a process of its own [default: one "
+                   "per core, as many as fit in memory together]; 1 runs them one after "
+                   "another in this process, with progress.")
 @click.option("--dry-run", is_flag=True,
               help="Print each experiment's estimated memory and time, and exit.")
-def reproduce_command(out, runs, seed, only, dry_run) -> None:
+def reproduce_command(out, runs, seed, only, jobs, dry_run) -> None:
     """Run every paper experiment and write their outputs and a summary table
-    (reproduction.md, reproduction.csv)."""
+    (reproduction.md, reproduction.csv). The experiments run side by side, one per core
+    (--jobs); each one's numbers are those of a run of its own."""
     # Loaded when the command runs, so that the command line starts fast.
     from .experiments import experiment_names, get_experiment
     from .experiments.runner import resolve
@@ -203,13 +211,20 @@ def reproduce_command(out, runs, seed, only, dry_run) -> None:
         return
     # Loaded when the command runs, so that the command line starts fast.
     from . import resources
-    for scenario in scenarios:  # refuse before the first experiment runs
-        resources.check(resources.estimate(scenario), what=f"the run of {scenario.name}")
+    estimates = [resources.estimate(scenario) for scenario in scenarios]
+    for scenario, estimate in zip(scenarios, estimates, strict=True):
+        # Refused before the first experiment runs.
+        resources.check(estimate, what=f"the run of {scenario.name}")
     out_dir = Path(out)
+    jobs = _reproduce_jobs(estimates) if jobs is None else min(jobs, len(scenarios))
+    if jobs > 1:
+        summaries = _reproduce_side_by_side(scenarios, estimates, out_dir, jobs)
+    else:
+        summaries = [_run_and_save(scenario, out_dir / scenario.name, runs=None, seed=None,
+                                   per_system=False, figure=True, quiet=False)
+                     for scenario in scenarios]
     rows = []
-    for scenario in scenarios:
-        summary = _run_and_save(scenario, out_dir / scenario.name, runs=None, seed=None,
-                                per_system=False, figure=True, quiet=False)
+    for summary in summaries:
         for phase in summary["phases"]:
             for policy in summary["policies"]:
                 entry = phase["mean_squared_error"][policy]
@@ -222,6 +237,66 @@ def reproduce_command(out, runs, seed, only, dry_run) -> None:
                              "reproduces_paper": summary["reproduces_paper"]})
     _write_reproduction_table(out_dir, rows)
     click.echo(f"wrote {out_dir}/reproduction.md and reproduction.csv")
+
+
+def _reproduce_jobs(estimates: Sequence[Any]) -> int:
+    """Experiments to run at once by default: one per core this process may use, as many
+    as fit in the memory available together (their estimated peaks)."""
+    # Loaded when the command runs, so that the command line starts fast.
+    from . import resources
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+        else (os.cpu_count() or 1)
+    jobs = max(1, min(cores, len(estimates)))
+    room = resources.available_memory()
+    if room is not None:
+        largest = sorted((e.memory for e in estimates), reverse=True)
+        while jobs > 1 and sum(largest[:jobs]) > resources.USABLE_FRACTION * room:
+            jobs -= 1
+    return jobs
+
+
+def _reproduce_one(scenario, out: str) -> tuple[dict[str, Any], str]:
+    """One experiment of ``reproduce`` in a worker process: its summary, and what it
+    printed (header, summary, files; no progress)."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
+        summary = _run_and_save(scenario, Path(out), runs=None, seed=None, per_system=False,
+                                figure=True, quiet=False, show_progress=False)
+    return summary, printed.getvalue()
+
+
+def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
+                            out_dir: Path, jobs: int) -> list[dict[str, Any]]:
+    """Run the experiments in ``jobs`` worker processes; returns their summaries in the
+    order given, printing each one's output as it finishes.
+
+    An experiment whose engine and kind of plant another one has (the same kernels to
+    compile, the same rate) starts after all the others have started, so that two
+    processes do not compile the same kernels at once."""
+    # Loaded when the command runs: multiprocessing loads subprocess, which `import
+    # commsched` leaves out.
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # Loaded when the command runs, so that the command line starts fast.
+    from . import resources
+    keys = [resources.rate_key(scenario, estimate.engine)
+            for scenario, estimate in zip(scenarios, estimates, strict=True)]
+    first = [i for i, key in enumerate(keys) if key not in keys[:i]]
+    order = first + [i for i in range(len(scenarios)) if i not in first]
+    click.echo(f"running {len(scenarios)} experiments, {jobs} at a time, each in a process "
+               f"of its own (--jobs 1: one after another, with progress)")
+    summaries: list[Any] = [None] * len(scenarios)
+    # Fresh processes (not forks of this one, whose threads a fork would not copy).
+    with ProcessPoolExecutor(max_workers=jobs,
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_reproduce_one, scenarios[i],
+                               str(out_dir / scenarios[i].name)): i for i in order}
+        for future in as_completed(futures):
+            summary, printed = future.result()
+            summaries[futures[future]] = summary
+            click.echo(printed, nl=False)
+    return summaries
 
 
 def _write_reproduction_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
