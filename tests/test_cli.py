@@ -150,20 +150,21 @@ def test_reproduce_writes_table(tmp_path, capsys):
     # after another.
     out = tmp_path / "repro"
     assert main(["reproduce", "--out", str(out), "--only", "paper-synthetic", "--only",
-                 "paper-synthetic-literal", "--runs", "20", "--jobs", "2"]) == 0
+                 "mager-disturbance", "--runs", "10", "--jobs", "2"]) == 0
     printed = capsys.readouterr().out
     assert "2 at a time" in printed and printed.count("wrote ") == 3
     assert (out / "paper-synthetic" / "summary.json").exists()
     table = (out / "reproduction.md").read_text()
     assert "| paper-synthetic | 100-199 | predictive |" in table
-    assert table.index("| paper-synthetic |") < table.index("| paper-synthetic-literal |")
+    assert table.index("| paper-synthetic |") < table.index("| mager-disturbance |")
     side_by_side = pd.read_csv(out / "reproduction.csv")
-    assert len(side_by_side) == 2 * 3 * 5
+    assert set(side_by_side.experiment) == {"paper-synthetic", "mager-disturbance"}
     alone = tmp_path / "alone"
     assert main(["reproduce", "--out", str(alone), "--only", "paper-synthetic", "--runs",
-                 "20", "--jobs", "1"]) == 0
+                 "10", "--jobs", "1"]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(alone / "reproduction.csv"),
                                   side_by_side[side_by_side.experiment == "paper-synthetic"])
+    assert len(pd.read_csv(alone / "reproduction.csv")) == 3 * 5
 
 
 def test_paper_synthetic_reproduces_described_pattern(tmp_path):

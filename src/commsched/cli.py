@@ -270,32 +270,42 @@ def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
     """Run the experiments in ``jobs`` worker processes; returns their summaries in the
     order given, printing each one's output as it finishes.
 
-    An experiment whose engine and kind of plant another one has (the same kernels to
-    compile, the same rate) starts after all the others have started, so that two
-    processes do not compile the same kernels at once."""
+    Experiments with the same engine and kind of plant (the same kernels to compile, the
+    same rate) run one after another, the others side by side, so that two processes do
+    not compile the same kernels at once."""
     # Loaded when the command runs: multiprocessing loads subprocess, which `import
     # commsched` leaves out.
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     # Loaded when the command runs, so that the command line starts fast.
     from . import resources
     keys = [resources.rate_key(scenario, estimate.engine)
             for scenario, estimate in zip(scenarios, estimates, strict=True)]
-    first = [i for i, key in enumerate(keys) if key not in keys[:i]]
-    order = first + [i for i in range(len(scenarios)) if i not in first]
     click.echo(f"running {len(scenarios)} experiments, {jobs} at a time, each in a process "
                f"of its own (--jobs 1: one after another, with progress)")
     summaries: list[Any] = [None] * len(scenarios)
+    pending = list(range(len(scenarios)))
+    running: dict[Any, int] = {}
     # Fresh processes (not forks of this one, whose threads a fork would not copy).
     with ProcessPoolExecutor(max_workers=jobs,
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_reproduce_one, scenarios[i],
-                               str(out_dir / scenarios[i].name)): i for i in order}
-        for future in as_completed(futures):
-            summary, printed = future.result()
-            summaries[futures[future]] = summary
-            click.echo(printed, nl=False)
+        while pending or running:
+            busy = {keys[i] for i in running.values()}
+            for i in [i for i in pending if keys[i] not in busy]:
+                if len(running) == jobs:
+                    break
+                if keys[i] in busy:
+                    continue
+                busy.add(keys[i])
+                pending.remove(i)
+                running[pool.submit(_reproduce_one, scenarios[i],
+                                    str(out_dir / scenarios[i].name))] = i
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                summary, printed = future.result()
+                summaries[running.pop(future)] = summary
+                click.echo(printed, nl=False)
     return summaries
 
 
