@@ -212,14 +212,27 @@ def test_the_batch_runs_on_the_engines_own_kernels(monkeypatch):
 
 
 def test_kernels_compile_in_another_process_while_the_engine_compiles_its_own(tmp_path):
+    import fcntl
     import json
+    import time
 
     import commsched as cs
     from commsched._fast import specialise
     made = tmp_path / "made"
     assert specialise.compile_elsewhere([("os", "makedirs", (str(made),))])
-    specialise.wait_elsewhere()
+    deadline = time.monotonic() + 120
+    while not made.is_dir() and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert made.is_dir() and not specialise.compile_elsewhere([])
+    # While one process compiles a kernel of a configuration, another cannot start to.
+    configuration = specialise.Configuration(gusts=True, random_access=True)
+    lock = specialise.cache_root() / specialise.sources_digest()[:20] / \
+        f".{configuration.key}-probe.lock"
+    with specialise.compiling(configuration, "probe"), open(lock) as other:
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with open(lock) as other:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
     # The adaptive policy with detected changes names its criterion's kernels, as a call
     # another process can make (its arguments JSON).
     fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.01, systems=10)

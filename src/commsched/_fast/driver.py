@@ -397,18 +397,25 @@ def _prepare(kernel: Any, arguments: tuple, configuration: Configuration,
 
     When it must be compiled, ``ahead`` (the kernels the simulation will need next, as
     calls that compile them) is started in another process first
-    (:func:`.specialise.compile_elsewhere`), so that both compile at once; without it, a
-    process started earlier is waited for, since it may be compiling this kernel."""
+    (:func:`.specialise.compile_elsewhere`), so that both compile at once. A process that
+    compiles the same kernel is waited for (:func:`.specialise.compiling`), and its
+    kernel then loaded."""
     if kernel.overloads:      # (not .signatures: a list built, types hashed, each call)
         return
     signature = tuple(kernel.typeof_pyval(a) for a in arguments)
+    if specialise.cached(kernel, signature) is True:
+        kernel.compile(signature)                  # loads it
+        return
+    specialise.compile_elsewhere(ahead)
+    with specialise.compiling(configuration, kernel.__name__):
+        _compile(kernel, signature, configuration)
+
+
+def _compile(kernel: Any, signature: tuple, configuration: Configuration) -> None:
+    """Compile ``kernel`` for ``signature``, or load it where another process has just
+    compiled it; the user is told when it compiles, and how long it took."""
     global _announced
-    cached = specialise.cached(kernel, signature)
-    if cached is not True:
-        if not (ahead and specialise.compile_elsewhere(ahead)):
-            specialise.wait_elsewhere()
-            cached = specialise.cached(kernel, signature)
-    if cached is False and not _announced:
+    if specialise.cached(kernel, signature) is False and not _announced:
         _announced = True
         progress.note("compiling the simulation kernels of this configuration (first use; "
                       "once, then cached) ...")

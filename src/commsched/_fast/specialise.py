@@ -22,28 +22,30 @@ else ``$COMMSCHED_CACHE_DIR/kernels``, else ``$XDG_CACHE_HOME/commsched/kernels`
 Compiling takes one core. Where a simulation will need kernels besides its own (the
 simulation criterion's, which an adaptive policy re-evaluates between steps), another
 process can compile those into the same cache while this one compiles its own
-(:func:`compile_elsewhere`); before this process compiles anything else it waits for that
-one (:func:`wait_elsewhere`), and then loads what it compiled.
+(:func:`compile_elsewhere`). No two processes compile the same kernel of a configuration
+at once (:func:`compiling`, a lock file beside the written package's folder): the second
+waits and then loads what the first compiled.
 """
 
 from __future__ import annotations
 
 import ast
 import atexit
+import contextlib
 import hashlib
 import importlib.util
 import json
 import os
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from functools import cache
 from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
 
-__all__ = ["Configuration", "cache_root", "cached", "compile_elsewhere", "digest", "kernels",
-           "linked_sources", "sources_digest", "wait_elsewhere"]
+__all__ = ["Configuration", "cache_root", "cached", "compile_elsewhere", "compiling", "digest",
+           "kernels", "linked_sources", "sources_digest"]
 
 _FAST = Path(__file__).resolve().parent
 _PACKAGE = _FAST.parent
@@ -253,6 +255,33 @@ def _write(configuration: Configuration, target: Path) -> None:
 _loaded: dict[Configuration, ModuleType] = {}
 
 
+def _folder(configuration: Configuration) -> Path:
+    """The folder of the written package of ``configuration``."""
+    return cache_root() / sources_digest()[:20] / configuration.key
+
+
+@contextlib.contextmanager
+def compiling(configuration: Configuration, kernel: str) -> Iterator[None]:
+    """Hold the lock on compiling ``kernel`` of ``configuration``: a process that compiles
+    it meanwhile finishes first (then numba's cache holds it). Where file locks are not
+    available (not POSIX), nothing is locked."""
+    try:
+        # POSIX only: elsewhere two processes may compile the same kernel at once.
+        import fcntl
+    except ImportError:
+        yield
+        return
+    # Beside the package's folder, not in it (that folder is renamed into place whole).
+    folder = _folder(configuration).parent
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / f".{configuration.key}-{kernel}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def kernels(configuration: Configuration) -> ModuleType:
     """The package of kernels for ``configuration``: ``.replicates.advance_replicates``
     and ``.blocks.advance_blocks`` (written and imported on first use in the process)."""
@@ -260,7 +289,7 @@ def kernels(configuration: Configuration) -> ModuleType:
     if package is not None:
         return package
     digest = sources_digest()[:20]
-    folder = cache_root() / digest / configuration.key
+    folder = _folder(configuration)
     if not (folder / "blocks.py").is_file():
         _write(configuration, folder)
     name = f"commsched_kernels_{digest}_{configuration.key}"
@@ -295,8 +324,6 @@ def cached(kernel: Any, signature: tuple) -> bool | None:
 
 #: The processes compiling kernels for this one (:func:`compile_elsewhere`).
 _elsewhere: list[Any] = []
-#: The longest this process waits for one of them, in seconds (then it compiles itself).
-_ELSEWHERE_TIMEOUT = 600
 _stopping_registered = [False]
 _RUNNER = ("import importlib, json, sys\n"
            "for module, function, arguments in json.loads(sys.argv[1]):\n"
@@ -310,7 +337,9 @@ def compile_elsewhere(jobs: Sequence[tuple[str, str, tuple]]) -> bool:
     the other process would not share, nor for no jobs).
 
     The process inherits the environment, with this package first on its path; its output
-    is discarded; if it fails, this process compiles what it needed itself.
+    is discarded; if it fails, this process compiles what it needed itself. Each kernel
+    is compiled under :func:`compiling`, so neither process compiles one the other is
+    compiling; the process is stopped when this one exits.
     """
     if not jobs:
         return False
@@ -334,22 +363,6 @@ def compile_elsewhere(jobs: Sequence[tuple[str, str, tuple]]) -> bool:
         _stopping_registered[0] = True
     _elsewhere.append(process)
     return True
-
-
-def wait_elsewhere() -> None:
-    """Wait for the processes :func:`compile_elsewhere` started (each at most
-    ``_ELSEWHERE_TIMEOUT`` seconds; one that takes longer is stopped)."""
-    if not _elsewhere:
-        return
-    # Loaded here: subprocess loads fcntl, which `import commsched` leaves out.
-    import subprocess
-    while _elsewhere:
-        process = _elsewhere.pop()
-        try:
-            process.wait(timeout=_ELSEWHERE_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def _stop_elsewhere() -> None:
