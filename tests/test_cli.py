@@ -167,6 +167,16 @@ def test_reproduce_writes_table(tmp_path, capsys):
     assert len(pd.read_csv(alone / "reproduction.csv")) == 3 * 5
 
 
+def test_reproduce_runs_experiments_with_the_same_kernels_one_after_another():
+    from commsched.cli import _startable
+    keys = ["numba", "numba", "numpy:cartpole", "numpy:cartpole", "numpy:mager"]
+    assert _startable(range(5), [], keys, 2) == [0, 2]
+    assert _startable([1, 3, 4], ["numba"], keys, 1) == [3]
+    assert _startable([1, 4], ["numba", "numpy:cartpole"], keys, 0) == []
+    assert _startable([1, 4], ["numba"], keys, 2) == [4]
+    assert _startable([1], [], keys, 3) == [1]
+
+
 def test_paper_synthetic_reproduces_described_pattern(tmp_path):
     """The reproducing reading shows the paper's pattern in its own
     numbers (500 runs, seed 1), the literal reading does not and says so. Both keep the

@@ -265,6 +265,20 @@ def _reproduce_one(scenario, out: str) -> tuple[dict[str, Any], str]:
     return summary, printed.getvalue()
 
 
+def _startable(pending: Sequence[int], running: Sequence[str], keys: Sequence[str],
+               free: int) -> list[int]:
+    """Which of the ``pending`` experiments (indices into ``keys``) start now, in order: at
+    most ``free``, none with the key of a ``running`` one or of another that starts."""
+    busy, out = set(running), []
+    for i in pending:
+        if len(out) == free:
+            break
+        if keys[i] not in busy:
+            busy.add(keys[i])
+            out.append(i)
+    return out
+
+
 def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
                             out_dir: Path, jobs: int) -> list[dict[str, Any]]:
     """Run the experiments in ``jobs`` worker processes; returns their summaries in the
@@ -291,13 +305,8 @@ def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
     with ProcessPoolExecutor(max_workers=jobs,
                              mp_context=multiprocessing.get_context("spawn")) as pool:
         while pending or running:
-            busy = {keys[i] for i in running.values()}
-            for i in [i for i in pending if keys[i] not in busy]:
-                if len(running) == jobs:
-                    break
-                if keys[i] in busy:
-                    continue
-                busy.add(keys[i])
+            for i in _startable(pending, [keys[j] for j in running.values()], keys,
+                                jobs - len(running)):
                 pending.remove(i)
                 running[pool.submit(_reproduce_one, scenarios[i],
                                     str(out_dir / scenarios[i].name))] = i
