@@ -117,12 +117,11 @@ def _plain_loop_applies(workload: Workload) -> bool:
 
 def _warm_up(engines: list[str], quick: bool = False) -> float:
     """Compile the kernels (first use) or load them from numba's cache; return seconds.
-    With ``quick`` only the smallest: a smoke test's timings include compilation."""
+    With ``quick`` none: a smoke test's timings include compilation (a warm-up would
+    compile a configuration that no row of it uses)."""
     start = time.perf_counter()
-    for backend in engines:
+    for backend in engines if not quick else ():
         large_fleet(40, 3, "predictive", shared=True, label="warm-up").simulate(backend)
-        if quick:
-            continue
         large_fleet(8192, 3, "predictive", shared=False, label="warm-up").simulate(backend)
         # The detectors' kernels and their calibrations (computed once per process).
         for rate in (None, 1e-5):

@@ -246,10 +246,12 @@ def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
         extra["reset"] = "zero"
     N = plant.systems
     # The adaptive policy moves each run to its candidate's plan row between steps.
+    # Contention with detection on the small-fleet kernel only: on the large-fleet one
+    # the test then shares its kernel configuration with the resource estimate's test.
+    aloha = [] if case == "blocks" else [detected(cs.make_policy(
+        "aloha", slots_periodic=N // 4, slots_predictive=1, delta=0.01))]
     policies = [cs.RoundRobin(N // 4, 0.01), detected(cs.RoundRobin(N // 4, 0.01)),
-                detected(cs.Predictive(N // 6, 0.01)),
-                detected(cs.make_policy("aloha", slots_periodic=N // 4, slots_predictive=1,
-                                        delta=0.01)),
+                detected(cs.Predictive(N // 6, 0.01)), *aloha,
                 cs.Adaptive(N // 4, N // 8, 0.01, changes="detected", runs=2, horizon=20)]
     settings = DetectionSettings(window=10, refine_window=30, false_alarm_rate=1e-2)
     compiled = assert_detecting_engines_agree(plant, policies, settings, runs=runs,
