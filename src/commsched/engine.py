@@ -61,7 +61,7 @@ from .pipeline import (
     lower_channels,
     numpy_forced,
 )
-from .policies.base import Policy, PolicyContext, detects_changes, reacts_to_models
+from .policies.base import Policy, PolicyContext, detects_changes
 from .policies.shapes import RandomAccess
 from .results import SimulationResult
 from .seeding import as_seed_sequence, child_seed, child_seeds, make_rng
@@ -133,8 +133,6 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
         residuals = source.residuals(runs, steps, rng)
     else:
         trajectory = state_trajectory(source, runs, steps, rng)
-        listeners = [p for p, policy in enumerate(policies)
-                     if reacts_to_models(policy)]
     A = plant.parameters(0).A
     remote = _RemoteFilter.of(plant, P, runs, measurement_seed)
     channel, medium = None, None
@@ -216,11 +214,7 @@ def _simulate_numpy(plant: Plant, policies: Sequence[Policy], states: list, *, r
             if detection is not None:
                 detection.correct(advanced, saved, state, reset)
                 detection.detect(k, residual, following)
-                for p, runs_changed in detection.finish_step(k).items():
-                    if p in listeners:
-                        states[p] = policies[p].reidentified(
-                            k + 1, runs_changed,
-                            lambda run, p=p: detection.estimator_models(p, run), states[p])
+                detection.tell(k + 1, detection.finish_step(k), policies, states)
             error, advanced = advanced, error
             if advance is not None:
                 advance(1)

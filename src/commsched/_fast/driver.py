@@ -674,7 +674,6 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
     channel_kind, channel_params = CHANNEL_IDEAL, np.zeros((5, 1))
     medium = np.zeros((1, 1), dtype=np.uint8)
     no_detection = _no_detection() if detection is None else None
-    listeners = [p for p, policy in enumerate(policies) if reacts_to_models(policy)]
     # Kernels the policies will need between steps, compiled elsewhere while these are.
     ahead = [job for policy in policies
              for job in getattr(policy, "kernels_ahead", lambda context: ())(context)]
@@ -710,11 +709,11 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
                       ahead)
             ahead = ()
             if detection is not None:
-                changed = detection.finish_step(first)
-                if listeners and changed:
-                    _reidentified(first + 1, changed, listeners, policies, states, plan,
-                                  schedule, detection,
-                                  None if layout.replicate_parallel else look_ahead)
+                told = detection.tell(first + 1, detection.finish_step(first), policies,
+                                      states)
+                if told:
+                    _follow_choices(told, policies, states, plan, schedule,
+                                    None if layout.replicate_parallel else look_ahead)
     if not layout.replicate_parallel:
         _last_tally[0] = look_ahead.tally.copy()
     statistics = _statistics(accumulators, steps, per_system)
@@ -722,19 +721,13 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
     return statistics
 
 
-def _reidentified(step: int, changed: dict[int, np.ndarray], listeners: Sequence[int],
-                  policies: Sequence[Policy], states: list, plan: Plan, schedule: Schedule,
-                  detection: Any, look_ahead: LookAhead | None) -> None:
-    """Tell the policies in ``listeners`` whose runs took new models (``changed``, from
-    ``detection.finish_step``, in force from ``step``), as the numpy engine does, and
-    move the runs of one that chooses per run to its candidates' rows. A moved run's
-    selection prepared for the old row is dropped (``look_ahead``: the large-fleet
-    kernel's), so that the next step selects afresh."""
-    for p, runs in changed.items():
-        if p not in listeners:
-            continue
-        states[p] = policies[p].reidentified(
-            step, runs, lambda run, p=p: detection.estimator_models(p, run), states[p])
+def _follow_choices(told: Sequence[int], policies: Sequence[Policy], states: list,
+                    plan: Plan, schedule: Schedule, look_ahead: LookAhead | None) -> None:
+    """Move the runs of each policy in ``told`` (just told of re-identified models) that
+    chooses per run to its candidates' rows. A moved run's selection prepared for the old
+    row is dropped (``look_ahead``: the large-fleet kernel's), so that the next step
+    selects afresh."""
+    for p in told:
         if plan.choice[p] is None:
             continue
         rows = plan.rows(p, np.asarray(policies[p].runs_follow(states[p]), dtype=np.int64))

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DetectionWarning, check_int
-from ..policies.base import detects_changes
+from ..policies.base import detects_changes, reacts_to_models
 from ..seeding import as_seed_sequence, child_seeds, make_rng
 from ..systems.base import Plant, SystemParameters
 from .analysis import DetectionLog, declared_changes, detection_delays, detection_statistics
@@ -407,6 +407,20 @@ class DetectionRun:
         """The models policy ``policy``'s estimators of run ``run`` predict with now
         (what its scheduler knows): ``A``, covariance and mean per system."""
         return self.announcements.estimator_models(policy, run)
+
+    def tell(self, step: int, changed: dict[int, np.ndarray], policies: Sequence[Any],
+             states: list) -> list[int]:
+        """Tell the policies that react to re-identified models (``reidentified()``) which
+        of their runs took new models, in force from ``step`` (``changed``, as
+        :meth:`finish_step` returns it); ``states`` holds their new states. Returns the
+        policies told (the same for both engines)."""
+        told = []
+        for p, runs in changed.items():
+            if reacts_to_models(policies[p]):
+                states[p] = policies[p].reidentified(
+                    step, runs, lambda run, p=p: self.estimator_models(p, run), states[p])
+                told.append(p)
+        return told
 
     def open_windows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Runs, systems and start steps of the windows open now."""
