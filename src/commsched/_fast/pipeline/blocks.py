@@ -257,11 +257,20 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
                           fusing, window[p, r, 0], window[p, r, 1], window[p, r, 2], b,
                           window[p, r, 5] != 0.0, counting, delta[row, following],
                           access_probability[row, following], next_channels, exponential)
-            total, sent, got, hit, nan, above, inside = sweep(
-                p, r, s0, s1, k, A, buffer, state, decision, ahead, schedule, channel,
-                memory, accumulators, 0, options, x, sums.counts[p, r], fused,
-                selection.candidates, sums.channel_counts[b, p, r], look_ahead.choice,
-                detection, estimation, correction, LOOK_AHEAD, gusts, b)
+            # Two forms of the pipeline: with the stages of announcements and estimator
+            # corrections where the block has a system that needs them, else without.
+            if DETECTING and _marked(p, r, s0, s1, detection.pending, estimation.flag):
+                total, sent, got, hit, nan, above, inside = sweep(
+                    p, r, s0, s1, k, A, buffer, state, decision, ahead, schedule, channel,
+                    memory, accumulators, 0, options, x, sums.counts[p, r], fused,
+                    selection.candidates, sums.channel_counts[b, p, r], look_ahead.choice,
+                    detection, estimation, correction, LOOK_AHEAD, gusts, b, True)
+            else:
+                total, sent, got, hit, nan, above, inside = sweep(
+                    p, r, s0, s1, k, A, buffer, state, decision, ahead, schedule, channel,
+                    memory, accumulators, 0, options, x, sums.counts[p, r], fused,
+                    selection.candidates, sums.channel_counts[b, p, r], look_ahead.choice,
+                    detection, estimation, correction, LOOK_AHEAD, gusts, b, False)
             sums.cost[b, p, r] = total
             sums.sent[b, p, r] = sent
             sums.got[b, p, r] = got
@@ -272,6 +281,18 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
                 fused[b, p, r, 2] = inside
         after_policies(k, r, s0, s1, A, buffer, channel, detection, sensors, runs,
                        systems, sensor_scratch, decision_work)
+
+
+@njit(inline="always")
+def _marked(p, r, lo, hi, pending, flagged):
+    """Whether some system ``lo .. hi - 1`` of run ``r`` has, for policy ``p``, an
+    announcement pending or an estimator whose model differs from the plant's."""
+    # A count over contiguous views, without an early exit: the compiler vectorises it.
+    waiting, differing = pending[p, r, lo:hi], flagged[p, r, lo:hi]
+    count = 0
+    for j in range(hi - lo):
+        count += (waiting[j] != 0) | differing[j]
+    return count > 0
 
 
 @njit(parallel=True)

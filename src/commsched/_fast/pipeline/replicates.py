@@ -172,7 +172,7 @@ def _group(g, first, stop, phase, schedule, channel, memory, cut, state, accumul
                         p, r, 0, systems, k, A, buffer, state, decision, ahead, schedule,
                         channel, memory, accumulators, g, options, x, channel_count,
                         no_fused, no_candidates, no_counts, no_choice, detection, estimation,
-                        correction, False, gusts, g)
+                        correction, False, gusts, g, True)
                     run_mean = total / systems
                     if GUSTS:
                         gusts.run_step[p, r, k] = run_mean

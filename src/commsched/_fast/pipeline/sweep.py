@@ -67,7 +67,7 @@ from .flags import (
 @njit(inline="always")
 def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel, memory,
           accumulators, g, options, x, counts, fused, candidates, next_counts, choice,
-          detection, estimation, correction, blocks, gusts, histogram):
+          detection, estimation, correction, blocks, gusts, histogram, marked):
     """The pipeline of policy ``p`` on systems ``lo .. hi - 1`` of run ``r`` at step ``k``.
 
     ``decision`` (:class:`commsched._fast.records.Decision`) is what the policy's shape
@@ -82,7 +82,10 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
     the transmissions, the deliveries, the collisions, and the look-ahead counts (NaN,
     above the window, inside it). ``gusts`` (:class:`commsched._fast.records.Gusts`)
     counts the ages during a gust into its histogram ``histogram`` (the group's or the
-    block's).
+    block's). ``marked`` says whether some system of the range has an announcement
+    pending or an estimator whose model differs from the plant's (change detection);
+    where none has, the pipeline has no stage of theirs (a driver that knows calls the
+    pipeline without them, which then runs at the speed of a run without detection).
     """
     error, squared = state.error, state.squared
     runs, systems = squared.shape[1], squared.shape[2]
@@ -154,7 +157,7 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
                                      INDEPENDENT_LOSS, MARKOV_LOSS)
         # A delivered message that carries part of an announced model resets nothing.
         carries_state = delivered
-        if DETECTING and delivered and pending[p, r, i] != 0:
+        if DETECTING and marked and delivered and pending[p, r, i] != 0:
             carries_state = consume_announcement(p, r, i, delivered, pending)
         if GUSTS and gusts.active:
             # The gust's staleness: its system-steps by age before the step's message.
@@ -171,7 +174,7 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
         hit += collided
         # 5. Reset and propagate.
         corrected = False
-        if DETECTING and est_flag[p, r, i]:
+        if DETECTING and marked and est_flag[p, r, i]:
             corrected = estimator_correction(p, r, i, error, carries_state, reset_zero, A,
                                              0 if shared else i, est_model, est_flag,
                                              est_pool, est_A0, est_states, correction)
@@ -206,7 +209,7 @@ def sweep(p, r, lo, hi, k, A, buffer, state, decision, ahead, schedule, channel,
             s = error[p, r, i, 0] * error[p, r, i, 0]
             for j in range(1, n):
                 s += error[p, r, i, j] * error[p, r, i, j]
-        if DETECTING and corrected:
+        if DETECTING and marked and corrected:
             s = apply_correction(p, r, i, error, correction)
         squared[p, r, i] = s
         # What step k + 1 needs of system i, done while its new squared error is in hand
