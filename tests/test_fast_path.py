@@ -155,8 +155,9 @@ def _case(name):
                             mean=rng.normal(0.0, 0.05, (5000, 2)))
         return fleet, [Predictive(500, 0.1), RoundRobin(1000, 0.1)], 1, 10
     if name == "large-ties":                  # half the fleet silent: ties fill the quota
+        # (n = 4 and top-K alone: the kernels of the benchmark's predictive rows.)
         variance = np.where(np.arange(5000) % 2 == 0, 0.0, 0.1)
-        fleet = LinearFleet(np.array([[0.9]]), covariance=variance)
+        fleet = LinearFleet(0.9 * np.eye(4), covariance=variance)
         return fleet, [Predictive(3000, 0.0, name="ties"), Predictive(2600, 0.01)], 1, 8
     raise KeyError(name)
 
@@ -262,7 +263,8 @@ def test_large_fleet_predictive_awards_its_slots_to_the_largest_errors():
     """delta = 0 and K < N: every step fills exactly K slots; with the slots going to the
     largest errors, the mean error stays below round-robin's with as many slots."""
     N, K = 20_000, 2_000
-    fleet = LinearFleet(np.array([[1.0]]), covariance=np.linspace(0.01, 1.0, N))
+    # (n = 4: the kernels of the large-shared agreement case.)
+    fleet = LinearFleet(np.eye(4), covariance=np.linspace(0.01, 1.0, N))
     result = simulate(fleet, [Predictive(K, 0.0), RoundRobin(K, 0.0)], runs=1, steps=60,
                       seed=4, backend="numba")
     np.testing.assert_array_equal(result.transmissions[0, 1:], K)
