@@ -29,7 +29,7 @@ from commsched.channels import (
     make_channel,
 )
 from commsched.errors import ConfigError
-from commsched.policies import Aloha, Whittle
+from commsched.policies import Aloha, RandomPriority, Whittle
 from commsched.policies.base import ShapedPolicy
 from commsched.policies.shapes import CyclicTable, TopK
 
@@ -276,7 +276,7 @@ def test_engines_agree_bit_for_bit_under_loss(helpers, systems, channel):
                 cs.Predictive(2, 0.01), MaxAgeForTest(3, 0.0), Aloha(3, 0.01, 0.5),
                 Whittle(2, 0.01),
                 LookupForTest(2, 0.01, lookup), TableForTest(),
-                cs.Adaptive(3, 2, 0.01, criterion="bound")]
+                cs.Adaptive(3, 2, 0.01, criterion="bound"), RandomPriority(2, 0.01)]
     for reset in ("noise", "zero"):
         numpy, numba = _both(fleet, policies, runs=3, steps=50, seed=7, channel=channel,
                              reset=reset)

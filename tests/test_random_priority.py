@@ -19,7 +19,15 @@ from conftest import needs_numba, small_scenario
 import commsched as cs
 from commsched._fast import driver
 from commsched.experiments.scenario import build_policies
-from commsched.policies import RandomPriority, TopK, exponentials, make_policy, priority_keys
+from commsched.policies import (
+    Aloha,
+    MaxAge,
+    RandomPriority,
+    TopK,
+    exponentials,
+    make_policy,
+    priority_keys,
+)
 
 KEYS = np.array([11, 12, 0x9E3779B97F4A7C15], dtype=np.uint64)
 
@@ -84,7 +92,7 @@ def test_zero_errors_are_drawn_last_lowest_index_first():
 
 def _fleet(systems, seed):
     rng = np.random.default_rng(seed)
-    return cs.LinearFleet(0.95 * np.eye(2), covariance=rng.uniform(0.01, 0.5, systems),
+    return cs.LinearFleet(0.95 * np.eye(4), covariance=rng.uniform(0.01, 0.5, systems),
                           changes=[cs.Change(step=25, systems=list(range(systems // 3)),
                                              variance=5.0)])
 
@@ -94,14 +102,17 @@ def _fleet(systems, seed):
 def test_draws_are_common_to_every_policy_and_the_engines_agree(systems):
     """Two random-priority policies of one simulation see the same draws, whatever else
     runs beside them; both engines (both kernels: 6000 systems is a large fleet) give the
-    same decisions bit for bit, under loss and with either reset."""
+    same decisions bit for bit, without loss (the small fleet) and under loss, with either
+    reset. (Beside them every kind of stage: the kernels of the schedulers' agreement
+    tests under loss.)"""
     fleet = _fleet(systems, 1)
     K = max(1, systems // 6)
     runs, steps = (60, 40) if systems < 100 else (1, 40)
     policies = [RandomPriority(K, 0.0, name="a"), cs.Predictive(K, 0.05),
                 RandomPriority(K, 0.0, name="b"), RandomPriority(K, 0.3, name="c"),
-                cs.RoundRobin(2 * K, 0.05)]
-    for reset, channel in (("noise", None), ("zero", cs.Bernoulli(0.2))):
+                cs.RoundRobin(2 * K, 0.05), MaxAge(K, 0.05), Aloha(K, 0.05, 0.5)]
+    first = None if systems < 100 else cs.Bernoulli(0.1)
+    for reset, channel in (("noise", first), ("zero", cs.Bernoulli(0.2))):
         options = dict(runs=runs, steps=steps, seed=7, channel=channel, reset=reset,
                        per_system=True)
         fast = cs.simulate(fleet, policies, backend="numba", **options)
