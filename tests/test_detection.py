@@ -223,6 +223,11 @@ def test_announcements_take_messages_in_place_of_states():
     assert free.detection[policy.name]["changes"] == block["changes"]
 
 
+def _doubled(A: np.ndarray) -> np.ndarray:
+    """The 4 x 4 block-diagonal matrix of two copies of the 2 x 2 ``A``."""
+    return np.kron(np.eye(2), A)
+
+
 @needs_numba
 @pytest.mark.parametrize("case", ["shared", "per-system, lossy", "zero reset", "blocks"])
 def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
@@ -237,8 +242,9 @@ def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
                                changes=[cs.Change(step=50, systems=[1, 5], A=A_FAST)])
         runs, steps = 20, 120
     else:
-        plant = cs.LinearFleet(A_SLOW, covariance=0.01, systems=12,
-                               changes=[cs.Change(step=40, systems=[2, 4], A=A_FAST),
+        # n = 4 (the kernels of the paper's experiment, without contention).
+        plant = cs.LinearFleet(_doubled(A_SLOW), covariance=0.01, systems=12,
+                               changes=[cs.Change(step=40, systems=[2, 4], A=_doubled(A_FAST)),
                                         cs.Change(step=80, systems=[7, 9], variance=0.3)])
         runs, steps = 20, 120
     extra = {"channel": cs.Bernoulli(0.2)} if "lossy" in case else {}
@@ -246,9 +252,9 @@ def test_numpy_and_compiled_engines_agree_bit_for_bit_with_detection(case):
         extra["reset"] = "zero"
     N = plant.systems
     # The adaptive policy moves each run to its candidate's plan row between steps.
-    # Contention with detection on the small-fleet kernel only: on the large-fleet one
-    # the test then shares its kernel configuration with the resource estimate's test.
-    aloha = [] if case == "blocks" else [detected(cs.make_policy(
+    # Contention with detection in the lossy case only: the others then share their kernel
+    # configurations with other tests (the resource estimate's, the paper's experiment).
+    aloha = [] if "lossy" not in case else [detected(cs.make_policy(
         "aloha", slots_periodic=N // 4, slots_predictive=1, delta=0.01))]
     policies = [cs.RoundRobin(N // 4, 0.01), detected(cs.RoundRobin(N // 4, 0.01)),
                 detected(cs.Predictive(N // 6, 0.01)), *aloha,

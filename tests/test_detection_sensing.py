@@ -236,6 +236,9 @@ def test_numpy_and_compiled_engines_agree_with_measuring_sensors(case):
     else:
         plant = cs.LinearFleet(A_MEASURED, covariance=0.01, systems=12, changes=changes,
                                C=C_FIRST, R=0.01)
+        # A channel that loses nothing: every message arrives, and the three cases share
+        # one kernel configuration (the lossy one).
+        extra["channel"] = cs.Bernoulli(0.0)
     if case == "zero reset":
         extra["reset"] = "zero"
     policies = [cs.RoundRobin(3, 0.01), detected(cs.RoundRobin(3, 0.01)),

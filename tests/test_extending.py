@@ -86,10 +86,12 @@ def test_guide_detection_method_runs_in_both_engines(guide):
     """The one-sided CUSUM of the guide: its lower side never alarms, and both engines
     raise the same alarms with it."""
     from commsched.detection import DetectionSettings
-    fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.05, systems=10,
+    fleet = cs.LinearFleet(0.9 * np.eye(4), covariance=0.05, systems=10,
                            changes=[cs.Change(step=60, systems=[2], variance=0.4)])
     settings = DetectionSettings(method="upper-only", false_alarm_rate=0.01, window=20)
-    policies = [cs.policies.detected(cs.RoundRobin(3, 0.0))]
+    # (Beside it a predictive policy that knows the change: the kernels of the paper's
+    # experiment.)
+    policies = [cs.policies.detected(cs.RoundRobin(3, 0.0)), cs.Predictive(2, 0.0)]
     fast, reference = (cs.simulate(fleet, policies, runs=30, steps=150, seed=2,
                                    detection=settings, backend=backend)
                        for backend in ("numba", "numpy"))

@@ -334,7 +334,7 @@ def test_the_estimate_takes_the_engine_the_policies_run_on(policy, engine, monke
     monkeypatch.delenv("COMMSCHED_BACKEND", raising=False)
     monkeypatch.setattr("commsched.pipeline.AUTO_COMPILED_MIN", 0)   # however small
     scenario = Scenario.from_dict({
-        "scenario": {"systems": 20, "state_dim": 2, "steps": 50, "runs": 4, "delta": 0.1},
+        "scenario": {"systems": 20, "state_dim": 4, "steps": 50, "runs": 4, "delta": 0.1},
         "dynamics": {"kind": "random-uniform", "stable": True},
         "noise": {"variance": 0.01},
         "network": {"slots_periodic": 5, "slots_predictive": 2},
