@@ -119,7 +119,8 @@ def test_whittle_uses_the_channel_in_force_and_engines_agree():
     variances = np.linspace(0.01, 0.5, 8)
     fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=variances)
     channel = cs.Bernoulli(0.4)
-    policies = [Whittle(2, 0.0)]
+    # (Round-robin beside it: the kernels of the guide's schedulers under loss.)
+    policies = [Whittle(2, 0.0), cs.RoundRobin(2, 0.0)]
     lossy = policies[0].segments(cs.PolicyContext(fleet, 1, 50, channel=((0, channel),)))
     reliable = policies[0].segments(cs.PolicyContext(fleet, 1, 50))
     assert not np.allclose(lossy[0].shape.lookup[:, 1:20], reliable[0].shape.lookup[:, 1:20])

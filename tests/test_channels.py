@@ -184,8 +184,9 @@ def test_round_robin_orders_and_the_zero_reset_at_delta_zero(helpers):
     assert [circular.table(5).row(k).tolist() for k in range(3)] == [[0, 1], [2, 3],
                                                                      [0, 4]]
     for reset in ("noise", "zero"):
+        # A channel that loses nothing: the kernels of the closed forms under loss.
         numpy, numba = _both(fleet, [blocks, circular], runs=3000, steps=300, seed=2,
-                             reset=reset, traces=False)
+                             reset=reset, traces=False, channel=Bernoulli(0.0))
         _assert_same(numpy, numba)
         for p, policy in enumerate((blocks, circular)):
             expected = bounds.schedule_expectation(A, covariance, policy.table(5),
