@@ -29,7 +29,7 @@ from commsched.channels import (
     make_channel,
 )
 from commsched.errors import ConfigError
-from commsched.policies import Aloha, RandomPriority, Whittle
+from commsched.policies import Aloha, MaxAge, RandomPriority, Whittle
 from commsched.policies.base import ShapedPolicy
 from commsched.policies.shapes import CyclicTable, TopK
 
@@ -390,7 +390,12 @@ def test_aloha_deliveries_match_slotted_aloha_at_delta_zero(helpers, systems, ch
     every attempt is either delivered or collided."""
     fleet = cs.LinearFleet(0.9 * np.eye(2), covariance=0.1, systems=systems)
     runs = 400 if systems < 100 else 4
-    numpy, numba = _both(fleet, [Aloha(channels, 0.0, q)], runs=runs, steps=100, seed=11)
+    # On the large fleet other schedulers run beside it: the kernels of the look-ahead
+    # selection's test.
+    beside = [] if systems < 1000 else [cs.Predictive(600, 0.0), MaxAge(1250, 0.01),
+                                        RandomPriority(500, 0.01)]
+    numpy, numba = _both(fleet, [Aloha(channels, 0.0, q), *beside], runs=runs, steps=100,
+                         seed=11)
     _assert_same(numpy, numba)
     np.testing.assert_array_equal(numpy.collisions, numba.collisions)
     expected = channels * (systems * q / channels) * (1 - q / channels) ** (systems - 1)

@@ -303,7 +303,8 @@ def test_look_ahead_selection_makes_the_decisions_of_the_full_selection():
 @needs_numba
 @pytest.mark.parametrize("systems", [200, 5000])
 def test_divergence_is_detected_by_both_engines(systems):
-    fleet = LinearFleet(np.array([[100.0]]), covariance=1.0, systems=systems)
+    # (n = 4: the kernels of the paper's two schedulers.)
+    fleet = LinearFleet(100.0 * np.eye(4), covariance=1.0, systems=systems)
     policies = [RoundRobin(systems // 4, 0.1), Predictive(1, 0.1)]
     outcomes = []
     for backend in ("numba", "numpy"):
