@@ -5,9 +5,15 @@ detection at the default ``[detection]`` settings and at ``false_alarm_rate = 1e
 each timed in alternation with the same workload without the detectors (its twin) on the
 compiled engine. Of a detecting run's time it gives the part spent in the kernels (one
 call per step) and the rest: the handling of alarms, windows and announcements between
-steps, in Python. Besides, the bytes the detectors' pass moves per sensor and step against
-the bandwidth this machine streams arrays of that size with, which is the floor of the
-pass where memory traffic were what limits it.
+steps, in Python.
+
+Then the detectors' pass alone (the compiled stage on quiet sensors, one thread): with
+nothing else touching memory, and with one to four times as many bytes of other arrays
+streamed beside it each step as the plain step moves (its errors, squared errors and
+sums), until the sensors' states no longer stay in the cache between steps; and the bytes
+the pass moves
+per sensor and step against the bandwidth this machine streams arrays from memory with
+(arrays far larger than its cache), the pass's floor when memory traffic limits it.
 
 Prints one line per round and a summary: the median of the rounds (after one untimed
 warm-up of each row, which compiles the kernels or loads them from numba's cache).
@@ -59,26 +65,94 @@ def _timed(run: Callable[[], object]) -> tuple[float, float]:
         return time.perf_counter() - started, clock.seconds
 
 
-def stream_bandwidth(megabytes: float = 12.0, repeats: int = 5) -> float:
-    """Bytes per second this machine reads and writes an array of ``megabytes`` with (a
-    compiled pass, ``a = 0.999 a + 1e-3``, on one thread; best of ``repeats``)."""
+def _streamer():
+    """A compiled pass that reads and writes ``a[lo:hi]`` (``a = 0.999 a + 1e-3``)."""
     from numba import njit
 
     @njit
-    def scale(a, times):
-        for _ in range(times):
-            for i in range(a.shape[0]):
-                a[i] = a[i] * 0.999 + 1e-3
+    def stream(a, lo, hi):
+        for i in range(lo, hi):
+            a[i] = a[i] * 0.999 + 1e-3
 
+    return stream
+
+
+def stream_bandwidth(megabytes: float, repeats: int = 5) -> float:
+    """Bytes per second this machine reads and writes an array of ``megabytes`` with (one
+    thread; best of ``repeats`` passes of at least 2 GB)."""
+    stream = _streamer()
     a = np.ones(int(megabytes * 1e6 / 8))
-    scale(a, 1)
+    stream(a, 0, a.size)
     times = max(1, int(2e9 / (16 * a.size)))
     best = np.inf
     for _ in range(repeats):
         started = time.perf_counter()
-        scale(a, times)
+        for _ in range(times):
+            stream(a, 0, a.size)
         best = min(best, time.perf_counter() - started)
     return 16 * a.size * times / best
+
+
+def detectors_pass(systems: int, other_bytes: int, steps: int = 300, blocks: int = 8,
+                   repeats: int = 5) -> float:
+    """Seconds per sensor and step of the detectors' compiled pass on ``systems`` quiet
+    sensors (shared A, isotropic noise, one run, one thread), block by block as the
+    large-fleet kernel calls it, with ``other_bytes`` of another array read and written
+    beside it at each step (block by block too): the best of ``repeats`` of both, less the
+    best of the other array's passes alone."""
+    from numba import njit
+
+    from commsched._fast.detection import detect_range4
+    from commsched._fast.records import Sensors
+    rng = np.random.default_rng(0)
+    A = 0.9 * np.eye(4)[None]
+    edges = np.linspace(0, systems, blocks + 1).astype(np.int64)
+    residuals = rng.normal(0.0, 0.1, (blocks, 4, int(np.diff(edges).max())))
+    states, alarm = np.zeros((6, 1, systems)), np.zeros((1, systems), np.uint8)
+    none = np.zeros(1, np.int64)
+    sensors = Sensors(np.zeros((1, systems), np.int64), np.zeros((1, systems), np.uint8),
+                      np.full((1, systems), -1, np.int64), none, A, np.array([10.0]),
+                      np.zeros((1, 4, 4)), np.zeros((1, 4)), np.zeros((1, 4, 4)),
+                      np.zeros((1, 4, 4)), np.zeros((1, 4)),
+                      np.array([4.0, 1e300, 4.0, 1e300]), True, False, none, none,
+                      np.zeros(6))
+    sums, events, work = np.zeros((1, 56)), np.zeros((1, systems), np.uint8), np.zeros(
+        (8, 4, 4))
+    other = np.ones(max(blocks, other_bytes // 16))
+    cut = np.linspace(0, other.size, blocks + 1).astype(np.int64)
+
+    # (Arrays a compiled function writes are its arguments: numba freezes globals.)
+    @njit
+    def run(count, streaming, A, residuals, states, alarm, sums, sensors, events, work,
+            other):
+        for k in range(count):
+            for b in range(edges.shape[0] - 1):
+                if streaming:
+                    for i in range(cut[b], cut[b + 1]):
+                        other[i] = other[i] * 0.999 + 1e-3
+                detect_range4(k, 0, edges[b], edges[b + 1], A, residuals[b], states, alarm,
+                              sums, sensors, events, work)
+
+    @njit
+    def streams(count, other):
+        for _ in range(count):
+            for b in range(cut.shape[0] - 1):
+                for i in range(cut[b], cut[b + 1]):
+                    other[i] = other[i] * 0.999 + 1e-3
+
+    arrays = (A, residuals, states, alarm, sums, sensors, events, work, other)
+    run(1, other_bytes > 0, *arrays)
+    streams(1, other)
+    both, alone = np.inf, 0.0 if other_bytes == 0 else np.inf
+    for _ in range(repeats):
+        started = time.perf_counter()
+        run(steps, other_bytes > 0, *arrays)
+        both = min(both, time.perf_counter() - started)
+        if other_bytes > 0:
+            started = time.perf_counter()
+            streams(steps, other)
+            alone = min(alone, time.perf_counter() - started)
+    return (both - alone) / (systems * steps)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,13 +194,22 @@ def main(argv: list[str] | None = None) -> int:
               f"kernels {kernel:.3f} s ({kernel / plain:.2f}x), between steps "
               f"{total - kernel:.3f} s ({(total - kernel) / STEPS * 1e3:.2f} ms a step)")
     # The detectors' pass: each sensor's state (n = 4) and two CUSUM sums, read and
-    # written, and its status and alarm bytes.
-    moved = 2 * 8 * (4 + 2) + 2
-    bandwidth = stream_bandwidth()
-    floor = moved * args.systems * STEPS / bandwidth
-    print(f"the detectors' pass moves {moved} bytes per sensor and step; at "
-          f"{bandwidth / 1e9:.0f} GB/s (one thread, 12 MB arrays) that is {floor:.3f} s "
-          f"a run on one thread, {floor / plain:.2f}x the plain run")
+    # written, and its status and alarm bytes. The plain step beside it reads and writes
+    # each system's error (n = 4), squared error and sum of squared errors.
+    moved, beside = 2 * 8 * (4 + 2) + 2, 2 * 8 * (4 + 1 + 1)
+    print("\nthe detectors' pass on quiet sensors, one thread, ns a sensor and step, with "
+          "other arrays read and written beside it at each step (in multiples of the plain "
+          f"step's {beside * args.systems / 1e6:.0f} MB):")
+    for multiple in (0, 1, 2, 4):
+        cost = detectors_pass(args.systems, multiple * beside * args.systems)
+        print(f"  {multiple} x: {cost * 1e9:.2f}")
+    for label, megabytes in (("in cache (12 MB arrays)", 12.0),
+                             ("from memory (512 MB arrays)", 512.0)):
+        bandwidth = stream_bandwidth(megabytes, repeats=3)
+        floor = moved / bandwidth
+        print(f"  its {moved} bytes a sensor and step at {bandwidth / 1e9:.0f} GB/s {label}: "
+              f"{floor * 1e9:.2f} ns, {floor * args.systems * STEPS:.3f} s a run on one "
+              f"thread ({floor * args.systems * STEPS / plain:.2f}x the plain run on two)")
     return 0
 
 
