@@ -117,7 +117,7 @@ def compare(revision: str, rows: list[str], rounds: int, repeats: int, scaling: 
         result: dict = {"revision": commit, "rounds": rounds, "repeats": repeats,
                         "rows": {}, "scaling": {}, "cold": {}}
         for row in rows:
-            runs = _alternate(versions, rounds, lambda v: v.time_row(row, repeats))
+            runs = _alternate(versions, rounds, lambda v, row=row: v.time_row(row, repeats))
             entry = {}
             for version, measured in zip(versions, runs, strict=True):
                 entry[version.name] = {
@@ -131,8 +131,8 @@ def compare(revision: str, rows: list[str], rounds: int, repeats: int, scaling: 
             for row in SCALING_ROWS:
                 entry = {}
                 for version in versions:
-                    threads = _alternate([1, 2], rounds, lambda t, v=version: v.time_row(
-                        row, repeats, NUMBA_NUM_THREADS=str(t)))
+                    threads = _alternate([1, 2], rounds, lambda t, v=version, row=row:
+                                         v.time_row(row, repeats, NUMBA_NUM_THREADS=str(t)))
                     entry[version.name] = {str(t + 1): [min(m["seconds"]) for m in runs]
                                            for t, runs in enumerate(threads)}
                 result["scaling"][row] = entry
