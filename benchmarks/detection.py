@@ -65,30 +65,24 @@ def _timed(run: Callable[[], object]) -> tuple[float, float]:
         return time.perf_counter() - started, clock.seconds
 
 
-def _streamer():
-    """A compiled pass that reads and writes ``a[lo:hi]`` (``a = 0.999 a + 1e-3``)."""
-    from numba import njit
-
-    @njit
-    def stream(a, lo, hi):
-        for i in range(lo, hi):
-            a[i] = a[i] * 0.999 + 1e-3
-
-    return stream
-
-
 def stream_bandwidth(megabytes: float, repeats: int = 5) -> float:
     """Bytes per second this machine reads and writes an array of ``megabytes`` with (one
     thread; best of ``repeats`` passes of at least 2 GB)."""
-    stream = _streamer()
+    from numba import njit
+
+    @njit
+    def stream(a, times):
+        for _ in range(times):
+            for i in range(a.shape[0]):
+                a[i] = a[i] * 0.999 + 1e-3
+
     a = np.ones(int(megabytes * 1e6 / 8))
-    stream(a, 0, a.size)
+    stream(a, 1)
     times = max(1, int(2e9 / (16 * a.size)))
     best = np.inf
     for _ in range(repeats):
         started = time.perf_counter()
-        for _ in range(times):
-            stream(a, 0, a.size)
+        stream(a, times)
         best = min(best, time.perf_counter() - started)
     return 16 * a.size * times / best
 
