@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -431,19 +432,60 @@ def _compile(kernel: Any, signature: tuple, configuration: Configuration) -> Non
 
 def _call(kernel: Any, first: int, stop: int, rest: tuple, configuration: Configuration,
           advance: Callable[[int], None] | None,
-          ahead: Sequence[tuple[str, str, tuple]] = ()) -> None:
+          ahead: Sequence[tuple[str, str, tuple]] = (), groups: int | None = None) -> None:
     """``kernel(first, stop, *rest)``; with ``advance``, in slices of steps, reporting each
     (the kernels keep all their state in the arrays, so the slices give the same bits).
-    ``ahead`` as for :func:`_prepare`."""
-    _prepare(kernel, (first, stop, *rest), configuration, ahead)
-    if advance is None:
-        kernel(first, stop, *rest)
-        return
-    step = max(1, -(-(stop - first) // _PROGRESS_SLICES))
+    ``ahead`` as for :func:`_prepare`. With ``groups`` (the small-fleet kernel) the kernel
+    takes a range of groups first, and :func:`_run_groups` shares the groups out among
+    the threads."""
+    leading = () if groups is None else (0, groups)
+    _prepare(kernel, (*leading, first, stop, *rest), configuration, ahead)
+    step = max(1, stop - first if advance is None else -(-(stop - first) // _PROGRESS_SLICES))
     for a in range(first, stop, step):
         b = min(a + step, stop)
-        kernel(a, b, *rest)
-        advance(b - a)
+        if groups is None:
+            kernel(a, b, *rest)
+        else:
+            _run_groups(kernel, groups, (a, b, *rest))
+        if advance is not None:
+            advance(b - a)
+
+
+#: The threads that run shares of the small-fleet kernel's groups beside this one
+#: (:func:`_run_groups`): the pool, its threads and the process that started them (a
+#: forked child has none of its parent's threads).
+_helpers: list[Any] = [None, 0, 0]
+
+
+def _run_groups(kernel: Any, groups: int, arguments: tuple) -> None:
+    """``kernel(g0, g1, *arguments)`` for contiguous shares ``g0 .. g1 - 1`` of the
+    ``groups`` groups, one share per thread (numba's thread count, ``NUMBA_NUM_THREADS``
+    or ``numba.set_num_threads``), this thread taking the first. The kernel releases the
+    GIL, and each group writes only its own chunks and accumulators: the numbers do not
+    depend on the threads. (Threads of Python's own, not a numba parallel loop: the
+    kernel then compiles without the parallel loop's layers, in about two thirds of the
+    time.)"""
+    # numba is loaded with the kernels (this function runs only after them).
+    from numba import get_num_threads
+    threads = min(groups, get_num_threads())
+    if threads <= 1:
+        kernel(0, groups, *arguments)
+        return
+    edges = [(t * groups) // threads for t in range(threads + 1)]
+    pool = _helpers[0]
+    if pool is None or _helpers[1] != threads - 1 or _helpers[2] != os.getpid():
+        if pool is not None and _helpers[2] == os.getpid():
+            pool.shutdown(wait=True)
+        pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="commsched-kernel")
+        _helpers[:] = [pool, threads - 1, os.getpid()]
+    shares = [pool.submit(kernel, edges[t], edges[t + 1], *arguments)
+              for t in range(1, threads)]
+    try:
+        kernel(edges[0], edges[1], *arguments)
+    finally:
+        # Every share finishes before the arrays are read (or an error is raised).
+        for share in shares:
+            share.result()
 
 
 def _no_detection() -> tuple[Detection, Estimation, Sensors]:
@@ -701,7 +743,7 @@ def simulate_compiled(plant: LinearFleet, policies: Sequence[Policy], states: li
             if layout.replicate_parallel:
                 _call(package.replicates.advance_replicates, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
-                       *sensing, gust), config, advance, ahead)
+                       *sensing, gust), config, advance, ahead, groups)
             else:
                 _call(package.blocks.advance_blocks, first, last,
                       (phase, schedule, channel, memory, cut, state, accumulators, options,
@@ -785,5 +827,5 @@ def simulate_models(A: np.ndarray, scale: np.ndarray, mean: np.ndarray,
         options = Options(j, False, reset == "zero", plan.channels_max)
         _call(package.replicates.advance_replicates, start, stop,
               (phase, schedule, channel, memory, cut, state, accumulators, options,
-               *sensing), config, None)
+               *sensing), config, None, groups=len(group_edges) - 1)
     return _statistics(accumulators, steps, False)
