@@ -20,8 +20,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # docs/apiref.py
 
-import commsched  # noqa: E402
 from apiref import PLAIN_TYPES, type_aliases, write_api_pages  # noqa: E402
+
+import commsched  # noqa: E402
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 # The gallery runs on the numpy engine, the reference that the compiled engine reproduces

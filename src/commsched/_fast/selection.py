@@ -187,8 +187,8 @@ def thresholds(k, runs, system_edges, plan, rows, squared, squared_bits, score, 
     for b in prange(blocks):
         # A prange index is uint64 inside the parallel region: as int64, each function
         # called with it is compiled once.
-        _histograms(np.int64(b), k, r0, span, pairs, system_edges, plan, rows, squared, squared_bits,
-                    score, score_bits, hist)
+        _histograms(np.int64(b), k, r0, span, pairs, system_edges, plan, rows, squared,
+                    squared_bits, score, score_bits, hist)
     for index in prange(pairs):
         pr = np.int64(index)
         p, r = pr // span, r0 + pr % span

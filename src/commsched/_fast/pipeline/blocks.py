@@ -14,17 +14,17 @@ from numba import njit, prange
 
 from commsched._fast.codes import (
     CONTEND,
-    CYCLIC as SHAPE_CYCLIC,
     EVERYONE,
     PLAN_INDEX,
     PLAN_SCORE,
     PLAN_SHAPE,
     PLAN_SLOTS,
-    RANDOM_ACCESS as SHAPE_RANDOM_ACCESS,
     SCORE_RANDOM,
     SCORE_SQUARED,
-    TOP_K as SHAPE_TOP_K,
 )
+from commsched._fast.codes import CYCLIC as SHAPE_CYCLIC
+from commsched._fast.codes import RANDOM_ACCESS as SHAPE_RANDOM_ACCESS
+from commsched._fast.codes import TOP_K as SHAPE_TOP_K
 from commsched._fast.records import Ahead, Decision
 from commsched._fast.rng import draw_exponentials
 from commsched._fast.selection import FUSED_WIDTH, fused_select, set_window, thresholds
@@ -190,7 +190,7 @@ def _block(b, k, phase, schedule, channel, memory, cut, state, accumulators, opt
     ``choice``; a random-access pair whose step was counted by :func:`_contention_blocks`
     instead (``stale[p, r]``) draws its access again.
     """
-    error, squared, rng_state = state.error, state.squared, state.rng_state
+    error, rng_state = state.error, state.rng_state
     policies, runs, systems, n = error.shape
     plan, delta, access_probability = schedule.plan, schedule.delta, schedule.access
     rows = schedule.rows

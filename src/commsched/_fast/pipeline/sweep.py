@@ -22,13 +22,13 @@ from numba import njit
 from commsched._fast.codes import (
     CHANNEL_MARKOV,
     CONTEND,
-    RANGES as RANGES_MODE,
     SCORE_AGE,
     SCORE_LOOKUP,
     SCORE_RANDOM,
     SCORE_SQUARED,
     THRESHOLD,
 )
+from commsched._fast.codes import RANGES as RANGES_MODE
 from commsched._fast.detection import (
     apply_correction,
     consume_announcement,
