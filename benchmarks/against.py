@@ -8,7 +8,8 @@ version the best call of all rounds counts; the ratio is this version's rate ove
 revision's (above 1: this version is faster). Then:
 
 - thread scaling: the first and the last row with ``NUMBA_NUM_THREADS=1`` and ``2``,
-  alternated, for both versions;
+  alternated, for both versions (per round the best call of each; the median of the
+  rounds' ratios, and each round's);
 - ``commsched run paper-synthetic --runs 500`` with an empty kernel cache (a fresh
   numba cache folder and kernel folder), and warm ``--runs 1000`` (best of three), for
   both versions.
@@ -21,6 +22,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tarfile
@@ -157,8 +159,17 @@ def compare(revision: str, rows: list[str], rounds: int, repeats: int, scaling: 
     return result
 
 
+def _round_speedups(value: dict) -> list[float]:
+    """Each round's best call with 1 thread over its best call with 2 (the two alternate
+    within a round, so the machine's drift cancels)."""
+    return [one / two for one, two in zip(value["1"], value["2"], strict=True)]
+
+
 def _speedup(value: dict) -> float:
-    return min(value["1"]) / min(value["2"])
+    """The median of the rounds' speedups: on a machine whose cores differ in speed, a
+    one-thread call is fast or slow with the core it lands on, and the best call of all
+    rounds would pick the lucky one."""
+    return statistics.median(_round_speedups(value))
 
 
 def format_pair(entry: dict, versions) -> str:
@@ -191,10 +202,13 @@ def format_report(result: dict) -> str:
     lines += _table(["workload", "this", revision, "ratio", "per round"], rows)
     if result["scaling"]:
         lines += ["", "Thread scaling: the rate with 2 threads over the rate with 1 "
-                  "(alternated processes, best of each).", ""]
-        lines += _table(["workload", "this", revision],
+                  "(alternated processes; per round the best call of each, then the median "
+                  "of the rounds).", ""]
+        lines += _table(["workload", "this", "per round", revision, "per round"],
                         [[ROWS[row], f"{_speedup(entry['this']):.2f}",
-                          f"{_speedup(entry[revision]):.2f}"]
+                          ", ".join(f"{x:.2f}" for x in _round_speedups(entry["this"])),
+                          f"{_speedup(entry[revision]):.2f}",
+                          ", ".join(f"{x:.2f}" for x in _round_speedups(entry[revision]))]
                          for row, entry in result["scaling"].items()])
     if result["cold"]:
         lines += ["", "`commsched run paper-synthetic` end to end (seconds; cold: empty "
