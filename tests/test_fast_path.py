@@ -216,9 +216,13 @@ def test_default_backend_matches_the_traces_of_the_numpy_engine():
 
 
 @needs_numba
-def test_results_do_not_depend_on_the_thread_count():
+@pytest.mark.parametrize("case", ["large-shared", "paper-like"])
+def test_results_do_not_depend_on_the_thread_count(case):
+    """The large fleet's blocks (numba's parallel loop) and the small fleet's groups of
+    chunks (shares run on the engine's own threads) give the same bits on any number of
+    threads."""
     import numba
-    fleet, policies, runs, steps = _case("large-shared")
+    fleet, policies, runs, steps = _case(case)
     before = numba.get_num_threads()
     outcomes = []
     try:
