@@ -87,13 +87,42 @@ def stream_bandwidth(megabytes: float, repeats: int = 5) -> float:
     return 16 * a.size * times / best
 
 
+def open_windows(systems: int, alarms: int, length: int = 50, steps: int = 120,
+                 in_order: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The windows' slots of one run (``(1, systems)``, -1 where none) after ``steps``
+    steps of the window pool with ``alarms`` windows opened at random sensors each step,
+    each closed ``length`` steps later (a run at the default ``false_alarm_rate`` keeps
+    about ``alarms * length`` open), and the number of slots. ``in_order``: the same
+    windows with their slots renumbered in the sensors' order."""
+    from commsched.detection import WindowPool
+    rng = np.random.default_rng(1)
+    pool = WindowPool(1, systems, 4)
+    opened: list[np.ndarray] = []
+    for _ in range(steps):
+        if len(opened) == length:
+            cols = opened.pop(0)
+            pool.release(pool.slot[0, cols], np.zeros(cols.size, np.int64), cols)
+        free = np.flatnonzero(pool.slot[0] < 0)
+        cols = np.sort(rng.choice(free, alarms, replace=False))
+        pool.open(0, np.zeros(cols.size, np.int64), cols, length, np.full(cols.size, -1))
+        opened.append(cols)
+    slot = pool.slot.copy()
+    if in_order:
+        windowed = np.flatnonzero(slot[0] >= 0)
+        slot[0, windowed] = np.arange(windowed.size)
+    return slot, pool.start.shape[0]
+
+
 def detectors_pass(systems: int, other_bytes: int, steps: int = 300, blocks: int = 8,
-                   repeats: int = 5) -> float:
+                   repeats: int = 5, window_slot: np.ndarray | None = None,
+                   slots: int = 1) -> float:
     """Seconds per sensor and step of the detectors' compiled pass on ``systems`` quiet
     sensors (shared A, isotropic noise, one run, one thread), block by block as the
     large-fleet kernel calls it, with ``other_bytes`` of another array read and written
     beside it at each step (block by block too): the best of ``repeats`` of both, less the
-    best of the other array's passes alone."""
+    best of the other array's passes alone. With ``window_slot`` (:func:`open_windows`)
+    the sensors that have a slot collect a window's sums there (windows that never
+    complete), the others are quiet."""
     from numba import njit
 
     from commsched._fast.detection import detect_range4
@@ -103,14 +132,17 @@ def detectors_pass(systems: int, other_bytes: int, steps: int = 300, blocks: int
     edges = np.linspace(0, systems, blocks + 1).astype(np.int64)
     residuals = rng.normal(0.0, 0.1, (blocks, 4, int(np.diff(edges).max())))
     states, alarm = np.zeros((6, 1, systems)), np.zeros((1, systems), np.uint8)
-    none = np.zeros(1, np.int64)
-    sensors = Sensors(np.zeros((1, systems), np.int64), np.zeros((1, systems), np.uint8),
-                      np.full((1, systems), -1, np.int64), none, A, np.array([10.0]),
-                      np.zeros((1, 4, 4)), np.zeros((1, 4)), np.zeros((1, 4, 4)),
-                      np.zeros((1, 4, 4)), np.zeros((1, 4)),
-                      np.array([4.0, 1e300, 4.0, 1e300]), True, False, none, none,
+    if window_slot is None:
+        window_slot = np.full((1, systems), -1, np.int64)
+    status = np.where(window_slot >= 0, 4, 0).astype(np.uint8)
+    start, stage = np.zeros(slots, np.int64), np.ones(slots, np.int64)
+    length = np.full(slots, np.iinfo(np.int64).max // 2)
+    sensors = Sensors(np.zeros((1, systems), np.int64), status, window_slot, start, A,
+                      np.array([10.0]), np.zeros((1, 4, 4)), np.zeros((1, 4)),
+                      np.zeros((1, 4, 4)), np.zeros((1, 4, 4)), np.zeros((1, 4)),
+                      np.array([4.0, 1e300, 4.0, 1e300]), True, False, length, stage,
                       np.zeros(6))
-    sums, events, work = np.zeros((1, 56)), np.zeros((1, systems), np.uint8), np.zeros(
+    sums, events, work = np.zeros((slots, 56)), np.zeros((1, systems), np.uint8), np.zeros(
         (8, 4, 4))
     other = np.ones(max(blocks, other_bytes // 16))
     cut = np.linspace(0, other.size, blocks + 1).astype(np.int64)
@@ -197,6 +229,26 @@ def main(argv: list[str] | None = None) -> int:
     for multiple in (0, 1, 2, 4):
         cost = detectors_pass(args.systems, multiple * beside * args.systems)
         print(f"  {multiple} x: {cost * 1e9:.2f}")
+    # At the default rate about false_alarm_rate * N sensors alarm each step and keep a
+    # window open for its length: their sums (448 bytes each), slots, first steps and
+    # lengths are read at every step, where the pool's slots put them.
+    from commsched.detection import DetectionSettings
+    settings = DetectionSettings()
+    alarms = max(1, round(settings.false_alarm_rate * args.systems))
+    print(f"\nthe same with {alarms} windows opened at random sensors each step and kept "
+          f"{settings.window} steps (the default rate's), ns a sensor and step, and the "
+          "windows' extra per window and step:")
+    for multiple in (0, 1):
+        quiet = detectors_pass(args.systems, multiple * beside * args.systems)
+        for label, in_order in (("slots as the pool gives them", False),
+                                ("slots renumbered in the sensors' order", True)):
+            slot, slots = open_windows(args.systems, alarms, settings.window,
+                                       in_order=in_order)
+            cost = detectors_pass(args.systems, multiple * beside * args.systems,
+                                  window_slot=slot, slots=slots)
+            share = float(np.mean(slot >= 0))
+            print(f"  {multiple} x, {label}: {cost * 1e9:.2f} ns ({share:.1%} of the "
+                  f"sensors collecting; {(cost - quiet) / share * 1e9:.0f} ns a window)")
     for label, megabytes in (("in cache (12 MB arrays)", 12.0),
                              ("from memory (512 MB arrays)", 512.0)):
         bandwidth = stream_bandwidth(megabytes, repeats=3)
