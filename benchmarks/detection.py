@@ -29,6 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from benchmarks.workloads import Workload, fleet, large_fleet
+from commsched.detection import DetectionSettings, WindowPool
 
 SYSTEMS, STEPS = 100_000, 300
 
@@ -88,13 +89,12 @@ def stream_bandwidth(megabytes: float, repeats: int = 5) -> float:
 
 
 def open_windows(systems: int, alarms: int, length: int = 50, steps: int = 120,
-                 in_order: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                 in_order: bool = False) -> tuple[np.ndarray, int]:
     """The windows' slots of one run (``(1, systems)``, -1 where none) after ``steps``
     steps of the window pool with ``alarms`` windows opened at random sensors each step,
     each closed ``length`` steps later (a run at the default ``false_alarm_rate`` keeps
     about ``alarms * length`` open), and the number of slots. ``in_order``: the same
     windows with their slots renumbered in the sensors' order."""
-    from commsched.detection import WindowPool
     rng = np.random.default_rng(1)
     pool = WindowPool(1, systems, 4)
     opened: list[np.ndarray] = []
@@ -232,7 +232,6 @@ def main(argv: list[str] | None = None) -> int:
     # At the default rate about false_alarm_rate * N sensors alarm each step and keep a
     # window open for its length: their sums (448 bytes each), slots, first steps and
     # lengths are read at every step, where the pool's slots put them.
-    from commsched.detection import DetectionSettings
     settings = DetectionSettings()
     alarms = max(1, round(settings.false_alarm_rate * args.systems))
     print(f"\nthe same with {alarms} windows opened at random sensors each step and kept "
