@@ -177,6 +177,24 @@ def test_progress_lines_without_a_terminal():
     assert quiet.getvalue() == ""                  # shorter than the delay: nothing
 
 
+def test_notes_reach_the_reporter_where_stages_are_hidden():
+    """A computation between a stage's steps (the criterion an adaptive policy re-evaluates)
+    shows no stage of its own, but its notes (the kernels it compiles) are shown."""
+    stream = io.StringIO()
+    with progress.reporting(progress.Reporter(stream, delay=0.0)):
+        with progress.task("simulation", 10) as advance:
+            with progress.stages_hidden():
+                assert not progress.active()
+                with progress.task("criterion", 5) as inner:
+                    inner(5)
+                progress.note("compiling the kernels")
+            assert progress.active()
+            advance(10)
+    text = stream.getvalue()
+    assert "compiling the kernels" in text.splitlines()
+    assert "criterion" not in text and "simulation: 100% (10/10 steps" in text
+
+
 def test_progress_slices_give_the_same_numbers():
     """With a reporter the kernels run in slices of steps: the same bits."""
     A = _stable()

@@ -10,8 +10,11 @@ with :func:`task` and advance them, and the reporter shows them:
   carriage-return updates.
 
 A stage opened while another is running (the simulation that the simulation criterion runs
-inside the adaptive policy's set-up) reports into the running one, in the same units.
-Without a current reporter :func:`task` yields a no-op and costs nothing.
+inside the adaptive policy's set-up) reports into the running one, in the same units; a
+computation whose steps are none of the running stage's (the criterion that a policy
+re-evaluates between steps) runs under :func:`stages_hidden`, and its notes (the kernels
+it compiles) still reach the reporter. Without a current reporter :func:`task` yields a
+no-op and costs nothing.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import IO
 
-__all__ = ["Reporter", "active", "current", "note", "reporting", "task"]
+__all__ = ["Reporter", "active", "current", "note", "reporting", "stages_hidden", "task"]
 
 #: Seconds a run has taken before its progress is shown.
 DELAY = 2.0
@@ -34,6 +37,8 @@ DELAY = 2.0
 DELAY_VARIABLE = "COMMSCHED_PROGRESS_DELAY"
 
 _current: ContextVar[Reporter | None] = ContextVar("commsched_progress", default=None)
+#: The reporter that notes go to: the current one, also where its stages are hidden.
+_notes: ContextVar[Reporter | None] = ContextVar("commsched_notes", default=None)
 
 
 def _noop(count: int = 1) -> None:
@@ -185,9 +190,21 @@ class _Quiet:
 @contextmanager
 def reporting(reporter: Reporter | None) -> Iterator[Reporter | None]:
     """Make ``reporter`` current in this context (None: report nothing)."""
-    token = _current.set(reporter)
+    token, notes = _current.set(reporter), _notes.set(reporter)
     try:
         yield reporter
+    finally:
+        _current.reset(token)
+        _notes.reset(notes)
+
+
+@contextmanager
+def stages_hidden() -> Iterator[None]:
+    """Report no stages in this context (a computation whose steps are none of the
+    running stage's), while :func:`note` still reaches the current reporter."""
+    token = _current.set(None)
+    try:
+        yield
     finally:
         _current.reset(token)
 
@@ -220,8 +237,9 @@ def task(name: str, total: int, unit: str = "step") -> Iterator[Callable[[int], 
 
 def note(message: str) -> None:
     """Tell the user something once (e.g. that the kernels are being compiled): through
-    the current reporter, or the ``commsched`` logger when there is none."""
-    reporter = _current.get()
+    the current reporter (also inside :func:`stages_hidden`), or the ``commsched`` logger
+    when there is none."""
+    reporter = _notes.get()
     if reporter is not None and reporter.enabled:
         reporter.write(message)
         return

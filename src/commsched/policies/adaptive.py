@@ -433,9 +433,9 @@ class DetectedAdaptive(PerRunStages, Adaptive):
         seeds = [child_seed(context.seed, _REEVALUATION_STREAM, run, int(step))
                  for run in runs]
         channel = context.channel_at(step)
-        # The criterion's own simulations are no steps of the running one: they report
-        # nothing (a stage opened inside a running one would advance it).
-        with progress.reporting(None):
+        # The criterion's own simulations are no steps of the running one: they report no
+        # stage (one opened inside a running one would advance it), only their notes.
+        with progress.stages_hidden():
             choices = self._choices(runs, models, seeds, channel, context.reset)
             for run, name in zip(runs, choices, strict=True):
                 choice[run] = self._index(name)
