@@ -193,6 +193,15 @@ def test_notes_reach_the_reporter_where_stages_are_hidden():
     text = stream.getvalue()
     assert "compiling the kernels" in text.splitlines()
     assert "criterion" not in text and "simulation: 100% (10/10 steps" in text
+    # A reporter without stages (reproduce's workers): notes only, the stages timed.
+    stream = io.StringIO()
+    reporter = progress.Reporter(stream, delay=0.0, stages=False)
+    with progress.reporting(reporter):
+        with progress.task("simulation", 10) as advance:
+            progress.note("compiled the kernels")
+            advance(10)
+    assert stream.getvalue().splitlines() == ["compiled the kernels"]
+    assert reporter.seconds["simulation"] >= 0.0
 
 
 def test_progress_slices_give_the_same_numbers():

@@ -83,7 +83,8 @@ def _run_and_save(scenario, out: Path, *, runs, seed, per_system, figure, quiet,
         estimate = _estimate(scenario, per_system, False, quiet)
     # Loaded when the command runs, so that the command line starts fast.
     from ._fast.driver import compile_seconds
-    reporter = progress.Reporter(enabled=not quiet and show_progress)
+    # Without progress (reproduce's workers) the notes still show: that kernels compiled.
+    reporter = progress.Reporter(enabled=not quiet, stages=show_progress)
     compiled = compile_seconds()
     with progress.reporting(reporter), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # divergence is reported in the summary instead
@@ -257,7 +258,8 @@ def _reproduce_jobs(estimates: Sequence[Any]) -> int:
 
 def _reproduce_one(scenario, out: str) -> tuple[dict[str, Any], str]:
     """One experiment of ``reproduce`` in a worker process: its summary, and what it
-    printed (header, summary, files; no progress)."""
+    printed (header, notes such as the kernels it compiled, summary, files; no
+    progress)."""
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
         summary = _run_and_save(scenario, Path(out), runs=None, seed=None, per_system=False,

@@ -117,6 +117,8 @@ class Reporter:
         environment variable ``COMMSCHED_PROGRESS_DELAY``, else 2).
     enabled : bool
         False shows nothing (stages are still timed).
+    stages : bool
+        False shows no stage (they are still timed), only notes.
 
     Attributes
     ----------
@@ -125,14 +127,16 @@ class Reporter:
     """
 
     def __init__(self, stream: IO[str] | None = None, *, bar: bool | None = None,
-                 delay: float | None = None, enabled: bool = True) -> None:
+                 delay: float | None = None, enabled: bool = True,
+                 stages: bool = True) -> None:
         self._stream = stream
         self.enabled = enabled
+        self.stages = stages
         stream = self.stream
         if bar is None:
             isatty = getattr(stream, "isatty", None)
             bar = bool(isatty()) if callable(isatty) else False
-        self.bar = bar and enabled
+        self.bar = bar and enabled and stages
         if delay is None:
             try:
                 delay = float(os.environ.get(DELAY_VARIABLE, DELAY))
@@ -168,7 +172,7 @@ class Reporter:
         if self._stage is not None:
             yield self._stage.advance
             return
-        stage = _Stage(self, name, total, unit) if self.enabled else None
+        stage = _Stage(self, name, total, unit) if self.enabled and self.stages else None
         started = time.perf_counter()
         self._stage = stage if stage is not None else _Quiet()
         try:
