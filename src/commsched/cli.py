@@ -284,7 +284,7 @@ def _startable(pending: Sequence[int], running: Sequence[str], keys: Sequence[st
 def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
                             out_dir: Path, jobs: int) -> list[dict[str, Any]]:
     """Run the experiments in ``jobs`` worker processes; returns their summaries in the
-    order given, printing each one's output as it finishes.
+    order given, printing a line as each one starts and its output as it finishes.
 
     Experiments with the same engine and kind of plant (the same kernels to compile, the
     same rate) run one after another, the others side by side, so that two processes do
@@ -312,6 +312,7 @@ def _reproduce_side_by_side(scenarios: Sequence[Any], estimates: Sequence[Any],
                 pending.remove(i)
                 running[pool.submit(_reproduce_one, scenarios[i],
                                     str(out_dir / scenarios[i].name))] = i
+                click.echo(f"{scenarios[i].name}: started")
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in done:
                 summary, printed = future.result()
